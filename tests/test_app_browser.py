@@ -139,11 +139,12 @@ def test_failed_attempts_are_listed_and_replayed_exactly(data: dict[str, Path], 
     assert (run_dir / "results.jsonl").read_bytes() == before  # read-only: the torn line is skipped, not cut
     assert [f.key for f in ctx.failures] == ["eval/baseline/e0000"]
     failed = ctx.failures[0]
-    assert failed.kind in ("no knot", "misgrasp") and failed.kind == failures.failure_kind(failed.record)
+    assert failed.kind.startswith("no_knot") and failed.kind == failures.failure_kind(failed.record)
     rollout = failures.replay(ctx, failed, record_fps=20.0)
     assert not rollout.knot and rollout.status == failed.kind
     assert len(rollout.times) == len(rollout.rope_nodes) > 5 and np.all(np.diff(rollout.times) > 0)
-    assert [e.kind for e in rollout.events] == [g[3] for g in failed.record.steps[0].grasps]
+    step = failed.record.steps[0]
+    assert sorted(e.kind for e in rollout.events) == sorted(e.kind for e in step.grasps + step.slips)
     # Inputs other than the run's are refused (the replay could not be exact).
     other = failures.load_run(run_dir, library_path=data["bad_library"], tasks_dir=data["tasks"].parent)
     with pytest.raises(FileFormatError, match="digest"):

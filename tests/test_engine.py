@@ -23,10 +23,11 @@ from ttviz.engine.policies import EntryStats, choose
 from ttviz.engine.presets import PRESETS, VARIANTS, Policy, Preset
 from ttviz.engine.records import AttemptRecord, StepPayload, StepRecord, comparable, decode_trajectory, train_key
 from ttviz.engine.rundir import ResultsWriter, RunDir, check_or_write_config, read_results
-from ttviz.engine.summary import summarise, wilson
+from ttviz.engine.summary import outcome_stats, summarise, wilson
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.geometry import make_pose, rot_z
 from ttviz.library import Library, LibraryEntry
+from ttviz.sim.types import GraspEvent, SlipEvent
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
 
@@ -46,12 +47,25 @@ def _library(rng: np.random.Generator) -> Library:
     return Library((_entry("A", rng), _entry("B", rng)))
 
 
-def _step(k: int, chosen: str, rng: np.random.Generator, *, status: str = "ok", knot: bool = False) -> StepRecord:
+def _step(
+    k: int,
+    chosen: str,
+    rng: np.random.Generator,
+    *,
+    status: str = "ok",
+    knot: bool = False,
+    fault: str | None = None,
+    slips: int = 0,
+) -> StepRecord:
+    grasps = (GraspEvent("left", 2, 1.5, "grasp", 7),) + (
+        (GraspEvent("right", 3, 2.0, "misgrasp", None),) if k == 1 else ()
+    )
     return StepRecord(
         step=k, chosen=chosen, witness=chosen, probability=1.0, n_candidates=2, top=((chosen, 0.5), ("B", np.inf)),
-        transfer="iterated", reg_cost=0.5, bending_f=0.1, bending_g=0.2, trajectory=_traj(rng), misgrasp=k == 1,
-        status=status, sim_error=None if status == "ok" else "boom", grasps=(("left", 2, 1.5, "grasp", 7),),
-        knot=knot, sim_time=3.0, n_cloud=20,
+        transfer="iterated", reg_cost=0.5, bending_f=0.1, bending_g=0.2, trajectory=_traj(rng), status=status,
+        fault=fault if fault or status != "sim_fault" else "overstretch", detail=None if status == "ok" else "boom",
+        grasps=grasps, slips=tuple(SlipEvent("left", 4, 2.5 + j, 1, 6 - j, 4.5) for j in range(slips)), knot=knot,
+        sim_time=3.0, n_cloud=20,
     )  # fmt: skip
 
 
@@ -146,7 +160,7 @@ def test_policy_inputs_are_checked():
 # ------------------------------------------------------------------------------------------------ records
 def test_record_json_round_trip_and_comparable():
     rng = np.random.default_rng(1)
-    rec = _record(3, (_step(0, "A", rng), _step(1, "B", rng, knot=True)), rng, success=True)
+    rec = _record(3, (_step(0, "A", rng, slips=2), _step(1, "B", rng, knot=True)), rng, success=True)
     line = rec.to_line()
     back = AttemptRecord.from_json(json.loads(line), "test")
     assert back == rec  # trajectories and timings are not compared
@@ -161,13 +175,66 @@ def test_record_json_round_trip_and_comparable():
         AttemptRecord.from_json(bad, "where")
     with pytest.raises(FileFormatError, match="positive 'n'"):
         decode_trajectory({}, "x")
+    assert back.steps[0].slips == rec.steps[0].slips and back.steps[1].grasps == rec.steps[1].grasps
+    for path, value, match in (
+        (("steps", 0, "status"), "sim_error", r"steps\[0\]: field 'status': expected one of"),
+        (("steps", 0, "fault"), "overstretch", r"steps\[0\]: fault: expected one of .* exactly when"),
+        (("steps", 0, "slips", 0, "gripper"), "middle", r"slips\[0\]: field 'gripper'"),
+        (("outcome",), "no_knot", "field 'outcome': 'no_knot' disagrees with the steps \\('knot'\\)"),
+        (("slips",), 5, "field 'slips'"),
+    ):
+        bad = json.loads(line)
+        target = bad
+        for key in path[:-1]:
+            target = target[key]
+        target[path[-1]] = value
+        with pytest.raises(FileFormatError, match=match):
+            AttemptRecord.from_json(bad, "where")
+
+
+def test_outcomes_by_cause_on_hand_made_records():
+    rng = np.random.default_rng(4)
+    cases = [
+        ((_step(0, "A", rng), _step(1, "B", rng, knot=True, slips=1)), True, "knot", None),
+        ((_step(0, "A", rng), _step(1, "A", rng, slips=2)), False, "no_knot", None),
+        ((_step(0, "A", rng), _step(1, "B", rng, status="sim_fault", fault="off_table")), False, "sim_fault",
+         "off_table"),
+        ((_step(0, "A", rng, status="sim_fault", fault="unstable"),), False, "sim_fault", "unstable"),
+        ((_step(0, "A", rng), _step(1, "B", rng, status="invalid_transfer")), False, "invalid_transfer", None),
+    ]  # fmt: skip
+    records = [_record(i, steps, rng, success=ok) for i, (steps, ok, _, _) in enumerate(cases)]
+    assert [(r.outcome, r.fault) for r in records] == [(o, f) for _, _, o, f in cases]
+    assert [(r.misgrasps, r.slips) for r in records] == [(1, 1), (1, 2), (1, 0), (0, 0), (1, 0)]
+    with pytest.raises(InvalidInputError, match="fault"):
+        _step(0, "A", rng, status="invalid_transfer", fault="overstretch")
+    stats = outcome_stats([r.to_json() for r in records])
+    assert stats["outcomes"] == {"knot": 1, "no_knot": 1, "sim_fault": 2, "invalid_transfer": 1}
+    assert stats["sim_faults"] == {"overstretch": 0, "off_table": 1, "unstable": 1}
+    assert (stats["misgrasps"], stats["misgrasp_attempts"], stats["slips"], stats["slip_attempts"]) == (4, 4, 3, 2)
+    assert stats["successes"] == 1 and stats["ci95"] == list(wilson(1, 5))
+
+
+def test_old_format_records_and_run_directories_are_rejected_naming_the_version(tmp_path):
+    rng = np.random.default_rng(5)
+    old = _record(0, (_step(0, "A", rng),), rng, success=False).to_json()
+    old["version"] = 1
+    with pytest.raises(
+        FileFormatError, match=r"^where: record version 1, this ttviz reads version 2 only \(version 1 predates"
+    ):
+        AttemptRecord.from_json(old, "where")
+    run = RunDir(tmp_path / "run")
+    run.root.mkdir()
+    run.results.write_text(json.dumps(old) + "\n")
+    with pytest.raises(FileFormatError, match="line 1: record version 1") as info:
+        read_results(run)
+    assert "\n" not in str(info.value)
 
 
 # -------------------------------------------------------------------------------------------- library growth
 def test_successful_attempts_add_every_executed_step_with_parent_and_root():
     rng = np.random.default_rng(2)
     lib = _library(rng)
-    ok = _record(0, (_step(0, "A", rng), _step(1, "B", rng, status="sim_error"), _step(2, "B", rng, knot=True)), rng,
+    ok = _record(0, (_step(0, "A", rng), _step(1, "B", rng, status="sim_fault"), _step(2, "B", rng, knot=True)), rng,
                  success=True)  # fmt: skip
     new = derived_entries(lib, ok)
     assert [e.id for e in new] == [f"{ok.key}/s0", f"{ok.key}/s2"]  # the faulted step executed nothing
@@ -299,7 +366,8 @@ def test_wilson_interval_known_values():
 
 def _eval_json(variant, set_index, snap, index, success):
     return {"phase": "eval", "variant": variant, "set": set_index, "snapshot": snap, "index": index,
-            "success": success, "steps": [{"misgrasp": not success, "status": "ok"}]}  # fmt: skip
+            "success": success, "outcome": "knot" if success else "no_knot", "fault": None,
+            "misgrasps": int(not success), "slips": 0, "steps": [{"status": "ok"}]}  # fmt: skip
 
 
 def test_summary_rates_mean_best_and_fig3(tmp_path):
@@ -312,6 +380,8 @@ def test_summary_rates_mean_best_and_fig3(tmp_path):
         recs += [_eval_json("iterated", s, snap, i, i < k) for i in range(4)]
     out = summarise(recs, preset, seed=0)
     assert out["baseline"]["rate"] == 0.5 and out["baseline"]["misgrasp_attempts"] == 2
+    assert out["version"] == 2 and out["baseline"]["outcomes"] == {"knot": 2, "no_knot": 2, "sim_fault": 0,
+                                                                   "invalid_transfer": 0}  # fmt: skip
     snap2 = out["variants"]["iterated"]["snapshots"]["2"]
     assert [p["rate"] for p in snap2["per_set"]] == [0.5, 1.0]
     assert snap2["mean"] == 0.75 and snap2["best"] == 1.0 and snap2["best_set"] == 1

@@ -116,9 +116,11 @@ def test_shipped_library_matches_its_generating_command(world) -> None:
         assert e.step == j and e.is_original and e.root == eid
         np.testing.assert_array_equal(e.cloud, cand.replay.clouds[j])
         np.testing.assert_array_equal(e.nodes, cand.replay.nodes[j])
+        # The planning math (rotations from tangents) may differ in the last bit between numpy/scipy builds; the
+        # simulator's outputs above must not.
         st = cand.run.steps[j].trajectory
         for g in ("left", "right"):
-            np.testing.assert_array_equal(e.trajectory.gripper(g).T_world_tool, st.gripper(g).T_world_tool)
+            np.testing.assert_allclose(e.trajectory.gripper(g).T_world_tool, st.gripper(g).T_world_tool, atol=1e-12)
             np.testing.assert_array_equal(e.trajectory.gripper(g).opening, st.gripper(g).opening)
         np.testing.assert_array_equal(e.trajectory.speed, st.speed)
     assert list(cand.replay.determinants) == first["determinants"]

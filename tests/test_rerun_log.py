@@ -15,7 +15,7 @@ from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptRecord, StepPayload, StepRecord, train_key
 from ttviz.geometry import make_pose
 from ttviz.rerun_log import write_attempt_rrd
-from ttviz.sim.types import Frames
+from ttviz.sim.types import Frames, GraspEvent, SlipEvent
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
 RERUN = Path(sys.executable).with_name("rerun")
@@ -34,9 +34,9 @@ def _record(index: int, *, success: bool) -> AttemptRecord:
     )
     step = StepRecord(
         step=0, chosen="demo0/s0", witness="demo0/s0", probability=1.0, n_candidates=3, top=(("demo0/s0", 0.1),),
-        transfer="iterated", reg_cost=0.1, bending_f=0.01, bending_g=0.02, trajectory=traj, misgrasp=True,
-        status="ok", sim_error=None, grasps=(("left", 2, 10.4, "misgrasp", None), ("right", 3, 10.6, "grasp", 12)),
-        knot=success, sim_time=2.0, n_cloud=30,
+        transfer="iterated", reg_cost=0.1, bending_f=0.01, bending_g=0.02, trajectory=traj, status="ok", fault=None,
+        detail=None, grasps=(GraspEvent("left", 2, 10.4, "misgrasp", None), GraspEvent("right", 3, 10.6, "grasp", 12)),
+        slips=(SlipEvent("right", 4, 10.9, 2, 14, 4.6),), knot=success, sim_time=2.0, n_cloud=30,
     )  # fmt: skip
     return AttemptRecord(
         key=train_key("iterated", 0, index), phase="train", variant="iterated", set_index=0, snapshot=None,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import mujoco
@@ -14,7 +15,7 @@ from ttviz.geometry import make_pose, polyline_length, rot_z
 from ttviz.sim import RopeConfig, RopeWorld, SimState
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
-# A short rope keeps the suite fast: 20 vertices at the default 2 cm spacing.
+# A short rope keeps the suite fast: 20 vertices at 2 cm spacing.
 SMALL = RopeConfig(n_vertices=20, length=0.38)
 DOWN = np.diag([1.0, -1.0, -1.0])  # top grasp: tool z down, fingers along world x
 
@@ -85,9 +86,9 @@ def world() -> RopeWorld:
 
 def test_default_config_matches_spec_rope() -> None:
     c = RopeConfig()
-    assert (c.n_vertices, c.length, c.radius, c.mass, c.young, c.timestep) == (51, 1.0, 0.008, 0.1, 2e4, 0.002)
+    assert (c.n_vertices, c.length, c.radius, c.mass, c.young, c.timestep) == (31, 1.0, 0.008, 0.1, 2e4, 0.004)
     w = RopeWorld(c)
-    assert w.rope_nodes().shape == (51, 3)
+    assert w.rope_nodes().shape == (31, 3)
     assert w.model.opt.integrator == mujoco.mjtIntegrator.mjINT_DISCRETE
 
 
@@ -208,17 +209,24 @@ def test_frames_recorded_at_rate(world: RopeWorld) -> None:
 
 
 def test_retiming_honours_speed_caps(world: RopeWorld) -> None:
+    assert world.execute(lift_end(world, height=0.02)).status == "ok"  # left holds the rope: capped moves
     here = world.gripper_poses()["left"]
     there = here.copy()
     there[:3, 3] += [0.1, 0.0, 0.0]
-    traj = Trajectory(
-        GripperTrajectory(np.stack([here, there]), np.ones(2)), parked(world, "right", 2), speed=np.array([1.0, 0.05])
-    )
+    closed = np.zeros(2)
+    traj = Trajectory(GripperTrajectory(np.stack([here, there]), closed), parked(world, "right", 2), speed=[1.0, 0.05])
     assert world.execute(traj).sim_time == pytest.approx(2.0, abs=SMALL.timestep)
     turned = there.copy()
     turned[:3, :3] = there[:3, :3] @ rot_z(math.pi / 2)
-    traj = Trajectory(GripperTrajectory(np.stack([there, turned]), np.ones(2)), parked(world, "right", 2))
+    traj = Trajectory(GripperTrajectory(np.stack([there, turned]), closed), parked(world, "right", 2))
     expected = (math.pi / 2) / SMALL.max_angular_speed
+    assert world.execute(traj).sim_time == pytest.approx(expected, abs=SMALL.timestep)
+    # Holding nothing, the grippers cannot touch the rope: moves run at the free speeds whatever the caps say.
+    world.move_grippers_away()
+    here = world.gripper_poses()["left"]
+    far = make_pose(here[:3, :3] @ rot_z(math.pi / 2), here[:3, 3] + [0.8, 0.0, 0.0])
+    traj = Trajectory(GripperTrajectory(np.stack([here, far]), np.ones(2)), parked(world, "right", 2), speed=[0.05] * 2)
+    expected = max(0.8 / SMALL.free_speed, (math.pi / 2) / SMALL.free_angular_speed)
     assert world.execute(traj).sim_time == pytest.approx(expected, abs=SMALL.timestep)
 
 
@@ -247,13 +255,14 @@ def test_default_rope_cloud_at_most_150_points() -> None:
 
 
 def test_yank_fault_is_a_result_and_restores_state() -> None:
-    w = RopeWorld(RopeConfig(n_vertices=20, length=0.38, max_speed=500.0))
+    # An unslipping grip (no force limit) yanked at 500 m/s tears the rope.
+    w = RopeWorld(RopeConfig(n_vertices=20, length=0.38, max_speed=500.0, grip_force_limit=math.inf))
     w.reset(curve())
     e = w.rope_nodes()[0]
     left = GripperTrajectory(poses([e, e, shift(e, -0.3, 0.0, 0.3)]), np.array([1.0, 0.0, 0.0]))
     before = w.get_state()
     result = w.execute(Trajectory(left, parked(w, "right", 3), speed=np.array([1.0, 1.0, 500.0])))
-    assert result.status == "sim_error" and result.sim_error
+    assert result.status == "sim_fault" and result.fault.kind in ("overstretch", "unstable") and result.fault.message
     assert np.array_equal(w.get_state().physics, before.physics)
     assert w.held_vertices() == {"left": None, "right": None}
 
@@ -262,8 +271,84 @@ def test_mujoco_reset_is_detected_as_fault(world: RopeWorld) -> None:
     nodes = world.rope_nodes()
     world.data.qvel[0] = np.nan  # MuJoCo then resets the data silently (mjWARN_BADQVEL)
     result = world.settle()
-    assert result.status == "sim_error" and "mjWARN_BADQVEL" in result.sim_error
+    assert result.status == "sim_fault" and result.fault.kind == "unstable"
+    assert "mjWARN_BADQVEL" in result.fault.message
     assert np.array_equal(world.rope_nodes(), nodes)  # restored to the state settle() started from
+
+
+def pull_apart(world: RopeWorld, *, apart: float = 0.1) -> Trajectory:
+    """Grasp vertices 3 and V-4 from above, lift 2 cm, then move each gripper `apart` outwards along the rope's
+    end-to-end axis at 0.2 m/s: the span between them would stretch ~1.7x, far past max_stretch."""
+    n = world.rope_nodes()
+    a, b = n[3], n[-4]
+    axis = (b - a) / np.linalg.norm(b - a)
+    up = np.array([0.0, 0.0, 0.02])
+    op = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
+    left = [shift(a, 0, 0, 0.05), a, a, a + up, a + up - apart * axis]
+    right = [shift(b, 0, 0, 0.05), b, b, b + up, b + up + apart * axis]
+    speed = np.array([0.5, 0.5, 0.5, 0.2, 0.2])
+    return Trajectory(GripperTrajectory(poses(left), op), GripperTrajectory(poses(right), op), speed=speed)
+
+
+def max_stretch(world: RopeWorld) -> float:
+    return float(np.linalg.norm(np.diff(world.rope_nodes(), axis=0), axis=1).max()) / world.config.segment_length
+
+
+def test_two_handed_pull_apart_slips_instead_of_overstretching() -> None:
+    rigid = RopeWorld(dataclasses.replace(SMALL, grip_force_limit=math.inf))
+    rigid.reset(curve())
+    torn = rigid.execute(pull_apart(rigid, apart=0.05))
+    assert torn.fault is not None and torn.fault.kind == "overstretch" and torn.slips == ()
+    w = RopeWorld(SMALL)
+    w.reset(curve())
+    traj = pull_apart(w, apart=0.05)
+    stretch = []
+    original_slide = w._slide
+
+    def watch(*args: object) -> None:
+        stretch.append(max_stretch(w))
+        original_slide(*args)
+
+    w._slide = watch  # type: ignore[method-assign]
+    result = w.execute(traj)
+    assert result.fault is None and result.status == "ok"
+    assert {e.gripper for e in result.slips} == {"left", "right"}
+    assert all(e.kind == "slip" and e.vertices >= 1 and e.force > SMALL.grip_force_limit for e in result.slips)
+    assert max(stretch) < 1.15 < SMALL.max_stretch
+    # Each hold slid towards its own end of the rope: the rope between the grippers gained length.
+    grasped = {e.gripper: e.vertex for e in result.grasps}
+    for g, sign in (("left", -1), ("right", 1)):
+        events = [e for e in result.slips if e.gripper == g]
+        end = events[-1].vertex
+        assert w.held_vertices()[g] == end and end is not None
+        assert end == grasped[g] + sign * sum(e.vertices for e in events)
+
+
+def test_gentle_lift_holds_without_slipping(world: RopeWorld) -> None:
+    result = world.execute(lift_end(world, height=0.15))
+    assert result.status == "ok" and result.slips == ()
+    world.settle()
+    assert world.held_vertices()["left"] == 0
+    assert world.rope_nodes()[0, 2] == pytest.approx(SMALL.radius + 0.15, abs=0.005)
+
+
+def test_slip_replays_bit_identically_from_a_saved_state() -> None:
+    w = RopeWorld(SMALL)
+    w.reset(curve())
+    traj = pull_apart(w)
+    grasp, pull = traj.slice(0, 4), traj.slice(4, len(traj))
+    assert w.execute(grasp).slips == ()
+    state = w.get_state()
+    first = w.execute(pull, record_fps=25)
+    assert first.slips and first.fault is None
+    end = w.get_state()
+    other = RopeWorld(SMALL)
+    other.set_state(state)
+    second = other.execute(pull, record_fps=25)
+    assert second.slips == first.slips and second.grasps == first.grasps
+    assert np.array_equal(second.frames.rope_nodes, first.frames.rope_nodes)
+    assert np.array_equal(other.get_state().physics, end.physics)
+    assert np.array_equal(other.get_state().eq_obj2id, end.eq_obj2id)
 
 
 def test_bad_inputs_rejected(world: RopeWorld) -> None:

@@ -11,6 +11,7 @@ import pytest
 
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.geometry import polyline_length
+from ttviz.sim.config import RopeConfig
 from ttviz.tasks import (
     PerturbationSettings,
     TaskSet,
@@ -191,7 +192,8 @@ def _tiny_library():
 
     g = GripperTrajectory(np.eye(4)[None], np.ones(1))
     entries, demos = [], []
-    for k, nodes in enumerate([_straight(), _u_shape() - [0.2, 0.0, 0.0]]):
+    n = RopeConfig().n_vertices  # demonstrations are recorded with the world's vertex count
+    for k, nodes in enumerate([_straight(n), _u_shape(n) - [0.2, 0.0, 0.0]]):
         eid = f"d{k}.step0"
         entries.append(LibraryEntry(eid, 0, None, eid, nodes, nodes, Trajectory(g, g)))
         demos.append(Demonstration(f"d{k}", nodes, (eid,)))
@@ -217,7 +219,7 @@ def test_generate_tasks_deterministic_and_independent_of_workers() -> None:
     assert tasks_bytes(one) == tasks_bytes(two)
     first = generate_tasks(lib, 2, np.random.default_rng(5), workers=1, command="test")
     np.testing.assert_array_equal(first.initial_nodes, one.initial_nodes[:2])  # task i depends on i only
-    assert one.initial_nodes.shape == (4, 51, 3) and set(one.source_demo) <= {0, 1}
+    assert one.initial_nodes.shape == (4, RopeConfig().n_vertices, 3) and set(one.source_demo) <= {0, 1}
     assert len(set(one.seeds.tolist())) == 4
     _check_states(one)
     # the perturbation really moves the rope away from its demonstration

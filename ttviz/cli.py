@@ -37,6 +37,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.registration import BenchRegistrationConfig
     from ttviz.bench.rollout import BenchRolloutConfig
     from ttviz.bench.sim import BenchSimConfig
+    from ttviz.bench.transfer import BenchTransferConfig
     from ttviz.demos_cli import DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
     from ttviz.engine.config import RunConfig
 
@@ -53,6 +54,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),
             "sim": Command(BenchSimConfig, "ttviz.bench.sim:main", "rope simulator steps/s and real-time factor"),
             "rollout": Command(BenchRolloutConfig, "ttviz.bench.rollout:main", "attempts per hour, 1 and 2 workers"),
+            "transfer": Command(BenchTransferConfig, "ttviz.bench.transfer:main", "baseline outcomes by cause"),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
             ),

@@ -43,9 +43,9 @@ class ExpertSettings:
     """Distances in metres (of a rope of length L = the world's rope length), speeds in m/s."""
 
     pin_fraction: float = 0.2
-    end_fraction: float = 0.98  # grasp point of an end: middle of the last-but-one edge of a 51-vertex rope
+    end_fraction: float = 0.98  # grasp point of an end: 2 % of the rope from its end
     free_speed: float = 0.5
-    work_speed: float = 0.25
+    work_speed: float = 0.4
     approach_height: float = 0.06  # above the rope before descending to grasp
     drag_height: float = 0.02  # end height while straightening
     straight_fraction: float = 0.97  # straightened pin-to-end distance / rest length of that part
@@ -203,8 +203,8 @@ class _Segments:
             result = self.world.execute(traj)
         except InvalidInputError as exc:  # a waypoint outside the workspace: this rope state defeats the script
             raise ExpertFailure(str(exc)) from exc
-        if result.status != "ok":
-            raise ExpertFailure(f"simulator fault: {result.sim_error}")
+        if result.fault is not None:
+            raise ExpertFailure(f"simulator fault: {result.fault.message}")
         if result.misgrasp:
             who = [e.gripper for e in result.grasps if e.kind == "misgrasp"]
             raise ExpertFailure(f"{', '.join(who)} gripper closed on nothing")
@@ -508,8 +508,8 @@ def tie_overhand(
             except ExpertFailure as exc:
                 raise ExpertFailure(f"step {name}: {exc}") from exc
             settled = world.settle()
-            if settled.status != "ok":
-                raise ExpertFailure(f"step {name}: simulator fault while settling: {settled.sim_error}")
+            if settled.fault is not None:
+                raise ExpertFailure(f"step {name}: simulator fault while settling: {settled.fault.message}")
             steps.append(StepRecord(cloud, nodes, traj, _determinant(world.rope_nodes())))
     except ExpertFailure as exc:
         return ExpertRun(plan, tuple(steps), world.rope_nodes(), str(exc))
@@ -519,7 +519,7 @@ def tie_overhand(
 @dataclass(frozen=True)
 class Replay:
     """An open-loop replay: per step the cloud (N, 3) and nodes (V, 3) at its start, the determinant after it;
-    status "sim_error" if a step faulted (then the later steps were not run)."""
+    sim_error: the fault's message if a step faulted (then the later steps were not run)."""
 
     clouds: tuple[np.ndarray, ...]
     nodes: tuple[np.ndarray, ...]
@@ -543,11 +543,11 @@ def replay(
         clouds.append(world.observe(rng))
         nodes.append(world.rope_nodes())
         result = world.execute(traj)
-        if result.status != "ok":
-            return Replay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), result.sim_error)
+        if result.fault is not None:
+            return Replay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), result.fault.message)
         settled = world.settle()
-        if settled.status != "ok":
-            return Replay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), settled.sim_error)
+        if settled.fault is not None:
+            return Replay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), settled.fault.message)
         dets.append(_determinant(world.rope_nodes()))
     return Replay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), None)
 

@@ -7,7 +7,7 @@ attempt) and "sim_time" (duration: simulated seconds since the attempt started, 
 
 Entities, under `a<index>/`: `step<k>/observed` (observed cloud), `step<k>/chosen_cloud` (the chosen entry's
 cloud), `step<k>/warped/<gripper>` (warped tool path), `rope` (rope nodes over sim time), `grippers/<gripper>`
-(tool poses over sim time), `events` (grasp/release/misgrasp text log), `verdict` (knot verdict, per step and
+(tool poses over sim time), `events` (grasp/release/misgrasp/slip text log), `verdict` (knot verdict, per step and
 final); and for the unit: `stats/success`, `stats/running_success_rate` (scalars on the attempt timeline).
 """
 
@@ -68,18 +68,26 @@ def log_attempt(
                 for g in GRIPPERS:
                     T = frames.T_world_tool[g][f]
                     rec.log(f"{a}/grippers/{g}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        for g, waypoint, t, kind, vertex in step.grasps:
+        texts = [
+            (e.time, f"{e.gripper} {e.kind} at waypoint {e.waypoint} (vertex {e.vertex})", e.kind == "misgrasp")
+            for e in step.grasps
+        ] + [
+            (e.time, f"{e.gripper} slip of {e.vertices} vertices moving to waypoint {e.waypoint} at {e.force:.1f} N "
+             + (f"(now vertex {e.vertex})" if e.vertex is not None else "(slid off the end)"), True)
+            for e in step.slips
+        ]  # fmt: skip
+        for t, text, warn in sorted(texts, key=lambda x: x[0]):
             base = float(frames.times[0]) if frames is not None and len(frames.times) else t
             rec.set_time("sim_time", duration=offset + max(t - base, 0.0))
-            level = "WARN" if kind == "misgrasp" else "INFO"
-            rec.log(
-                f"{a}/events", rr.TextLog(f"step {k}: {g} {kind} at waypoint {waypoint} (vertex {vertex})", level=level)
-            )
+            rec.log(f"{a}/events", rr.TextLog(f"step {k}: {text}", level="WARN" if warn else "INFO"))
         offset += step.sim_time
         rec.set_time("sim_time", duration=offset)
-        verdict = "knot" if step.knot else ("sim error: " + str(step.sim_error) if step.status != "ok" else "no knot")
+        verdict = "knot" if step.knot else (f"{step.status}: {step.detail}" if step.status != "ok" else "no knot")
         rec.log(f"{a}/verdict", rr.TextLog(f"step {k} ({step.chosen}): {verdict}", level="INFO"))
-    final = f"{record.key}: {'SUCCESS' if record.success else 'failure'} after {len(record.steps)} step(s)"
+    final = (
+        f"{record.key}: {'SUCCESS' if record.success else 'failure'} ({record.outcome}) after {len(record.steps)} "
+        f"step(s), {record.misgrasps} misgrasp(s), {record.slips} slip(s)"
+    )
     rec.log(f"{a}/verdict", rr.TextLog(final, level="INFO" if record.success else "WARN"))
 
 

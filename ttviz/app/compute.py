@@ -367,9 +367,10 @@ def execute_view(world: RopeWorld, test: TestScene, view: WarpView, *, record_fp
     if result.frames is None:
         raise InvalidInputError("rollout: the simulator recorded no frames")
     label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
-    status = result.status if result.status != "ok" else ("misgrasp" if result.misgrasp else "ok")
-    if result.sim_error:
-        status = f"sim_error: {result.sim_error}"
-    return rollout_from_frames(
-        label, result.frames, result.grasps, status, world.rope_nodes(), time.perf_counter() - t0
-    )
+    status = "misgrasp" if result.misgrasp else "ok"
+    if result.fault is not None:
+        status = f"sim_fault ({result.fault.kind}): {result.fault.message}"
+    if result.slips:
+        status += f", {len(result.slips)} slip(s)"
+    events = tuple(sorted(result.grasps + result.slips, key=lambda e: e.time))
+    return rollout_from_frames(label, result.frames, events, status, world.rope_nodes(), time.perf_counter() - t0)

@@ -17,13 +17,11 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from ttviz.errors import FileFormatError, InvalidInputError
-
-FailureKind = Literal["no knot", "misgrasp", "sim_error"]
 
 
 @dataclass(frozen=True)
@@ -31,7 +29,7 @@ class FailedAttempt:
     """A failed attempt: its record (`ttviz.engine.records.AttemptRecord`) and why it failed."""
 
     key: str
-    kind: FailureKind
+    kind: str
     record: Any
 
     @property
@@ -54,20 +52,21 @@ class RunContext:
 
 @dataclass(frozen=True)
 class Event:
-    """A grasp event on the replay's timeline: gripper, time (s), kind ("grasp", "release", "misgrasp")."""
+    """A grasp event on the replay's timeline: gripper, time (s), kind ("grasp", "release", "misgrasp", "slip")."""
 
     gripper: str
     time: float
     kind: str
 
 
-def failure_kind(record: Any) -> FailureKind:
-    """sim_error if any step faulted, else misgrasp if any close held nothing, else "no knot"."""
-    if any(s.status != "ok" for s in record.steps):
-        return "sim_error"
-    if any(s.misgrasp for s in record.steps):
-        return "misgrasp"
-    return "no knot"
+def failure_kind(record: Any) -> str:
+    """The record's outcome (no_knot, sim_fault with its kind, invalid_transfer) and its misgrasp and slip counts,
+    e.g. "sim_fault (off_table), 1 misgrasp, 2 slips"."""
+    kind = record.outcome if record.fault is None else f"{record.outcome} ({record.fault})"
+    for n, what in ((record.misgrasps, "misgrasp"), (record.slips, "slip")):
+        if n:
+            kind += f", {n} {what}{'s' if n > 1 else ''}"
+    return kind
 
 
 def read_records(path: Path) -> dict[str, Any]:
@@ -199,10 +198,11 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Any
             offset = last - t[0] + 1.0 / record_fps
         times.append(t + offset)
         last = times[-1][-1]
-        events += [Event(g[0], float(g[2]) + offset, g[3]) for g in step.grasps]
+        events += [Event(e.gripper, e.time + offset, e.kind) for e in step.grasps + step.slips]
     final = np.asarray(parts[-1].rope_nodes[-1])
     steps = ", ".join(
-        f"step {s.step}: {s.chosen} ({s.status}{', misgrasp' if s.misgrasp else ''})" for s in fresh.steps
+        f"step {s.step}: {s.chosen} ({s.status}{', misgrasp' if s.misgrasp else ''}{', slip' if s.slips else ''})"
+        for s in fresh.steps
     )
     return Rollout(
         label=f"replay of {attempt.key} ({attempt.kind}); {steps}",

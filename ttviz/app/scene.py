@@ -32,7 +32,12 @@ CORR_RGB: RGB = (120, 120, 120)
 GRID_RGB: RGB = (90, 90, 90)
 ROPE_RGB: RGB = (200, 60, 50)
 GRIPPER_RGB: dict[str, RGB] = {"left": (40, 160, 70), "right": (200, 150, 20)}
-EVENT_RGB: dict[str, RGB] = {"grasp": (20, 170, 60), "release": (40, 90, 220), "misgrasp": (220, 30, 30)}
+EVENT_RGB: dict[str, RGB] = {
+    "grasp": (20, 170, 60),
+    "release": (40, 90, 220),
+    "misgrasp": (220, 30, 30),
+    "slip": (240, 150, 20),
+}
 
 
 class Warp(Protocol):

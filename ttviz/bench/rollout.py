@@ -2,18 +2,28 @@
 
 Baseline attempts (originals-only nearest neighbour) on the first evaluation states, through the same local
 process pool the runner uses, once per worker count. Each pool is warmed first (one attempt per worker: imports,
-world construction), then `attempts` attempts are timed from submission to the last record.
+world construction), then `attempts` attempts are timed from submission to the last record. Besides attempts per
+hour it prints where a step's time goes: wall seconds per phase and simulated seconds per step, the simulator's
+real-time factor, and the library size. `--grow-to N` first grows the library to N entries with jittered copies of
+its demonstrations (all originals, so the baseline scores every one: selection cost as in a bootstrapped library).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from ttviz.engine.config import REPO_ASSETS
+
+PHASES = ("observe", "select", "transfer", "execute", "settle", "knot")
 
 
 @dataclass(frozen=True)
@@ -29,19 +39,47 @@ class BenchRolloutConfig:
     seed: int = 0
     library: Path = REPO_ASSETS / "demos" / "default"
     tasks: Path = REPO_ASSETS / "tasks"
+    grow_to: int | None = None
+    """Grow the library to this many entries (jittered copies of whole demonstrations) before measuring."""
 
 
-def _measure(config: BenchRolloutConfig, workers: int, eval_file: Path) -> dict[str, float]:
+def grown_library(library: Any, size: int, rng: np.random.Generator, *, jitter: float = 0.002) -> Any:
+    """`library` plus copies of its demonstrations, clouds jittered by N(0, jitter) per coordinate, until it has at
+    least `size` entries. Copies are originals (ids "<demo>.c<k>"), so they compete in every selection."""
+    from ttviz.library import Demonstration, Library, LibraryEntry
+
+    entries, demos = list(library.entries), list(library.demos)
+    copy = 0
+    while len(entries) < size:
+        copy += 1
+        for demo in library.demos:
+            ids = tuple(f"{e}.c{copy}" for e in demo.entry_ids)
+            for new_id, old_id in zip(ids, demo.entry_ids, strict=True):
+                e = library.get(old_id)
+                cloud = e.cloud + rng.normal(0.0, jitter, e.cloud.shape)
+                entries.append(LibraryEntry(new_id, e.step, None, new_id, cloud, e.nodes, e.trajectory))
+            demos.append(Demonstration(f"{demo.id}.c{copy}", demo.initial_nodes, ids))
+            if len(entries) >= size:
+                break
+    return Library(tuple(entries), tuple(demos), {**library.meta, "grown_to": size})
+
+
+def baseline_records(
+    library: Path, eval_file: Path, indices: list[int], *, workers: int, seed: int, max_steps: int, chunk: int = 1
+) -> Iterator[Any]:
+    """Yield the baseline's `AttemptRecord` of every evaluation state in `indices` (in finishing order), run in a
+    local pool of `workers` processes exactly as `ttviz run` evaluates the baseline, `chunk` states per task."""
     from ttviz.engine.backend import LocalBackend
     from ttviz.engine.work import EvalTask, RunSpec
 
-    spec = RunSpec(config.seed, config.max_steps, None, 3, 0)
-
-    def run(indices: list[int]) -> list:
-        for i in indices:
-            backend.submit(EvalTask(f"e{i}", "baseline", None, None, (i,), str(config.library), str(eval_file), spec))
-        records, done = [], 0
-        while done < len(indices):
+    spec = RunSpec(seed, max_steps, None, 3, 0)
+    backend = LocalBackend(workers)
+    try:
+        tasks = [indices[i : i + chunk] for i in range(0, len(indices), chunk)]
+        for k, part in enumerate(tasks):
+            backend.submit(EvalTask(f"t{k}", "baseline", None, None, tuple(part), str(library), str(eval_file), spec))
+        done = 0
+        while done < len(tasks):
             msg = backend.next_message(timeout=1.0)
             if msg is None:
                 continue
@@ -49,31 +87,51 @@ def _measure(config: BenchRolloutConfig, workers: int, eval_file: Path) -> dict[
             if kind == "error":
                 raise RuntimeError(f"bench attempt {task_id} failed:\n{body}")
             if kind == "record":
-                records.append(body)
+                yield body
             else:
                 done += 1
-        return records
-
-    backend = LocalBackend(workers)
-    try:
-        run(list(range(workers)))
-        t0 = time.perf_counter()
-        records = run(list(range(workers, workers + config.attempts)))
-        elapsed = time.perf_counter() - t0
     finally:
         backend.close()
+
+
+def phase_breakdown(records: list[Any]) -> dict[str, Any]:
+    """Mean wall seconds per step of each phase, simulated seconds per step (execute, settle) and the simulator's
+    real-time factor over execute + settle."""
+    steps = [t for r in records for t in r.timing["steps"]]
+    mean = {p: float(np.mean([t[p] for t in steps])) for p in PHASES}
+    sim = {p: float(np.mean([t[f"sim_{p}"] for t in steps])) for p in ("execute", "settle")}
+    return {
+        "steps": len(steps),
+        "wall_s_per_step": {p: round(v, 4) for p, v in mean.items()},
+        "sim_s_per_step": {p: round(v, 3) for p, v in sim.items()},
+        "real_time_factor": round((sim["execute"] + sim["settle"]) / (mean["execute"] + mean["settle"]), 2),
+    }
+
+
+def _measure(config: BenchRolloutConfig, library: Path, workers: int, eval_file: Path) -> dict[str, Any]:
+    def run(indices: list[int]) -> list[Any]:
+        return list(
+            baseline_records(library, eval_file, indices, workers=workers, seed=config.seed, max_steps=config.max_steps)
+        )
+
+    run(list(range(workers)))  # warm-up: imports, world construction
+    t0 = time.perf_counter()
+    records = run(list(range(workers, workers + config.attempts)))
+    elapsed = time.perf_counter() - t0
     return {
         "attempts_per_hour": 3600.0 * len(records) / elapsed,
         "elapsed_s": elapsed,
         "mean_attempt_wall_s": sum(r.timing["total"] for r in records) / len(records),
         "mean_steps": sum(len(r.steps) for r in records) / len(records),
         "successes": sum(r.success for r in records),
+        "phases": phase_breakdown(records),
     }
 
 
 def main(config: BenchRolloutConfig) -> int:
     from ttviz.engine.runner import task_file
     from ttviz.errors import InvalidInputError
+    from ttviz.library import load_library, save_library
     from ttviz.tasks import load_tasks
 
     if config.attempts < 1 or not config.workers or min(config.workers) < 1:
@@ -82,12 +140,20 @@ def main(config: BenchRolloutConfig) -> int:
     need = max(config.workers) + config.attempts
     if len(load_tasks(eval_file)) < need:
         raise InvalidInputError(f"attempts: needs {need} evaluation states, {eval_file} has fewer")
-    out = {
-        "bench": "rollout",
-        "attempts": config.attempts,
-        "max_steps": config.max_steps,
-        "cpu_count": os.cpu_count(),
-        "workers": {str(w): _measure(config, w, eval_file) for w in config.workers},
-    }
+    library = load_library(config.library)
+    with tempfile.TemporaryDirectory(prefix="ttviz-bench-") as tmp:
+        path = Path(config.library)
+        if config.grow_to is not None:
+            library = grown_library(library, config.grow_to, np.random.default_rng(config.seed))
+            path = Path(tmp) / "grown"
+            save_library(library, path)
+        out = {
+            "bench": "rollout",
+            "attempts": config.attempts,
+            "max_steps": config.max_steps,
+            "library_size": len(library),
+            "cpu_count": os.cpu_count(),
+            "workers": {str(w): _measure(config, path, w, eval_file) for w in config.workers},
+        }
     print(json.dumps(out, sort_keys=True))
     return 0

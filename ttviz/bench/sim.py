@@ -57,7 +57,7 @@ def _drag_once(config: BenchSimConfig) -> dict[str, float]:
         grasp[g] = GripperTrajectory(poses(pts), np.array([1.0, 1.0, 0.0, 0.0]))
     first = world.execute(Trajectory(grasp["left"], grasp["right"]))
     if first.status != "ok" or any(e.kind != "grasp" for e in first.grasps):
-        raise RuntimeError(f"bench scenario failed to grasp: {first.status} {first.sim_error} {first.grasps}")
+        raise RuntimeError(f"bench scenario failed to grasp: {first.fault} {first.grasps}")
     n_laps = max(1.0, config.drag_time * config.speed / (2 * math.pi * config.radius))
     n_way = max(8, int(48 * n_laps))
     phi = np.linspace(0.0, 2 * math.pi * n_laps, n_way)
@@ -70,8 +70,8 @@ def _drag_once(config: BenchSimConfig) -> dict[str, float]:
     wall0 = time.perf_counter()
     result = world.execute(Trajectory(drag["left"], drag["right"], speed=np.full(n_way, config.speed)))
     wall = time.perf_counter() - wall0
-    if result.status != "ok":
-        raise RuntimeError(f"bench drag faulted: {result.sim_error}")
+    if result.fault is not None:
+        raise RuntimeError(f"bench drag faulted: {result.fault.message}")
     steps = result.sim_time / world.config.timestep
     return {"sim_time": result.sim_time, "wall_time": wall, "steps_per_s": steps / wall, "rtf": result.sim_time / wall}
 

@@ -3,7 +3,8 @@
 Per step: park the grippers, observe the cloud, score every library entry (batched, selection settings), choose
 by the policy, register with the execution settings and warp the trajectory, execute, settle, check for the
 overhand knot. The attempt stops at the first knot, after max_steps, or at a simulator fault / invalid transfer
-(the world restores the state from before the step, so the next step would see the same rope and repeat it).
+(the world restores the state from before the step, so the next step would see the same rope and repeat it); its
+`AttemptRecord.outcome` says which.
 All randomness comes from two generators spawned from the attempt's SeedSequence entropy: one for observations,
 one for the policy, so an exploring policy does not shift the observation noise and an attempt is a pure
 function of (world config, library, initial nodes, policy, seed, stats).
@@ -20,7 +21,7 @@ from threadpoolctl import threadpool_limits
 
 from ttviz.engine.policies import EntryStats, choose, top_k
 from ttviz.engine.presets import Policy
-from ttviz.engine.records import AttemptRecord, Phase, StepPayload, StepRecord
+from ttviz.engine.records import AttemptRecord, Phase, StepPayload, StepRecord, StepStatus
 from ttviz.engine.transfer import transfer
 from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import is_overhand
@@ -98,27 +99,34 @@ def run_attempt(
         world.move_grippers_away()
         nodes = world.rope_nodes()
         cloud = world.observe(obs_rng)
+        t_observed = time.perf_counter()
         costs = np.asarray(registration_costs(clouds, cloud, selection), dtype=np.float64)
         choice = choose(costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats)
         chosen = library.entries[choice.index]
         t1 = time.perf_counter()
         tr = transfer(library, chosen, cloud, mode=policy.transfer, settings=execution)
         t2 = time.perf_counter()
+        fault, grasps, slips, frames, sim_execute, sim_settle = None, (), (), None, 0.0, 0.0
+        invalid: str | None = None
         try:
             result = world.execute(tr.trajectory, record_fps=record_fps)
         except InvalidInputError as exc:
-            # A warp that sends a waypoint outside the workspace is a failed transfer, not a broken run.
-            status, sim_error, grasps, misgrasp, frames, sim_time = "invalid_transfer", str(exc), (), False, None, 0.0
+            invalid = str(exc)  # a warp that sends a waypoint outside the workspace: a failed transfer
         else:
-            status, sim_error, misgrasp, frames = result.status, result.sim_error, result.misgrasp, result.frames
-            grasps = tuple((g.gripper, g.waypoint, g.time, g.kind, g.vertex) for g in result.grasps)
-            sim_time = result.sim_time
+            fault, grasps, slips, frames, sim_execute = (
+                result.fault,
+                result.grasps,
+                result.slips,
+                result.frames,
+                result.sim_time,
+            )
         t3 = time.perf_counter()
-        if status == "ok":
+        if invalid is None and fault is None:
             settled = world.settle()
-            sim_time += settled.sim_time
-            if settled.status != "ok":
-                status, sim_error = settled.status, settled.sim_error
+            sim_settle, fault = settled.sim_time, settled.fault
+        t_settled = time.perf_counter()
+        status: StepStatus = "invalid_transfer" if invalid else ("ok" if fault is None else "sim_fault")
+        detail = invalid if invalid else (None if fault is None else fault.message)
         knot = bool(is_overhand(world.rope_nodes()))
         t4 = time.perf_counter()
         top = top_k(costs, top_k_logged)
@@ -135,17 +143,29 @@ def run_attempt(
                 bending_f=tr.bending_f,
                 bending_g=tr.bending_g,
                 trajectory=tr.trajectory,
-                misgrasp=misgrasp,
                 status=status,
-                sim_error=sim_error,
+                fault=None if fault is None else fault.kind,
+                detail=detail,
                 grasps=grasps,
+                slips=slips,
                 knot=knot,
-                sim_time=float(sim_time),
+                sim_time=float(sim_execute + sim_settle),
                 n_cloud=len(cloud),
             )
         )
         payload.append(StepPayload(cloud=cloud, nodes=nodes, corr_to_root=tr.corr_to_root, frames=frames))
-        timing_steps.append({"select": t1 - t0, "transfer": t2 - t1, "execute": t3 - t2, "settle_knot": t4 - t3})
+        timing_steps.append(
+            {
+                "observe": t_observed - t0,
+                "select": t1 - t_observed,
+                "transfer": t2 - t1,
+                "execute": t3 - t2,
+                "settle": t_settled - t3,
+                "knot": t4 - t_settled,
+                "sim_execute": sim_execute,
+                "sim_settle": sim_settle,
+            }
+        )
         if knot:
             success = True
             break
@@ -214,10 +234,11 @@ def replay_attempt(
         record_fps=record_fps,
         top_k_logged=len(record.steps[0].top) if record.steps else 5,
     )
-    got = [(s.chosen, s.knot, s.status) for s in fresh.steps]
-    want = [(s.chosen, s.knot, s.status) for s in record.steps]
+    got = [(s.chosen, s.knot, s.status, len(s.slips)) for s in fresh.steps]
+    want = [(s.chosen, s.knot, s.status, len(s.slips)) for s in record.steps]
     if got != want or fresh.success != record.success:
         raise SimulationError(
-            f"replay of {record.key!r} diverged from the stored record: steps (chosen, knot, status) {got} vs {want}"
+            f"replay of {record.key!r} diverged from the stored record: steps (chosen, knot, status, slips) {got} vs "
+            f"{want}"
         )
     return fresh

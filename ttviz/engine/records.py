@@ -2,10 +2,14 @@
 
 A record's JSON holds everything needed to identify and replay the attempt (key, task set and index, seed
 entropy, policy, library size) and what happened (per step: chosen entry, top-k costs, registration summary,
-the warped trajectory stored compactly as float32 position + quaternion + opening, misgrasp, sim_error, knot
-verdict). Wall-clock timings live under the one top-level "timing" field so that comparisons between runs drop
+the warped trajectory stored compactly as float32 position + quaternion + opening, grasp and slip events, status
+with the fault kind, knot verdict), and the attempt's outcome by cause (`Outcome`) with its misgrasp and slip
+counts. Wall-clock timings live under the one top-level "timing" field so that comparisons between runs drop
 exactly that field. Large arrays needed only in memory (observed clouds, node states, exact correspondences,
 recorded frames) travel in `payload`, which is never serialised.
+
+Record version 2 (grasps that slip): version 1 files (from before slipping grasps changed the physics, with faults
+and invalid transfers both under "sim_error") are rejected with a message naming both versions.
 """
 
 from __future__ import annotations
@@ -14,17 +18,24 @@ import base64
 import json
 import math
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.sim.types import FAULT_KINDS, FaultKind, GraspEvent, SlipEvent
 from ttviz.trajectory import GRIPPERS, GripperTrajectory, Trajectory
 
 Phase = Literal["train", "eval"]
-RECORD_VERSION = 1
+StepStatus = Literal["ok", "sim_fault", "invalid_transfer"]
+STEP_STATUSES: tuple[StepStatus, ...] = ("ok", "sim_fault", "invalid_transfer")
+# Every attempt ends in exactly one: knot; no_knot (ran out of steps); sim_fault (the simulator stopped a step:
+# overstretch, off_table, unstable); invalid_transfer (warped waypoints outside the workspace).
+Outcome = Literal["knot", "no_knot", "sim_fault", "invalid_transfer"]
+OUTCOMES: tuple[Outcome, ...] = ("knot", "no_knot", "sim_fault", "invalid_transfer")
+RECORD_VERSION = 2
 
 
 def train_key(variant: str, set_index: int, index: int) -> str:
@@ -94,8 +105,9 @@ class StepPayload:
 class StepRecord:
     """One step. chosen: entry whose trajectory was transferred; witness: entry whose cost won (eq2: a state of
     chosen's root). top: the top-k (entry id, cost) of the scoring. registration: cost and bending energies of
-    the execution registration (f: source -> test, g: test -> source). grasps: (gripper, waypoint, time, kind,
-    vertex) per event. knot: verdict after settling. sim_time: simulated seconds of execution + settling."""
+    the execution registration (f: source -> test, g: test -> source). status: "ok", "sim_fault" (fault: its
+    kind) or "invalid_transfer"; detail: the fault's or the rejected waypoint's message. grasps, slips: the
+    execution's events. knot: verdict after settling. sim_time: simulated seconds of execution + settling."""
 
     step: int
     chosen: str
@@ -108,13 +120,33 @@ class StepRecord:
     bending_f: float
     bending_g: float
     trajectory: Trajectory = field(compare=False)
-    misgrasp: bool
-    status: str
-    sim_error: str | None
-    grasps: tuple[tuple[str, int, float, str, int | None], ...]
+    status: StepStatus
+    fault: FaultKind | None
+    detail: str | None
+    grasps: tuple[GraspEvent, ...]
+    slips: tuple[SlipEvent, ...]
     knot: bool
     sim_time: float
     n_cloud: int
+
+    def __post_init__(self) -> None:
+        if self.status not in STEP_STATUSES:
+            raise InvalidInputError(f"status: expected one of {STEP_STATUSES}, got {self.status!r}")
+        if (self.fault is not None) != (self.status == "sim_fault") or (
+            self.fault is not None and self.fault not in FAULT_KINDS
+        ):
+            raise InvalidInputError(
+                f"fault: expected one of {FAULT_KINDS} exactly when status is 'sim_fault', got {self.fault!r} "
+                f"with status {self.status!r}"
+            )
+
+    @property
+    def misgrasps(self) -> int:
+        return sum(e.kind == "misgrasp" for e in self.grasps)
+
+    @property
+    def misgrasp(self) -> bool:
+        return self.misgrasps > 0
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -127,10 +159,11 @@ class StepRecord:
             "transfer": self.transfer,
             "registration": {"cost": self.reg_cost, "bending_f": self.bending_f, "bending_g": self.bending_g},
             "trajectory": encode_trajectory(self.trajectory),
-            "misgrasp": self.misgrasp,
             "status": self.status,
-            "sim_error": self.sim_error,
-            "grasps": [list(g) for g in self.grasps],
+            "fault": self.fault,
+            "detail": self.detail,
+            "grasps": [asdict(e) for e in self.grasps],
+            "slips": [{k: v for k, v in asdict(e).items() if k != "kind"} for e in self.slips],
             "knot": self.knot,
             "sim_time": self.sim_time,
             "n_cloud": self.n_cloud,
@@ -140,6 +173,13 @@ class StepRecord:
     def from_json(d: Any, where: str) -> StepRecord:
         r = _Fields(d, where)
         reg = _Fields(r.get("registration", dict), f"{where}.registration")
+        try:
+            return StepRecord._from_fields(r, reg, where)
+        except InvalidInputError as exc:
+            raise FileFormatError(f"{where}: {exc}") from exc
+
+    @staticmethod
+    def _from_fields(r: _Fields, reg: _Fields, where: str) -> StepRecord:
         return StepRecord(
             step=r.get("step", int),
             chosen=r.get("chosen", str),
@@ -152,14 +192,49 @@ class StepRecord:
             bending_f=float(reg.get("bending_f", (int, float))),
             bending_g=float(reg.get("bending_g", (int, float))),
             trajectory=decode_trajectory(r.get("trajectory", dict), f"{where}.trajectory"),
-            misgrasp=r.get("misgrasp", bool),
-            status=r.get("status", str),
-            sim_error=r.get("sim_error", (str, type(None))),
-            grasps=tuple((str(g[0]), int(g[1]), float(g[2]), str(g[3]), g[4]) for g in r.get("grasps", list)),
+            status=_choice(r, "status", STEP_STATUSES),
+            fault=None if r.get("fault", (str, type(None))) is None else _choice(r, "fault", FAULT_KINDS),
+            detail=r.get("detail", (str, type(None))),
+            grasps=tuple(_grasp(g, f"{where}.grasps[{i}]") for i, g in enumerate(r.get("grasps", list))),
+            slips=tuple(_slip(g, f"{where}.slips[{i}]") for i, g in enumerate(r.get("slips", list))),
             knot=r.get("knot", bool),
             sim_time=float(r.get("sim_time", (int, float))),
             n_cloud=r.get("n_cloud", int),
         )
+
+
+def _choice(r: _Fields, key: str, allowed: tuple[str, ...]) -> Any:
+    value = r.get(key, str)
+    if value not in allowed:
+        raise FileFormatError(f"{r.where}: field {key!r}: expected one of {allowed}, got {value!r}")
+    return value
+
+
+def _gripper(r: _Fields) -> Any:
+    return _choice(r, "gripper", GRIPPERS)
+
+
+def _grasp(d: Any, where: str) -> GraspEvent:
+    r = _Fields(d, where)
+    return GraspEvent(
+        gripper=_gripper(r),
+        waypoint=r.get("waypoint", int),
+        time=float(r.get("time", (int, float))),
+        kind=_choice(r, "kind", ("grasp", "release", "misgrasp")),
+        vertex=r.get("vertex", (int, type(None))),
+    )
+
+
+def _slip(d: Any, where: str) -> SlipEvent:
+    r = _Fields(d, where)
+    return SlipEvent(
+        gripper=_gripper(r),
+        waypoint=r.get("waypoint", int),
+        time=float(r.get("time", (int, float))),
+        vertices=r.get("vertices", int),
+        vertex=r.get("vertex", (int, type(None))),
+        force=float(r.get("force", (int, float))),
+    )
 
 
 @dataclass(frozen=True)
@@ -190,12 +265,25 @@ class AttemptRecord:
     payload: tuple[StepPayload, ...] | None = field(default=None, compare=False, repr=False)
 
     @property
-    def misgrasp(self) -> bool:
-        return any(s.misgrasp for s in self.steps)
+    def outcome(self) -> Outcome:
+        """knot, or why not: the last step's fault or invalid transfer (either ends an attempt), else no_knot."""
+        if self.success:
+            return "knot"
+        last = self.steps[-1].status if self.steps else "ok"
+        return "no_knot" if last == "ok" else last
 
     @property
-    def sim_error(self) -> bool:
-        return any(s.status != "ok" for s in self.steps)
+    def fault(self) -> FaultKind | None:
+        """The fault kind when the outcome is sim_fault."""
+        return self.steps[-1].fault if self.outcome == "sim_fault" else None
+
+    @property
+    def misgrasps(self) -> int:
+        return sum(s.misgrasps for s in self.steps)
+
+    @property
+    def slips(self) -> int:
+        return sum(len(s.slips) for s in self.steps)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -214,6 +302,10 @@ class AttemptRecord:
             "max_steps": self.max_steps,
             "policy": self.policy,
             "success": self.success,
+            "outcome": self.outcome,
+            "fault": self.fault,
+            "misgrasps": self.misgrasps,
+            "slips": self.slips,
             "steps": [s.to_json() for s in self.steps],
             "timing": self.timing,
         }
@@ -226,11 +318,14 @@ class AttemptRecord:
         r = _Fields(d, where)
         version = r.get("version", int)
         if version != RECORD_VERSION:
-            raise FileFormatError(f"{where}: field 'version': this ttviz reads {RECORD_VERSION}, got {version}")
+            raise FileFormatError(
+                f"{where}: record version {version}, this ttviz reads version {RECORD_VERSION} only"
+                + (" (version 1 predates slipping grasps and outcomes by cause: re-run it)" if version == 1 else "")
+            )
         phase = r.get("phase", str)
         if phase not in ("train", "eval"):
             raise FileFormatError(f"{where}: field 'phase': expected 'train' or 'eval', got {phase!r}")
-        return AttemptRecord(
+        record = AttemptRecord(
             key=r.get("key", str),
             phase=phase,
             variant=r.get("variant", str),
@@ -248,6 +343,12 @@ class AttemptRecord:
             steps=tuple(StepRecord.from_json(s, f"{where}.steps[{i}]") for i, s in enumerate(r.get("steps", list))),
             timing=r.get("timing", dict),
         )
+        for key in ("outcome", "fault", "misgrasps", "slips"):
+            if r.get(key, (str, int, type(None))) != getattr(record, key):
+                raise FileFormatError(
+                    f"{where}: field {key!r}: {r.d[key]!r} disagrees with the steps ({getattr(record, key)!r})"
+                )
+        return record
 
 
 class _Fields:

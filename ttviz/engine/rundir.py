@@ -98,8 +98,9 @@ def check_or_write_config(run: RunDir, config: dict[str, Any]) -> None:
 
 def slim(obj: dict[str, Any]) -> dict[str, Any]:
     """The fields of a record's JSON the driver keeps in memory (identity, outcome, per-step choice and status)."""
-    keep = ("key", "phase", "variant", "set", "snapshot", "index", "success", "burn_in", "library_size")
-    steps = [{k: s[k] for k in ("chosen", "status", "misgrasp", "knot")} for s in obj["steps"]]
+    keep = ("key", "phase", "variant", "set", "snapshot", "index", "success", "burn_in", "library_size", "outcome")
+    keep += ("fault", "misgrasps", "slips")
+    steps = [{k: s[k] for k in ("chosen", "status", "knot")} for s in obj["steps"]]
     return {**{k: obj[k] for k in keep}, "steps": steps}
 
 

@@ -2,7 +2,9 @@
 
 For each variant and snapshot: per training set (rate, interval), the mean and standard deviation over sets (the
 paper's error bars), the best set, and the pooled rate over all sets' evaluations; plus the shared baseline,
-training success rates, library sizes, and counts of attempts with a misgrasp or a simulator fault.
+training success rates, library sizes, and every group's outcomes by cause (knot, no_knot, sim_fault by kind,
+invalid_transfer) with its misgrasp and slip counts. Summary version 2; version 1 (no version field) counted
+invalid transfers as simulator errors.
 """
 
 from __future__ import annotations
@@ -13,7 +15,10 @@ from typing import Any
 import numpy as np
 
 from ttviz.engine.presets import Preset
+from ttviz.engine.records import OUTCOMES
+from ttviz.sim.types import FAULT_KINDS
 
+SUMMARY_VERSION = 2
 Z95 = 1.959963984540054
 # Read from the paper's Fig. 3 (SPEC §6): post-burn-in attempts -> success rate.
 PAPER_FIG3 = {
@@ -35,7 +40,9 @@ def wilson(successes: int, n: int, *, z: float = Z95) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def _stat(records: list[dict[str, Any]]) -> dict[str, Any]:
+def outcome_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate with its 95 % Wilson interval, outcomes by cause, sim faults by kind, misgrasp and slip counts
+    (events, and attempts with at least one) of records in JSON form."""
     n = len(records)
     k = sum(bool(r["success"]) for r in records)
     lo, hi = wilson(k, n)
@@ -44,8 +51,12 @@ def _stat(records: list[dict[str, Any]]) -> dict[str, Any]:
         "successes": k,
         "rate": k / n if n else float("nan"),
         "ci95": [lo, hi],
-        "misgrasp_attempts": sum(any(s["misgrasp"] for s in r["steps"]) for r in records),
-        "sim_error_attempts": sum(any(s["status"] != "ok" for s in r["steps"]) for r in records),
+        "outcomes": {o: sum(r["outcome"] == o for r in records) for o in OUTCOMES},
+        "sim_faults": {f: sum(r["fault"] == f for r in records) for f in FAULT_KINDS},
+        "misgrasps": sum(r["misgrasps"] for r in records),
+        "misgrasp_attempts": sum(r["misgrasps"] > 0 for r in records),
+        "slips": sum(r["slips"] for r in records),
+        "slip_attempts": sum(r["slips"] > 0 for r in records),
         "mean_steps": float(np.mean([len(r["steps"]) for r in records])) if n else float("nan"),
     }
 
@@ -60,19 +71,20 @@ def summarise(records: list[dict[str, Any]], preset: Preset, *, seed: int) -> di
         else:
             train.setdefault((r["variant"], r["set"]), []).append(r)
     out: dict[str, Any] = {
+        "version": SUMMARY_VERSION,
         "preset": preset.name,
         "seed": seed,
         "n_attempts": len(records),
-        "baseline": _stat(evals.get(("baseline", None, None), [])),
+        "baseline": outcome_stats(evals.get(("baseline", None, None), [])),
         "variants": {},
         "paper_fig3": PAPER_FIG3,
     }
     for v in preset.variants:
         snaps: dict[str, Any] = {}
         for snap in preset.snapshots:
-            per_set = [_stat(evals.get((v, s, snap), [])) for s in range(preset.n_sets)]
+            per_set = [outcome_stats(evals.get((v, s, snap), [])) for s in range(preset.n_sets)]
             rates = np.array([p["rate"] for p in per_set])
-            pooled = _stat([r for s in range(preset.n_sets) for r in evals.get((v, s, snap), [])])
+            pooled = outcome_stats([r for s in range(preset.n_sets) for r in evals.get((v, s, snap), [])])
             best = int(np.nanargmax(rates)) if np.any(np.isfinite(rates)) else 0
             snaps[str(snap)] = {
                 "per_set": per_set,
@@ -94,7 +106,7 @@ def summarise(records: list[dict[str, Any]], preset: Preset, *, seed: int) -> di
                     sizes[str(done)] = r["library_size"] + (
                         sum(1 for st in r["steps"] if st["status"] == "ok") if r["success"] else 0
                     )
-            sets.append({"burn_in": _stat(burn), "bootstrap": _stat(boot), "library_size": sizes})
+            sets.append({"burn_in": outcome_stats(burn), "bootstrap": outcome_stats(boot), "library_size": sizes})
         out["variants"][v] = {"snapshots": snaps, "train": sets}
     return _finite(out)
 

@@ -4,7 +4,29 @@ Importing this package imports mujoco (with MUJOCO_GL defaulting to egl); `ttviz
 """
 
 from ttviz.sim.config import RopeConfig
-from ttviz.sim.types import ExecutionResult, Frames, GraspEvent, SettleResult, SimState
+from ttviz.sim.types import (
+    FAULT_KINDS,
+    ExecutionResult,
+    FaultKind,
+    Frames,
+    GraspEvent,
+    SettleResult,
+    SimFault,
+    SimState,
+    SlipEvent,
+)
 from ttviz.sim.world import RopeWorld
 
-__all__ = ["ExecutionResult", "Frames", "GraspEvent", "RopeConfig", "RopeWorld", "SettleResult", "SimState"]
+__all__ = [
+    "FAULT_KINDS",
+    "ExecutionResult",
+    "FaultKind",
+    "Frames",
+    "GraspEvent",
+    "RopeConfig",
+    "RopeWorld",
+    "SettleResult",
+    "SimFault",
+    "SimState",
+    "SlipEvent",
+]

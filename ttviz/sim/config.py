@@ -1,13 +1,17 @@
 """Frozen configuration of the rope world (no mujoco import here, so the CLI can build it cheaply).
 
-Defaults are the rope that tied overhand knots reliably in the prototype (SPEC §9): a 1-D flexcomp rod of 51
-vertices over 1.0 m, radius 8 mm, mass 0.1 kg, Young's modulus 2e4, edge and contact solref "0.004 1",
-friction 1, self-collision on, dt 2 ms, discrete integrator, Newton solver.
+Defaults: a 1-D flexcomp rod of 31 vertices over 1.0 m, radius 8 mm, mass 0.1 kg, Young's modulus 2e4, edge and
+contact solref "0.004 1" (MuJoCo raises time constants below 2 dt to 2 dt), friction 1, self-collision on, dt 4 ms,
+discrete integrator, Newton solver. The prototype's rope (SPEC §9) had 51 vertices at dt 2 ms; this one ties the
+same knots (the expert, `ttviz demos generate`) at 2.7x the simulated seconds per CPU second (measured with
+`ttviz bench sim`'s dragging scenario: 51 vertices at 2 ms 3.3, 51 at 4 ms 6.1, 31 at 4 ms 9.1 sim s per CPU s;
+the CG solver was slower than Newton here, 6.3).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from ttviz.errors import InvalidInputError
 
@@ -21,7 +25,7 @@ class RopeConfig:
     """
 
     # Rope (flexcomp dim 1).
-    n_vertices: int = 51
+    n_vertices: int = 31
     length: float = 1.0
     radius: float = 0.008
     mass: float = 0.1
@@ -33,13 +37,17 @@ class RopeConfig:
     friction: float = 1.0
     selfcollide: bool = True
     # Physics.
-    timestep: float = 0.002
+    timestep: float = 0.004
+    solver: Literal["Newton", "CG"] = "Newton"
     # Table.
     table_size: tuple[float, float] = (1.6, 1.2)
     table_height: float = 0.0
     # Grippers and execution.
     max_speed: float = 0.5
     max_angular_speed: float = 3.0
+    free_speed: float = 2.0  # moves that start with nothing held: the grippers cannot touch the rope
+    free_angular_speed: float = 12.0
+    grip_force_limit: float = 4.0  # N: a held rope pulled harder than this slides through the fingers
     grasp_timeconst: float = 0.004  # raised to 2 * timestep if smaller (MuJoCo's minimum)
     grasp_reach_approach: float = 0.03  # |z_tool| of rope allowed for a grasp
     grasp_reach_lateral: float = 0.01  # |y_tool| of rope allowed for a grasp
@@ -50,8 +58,8 @@ class RopeConfig:
     settle_tol: float = 1e-3
     settle_window: float = 0.1
     settle_max_time: float = 5.0
-    # Faults (checked every fault_check_steps physics steps).
-    fault_check_steps: int = 10
+    # Faults and slips (checked every fault_check_steps physics steps).
+    fault_check_steps: int = 5
     max_stretch: float = 1.3  # longest edge / rest edge
     off_table_drop: float = 0.1  # a vertex this far below the table top means the rope fell off
     # Observation.
@@ -69,13 +77,18 @@ class RopeConfig:
         if self.n_vertices < 3:
             raise InvalidInputError(f"n_vertices: expected >= 3, got {self.n_vertices}")
         positive = (
-            "length radius mass young timestep max_speed max_angular_speed grasp_timeconst grasp_reach_approach "
-            "grasp_reach_lateral settle_tol settle_window settle_max_time voxel_size camera_height camera_fovy"
+            "length radius mass young timestep max_speed max_angular_speed free_speed free_angular_speed "
+            "grasp_timeconst grasp_reach_approach grasp_reach_lateral settle_tol settle_window settle_max_time "
+            "voxel_size camera_height camera_fovy"
         ).split()
         for name in positive:
             value = getattr(self, name)
             if not (value > 0 and value < float("inf")):
                 raise InvalidInputError(f"{name}: expected a positive finite value, got {value}")
+        if not self.grip_force_limit > 0:  # inf: grasps never slip
+            raise InvalidInputError(f"grip_force_limit: expected a positive force or inf, got {self.grip_force_limit}")
+        if self.solver not in ("Newton", "CG"):
+            raise InvalidInputError(f'solver: expected "Newton" or "CG", got {self.solver!r}')
         if self.max_stretch <= 1.0:
             raise InvalidInputError(f"max_stretch: expected > 1, got {self.max_stretch}")
         if min(self.table_size) <= 0:

@@ -51,7 +51,7 @@ def build_mjcf(config: RopeConfig) -> tuple[str, GripperGeometry]:
     grasp_tc = max(c.grasp_timeconst, 2.0 * c.timestep)
     root = ET.Element("mujoco", model="ttviz_rope_world")
     ET.SubElement(root, "compiler", autolimits="true")
-    ET.SubElement(root, "option", timestep=_fmt(c.timestep), integrator="discrete", solver="Newton")
+    ET.SubElement(root, "option", timestep=_fmt(c.timestep), integrator="discrete", solver=c.solver)
     visual = ET.SubElement(root, "visual")
     ET.SubElement(visual, "global", offwidth=str(max(c.camera_width, 640)), offheight=str(max(c.camera_height_px, 480)))
     ET.SubElement(visual, "map", znear="0.01", zfar="20")

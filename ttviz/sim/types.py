@@ -9,8 +9,19 @@ import numpy as np
 
 from ttviz.trajectory import GripperName
 
-Status = Literal["ok", "sim_error"]
+Status = Literal["ok", "sim_fault"]
+FaultKind = Literal["overstretch", "off_table", "unstable"]
 GraspKind = Literal["grasp", "release", "misgrasp"]
+FAULT_KINDS: tuple[FaultKind, ...] = ("overstretch", "off_table", "unstable")
+
+
+@dataclass(frozen=True)
+class SimFault:
+    """Why the simulator stopped an execution or a settle: overstretch (an edge beyond `max_stretch`), off_table
+    (a vertex fell off the table), unstable (MuJoCo reset the data on a bad state, or NaN/inf)."""
+
+    kind: FaultKind
+    message: str
 
 
 @dataclass(frozen=True)
@@ -19,14 +30,17 @@ class SettleResult:
 
     converged: the largest vertex motion over one settle window fell below the tolerance before the time cap.
     max_motion: that largest motion (m) over the last window. sim_time: simulated seconds spent settling.
-    On a fault (status "sim_error") the state is restored to the one before settling.
+    On a fault the state is restored to the one before settling.
     """
 
-    status: Status
     converged: bool
     max_motion: float
     sim_time: float
-    sim_error: str | None = None
+    fault: SimFault | None = None
+
+    @property
+    def status(self) -> Status:
+        return "ok" if self.fault is None else "sim_fault"
 
 
 @dataclass(frozen=True)
@@ -38,6 +52,24 @@ class GraspEvent:
     time: float
     kind: GraspKind
     vertex: int | None
+
+
+@dataclass(frozen=True)
+class SlipEvent:
+    """The held rope slid through one gripper's fingers: the pull along the rope exceeded the grip force limit.
+
+    time: simulated time of the first slide; waypoint: the one being moved to. vertices: vertex spacings slid
+    (consecutive slides in one direction during one move are one event). vertex: first held vertex afterwards,
+    None when the rope slid out past its end (the gripper then holds nothing). force: the largest pull (N).
+    """
+
+    gripper: GripperName
+    waypoint: int
+    time: float
+    vertices: int
+    vertex: int | None
+    force: float
+    kind: Literal["slip"] = "slip"
 
 
 @dataclass(frozen=True)
@@ -55,18 +87,26 @@ class Frames:
 class ExecutionResult:
     """Outcome of `RopeWorld.execute`.
 
-    status "sim_error" means a physics fault (sim_error says which); the world was then restored to its state
-    at the start of the execution. misgrasp: some close found no rope between the fingers. sim_time and
-    wall_time: simulated and wall-clock seconds the execution took.
+    fault: the physics fault that stopped it, or None; the world was then restored to its state at the start of
+    the execution. grasps: closes and opens in order; slips: grasps that slid. sim_time and wall_time: simulated
+    and wall-clock seconds the execution took.
     """
 
-    status: Status
-    sim_error: str | None
+    fault: SimFault | None
     grasps: tuple[GraspEvent, ...]
-    misgrasp: bool
+    slips: tuple[SlipEvent, ...]
     frames: Frames | None
     sim_time: float
     wall_time: float
+
+    @property
+    def status(self) -> Status:
+        return "ok" if self.fault is None else "sim_fault"
+
+    @property
+    def misgrasp(self) -> bool:
+        """Some close found no rope between the fingers."""
+        return any(e.kind == "misgrasp" for e in self.grasps)
 
 
 @dataclass(frozen=True)

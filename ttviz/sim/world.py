@@ -1,12 +1,14 @@
 """`RopeWorld`: a flexcomp rope on a table, two visual mocap grippers that grasp by equality constraints.
 
 Execution drives the mocap bodies along the trajectory (linear positions, slerped rotations, one pose per physics
-step), retimed to the speed caps; closes and opens happen on arrival at a waypoint. Faults are results: the world
-is restored to the state at the start of the call that faulted.
+step), retimed to the speed caps; closes and opens happen on arrival at a waypoint. A hold slides along the rope
+when the rope pulls it harder than the grip force limit (`SlipEvent`). Faults are results: the world is restored to
+the state at the start of the call that faulted.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -23,7 +25,7 @@ from ttviz.geometry import check_points, point_at_fraction, polyline_length, res
 from ttviz.sim import observe as _observe
 from ttviz.sim.config import RopeConfig
 from ttviz.sim.model import CAMERA, ROPE, build_mjcf, grasp_eq_names
-from ttviz.sim.types import ExecutionResult, Frames, GraspEvent, SettleResult, SimState
+from ttviz.sim.types import ExecutionResult, Frames, GraspEvent, SettleResult, SimFault, SimState, SlipEvent
 from ttviz.trajectory import CLOSED_BELOW, GRIPPERS, Trajectory
 
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION | mujoco.mjtState.mjSTATE_PLASTIC
@@ -75,6 +77,7 @@ class RopeWorld:
     A grasp needs rope between the fingers when a gripper closes: within `grasp_reach_approach` of the tool
     origin along the tool z axis, `grasp_reach_lateral` along y, and inside the open finger gap along x. It
     then holds the two vertices of the nearest rope segment rigidly in the tool frame (two `connect` equalities).
+    The hold is friction-limited: see `grip_force_limit` in `RopeConfig` and `_slide`.
     """
 
     def __init__(self, config: RopeConfig | None = None) -> None:
@@ -207,9 +210,9 @@ class RopeWorld:
         self._park_grippers()
         mujoco.mj_forward(m, d)
         result = self.settle()
-        if result.status != "ok":
+        if result.fault is not None:
             raise InvalidInputError(
-                f"rope_nodes: the rope laid along this polyline faulted while settling: {result.sim_error}"
+                f"rope_nodes: the rope laid along this polyline faulted while settling: {result.fault.message}"
             )
         self.last_settle = result
 
@@ -228,15 +231,15 @@ class RopeWorld:
             if fault is not None:
                 elapsed = d.time - t0
                 self.set_state(start)
-                return SettleResult("sim_error", False, math.nan, float(elapsed), fault)
+                return SettleResult(False, math.nan, float(elapsed), fault)
             nodes = self.rope_nodes()
             motion = float(np.linalg.norm(nodes - prev, axis=1).max())
             prev = nodes
             if motion < c.settle_tol:
-                return SettleResult("ok", True, motion, float(d.time - t0))
-        return SettleResult("ok", False, motion, float(d.time - t0))
+                return SettleResult(True, motion, float(d.time - t0))
+        return SettleResult(False, motion, float(d.time - t0))
 
-    def _step_still(self, n: int, warn0: int) -> str | None:
+    def _step_still(self, n: int, warn0: int) -> SimFault | None:
         check = self.config.fault_check_steps
         done = 0
         while done < n:
@@ -300,6 +303,52 @@ class RopeWorld:
         self._held[g] = i
         return i
 
+    def _slide(self, waypoint: int, slips: list[SlipEvent], sliding: dict[str, tuple[int, int]]) -> None:
+        """Let every hold the rope pulls harder than `grip_force_limit` slide by one vertex.
+
+        The pull is the grasp equalities' constraint force on the tool (world frame): the rope's tension where it
+        leaves the fingers, whichever way it bends there. Sliding moves the rope through the fingers towards the
+        pull (the sign of the pull along the held segment): the fingers' two anchors keep their places in the
+        tool frame and take the next vertex pair away from the pull, so one edge of rope passes to the pulling
+        side. A hold on the last edge whose rope is pulled out past the end lets go. Within one move a hold slides
+        one way only: drawing the next vertices into the fingers jerks them towards the pull, and the reaction
+        would otherwise read as a pull back. Appends to `slips` (one event per gripper and move, tracked in
+        `sliding`: gripper -> (index in slips, direction)).
+        """
+        m, d = self.model, self.data
+        equality = d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+        last = self.config.n_vertices - 2
+        for g in GRIPPERS:
+            i = self._held[g]
+            if i < 0:
+                continue
+            rows = equality & np.isin(d.efc_id, self._eq[g])
+            force = d.efc_force[rows].reshape(-1, 3).sum(axis=0)  # connect rows: x, y, z per equality
+            pull = float(np.linalg.norm(force))
+            if pull <= self.config.grip_force_limit:
+                continue
+            ends = self._vert_body_pos[i : i + 2] + d.qpos[self._vert_qpos[i : i + 2]]
+            # pulled towards higher vertices: the fingers end up on lower ones
+            direction = -1 if float(force @ (ends[1] - ends[0])) >= 0.0 else 1
+            k, prev_direction = sliding.get(g, (-1, direction))
+            if direction != prev_direction:
+                continue
+            new = i + direction
+            if 0 <= new <= last:
+                for e, v in zip(self._eq[g], (new, new + 1), strict=True):
+                    m.eq_obj2id[e] = self._vert_body[v]
+                self._held[g] = new
+                vertex: int | None = new
+            else:
+                self._release(g)
+                vertex = None
+            if k >= 0:
+                e = slips[k]
+                slips[k] = dataclasses.replace(e, vertices=e.vertices + 1, vertex=vertex, force=max(e.force, pull))
+            else:
+                sliding[g] = (len(slips), direction)
+                slips.append(SlipEvent(g, waypoint, float(d.time), 1, vertex, pull))
+
     def _release(self, g: str) -> int | None:
         held = self._held[g]
         for e in self._eq[g]:
@@ -311,19 +360,22 @@ class RopeWorld:
     def _warnings(self) -> int:
         return sum(int(self.data.warning[i].number) for i in _RESET_WARNINGS)
 
-    def _fault(self, warn0: int) -> str | None:
+    def _fault(self, warn0: int) -> SimFault | None:
         c, d = self.config, self.data
         if self._warnings() > warn0:
             bad = [name for i, name in _RESET_WARNINGS.items() if d.warning[i].number > 0]
-            return f"{', '.join(bad)}: MuJoCo found a bad state and reset the data"
+            return SimFault("unstable", f"{', '.join(bad)}: MuJoCo found a bad state and reset the data")
         if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
-            return "NaN or inf in the rope state"
+            return SimFault("unstable", "NaN or inf in the rope state")
         nodes = self.rope_nodes()
         stretch = float(np.linalg.norm(np.diff(nodes, axis=0), axis=1).max()) / c.segment_length
         if stretch > c.max_stretch:
-            return f"rope overstretched: an edge reached {stretch:.2f}x its rest length (limit {c.max_stretch})"
+            return SimFault(
+                "overstretch",
+                f"rope overstretched: an edge reached {stretch:.2f}x its rest length (limit {c.max_stretch})",
+            )
         if nodes[:, 2].min() < c.table_height - c.off_table_drop:
-            return f"rope off the table: a vertex fell {c.off_table_drop} m below the table top"
+            return SimFault("off_table", f"rope off the table: a vertex fell {c.off_table_drop} m below the table top")
         return None
 
     # ---------------------------------------------------------------------------------------------- execution
@@ -345,9 +397,13 @@ class RopeWorld:
     def execute(self, trajectory: Trajectory, *, record_fps: float | None = None) -> ExecutionResult:
         """Drive both grippers through the waypoints; close/open on arrival where the opening crosses 0.5.
 
-        The move into waypoint t lasts max(distance / v_t, rotation angle / max_angular_speed) for the
-        farther-moving gripper, v_t = min(max_speed, trajectory.speed[t]); the first move starts from the
-        grippers' current poses. record_fps: also return `Frames` sampled at that rate.
+        The move into waypoint t lasts max(distance / v_t, rotation angle / w) for the farther-moving gripper,
+        v_t = min(max_speed, trajectory.speed[t]) and w = max_angular_speed; the first move starts from the
+        grippers' current poses. A move that starts with neither gripper holding the rope runs at free_speed and
+        free_angular_speed instead: the grippers have no contacts, so it cannot disturb the rope. Every
+        fault_check_steps physics steps of the world's clock the rope is checked for faults and over-pulled holds
+        slide (`_slide`).
+        record_fps: also return `Frames` sampled at that rate.
         """
         self._check_trajectory(trajectory)
         if record_fps is not None and not (0 < record_fps < math.inf):
@@ -368,25 +424,31 @@ class RopeWorld:
             for g in GRIPPERS
         }
         events: list[GraspEvent] = []
-        fault: str | None = None
-        steps_since_check = 0
+        slips: list[SlipEvent] = []
+        fault: SimFault | None = None
         for j in range(n_way):
             cur = {g: self._tool_pose(g) for g in GRIPPERS}
             dist = max(float(np.linalg.norm(targets[g][0][j] - cur[g][:3, 3])) for g in GRIPPERS)
             ang = max(_rotation_angle(cur[g][:3, :3], targets[g][1][j]) for g in GRIPPERS)
-            n = math.ceil(max(dist / speed[j], ang / c.max_angular_speed) / c.timestep - 1e-9)
+            free = all(v < 0 for v in self._held.values())
+            v_cap, w_cap = (c.free_speed, c.free_angular_speed) if free else (speed[j], c.max_angular_speed)
+            n = math.ceil(max(dist / v_cap, ang / w_cap) / c.timestep - 1e-9)
             if n > 0:
                 mpos, mquat = self._leg_mocap(cur, targets, j, n)
+                sliding: dict[str, tuple[int, int]] = {}
+                # Checks fall on multiples of fault_check_steps of the world's step count (time is in the state),
+                # so a trajectory executed in parts slides exactly as in one call.
+                first_step = round(d.time / c.timestep) + 1
                 for k in range(n):
                     d.mocap_pos[:] = mpos[k]
                     d.mocap_quat[:] = mquat[k]
                     mujoco.mj_step(m, d)
-                    steps_since_check += 1
-                    if steps_since_check >= c.fault_check_steps:
-                        steps_since_check = 0
+                    if (first_step + k) % c.fault_check_steps == 0:
                         fault = self._fault(warn0)
                         if fault is not None:
                             break
+                        if not free:
+                            self._slide(j, slips, sliding)
                     if recorder is not None:
                         recorder.maybe_add(self._opening_between(targets, j, (k + 1) / n))
                 if fault is not None:
@@ -409,10 +471,9 @@ class RopeWorld:
         if fault is not None:
             self.set_state(start)
         return ExecutionResult(
-            status="ok" if fault is None else "sim_error",
-            sim_error=fault,
+            fault=fault,
             grasps=tuple(events),
-            misgrasp=any(e.kind == "misgrasp" for e in events),
+            slips=tuple(slips),
             frames=frames,
             sim_time=sim_time,
             wall_time=time.perf_counter() - wall0,

@@ -1,0 +1,86 @@
+"""`ttviz bench transfer`: baseline attempts on a range of evaluation states, outcomes by cause.
+
+Runs the originals-only nearest-neighbour baseline on evaluation states start .. start + n - 1 exactly as `ttviz
+run` evaluates it (same seeds, so the same records), in a local pool, and prints one JSON object: outcomes by cause
+(knot, no_knot, sim_fault by kind, invalid_transfer), misgrasp and slip counts, the success rate with its 95 %
+Wilson interval, the fault and invalid-transfer rates, and attempts per hour.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ttviz.engine.config import REPO_ASSETS
+
+
+@dataclass(frozen=True)
+class BenchTransferConfig:
+    """Which evaluation states `ttviz bench transfer` attempts, and how."""
+
+    start: int = 0
+    """First evaluation state."""
+    n: int = 100
+    """Number of evaluation states."""
+    workers: int = 2
+    """Worker processes."""
+    max_steps: int = 5
+    """Step limit per attempt (the paper's)."""
+    seed: int = 0
+    """Run seed (the observation noise of `ttviz run --seed`)."""
+    library: Path = REPO_ASSETS / "demos" / "default"
+    tasks: Path = REPO_ASSETS / "tasks"
+
+
+def main(config: BenchTransferConfig) -> int:
+    from tqdm import tqdm
+
+    from ttviz.bench.rollout import baseline_records, phase_breakdown
+    from ttviz.engine.runner import task_file
+    from ttviz.engine.summary import outcome_stats
+    from ttviz.errors import InvalidInputError
+    from ttviz.library import load_library
+    from ttviz.tasks import load_tasks
+
+    if config.start < 0 or config.n < 1 or config.workers < 1 or config.max_steps < 1:
+        raise InvalidInputError("start, n, workers, max_steps: expected start >= 0 and n, workers, max_steps >= 1")
+    eval_file = task_file(Path(config.tasks), "eval")
+    available = len(load_tasks(eval_file))
+    if config.start + config.n > available:
+        raise InvalidInputError(
+            f"n: states {config.start} .. {config.start + config.n - 1} requested, {eval_file} has {available}"
+        )
+    library_size = len(load_library(config.library))
+    indices = list(range(config.start, config.start + config.n))
+    records = []
+    t0 = time.perf_counter()
+    with tqdm(total=config.n, desc="baseline attempts", unit="attempt") as bar:
+        for record in baseline_records(
+            Path(config.library), eval_file, indices, workers=config.workers, seed=config.seed,
+            max_steps=config.max_steps, chunk=5,
+        ):  # fmt: skip
+            records.append(record)
+            bar.update()
+    elapsed = time.perf_counter() - t0
+    stats = outcome_stats([r.to_json() for r in records])
+    out = {
+        "bench": "transfer",
+        "start": config.start,
+        "n": config.n,
+        "workers": config.workers,
+        "max_steps": config.max_steps,
+        "seed": config.seed,
+        "library_size": library_size,
+        "cpu_count": os.cpu_count(),
+        **stats,
+        "sim_fault_rate": stats["outcomes"]["sim_fault"] / config.n,
+        "invalid_transfer_rate": stats["outcomes"]["invalid_transfer"] / config.n,
+        "attempts_per_hour": 3600.0 * config.n / elapsed,
+        "elapsed_s": elapsed,
+        "phases": phase_breakdown(records),
+    }
+    print(json.dumps(out, sort_keys=True))
+    return 0
