@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ttviz import assets
 from ttviz.engine.attempt import AttemptIdentity, replay_attempt, run_attempt
-from ttviz.engine.config import REPO_ASSETS
 from ttviz.engine.presets import VARIANTS, Preset
 from ttviz.engine.records import AttemptRecord, comparable
 from ttviz.engine.runner import run_experiment, task_file
@@ -25,8 +25,8 @@ from ttviz.library import load_library
 from ttviz.tasks import load_tasks
 
 pytestmark = pytest.mark.slow
-LIBRARY = REPO_ASSETS / "demos" / "default"
-TASKS = REPO_ASSETS / "tasks"
+LIBRARY = assets.default_library()
+TASKS = assets.default_tasks_dir()
 # The smallest run with every kind of work: burn-in, a bootstrapping attempt, a snapshot, baseline and snapshot
 # evaluation. One step per attempt keeps it to seconds.
 TINY = Preset("tiny", n_sets=1, n_burn_in=1, snapshots=(1,), n_eval=1, variants=("iterated",), max_steps=1,

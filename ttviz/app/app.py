@@ -22,8 +22,9 @@ from typing import Any
 import numpy as np
 import viser
 
+from ttviz import assets
 from ttviz.app import compute, scene
-from ttviz.app.config import DEFAULT_LIBRARY, ViewConfig, default_tasks
+from ttviz.app.config import ViewConfig
 from ttviz.app.state import AppState, RedrawTiming, Selection
 from ttviz.errors import FileFormatError, InvalidInputError, TtvizError
 from ttviz.trajectory import GRIPPERS
@@ -134,20 +135,22 @@ class App:
         from ttviz.library import load_library
         from ttviz.tasks import load_tasks
 
-        lib_path = Path(self.config.library) if self.config.library is not None else DEFAULT_LIBRARY
+        lib_path = None
         try:
+            lib_path = Path(self.config.library) if self.config.library is not None else assets.default_library()
             self.library = load_library(lib_path)
             if not self.library.entries:
                 raise FileFormatError(f"{lib_path}: the library has no entries")
         except (TtvizError, OSError) as exc:
             self.library = None
             self._errors.append(f"library: {exc}")
-        tasks_path = Path(self.config.tasks) if self.config.tasks is not None else default_tasks()
+        tasks_path = None
         try:
+            tasks_path = Path(self.config.tasks) if self.config.tasks is not None else assets.default_eval_tasks()
             self.tasks = load_tasks(tasks_path)
         except (TtvizError, OSError) as exc:
             self._errors.append(f"tasks: {exc}")
-        if self.config.run is not None:
+        if self.config.run is not None and lib_path is not None and tasks_path is not None:
             try:
                 from ttviz.app import failures
 

@@ -5,18 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-# The bundled data, relative to the repository root (the package is installed editable from it).
-ASSETS = Path(__file__).resolve().parents[2] / "assets"
-DEFAULT_LIBRARY = ASSETS / "demos" / "default"
-DEFAULT_TASKS_DIR = ASSETS / "tasks"
-
-
-def default_tasks() -> Path:
-    """The bundled evaluation task set (`assets/tasks/eval.*`; the bare name when it is missing, so the error
-    names the expected file)."""
-    found = sorted(p for p in DEFAULT_TASKS_DIR.glob("eval.*") if not p.name.startswith("."))
-    return found[0] if len(found) == 1 else DEFAULT_TASKS_DIR / "eval"
-
 
 @dataclass(frozen=True)
 class ViewConfig:
@@ -27,9 +15,9 @@ class ViewConfig:
     """
 
     library: Path | None = None
-    """library directory (default: the bundled assets/demos/default)"""
+    """library directory (default: the shipped demos/default)"""
     tasks: Path | None = None
-    """task-set file (default: the bundled assets/tasks/eval.*)"""
+    """task-set file (default: the shipped tasks/eval.*)"""
     run: Path | None = None
     """experiment run directory: lists its failed attempts for replay"""
     host: str = "127.0.0.1"
@@ -47,9 +35,9 @@ class FigureFig4Config:
     out: Path
     """PNG file to write"""
     library: Path | None = None
-    """library directory (default: the bundled assets/demos/default)"""
+    """library directory (default: the shipped demos/default)"""
     tasks: Path | None = None
-    """task-set file (default: the bundled assets/tasks/eval.*)"""
+    """task-set file (default: the shipped tasks/eval.*)"""
     index: int = 0
     """task index of the test state"""
     entry: str | None = None

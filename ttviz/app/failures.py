@@ -138,10 +138,10 @@ def _check_digest(ctx: RunContext, path: Path, expected: Any, what: str) -> None
 
 def attempt_inputs(ctx: RunContext, record: Any) -> tuple[Any, np.ndarray, Any]:
     """(library, initial nodes (V, 3), stats or None) exactly as the attempt ran."""
+    from ttviz.assets import task_file
     from ttviz.engine.library_growth import load_delta, stats_array, update_stats
     from ttviz.engine.records import train_key
     from ttviz.engine.rundir import RunDir
-    from ttviz.engine.runner import task_file
     from ttviz.library import load_library
     from ttviz.tasks import load_tasks
 

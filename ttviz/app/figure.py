@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from ttviz import assets
 from ttviz.app import compute, scene
-from ttviz.app.config import DEFAULT_LIBRARY, FigureFig4Config, default_tasks
+from ttviz.app.config import FigureFig4Config
 from ttviz.errors import InvalidInputError
 from ttviz.trajectory import GRIPPERS
 
@@ -153,8 +154,8 @@ def main(config: FigureFig4Config) -> int:
     if out.suffix.lower() != ".png":
         raise InvalidInputError(f"--out: expected a .png path, got {out}")
     compute.single_thread_blas()
-    library = load_library(config.library if config.library is not None else DEFAULT_LIBRARY)
-    tasks = load_tasks(config.tasks if config.tasks is not None else default_tasks())
+    library = load_library(config.library if config.library is not None else assets.default_library())
+    tasks = load_tasks(config.tasks if config.tasks is not None else assets.default_eval_tasks())
     world = RopeWorld()
     test = compute.task_scene(world, tasks, config.index)
     panels = fig4_panels(

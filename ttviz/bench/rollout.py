@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ttviz.engine.config import REPO_ASSETS
+from ttviz import assets
 
 
 @dataclass(frozen=True)
@@ -27,11 +27,13 @@ class BenchRolloutConfig:
     max_steps: int = 3
     """Step limit per attempt (the paper's is 5)."""
     seed: int = 0
-    library: Path = REPO_ASSETS / "demos" / "default"
-    tasks: Path = REPO_ASSETS / "tasks"
+    library: Path | None = None
+    """Library directory (default: the shipped demos/default)."""
+    tasks: Path | None = None
+    """Task-set directory (default: the shipped tasks/)."""
 
 
-def _measure(config: BenchRolloutConfig, workers: int, eval_file: Path) -> dict[str, float]:
+def _measure(config: BenchRolloutConfig, workers: int, library: Path, eval_file: Path) -> dict[str, float]:
     from ttviz.engine.backend import LocalBackend
     from ttviz.engine.work import EvalTask, RunSpec
 
@@ -39,7 +41,7 @@ def _measure(config: BenchRolloutConfig, workers: int, eval_file: Path) -> dict[
 
     def run(indices: list[int]) -> list:
         for i in indices:
-            backend.submit(EvalTask(f"e{i}", "baseline", None, None, (i,), str(config.library), str(eval_file), spec))
+            backend.submit(EvalTask(f"e{i}", "baseline", None, None, (i,), str(library), str(eval_file), spec))
         records, done = [], 0
         while done < len(indices):
             msg = backend.next_message(timeout=1.0)
@@ -72,13 +74,13 @@ def _measure(config: BenchRolloutConfig, workers: int, eval_file: Path) -> dict[
 
 
 def main(config: BenchRolloutConfig) -> int:
-    from ttviz.engine.runner import task_file
     from ttviz.errors import InvalidInputError
     from ttviz.tasks import load_tasks
 
     if config.attempts < 1 or not config.workers or min(config.workers) < 1:
         raise InvalidInputError("attempts, workers: expected attempts >= 1 and worker counts >= 1")
-    eval_file = task_file(Path(config.tasks), "eval")
+    library = config.library if config.library is not None else assets.default_library()
+    eval_file = assets.task_file(config.tasks if config.tasks is not None else assets.default_tasks_dir(), "eval")
     need = max(config.workers) + config.attempts
     if len(load_tasks(eval_file)) < need:
         raise InvalidInputError(f"attempts: needs {need} evaluation states, {eval_file} has fewer")
@@ -87,7 +89,7 @@ def main(config: BenchRolloutConfig) -> int:
         "attempts": config.attempts,
         "max_steps": config.max_steps,
         "cpu_count": os.cpu_count(),
-        "workers": {str(w): _measure(config, w, eval_file) for w in config.workers},
+        "workers": {str(w): _measure(config, w, library, eval_file) for w in config.workers},
     }
     print(json.dumps(out, sort_keys=True))
     return 0

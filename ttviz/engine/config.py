@@ -8,7 +8,6 @@ from typing import Literal
 
 from ttviz.engine.presets import PresetName, VariantName
 
-REPO_ASSETS = Path(__file__).resolve().parents[2] / "assets"
 Backend = Literal["local", "ray"]
 
 
@@ -30,10 +29,10 @@ class RunConfig:
     """Run seed: every attempt's generator derives from (seed, phase, set, attempt)."""
     variants: tuple[VariantName, ...] | None = None
     """Override the preset's variants."""
-    library: Path = REPO_ASSETS / "demos" / "default"
-    """Original demonstration library."""
-    tasks: Path = REPO_ASSETS / "tasks"
-    """Directory holding the eval and train_XX task sets."""
+    library: Path | None = None
+    """Original demonstration library (default: the shipped demos/default)."""
+    tasks: Path | None = None
+    """Directory holding the eval and train_XX task sets (default: the shipped tasks/)."""
     backend: Backend = "local"
     """local: a process pool on this machine; ray: Ray tasks (needs the ttviz[ray] extra)."""
     address: str | None = None

@@ -45,7 +45,7 @@ def _inputs(run: RunDir) -> dict[str, str]:
 
 def attempt_context(run_dir: str | Path, key: str) -> AttemptContext:
     """Load what attempt `key` of the run in `run_dir` ran with."""
-    from ttviz.engine.runner import task_file
+    from ttviz.assets import task_file
 
     run = RunDir(Path(run_dir))
     results = read_results(run)

@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from ttviz import assets
+from ttviz.assets import task_file
 from ttviz.engine.config import RunConfig
 from ttviz.engine.library_growth import (
     count_choices,
@@ -48,14 +50,6 @@ from ttviz.engine.work import EvalTask, RunSpec, TrainTask
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.library import Library, load_library, save_library
 from ttviz.tasks import load_tasks
-
-
-def task_file(tasks_dir: Path, name: str) -> Path:
-    """The task-set file `name.*` in `tasks_dir` (exactly one)."""
-    found = sorted(p for p in tasks_dir.glob(f"{name}.*") if not p.name.startswith("."))
-    if len(found) != 1:
-        raise FileFormatError(f"{tasks_dir}: expected exactly one task-set file named {name}.*, found {len(found)}")
-    return found[0]
 
 
 @dataclass
@@ -392,8 +386,8 @@ def main(config: RunConfig) -> int:
         out=out,
         workers=config.workers,
         seed=config.seed,
-        library_path=config.library,
-        tasks_dir=config.tasks,
+        library_path=config.library if config.library is not None else assets.default_library(),
+        tasks_dir=config.tasks if config.tasks is not None else assets.default_tasks_dir(),
         backend=config.backend,
         address=config.address,
         progress=config.progress,

@@ -10,12 +10,11 @@ import copy
 import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from pathlib import Path
 
+from ttviz.assets import gripper_xml
 from ttviz.sim.config import RopeConfig
 from ttviz.trajectory import GRIPPERS
 
-GRIPPER_XML = Path(__file__).resolve().parents[2] / "assets" / "gripper" / "gripper.xml"
 ROPE = "rope"
 CAMERA = "overhead"
 GRASP_EQ_PER_GRIPPER = 2
@@ -34,7 +33,7 @@ def _fmt(*values: float) -> str:
 
 
 def _load_gripper() -> tuple[ET.Element, GripperGeometry]:
-    root = ET.parse(GRIPPER_XML).getroot()
+    root = ET.parse(gripper_xml()).getroot()
     numeric = {n.get("name"): float(n.get("data", "nan")) for n in root.iter("numeric")}
     return root.find("worldbody"), GripperGeometry(numeric["finger_length"], numeric["max_gap"])
 
