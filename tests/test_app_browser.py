@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ttviz.errors import InvalidInputError
 from ttviz.geometry import make_pose, resample_polyline, rot_z
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
@@ -196,7 +197,7 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     np.testing.assert_allclose(
         boot.grid_segments[:, 0], boot.warp.transform(boot.grid.polylines[:, :-1].reshape(-1, 3)), atol=1e-12
     )
-    with pytest.raises(Exception, match="original"):
+    with pytest.raises(InvalidInputError, match="'d0-s0' is an original entry"):
         compute.bootstrapped_view(lib, entry, test)
     # An entry grown by iterated transfer stores no correspondence: the root -> derived link is the execution
     # TPS-RPM between the two clouds, refitted.
@@ -370,7 +371,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
 def test_fig4_renders_four_panels_and_derives_a_state_when_needed(data: dict[str, Path], tmp_path: Path) -> None:
     from PIL import Image
 
-    from ttviz.app import compute, figure
+    from ttviz.app import compute, figure, scene
     from ttviz.cli import main as cli_main
     from ttviz.library import Library, load_library
     from ttviz.sim import RopeWorld
@@ -387,6 +388,15 @@ def test_fig4_renders_four_panels_and_derives_a_state_when_needed(data: dict[str
     assert [v.method for v in made.views] == ["tps_rpm", "known", "bootstrapped"]
     out = tmp_path / "fig4.png"
     figure.render_fig4(made, out)
-    img = np.asarray(Image.open(out).convert("L"), dtype=float)
-    assert img.shape == (1155, 1540) and img.std() > 10
+    # Four panels in a 2 x 2 grid: (a) the demonstration cloud alone, (b)-(d) the test cloud and the warped demo.
+    img = np.asarray(Image.open(out).convert("RGB"), dtype=int)
+    h, w = img.shape[0] // 2, img.shape[1] // 2
+    panels_px = [img[:h, :w], img[:h, w:], img[h:, :w], img[h:, w:]]
+
+    def shows(px: np.ndarray, rgb: tuple[int, int, int]) -> bool:
+        return np.count_nonzero(np.abs(px - np.asarray(rgb)).sum(axis=-1) < 30) > 5
+
+    assert shows(panels_px[0], scene.DEMO_RGB) and not shows(panels_px[0], scene.TEST_RGB)
+    for px in panels_px[1:]:
+        assert shows(px, scene.TEST_RGB) and shows(px, scene.WARPED_RGB) and not shows(px, scene.DEMO_RGB)
     assert cli_main(["figure", "fig4", "--out", str(tmp_path / "fig4.txt")]) == 2

@@ -47,3 +47,30 @@ def test_user_error_becomes_one_line_exit_2(monkeypatch: pytest.MonkeyPatch, cap
     assert cli.main(["only", "--value", "3"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["ttviz: error: points: expected an (N, 3) array, got shape (4,)"]
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["no-such-command"], "unknown command 'no-such-command' for `ttviz`; expected one of: demos, tasks, view"),
+        (["bench"], "no command for `ttviz bench`; expected one of: knots, sim, rollout, registration"),
+        (["run", "--no-such-flag"], "`ttviz run`: unrecognized arguments: --no-such-flag"),
+        (["run", "--workers", "two"], "`ttviz run`: invalid or missing arguments --workers two"),
+        (["tasks", "generate", "--n", "3"], "it needs --library, --n, --seed, --out"),
+        (["demos", "verify"], "it needs PATH"),
+    ],
+)
+def test_rejected_command_line_says_what_is_wrong(args: list[str], says: str, capsys: pytest.CaptureFixture) -> None:
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("ttviz: error: ")
+    assert says in err
+    assert "╭" not in err
+
+
+def test_parsed_command_line_reaches_its_runner(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[_Config] = []
+    monkeypatch.setattr(sys.modules[__name__], "failing", lambda config: seen.append(config) or 0)
+    monkeypatch.setattr(cli, "_commands", lambda: {"group": {"only": cli.Command(_Config, f"{__name__}:failing", "")}})
+    assert cli.main(["group", "only", "--value", "3"]) == 0
+    assert seen == [_Config(value=3)]

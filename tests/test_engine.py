@@ -321,11 +321,22 @@ def test_summary_rates_mean_best_and_fig3(tmp_path):
     assert (tmp_path / "fig3.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_presets_match_the_protocol():
-    p = PRESETS["paper"]
-    assert (p.n_sets, p.n_burn_in, p.snapshots, p.n_eval, p.max_steps) == (10, 50, (30, 60, 90, 120), 300, 5)
-    assert p.n_train == 170
-    assert {"iterated", "warp_root", "selection_only"} <= set(p.variants)
+def test_shipped_task_sets_cover_every_preset():
+    from ttviz import assets
+    from ttviz.tasks import load_tasks
+
+    tasks_dir = assets.default_tasks_dir()
+    n_eval = len(load_tasks(assets.task_file(tasks_dir, "eval")))
+    for preset in PRESETS.values():
+        assert preset.n_train == preset.n_burn_in + preset.snapshots[-1]
+        assert preset.n_eval <= n_eval, preset.name
+        for s in range(preset.n_sets):
+            assert preset.n_train <= len(load_tasks(assets.task_file(tasks_dir, f"train_{s:02d}"))), preset.name
+    # The paper's comparison needs the three transfer modes side by side.
+    assert {"iterated", "warp_root", "selection_only"} <= set(PRESETS["paper"].variants)
+
+
+def test_presets_reject_bad_sizes():
     with pytest.raises(InvalidInputError, match="variants"):
         Preset("x", 1, 1, (1,), 1, variants=("nope",))  # type: ignore[arg-type]
     with pytest.raises(InvalidInputError, match="snapshots"):

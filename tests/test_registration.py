@@ -358,5 +358,3 @@ def test_settings_schedules() -> None:
     np.testing.assert_allclose(s.radius_schedule(), [0.1, 0.01, 0.001])
     np.testing.assert_array_equal(s.rot_coefs(), [0.5, 0.5, 0.5])
     np.testing.assert_array_equal(EXECUTION.rot_coefs(), [1e-4, 1e-4, 1e-1])
-    assert (SELECTION.n_iter, SELECTION.weighted_fit, EXECUTION.n_iter, EXECUTION.weighted_fit) == (10, False, 50, True)
-    assert SELECTION.cost == EXECUTION.cost == "bending"

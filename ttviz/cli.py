@@ -1,22 +1,22 @@
 """The `ttviz` command line: tyro subcommands, each one frozen config dataclass and one runner function.
 
 Config dataclasses live in light modules (no mujoco/viser import at module level) so that `ttviz --help` is fast;
-runners are imported only when their subcommand runs. A subcommand is listed here only once it works.
+runners are imported only when their subcommand runs. Help is tyro's; a rejected command line becomes one line
+built from the command tree (`_diagnose`), like every user error.
 """
 
 from __future__ import annotations
 
 import contextlib
-import functools
 import importlib
 import io
-import operator
-import re
 import sys
-from dataclasses import dataclass
-from typing import Annotated, Any
+from collections.abc import Iterator
+from dataclasses import MISSING, Field, dataclass, fields
+from typing import Any, get_type_hints
 
 import tyro
+from tyro.extras import SubcommandApp
 
 from ttviz.errors import TtvizError
 
@@ -60,62 +60,78 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     }
 
 
-def _union(tree: dict[str, Any]) -> tuple[Any, dict[type, Command]]:
-    members: list[Any] = []
-    runners: dict[type, Command] = {}
+def _app(tree: dict[str, Command | dict[str, Command]]) -> SubcommandApp:
+    """tyro's subcommand app over the tree; a command's target is its config class, so parsing returns a config."""
+    app = SubcommandApp()
     for name, node in tree.items():
         if isinstance(node, Command):
-            members.append(Annotated[node.config, tyro.conf.subcommand(name, description=node.help)])
-            runners[node.config] = node
+            app.command(node.config, name=name, help=node.help)
         else:
-            sub_union, sub_runners = _union(node)
-            helps = ", ".join(node)
-            members.append(Annotated[sub_union, tyro.conf.subcommand(name, description=f"subcommands: {helps}")])
-            runners.update(sub_runners)
-    if len(members) == 1:
-        # tyro needs a Union to show subcommands; a lone member is paired with a hidden one so its name appears.
-        members.append(Annotated[_NoCommand, tyro.conf.Suppress])
-    return functools.reduce(operator.or_, members), runners
+            app.command(_app(node), name=name, help=f"subcommands: {', '.join(node)}")
+    return app
 
 
-@dataclass(frozen=True)
-class _NoCommand:
-    pass
+def _runners(tree: dict[str, Command | dict[str, Command]]) -> dict[type, Command]:
+    runners: dict[type, Command] = {}
+    for node in tree.values():
+        runners.update({node.config: node} if isinstance(node, Command) else _runners(node))
+    return runners
 
 
-_BOX = re.compile(r"[│╭╮╰╯─━]+")
+def _diagnose(tree: dict[str, Command | dict[str, Command]], args: list[str]) -> str:
+    """One line saying what is wrong with `args` (tyro rejected them), from the command tree itself."""
+    path: list[str] = ["ttviz"]
+    node: Command | dict[str, Command | dict[str, Command]] = tree
+    rest = list(args)
+    while isinstance(node, dict):
+        word = rest.pop(0) if rest else None
+        if word is None or word not in node:
+            got = "no command" if word is None else f"unknown command {word!r}"
+            return f"{got} for `{' '.join(path)}`; expected one of: {', '.join(node)}"
+        path.append(word)
+        node = node[word]
+    where = f"`{' '.join(path)}`"
+    with contextlib.suppress(SystemExit), _quiet():
+        _, unknown = tyro.cli(node.config, args=rest, console_outputs=False, return_unknown_args=True)
+        if unknown:
+            return f"{where}: unrecognized arguments: {' '.join(unknown)} (see `{' '.join(path)} --help`)"
+    hints = get_type_hints(node.config, include_extras=True)
+    required = [_usage_name(f.name, hints[f.name]) for f in fields(node.config) if _is_required(f)]
+    needs = f"; it needs {', '.join(required)}" if required else ""
+    return f"{where}: invalid or missing arguments {' '.join(rest) or '(none)'}{needs} (see `{' '.join(path)} --help`)"
 
 
-def _one_line(stderr_text: str) -> str:
-    """Condense tyro's boxed error panel into one line."""
-    lines = [_BOX.sub(" ", ln).strip() for ln in stderr_text.splitlines()]
-    lines = [ln for ln in lines if ln and not ln.startswith(("usage:", "For full helptext"))]
-    # A panel's title usually repeats as the start of its first line: keep only the longer one.
-    lines = [ln for i, ln in enumerate(lines) if not any(o.startswith(ln) and o != ln for o in lines[i + 1 :])]
-    text = " ".join(dict.fromkeys(lines))
-    return re.sub(r"\s+", " ", text) or "invalid invocation"
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Discard stderr: tyro 1.0 prints value errors even with console_outputs=False."""
+    with contextlib.redirect_stderr(io.StringIO()):
+        yield
+
+
+def _usage_name(name: str, hint: Any) -> str:
+    positional = tyro.conf.Positional in getattr(hint, "__metadata__", ())
+    return name.upper() if positional else f"--{name.replace('_', '-')}"
+
+
+def _is_required(f: Field[Any]) -> bool:
+    return f.default is MISSING and f.default_factory is MISSING
 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse `argv`, run the chosen subcommand, and return the process exit status."""
     args = sys.argv[1:] if argv is None else argv
     tree = _commands()
-    if not tree:
-        print("ttviz: no subcommands are available yet", file=sys.stderr)
-        return 2
-    union, runners = _union(tree)
     wants_help = any(a in ("-h", "--help") for a in args)
-    captured = io.StringIO()
     try:
-        with contextlib.redirect_stderr(sys.stderr if wants_help else captured):
-            config = tyro.cli(union, args=args, prog="ttviz")
+        # Help is tyro's; errors are ours (one line), so tyro prints nothing then.
+        with contextlib.nullcontext() if wants_help else _quiet():
+            config = _app(tree).cli(prog="ttviz", args=args, console_outputs=wants_help)
     except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 2
-        if code != 0:
-            print(f"ttviz: error: {_one_line(captured.getvalue())} (see `ttviz --help`)", file=sys.stderr)
+        if exc.code not in (0, None):
+            print(f"ttviz: error: {_diagnose(tree, args)}", file=sys.stderr)
             return 2
         return 0
-    command = runners[type(config)]
+    command = _runners(tree)[type(config)]
     module, func = command.runner.split(":")
     try:
         result = getattr(importlib.import_module(module), func)(config)

@@ -421,7 +421,7 @@ class App:
             entries = self.library.entries
 
             def costs() -> dict[str, float]:
-                c = compute.selection_costs(self.library, entries, test.cloud)
+                c = compute.selection_costs(entries, test.cloud)
                 return {e.id: float(v) for e, v in zip(entries, c, strict=True)}
 
             self._submit(

@@ -131,7 +131,7 @@ def derived_entries(library: Library, root: str) -> tuple[LibraryEntry, ...]:
     return tuple(e for e in library.entries if not e.is_original and e.root == root)
 
 
-def selection_costs(library: Library, entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:
+def selection_costs(entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:
     """(L,) selection-setting registration cost of each entry's cloud to `cloud` (the cost NN selection ranks)."""
     from ttviz.registration import SELECTION, registration_costs
 

@@ -36,7 +36,7 @@ class Fig4Panels:
 def nearest_original(library: Any, cloud: np.ndarray) -> Any:
     """The original entry with the lowest selection cost to `cloud` (what the NN baseline would pick)."""
     originals = library.originals()
-    return originals[int(np.argmin(compute.selection_costs(library, originals, cloud)))]
+    return originals[int(np.argmin(compute.selection_costs(originals, cloud)))]
 
 
 def fig4_panels(
@@ -51,7 +51,7 @@ def fig4_panels(
     if not entry.is_original:
         derived, source = entry, "library"
     elif candidates:
-        costs = compute.selection_costs(library, candidates, test.cloud)
+        costs = compute.selection_costs(candidates, test.cloud)
         derived, source = candidates[int(np.argmin(costs))], "library"
     else:
         derived = compute.intermediate_entry(world, root, test, quality=quality)
