@@ -225,7 +225,7 @@ def test_bad_library_is_reported_and_the_app_keeps_serving(data: dict[str, Path]
         assert app.library is None
         assert "library" in app.state.error and "manifest" in app.state.error
         time.sleep(0.2)
-        assert app._loop_thread.is_alive()
+        assert app.loop_thread.is_alive()
         assert "library" in app.gui.error.content
     finally:
         app.stop()
@@ -308,16 +308,18 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             _wait(lambda: st.selection.side_by_side, 30, "side-by-side on the server")
             assert app.wait_drawn(preview=True, timeout=60), st.error
             assert {"/reg/demo/label", "/reg/tps_rpm/label", "/reg/known/label", "/reg/bootstrapped/grid"} <= set(
-                app._handles
+                app.registration_view.handles
             )  # d1-s0 has no derived entry: (d) warps from a state made in simulation halfway to the test
-            assert "d1-s0+halfway" in app._handles["/reg/bootstrapped/label"].text
+            assert "d1-s0+halfway" in app.registration_view.handles["/reg/bootstrapped/label"].text
             _row(page, "Side by side").locator("input[type=checkbox]").uncheck()
             # Rollout: execute the known-correspondence transfer, then step through it.
             page.get_by_role("button", name="Execute transfer").click()
-            _wait(lambda: st.rollout is not None and app.drawn_rollout[0] == st.rollout_version, 90, "the rollout")
+            _wait(lambda: st.rollout is not None and app.rollout_view.drawn[0] == st.rollout_version, 90, "the rollout")
             assert st.selection.view == "rollout"
             assert len(st.rollout.times) > 10 and "d1-s0" in st.rollout.label
-            markers = [k for k in app._rollout_handles if k.startswith("/rollout/event_") and not k.endswith("_label")]
+            markers = [
+                k for k in app.rollout_view.handles if k.startswith("/rollout/event_") and not k.endswith("_label")
+            ]
             assert len(markers) == len(st.rollout.events) >= 2  # the grasp and the release are marked
             red = 0
             for _ in range(40):  # the rope's capsules (ROPE_RGB, red) replace the blue test cloud on the canvas
@@ -333,7 +335,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             page.get_by_role("button", name="Step forward").click()
             page.get_by_role("button", name="Step forward").click()
             _wait(lambda: st.frame == 2, 30, "two steps forward")
-            _wait(lambda: app.drawn_rollout[1] == 2, 30, "frame 2 drawn")
+            _wait(lambda: app.rollout_view.drawn[1] == 2, 30, "frame 2 drawn")
             slider_box = _row(page, "Frame").locator("input").last
             for _ in range(3):  # a keystroke can be lost while the page is busy redrawing on a loaded machine
                 slider_box.fill("20")
@@ -344,10 +346,10 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             _wait(lambda: st.frame == 20, 15, "the frame slider")
             page.get_by_role("button", name="Play / pause").click()
             _wait(lambda: st.frame > 20, 30, "playback")
-            rope = app._rollout_handles["/rollout/rope"]
+            rope = app.rollout_view.handles["/rollout/rope"]
             np.testing.assert_allclose(
                 np.asarray(rope.batched_positions)[0],
-                st.rollout.rope_nodes[app.drawn_rollout[1], :2].mean(0),
+                st.rollout.rope_nodes[app.rollout_view.drawn[1], :2].mean(0),
                 atol=1e-6,
             )
             # Failed transfers: replay the run's failed attempt from its stored seed and state.
@@ -357,7 +359,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
                 lambda: (
                     st.rollout is not None
                     and st.rollout.label.startswith("replay of eval/baseline/e0000")
-                    and app.drawn_rollout[0] == st.rollout_version
+                    and app.rollout_view.drawn[0] == st.rollout_version
                 ),
                 90,
                 "the replay",

@@ -100,7 +100,7 @@ def test_wheel_installed_outside_the_repository_finds_its_assets(tmp_path: Path)
 
     # The app loads the shipped library and tasks, serves, selects and plays a rollout, and exits.
     view = subprocess.run(
-        [str(venv / "bin" / "ttviz"), "view", "--measure", "--port", "18731"],
+        [str(venv / "bin" / "ttviz"), "bench", "app", "--port", "18731"],
         cwd=elsewhere,
         env=_clean_env(),
         capture_output=True,
@@ -108,7 +108,7 @@ def test_wheel_installed_outside_the_repository_finds_its_assets(tmp_path: Path)
         timeout=300,
     )
     assert view.returncode == 0, view.stderr
-    assert '"frame_draw_ms_max"' in view.stdout
+    assert json.loads(view.stdout)["bench"] == "app"
 
 
 def test_environment_variable_overrides_the_lookup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

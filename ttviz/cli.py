@@ -33,6 +33,7 @@ class Command:
 def _commands() -> dict[str, Command | dict[str, Command]]:
     """Every working subcommand; nested dicts are second-level subcommands (`ttviz bench registration`)."""
     from ttviz.app.config import FigureFig4Config, ViewConfig
+    from ttviz.bench.app import BenchAppConfig
     from ttviz.bench.knots import BenchKnotsConfig
     from ttviz.bench.registration import BenchRegistrationConfig
     from ttviz.bench.rollout import BenchRolloutConfig
@@ -51,6 +52,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
         "run": Command(RunConfig, "ttviz.engine.runner:main", "the paper's experiment: bootstrap, evaluate, summarise"),
         "bench": {
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),
+            "app": Command(BenchAppConfig, "ttviz.bench.app:main", "app redraw ms per selection change, playback fps"),
             "sim": Command(BenchSimConfig, "ttviz.bench.sim:main", "rope simulator steps/s and real-time factor"),
             "rollout": Command(BenchRolloutConfig, "ttviz.bench.rollout:main", "attempts per hour, 1 and 2 workers"),
             "registration": Command(

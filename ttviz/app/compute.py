@@ -24,6 +24,8 @@ if TYPE_CHECKING:
 
 
 Quality = Literal["preview", "execution"]
+SceneKind = Literal["task", "seed"]
+SceneKey = tuple[SceneKind, int]  # ("task", index in the task set) | ("seed", seed of a fresh state)
 
 
 def settings_for(quality: Quality) -> Any:
@@ -51,8 +53,8 @@ class TestScene:
     """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation."""
 
     label: str
-    source: Literal["task", "seed", "attempt"]
-    key: tuple[Any, ...]
+    source: SceneKind
+    key: SceneKey
     nodes: np.ndarray
     cloud: np.ndarray
     seed: int

@@ -24,8 +24,6 @@ class ViewConfig:
     """interface to bind (0.0.0.0 exposes the app to the network)"""
     port: int = 8080
     """port to try first"""
-    measure: bool = False
-    """no browser: change the selection and play a rollout programmatically, print timings as JSON, exit"""
 
 
 @dataclass(frozen=True)

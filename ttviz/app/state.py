@@ -1,7 +1,7 @@
-"""The app's state: what is selected, what has been computed, what is playing, and the measured timings.
+"""The app's state: what is selected, what has been computed (typed cache keys), what is playing, and timings.
 
-GUI callbacks only call the setters here (cheap, under the lock); the redraw loop reads snapshots and the worker
-thread fills the caches. Nothing here touches viser.
+GUI callbacks only call the setters here (cheap, under the lock); the redraw loop reads snapshots and the
+background jobs (`ttviz.app.jobs`) fill the caches. Nothing here touches viser.
 """
 
 from __future__ import annotations
@@ -9,13 +9,98 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Literal
 
+from ttviz.app.compute import Quality, SceneKey
 from ttviz.app.scene import WarpMethod
 
-SceneKey = tuple[Any, ...]  # ("task", index) | ("seed", seed) | ("attempt", attempt index)
+if TYPE_CHECKING:
+    from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.library import Library, LibraryEntry
+
+ViewName = Literal["registration", "rollout"]
 
 
+# ------------------------------------------------------------------------------------------- cache / job keys
+@dataclass(frozen=True)
+class SceneJob:
+    """Simulate test scene `scene` (sim worker)."""
+
+    scene: SceneKey
+
+
+@dataclass(frozen=True)
+class CostsJob:
+    """Every library entry's selection cost to the scene's cloud (score worker)."""
+
+    scene: SceneKey
+
+
+@dataclass(frozen=True)
+class HalfwayJob:
+    """Make a derived state of `root` in simulation, halfway to the scene (sim worker)."""
+
+    root: str
+    scene: SceneKey
+
+
+@dataclass(frozen=True)
+class ViewJob:
+    """One warp of `entry_id` onto the scene at `quality`; derived_id: the bootstrapped method's derived entry."""
+
+    entry_id: str
+    scene: SceneKey
+    method: WarpMethod
+    derived_id: str | None
+    quality: Quality
+
+
+@dataclass(frozen=True)
+class ExecuteJob:
+    """Execute a view's warped trajectory in MuJoCo; `started` makes every request its own job."""
+
+    method: WarpMethod
+    chain: tuple[str, ...]
+    scene: SceneKey
+    started: float
+
+
+@dataclass(frozen=True)
+class ReplayJob:
+    """Replay failed attempt `index` of the run exactly."""
+
+    index: int
+    started: float
+
+
+JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob
+
+
+@dataclass(frozen=True)
+class MadeState:
+    """A derived entry made in simulation halfway to a test scene, and the library extended with it."""
+
+    entry: LibraryEntry
+    library: Library
+
+
+# ------------------------------------------------------------------------------------------- requests
+@dataclass(frozen=True)
+class Execute:
+    """Execute the selected method's warp (waits for its execution-quality fit)."""
+
+
+@dataclass(frozen=True)
+class Replay:
+    """Replay failed attempt `index` of the run."""
+
+    index: int
+
+
+Request = Execute | Replay
+
+
+# ------------------------------------------------------------------------------------------- the state
 @dataclass(frozen=True)
 class Selection:
     """Everything the registration view depends on. derived_id None = the nearest derived entry."""
@@ -27,7 +112,7 @@ class Selection:
     derived_id: str | None = None
     show_corr: bool = True
     corr_threshold: float = 0.2
-    view: str = "registration"  # "registration" | "rollout"
+    view: ViewName = "registration"
 
 
 @dataclass(frozen=True)
@@ -38,7 +123,7 @@ class RedrawTiming:
     """
 
     what: str
-    quality: str  # "preview" (first draw, fast fits) or "execution" (the fits a transfer applies)
+    quality: Quality  # "preview" (first draw, fast fits) or "execution" (the fits a transfer applies)
     total_ms: float
     compute_ms: float
     draw_ms: float
@@ -50,29 +135,32 @@ class AppState:
     version: int = 0  # bumped by every selection change
     changed_at: float = field(default_factory=time.perf_counter)
     changed_what: str = "start"
-    # Caches filled by the worker (keys: scene key; (entry id, scene key, method, derived id)).
-    scenes: dict[SceneKey, Any] = field(default_factory=dict)
-    views: dict[tuple[Any, ...], Any] = field(default_factory=dict)
+    # Caches filled by the background jobs.
+    scenes: dict[SceneKey, TestScene] = field(default_factory=dict)
+    views: dict[ViewJob, WarpView] = field(default_factory=dict)
     costs: dict[SceneKey, dict[str, float]] = field(default_factory=dict)
-    pending: set[tuple[Any, ...]] = field(default_factory=set)
-    failed: dict[tuple[Any, ...], str] = field(default_factory=dict)
+    made: dict[HalfwayJob, MadeState] = field(default_factory=dict)
+    pending: set[JobKey] = field(default_factory=set)
+    failed: dict[JobKey, str] = field(default_factory=dict)
+    requests: list[Request] = field(default_factory=list)
     # Rollout playback.
-    rollout: Any = None
+    rollout: Rollout | None = None
     rollout_version: int = 0
     frame: int = 0
     playing: bool = False
     speed: float = 1.0
-    # Messages shown in the GUI.
+    # Messages shown in the GUI; load_errors stay shown while nothing else is wrong.
     status: str = "starting"
     error: str = ""
+    load_errors: str = ""
     timings: list[RedrawTiming] = field(default_factory=list)
     frames_drawn: int = 0
     lock: threading.RLock = field(default_factory=threading.RLock)
 
-    def select(self, what: str, **changes: Any) -> None:
+    def select(self, what: str, **changes: object) -> None:
         """Change the selection (from a GUI callback); the loop redraws."""
         with self.lock:
-            new = replace(self.selection, **changes)
+            new = replace(self.selection, **changes)  # type: ignore[arg-type]
             if new == self.selection:
                 return
             self.selection = new
@@ -83,6 +171,11 @@ class AppState:
     def snapshot(self) -> tuple[Selection, int]:
         with self.lock:
             return self.selection, self.version
+
+    def request(self, request: Request) -> None:
+        """Ask the loop for work that is more than a selection change (execute, replay)."""
+        with self.lock:
+            self.requests.append(request)
 
     def set_frame(self, frame: int) -> None:
         with self.lock:
@@ -102,7 +195,7 @@ class AppState:
                 self.frame = 0
             self.playing = not self.playing
 
-    def set_rollout(self, rollout: Any) -> None:
+    def set_rollout(self, rollout: Rollout) -> None:
         with self.lock:
             self.rollout = rollout
             self.rollout_version += 1

@@ -1,0 +1,105 @@
+"""The app's view planning without a browser, a server or any fit: what is drawn and which jobs start."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from ttviz.app.plan import Caches, derived_for, plan_registration
+from ttviz.app.state import CostsJob, HalfwayJob, MadeState, SceneJob, Selection, ViewJob
+from ttviz.errors import InvalidInputError
+from ttviz.library import Library, LibraryEntry
+from ttviz.trajectory import GripperTrajectory, Trajectory
+
+SCENE = ("task", 0)
+
+
+def _entry(id_: str, parent: str | None = None, root: str | None = None) -> LibraryEntry:
+    pts = np.random.default_rng(len(id_)).normal(size=(6, 3))
+    poses = np.repeat(np.eye(4)[None], 2, axis=0)
+    traj = Trajectory(GripperTrajectory(poses, np.ones(2)), GripperTrajectory(poses, np.ones(2)))
+    return LibraryEntry(id_, 0, parent, root or id_, pts, pts, traj)
+
+
+LIB = Library((_entry("a"), _entry("b"), _entry("a+1", "a", "a"), _entry("a+2", "a", "a")))
+TEST = SimpleNamespace(label="task 0", cloud=np.zeros((6, 3)))
+
+
+def _caches(**kwargs: object) -> Caches:
+    base: dict[str, object] = {"scenes": {SCENE: TEST}, "costs": {}, "views": {}, "made": {}, "failed": {}}
+    return Caches(**{**base, **kwargs})  # type: ignore[arg-type]
+
+
+def _view(quality: str) -> SimpleNamespace:
+    return SimpleNamespace(quality=quality)
+
+
+def test_a_missing_scene_is_simulated_first_and_nothing_is_drawn() -> None:
+    planned = plan_registration(Selection("a", SCENE), LIB, _caches(scenes={}))
+    assert planned.test is None and planned.panels == () and planned.jobs == (SceneJob(SCENE),)
+
+
+def test_nothing_cached_asks_for_costs_and_both_fits() -> None:
+    planned = plan_registration(Selection("a", SCENE), LIB, _caches())
+    execution, preview = (ViewJob("a", SCENE, "tps_rpm", None, q) for q in ("execution", "preview"))
+    assert planned.test is TEST and planned.panels == (None,)
+    assert planned.jobs == (CostsJob(SCENE), execution, preview)
+    assert planned.wanted == {execution, preview}
+
+
+def test_the_preview_is_drawn_until_the_execution_fit_lands() -> None:
+    execution, preview = (ViewJob("a", SCENE, "tps_rpm", None, q) for q in ("execution", "preview"))
+    early = _view("preview")
+    planned = plan_registration(Selection("a", SCENE), LIB, _caches(costs={SCENE: {}}, views={preview: early}))
+    assert planned.panels == (early,) and planned.jobs == (execution,)
+    final = _view("execution")
+    planned = plan_registration(
+        Selection("a", SCENE), LIB, _caches(costs={SCENE: {}}, views={preview: early, execution: final})
+    )
+    assert planned.panels == (final,) and planned.jobs == ()
+
+
+def test_known_correspondences_have_no_preview_and_failures_are_shown() -> None:
+    known = ViewJob("a", SCENE, "known", None, "execution")
+    planned = plan_registration(Selection("a", SCENE, method="known"), LIB, _caches(costs={SCENE: {}}))
+    assert planned.jobs == (known,) and planned.wanted == {known}
+    planned = plan_registration(
+        Selection("a", SCENE, method="known"), LIB, _caches(costs={SCENE: {}}, failed={known: "singular"})
+    )
+    assert planned.panels == ("singular",) and planned.jobs == ()
+
+
+def test_bootstrapped_warps_from_the_nearest_derived_entry_once_costs_are_known() -> None:
+    sel = Selection("a", SCENE, method="bootstrapped")
+    assert derived_for(sel, LIB, _caches()) is None
+    planned = plan_registration(sel, LIB, _caches())
+    assert planned.panels == (None,) and planned.jobs == (CostsJob(SCENE),)
+    costs = {"a": 1.0, "b": 2.0, "a+1": 0.5, "a+2": 0.2}
+    planned = plan_registration(sel, LIB, _caches(costs={SCENE: costs}))
+    assert planned.jobs == tuple(ViewJob("a", SCENE, "bootstrapped", "a+2", q) for q in ("execution", "preview"))
+    # A chosen derived entry wins over the nearest; a selected derived entry is its own bootstrap source.
+    assert derived_for(replace(sel, derived_id="a+1"), LIB, _caches(costs={SCENE: costs})).id == "a+1"
+    assert derived_for(replace(sel, entry_id="a+1"), LIB, _caches()).id == "a+1"
+
+
+def test_a_root_without_derived_entries_gets_a_state_made_halfway() -> None:
+    sel = Selection("b", SCENE, side_by_side=True)
+    halfway = HalfwayJob("b", SCENE)
+    planned = plan_registration(sel, LIB, _caches(costs={SCENE: {}}))
+    assert len(planned.panels) == 3 and halfway in planned.jobs
+    assert {k.method for k in planned.wanted} == {"tps_rpm", "known"}
+    made = _entry("b+halfway", "b", "b")
+    planned = plan_registration(
+        sel, LIB, _caches(costs={SCENE: {}}, made={halfway: MadeState(made, LIB.with_entries([made]))})
+    )
+    assert ViewJob("b", SCENE, "bootstrapped", "b+halfway", "execution") in planned.jobs
+    planned = plan_registration(sel, LIB, _caches(costs={SCENE: {}}, failed={halfway: "rope fell off"}))
+    assert planned.panels[2] == "no derived entry with root b: rope fell off" and halfway not in planned.jobs
+
+
+def test_no_selected_entry_is_refused() -> None:
+    with pytest.raises(InvalidInputError, match="no library entry is selected"):
+        plan_registration(Selection(None, SCENE), LIB, _caches())

@@ -1,0 +1,152 @@
+"""Drawing the registration view: clouds, warped grids, correspondences, trajectories and the panel texts.
+
+Alone, one warp is drawn in world coordinates with the demonstration cloud beside the test cloud; side by side,
+the four panels of Fig. 4 ((a) the demonstration, (b)-(d) the three warps), each centred on its own cloud.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import viser
+
+from ttviz.app import compute, scene
+from ttviz.app.gui import NEAREST, Gui
+from ttviz.app.handles import Camera, HandleSet
+from ttviz.app.plan import Panel, methods
+from ttviz.app.state import Selection
+from ttviz.trajectory import GRIPPERS
+
+if TYPE_CHECKING:
+    from ttviz.app.compute import TestScene
+    from ttviz.library import Library, LibraryEntry
+    from ttviz.trajectory import Trajectory
+
+LETTERS = {"tps_rpm": "(b)", "known": "(c)", "bootstrapped": "(d)"}
+
+
+class RegistrationDrawing:
+    def __init__(self, server: viser.ViserServer, camera: Camera) -> None:
+        self.scene = server.scene
+        self.camera = camera
+        self.handles = HandleSet()
+
+    def draw(self, sel: Selection, entry: LibraryEntry, test: TestScene, panels: tuple[Panel, ...]) -> None:
+        """Rebuild the view (call inside `server.atomic()`)."""
+        sc = self.scene
+        new: dict[str, viser.SceneNodeHandle] = {}
+        extent = np.maximum(np.ptp(test.cloud, axis=0), np.ptp(entry.cloud, axis=0))
+        spacing = (float(extent[0]) + 0.3, float(extent[1]) + 0.3)
+        named: list[tuple[str, Panel]] = [("demo", None)] if sel.side_by_side else []
+        named += list(zip(methods(sel), panels, strict=True))
+        offsets = scene.side_by_side_offsets(len(named), spacing=spacing) if sel.side_by_side else np.zeros((1, 3))
+        for (name, view), offset in zip(named, offsets, strict=True):
+            root = f"/reg/{name}"
+            cloud = entry.cloud if name == "demo" else test.cloud
+            centre = (cloud.min(0) + cloud.max(0)) / 2 if sel.side_by_side else np.zeros(3)
+            shift = offset - [centre[0], centre[1], 0.0]
+            pos = tuple(shift)
+            if name == "demo":
+                title = f"(a) demonstration state {entry.id}"
+                new[root + "/cloud"] = sc.add_point_cloud(
+                    root + "/cloud", entry.cloud, scene.DEMO_RGB, point_size=0.008, position=pos
+                )
+                grid = scene.grid_around(entry.cloud)
+                new[root + "/grid"] = sc.add_line_segments(
+                    root + "/grid", grid.segments(), scene.GRID_RGB, thickness=0.0015, position=pos
+                )
+                self._add_trajectory(new, root, entry.trajectory, pos)
+            else:
+                letter = LETTERS[name] if sel.side_by_side else ""
+                title = f"{letter} {scene.WARP_LABELS[name]}".strip()  # type: ignore[index]
+                new[root + "/test"] = sc.add_point_cloud(
+                    root + "/test", test.cloud, scene.TEST_RGB, point_size=0.008, position=pos
+                )
+                if isinstance(view, str):
+                    title += f": {view}"
+                elif view is not None:
+                    title += " (" + " → ".join(view.chain) + " → test)"
+                    if view.chain[-1].endswith("+halfway"):
+                        title += " (made in sim)"
+                    new[root + "/warped"] = sc.add_point_cloud(
+                        root + "/warped", view.warped_cloud, scene.WARPED_RGB, point_size=0.007, position=pos
+                    )
+                    new[root + "/grid"] = sc.add_line_segments(
+                        root + "/grid", view.grid_segments, view.grid_colors, thickness=0.0015, position=pos
+                    )
+                    self._add_trajectory(new, root, view.trajectory, pos)
+                    if not sel.side_by_side:
+                        new[root + "/source"] = sc.add_point_cloud(
+                            root + "/source", view.source_cloud, scene.DEMO_RGB, point_size=0.007, position=pos
+                        )
+                    if sel.show_corr:
+                        lines = scene.select_correspondences(
+                            view.source_cloud if not sel.side_by_side else view.warped_cloud,
+                            view.corr_targets,
+                            view.corr,
+                            threshold=sel.corr_threshold,
+                        )
+                        if len(lines.pairs):
+                            new[root + "/corr"] = sc.add_line_segments(
+                                root + "/corr", lines.segments, scene.CORR_RGB, thickness=0.001, position=pos
+                            )
+            corner = (shift[0] + cloud[:, 0].min(), shift[1] + cloud[:, 1].max() + 0.06, 0.0)
+            new[root + "/label"] = sc.add_label(root + "/label", title, position=corner, anchor="bottom-left")
+        self.handles.replace(new)
+        if sel.side_by_side:
+            self.camera.frame("side by side", 1.3)
+        else:
+            self.camera.frame("single", 0.7)
+
+    def _add_trajectory(
+        self, new: dict[str, viser.SceneNodeHandle], root: str, traj: Trajectory, pos: tuple[float, ...]
+    ) -> None:
+        sc = self.scene
+        for g in GRIPPERS:
+            gt = traj.gripper(g)
+            name = f"{root}/traj_{g}"
+            new[name] = sc.add_line_segments(
+                name, scene.polyline_segments(gt.positions), scene.GRIPPER_RGB[g], thickness=0.003, position=pos
+            )
+            closed = gt.closed.astype(int)
+            grasp = np.flatnonzero(np.diff(closed) == 1) + 1
+            release = np.flatnonzero(np.diff(closed) == -1) + 1
+            marks = np.concatenate([gt.positions[grasp], gt.positions[release]])
+            if len(marks):
+                colors = np.concatenate(
+                    [
+                        scene.solid_colors(len(grasp), scene.EVENT_RGB["grasp"]),
+                        scene.solid_colors(len(release), scene.EVENT_RGB["release"]),
+                    ]
+                )
+                new[name + "_events"] = sc.add_point_cloud(
+                    name + "_events", marks, colors, point_size=0.02, point_shape="circle", position=pos
+                )
+
+
+def write_panel_text(
+    gui: Gui,
+    library: Library,
+    entry: LibraryEntry,
+    test: TestScene,
+    panels: tuple[Panel, ...],
+    costs: dict[str, float] | None,
+) -> None:
+    """The chain, each warp's cost and fit time, the entry's selection cost and rank; the derived-entry choices."""
+    chain = compute.chain_of(library, entry.id)
+    gui.chain.content = "chain: " + " → ".join(chain) + f"  \ntest: {test.label}, {len(test.cloud)} points"
+    lines = []
+    for v in panels:
+        if isinstance(v, str):
+            lines.append(f"- {v}")
+        elif v is not None:
+            cost = f"{v.cost:.4g}" if v.cost is not None else "n/a (no registration)"
+            lines.append(f"- {scene.WARP_LABELS[v.method]}: registration cost {cost}, fit {v.compute_s * 1e3:.0f} ms")
+    if costs is not None:
+        rank = 1 + sum(c < costs[entry.id] for c in costs.values())
+        lines.append(f"- selection cost of {entry.id}: {costs[entry.id]:.4g} (rank {rank} of {len(costs)})")
+    gui.cost.content = "\n".join(lines)
+    options = (NEAREST, *[e.id for e in compute.derived_entries(library, entry.root)])
+    if tuple(gui.derived.options) != options:
+        gui.derived.options = options

@@ -1,0 +1,130 @@
+"""The GUI panel: every control built in one place, each with its callback beside it, every handle in `Gui`.
+
+Callbacks only change the `AppState` (a selection, a request, the playback frame); the redraw loop does the rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import viser
+
+from ttviz.app import compute, scene
+from ttviz.app.data import AppData
+from ttviz.app.state import AppState, Execute, Replay, SceneKey, ViewName
+
+if TYPE_CHECKING:
+    from ttviz.library import Library, LibraryEntry
+
+METHOD_BY_LABEL = {label: method for method, label in scene.WARP_LABELS.items()}
+NEAREST = "nearest derived entry"
+NONE_LEFT = "(none)"
+SCENE_TASK, SCENE_SEED = "task set", "fresh state (seed)"
+VIEWS: dict[str, ViewName] = {"registration": "registration", "rollout": "rollout"}  # label -> view
+
+
+@dataclass(frozen=True)
+class Gui:
+    """The handles the redraw loop writes to (status lines, the panel texts, the frame slider, ...)."""
+
+    status: viser.GuiMarkdownHandle
+    error: viser.GuiMarkdownHandle
+    view: viser.GuiDropdownHandle[str]
+    chain: viser.GuiMarkdownHandle
+    derived: viser.GuiDropdownHandle[str]
+    cost: viser.GuiMarkdownHandle
+    frame: viser.GuiSliderHandle[int]
+    verdict: viser.GuiMarkdownHandle
+
+
+def entry_label(library: Library, entry: LibraryEntry) -> str:
+    """`id · step · original` or `id · step · derived ← parent ← … ← root`."""
+    if entry.is_original:
+        kind = "original"
+    else:
+        kind = "derived ← " + " ← ".join(reversed(compute.chain_of(library, entry.id)[:-1]))
+    return f"{entry.id} · step {entry.step} · {kind}"
+
+
+def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
+    """Add every control to `server`'s panel; callbacks write to `st` only."""
+    g = server.gui
+    status = g.add_markdown("**status:** starting")
+    error = g.add_markdown("")
+    view = g.add_dropdown("View", tuple(VIEWS), initial_value="registration")
+    view.on_update(lambda _: st.select("view", view=VIEWS[view.value]))
+
+    with g.add_folder("Scene"):
+        library = data.library
+        entries = library.entries if library is not None else ()
+        entry_ids = {entry_label(library, e): e.id for e in entries} if library is not None else {}
+        labels = tuple(entry_ids) or (NONE_LEFT,)
+        entry = g.add_dropdown("Library entry", labels, initial_value=labels[0])
+        entry.on_update(lambda _: st.select("entry", entry_id=entry_ids.get(entry.value), derived_id=None))
+        chain = g.add_markdown("")
+
+        tasks = data.tasks
+        source = g.add_dropdown(
+            "Test scene", (SCENE_TASK, SCENE_SEED), initial_value=SCENE_TASK if tasks else SCENE_SEED
+        )
+        n_tasks = len(tasks) if tasks is not None else 1
+        task_index = g.add_slider("Task index", 0, max(n_tasks - 1, 1), 1, 0, disabled=tasks is None)
+        seed = g.add_number("Seed", 0, min=0, step=1)
+
+        def scene_key() -> SceneKey:
+            if source.value == SCENE_TASK and tasks is not None:
+                return ("task", int(task_index.value))
+            return ("seed", int(seed.value))
+
+        for control in (source, task_index, seed):
+            control.on_update(lambda _: st.select("scene", scene_key=scene_key()))
+
+    with g.add_folder("Warp"):
+        method = g.add_dropdown("Warp method", tuple(METHOD_BY_LABEL), initial_value="TPS-RPM")
+        method.on_update(lambda _: st.select("method", method=METHOD_BY_LABEL[method.value]))
+        side_by_side = g.add_checkbox("Side by side (Fig. 4)", False)
+        side_by_side.on_update(lambda _: st.select("side by side", side_by_side=bool(side_by_side.value)))
+        derived = g.add_dropdown("Bootstrap from", (NEAREST,), initial_value=NEAREST)
+        derived.on_update(
+            lambda _: st.select("bootstrap entry", derived_id=None if derived.value == NEAREST else derived.value)
+        )
+        show_corr = g.add_checkbox("Correspondence lines", True)
+        show_corr.on_update(lambda _: st.select("correspondences", show_corr=bool(show_corr.value)))
+        threshold = g.add_slider("Weight threshold", 0.0, 1.0, 0.05, 0.2)
+        threshold.on_update(lambda _: st.select("threshold", corr_threshold=float(threshold.value)))
+        cost = g.add_markdown("")
+
+    with g.add_folder("Rollout"):
+        execute = g.add_button("Execute transfer", hint="run the warped trajectory in MuJoCo")
+        execute.on_click(lambda _: st.request(Execute()))
+        play = g.add_button("Play / pause")
+        play.on_click(lambda _: st.toggle_play())
+        step_back = g.add_button("Step back")
+        step_back.on_click(lambda _: st.step(-1))
+        step_forward = g.add_button("Step forward")
+        step_forward.on_click(lambda _: st.step(+1))
+        frame = g.add_slider("Frame", 0, 1, 1, 0)
+
+        @frame.on_update
+        def _(event: viser.GuiEvent[viser.GuiSliderHandle[int]]) -> None:
+            if event.client is not None:  # the loop moves the slider during playback; only a user pauses it
+                with st.lock:
+                    st.playing = False
+                    st.set_frame(int(frame.value))
+
+        verdict = g.add_markdown("no rollout yet")
+
+    with g.add_folder("Failed transfers", visible=data.run is not None):
+        failure_ids = {f"#{i} · {a.label}": i for i, a in enumerate(data.failures)}
+        labels_f = tuple(failure_ids) or (NONE_LEFT,)
+        failures = g.add_dropdown("Attempt", labels_f, initial_value=labels_f[0])
+        replay = g.add_button("Replay attempt", disabled=not failure_ids)
+
+        @replay.on_click
+        def _(_: object) -> None:
+            index = failure_ids.get(failures.value)
+            if index is not None:
+                st.request(Replay(index))
+
+    return Gui(status, error, view, chain, derived, cost, frame, verdict)

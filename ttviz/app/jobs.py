@@ -1,0 +1,225 @@
+"""Background jobs of the app: four single-thread workers, each job keyed by a typed key of `ttviz.app.state`.
+
+sim owns the `RopeWorld` (test scenes, states made halfway, rollouts, replays: MuJoCo data is not shared); fit
+runs execution-setting TPS-RPM; fast runs previews and known-correspondence fits; score computes every entry's
+selection cost (~1 s for 100 entries). Slow work so never delays a preview. A job runs once per key; its result
+is stored under the state's lock, and its failure is shown in the app (the app keeps serving).
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING, Literal, TypeVar
+
+import numpy as np
+
+from ttviz.app import compute, plan, scene
+from ttviz.app.state import (
+    AppState,
+    CostsJob,
+    ExecuteJob,
+    HalfwayJob,
+    JobKey,
+    MadeState,
+    ReplayJob,
+    SceneJob,
+    ViewJob,
+)
+from ttviz.errors import TtvizError
+
+if TYPE_CHECKING:
+    from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.app.failures import RunContext
+    from ttviz.library import Library
+    from ttviz.sim import RopeWorld
+    from ttviz.tasks import TaskSet
+
+Pool = Literal["sim", "fit", "fast", "score"]
+_T = TypeVar("_T")
+RECORD_FPS = 30.0
+
+
+def pool_for(key: JobKey) -> Pool:
+    """The worker a job runs on."""
+    if isinstance(key, CostsJob):
+        return "score"
+    if isinstance(key, ViewJob):
+        return "fit" if key.quality == "execution" and key.method != "known" else "fast"
+    return "sim"
+
+
+class Jobs:
+    """Submits keyed jobs to the workers; `wanted` (the view fits the current selection draws) is set by the loop."""
+
+    def __init__(self, state: AppState, library: Library | None, tasks: TaskSet | None, run: RunContext | None) -> None:
+        self.state = state
+        self.library = library
+        self.tasks = tasks
+        self.run = run
+        self.wanted: frozenset[ViewJob] = frozenset()
+        self.done_at: dict[int, float] = {}  # id(view) -> when its fit finished (redraw timings)
+        self._world: RopeWorld | None = None
+        names: tuple[Pool, ...] = ("sim", "fit", "fast", "score")
+        self._pools = {name: ThreadPoolExecutor(1, thread_name_prefix=f"ttviz-{name}") for name in names}
+
+    def shutdown(self) -> None:
+        for pool in self._pools.values():
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def world(self) -> RopeWorld:
+        """The sim worker's rope world (built on first use)."""
+        if self._world is None:
+            from ttviz.sim import RopeWorld
+
+            self._world = RopeWorld()
+        return self._world
+
+    # ---- the registration view's jobs
+
+    def submit(self, key: SceneJob | CostsJob | HalfwayJob | ViewJob) -> None:
+        """Start a job the registration plan asked for (`ttviz.app.plan`)."""
+        st = self.state
+        if isinstance(key, SceneJob):
+            self._submit(key, f"simulating test scene {key.scene}", lambda: self._scene(key), lambda _: None)
+            return
+        test = st.scenes[key.scene]
+        if isinstance(key, CostsJob):
+            library = self._library()
+            self._submit(
+                key,
+                "scoring library entries",
+                lambda: self._costs(library, test),
+                lambda costs: st.costs.__setitem__(key.scene, costs),
+            )
+        elif isinstance(key, HalfwayJob):
+            library = self._library()
+            root = library.get(key.root)
+            self._submit(
+                key,
+                f"making a derived state of {root.id} halfway to {test.label}",
+                lambda: compute.intermediate_entry(self.world(), root, test),
+                lambda d: st.made.__setitem__(key, MadeState(d, library.with_entries([d]))),
+            )
+        else:
+            self._submit(
+                key,
+                f"{scene.WARP_LABELS[key.method]} ({key.quality}): {key.entry_id} → {test.label}",
+                lambda: self._view(key, test),
+                lambda v: self._store_view(key, v),
+                wanted=lambda: key in self.wanted,
+            )
+
+    def _scene(self, key: SceneJob) -> TestScene:
+        kind, value = key.scene
+        if kind == "task":
+            if self.tasks is None:
+                raise TtvizError("test scene: no task set is loaded")
+            made = compute.task_scene(self.world(), self.tasks, value)
+        else:
+            made = compute.seed_scene(self.world(), self._library(), value)
+        with self.state.lock:
+            self.state.scenes[key.scene] = made
+        return made
+
+    @staticmethod
+    def _costs(library: Library, test: TestScene) -> dict[str, float]:
+        c = compute.selection_costs(library.entries, test.cloud)
+        return {e.id: float(v) for e, v in zip(library.entries, c, strict=True)}
+
+    def _view(self, key: ViewJob, test: TestScene) -> WarpView:
+        with self.state.lock:
+            library = plan.view_library(key.derived_id, self._library(), self.state.made)
+        derived = library.get(key.derived_id) if key.derived_id is not None else None
+        entry = library.get(key.entry_id)
+        return compute.warp_view(library, entry, test, key.method, derived=derived, quality=key.quality)
+
+    def _store_view(self, key: ViewJob, view: WarpView) -> None:
+        self.state.views[key] = view
+        self.done_at[id(view)] = time.perf_counter()
+
+    # ---- rollouts
+
+    def execute(self, test: TestScene, view: WarpView) -> None:
+        """Execute `view`'s warped trajectory from `test` in MuJoCo; the rollout view shows it when done."""
+        self._submit(
+            ExecuteJob(view.method, view.chain, test.key, time.monotonic()),
+            f"executing {scene.WARP_LABELS[view.method]} transfer in MuJoCo",
+            lambda: compute.execute_view(self.world(), test, view, record_fps=RECORD_FPS),
+            lambda rollout: self._show(rollout, "rollout ready"),
+        )
+
+    def replay(self, index: int) -> None:
+        """Replay failed attempt `index` of the run exactly."""
+        from ttviz.app import failures
+
+        if self.run is None:
+            raise TtvizError("replay: no run directory is open")
+        run, attempt = self.run, self.run.failures[index]
+        self._submit(
+            ReplayJob(index, time.monotonic()),
+            f"replaying failed attempt #{index}",
+            lambda: failures.replay(run, attempt, record_fps=RECORD_FPS),
+            lambda rollout: self._show(rollout, "replay ready"),
+        )
+
+    def _show(self, rollout: Rollout, what: str) -> None:
+        self.state.set_rollout(rollout)
+        self.state.select(what, view="rollout")
+
+    # ---- the one submission path
+
+    def _library(self) -> Library:
+        if self.library is None:
+            raise TtvizError("no library is loaded")
+        return self.library
+
+    def _submit(
+        self,
+        key: JobKey,
+        label: str,
+        fn: Callable[[], _T],
+        store: Callable[[_T], None],
+        *,
+        wanted: Callable[[], bool] | None = None,
+    ) -> None:
+        """Run `fn` once per key on its worker; `store` its result under the lock; show failures in the app.
+
+        wanted: checked when the job starts; a job nobody needs any more (the selection moved on) is dropped.
+        """
+        st = self.state
+        with st.lock:
+            if key in st.pending or key in st.failed:
+                return
+            st.pending.add(key)
+
+        def job() -> None:
+            if wanted is not None and not wanted():
+                with st.lock:
+                    st.pending.discard(key)
+                return
+            st.set_status(label + " …")
+            try:
+                result = fn()
+            except (TtvizError, ValueError, np.linalg.LinAlgError) as exc:
+                self._failed(key, str(exc), f"{label}: {exc}")
+                return
+            except Exception as exc:  # an unexpected fault must not kill the app: show it, keep serving
+                traceback.print_exc()
+                self._failed(key, repr(exc), f"{label}: internal error {exc!r}")
+                return
+            with st.lock:
+                store(result)
+                st.pending.discard(key)
+                busy = bool(st.pending)
+            st.set_status("working …" if busy else "ready", error=st.load_errors)
+
+        self._pools[pool_for(key)].submit(job)
+
+    def _failed(self, key: JobKey, reason: str, message: str) -> None:
+        with self.state.lock:
+            self.state.failed[key] = reason
+            self.state.pending.discard(key)
+        self.state.set_status("ready", error=message)
