@@ -8,7 +8,7 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 
@@ -19,8 +19,10 @@ from ttviz.trajectory import GRIPPERS, Trajectory
 
 if TYPE_CHECKING:
     from ttviz.library import Library, LibraryEntry
-    from ttviz.registration import Warp
+    from ttviz.registration import RegistrationSettings, Warp
     from ttviz.sim import RopeWorld
+    from ttviz.sim.types import Frames
+    from ttviz.tasks import TaskSet
 
 
 Quality = Literal["preview", "execution"]
@@ -28,7 +30,7 @@ SceneKind = Literal["task", "seed"]
 SceneKey = tuple[SceneKind, int]  # ("task", index in the task set) | ("seed", seed of a fresh state)
 
 
-def settings_for(quality: Quality) -> Any:
+def settings_for(quality: Quality) -> RegistrationSettings:
     """TPS-RPM settings: "execution" (50 iterations, what a transfer applies) or "preview" (the 10-iteration
     selection schedule, ~50x faster, drawn first so a selection change shows up at once)."""
     from ttviz.registration import EXECUTION, SELECTION
@@ -72,7 +74,7 @@ class WarpView:
 
     method: WarpMethod
     chain: tuple[str, ...]
-    warp: Any
+    warp: Warp
     source_cloud: np.ndarray
     warped_cloud: np.ndarray
     corr: np.ndarray
@@ -97,7 +99,7 @@ def observe_scene(world: RopeWorld, nodes: np.ndarray, seed: int) -> tuple[np.nd
     return world.rope_nodes(), cloud
 
 
-def task_scene(world: RopeWorld, tasks: Any, index: int) -> TestScene:
+def task_scene(world: RopeWorld, tasks: TaskSet, index: int) -> TestScene:
     """Test scene `index` of a `TaskSet`."""
     if not 0 <= index < len(tasks):
         raise InvalidInputError(f"task index: expected 0..{len(tasks) - 1}, got {index}")
@@ -143,7 +145,7 @@ def selection_costs(entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.
 def _grid_and_view(
     method: WarpMethod,
     chain: tuple[str, ...],
-    warp: Any,
+    warp: Warp,
     source_cloud: np.ndarray,
     corr: np.ndarray,
     corr_targets: np.ndarray,
@@ -172,7 +174,7 @@ def _grid_and_view(
     )
 
 
-def warp_trajectory(warp: Any, trajectory: Trajectory) -> Trajectory:
+def warp_trajectory(warp: Warp, trajectory: Trajectory) -> Trajectory:
     """The trajectory pushed through `warp` exactly as the engine does it (openings and speed caps kept)."""
     from ttviz.engine.transfer import warp_trajectory as engine_warp
 
@@ -274,8 +276,8 @@ def _root_to_derived(library: Library, derived: LibraryEntry) -> tuple[Warp, np.
 
 
 def intermediate_entry(
-    world: Any, root: Any, test: TestScene, *, fraction: float = 0.5, quality: Quality = "execution"
-) -> Any:
+    world: RopeWorld, root: LibraryEntry, test: TestScene, *, fraction: float = 0.5, quality: Quality = "execution"
+) -> LibraryEntry:
     """A derived entry of `root` made in simulation at the rope state `fraction` of the way to the test state
     (Fig. 4 (d) for a library without bootstrapped entries; it is not a training success, and says so in its id).
 
@@ -323,6 +325,17 @@ def warp_view(
     return bootstrapped_view(library, derived, test, quality=quality)
 
 
+class TimelineEvent(Protocol):
+    """A grasp event on a rollout's timeline (a simulator `GraspEvent`, or a replay's steps laid end to end)."""
+
+    @property
+    def gripper(self) -> str: ...
+    @property
+    def time(self) -> float: ...
+    @property
+    def kind(self) -> str: ...
+
+
 @dataclass(frozen=True)
 class Rollout:
     """A recorded execution: frames (times (F,), rope_nodes (F, V, 3), T_world_tool/opening per gripper),
@@ -333,7 +346,7 @@ class Rollout:
     rope_nodes: np.ndarray
     T_world_tool: dict[str, np.ndarray]
     opening: dict[str, np.ndarray]
-    events: tuple[Any, ...]
+    events: tuple[TimelineEvent, ...]
     status: str
     knot: bool
     crossings: int
@@ -341,7 +354,12 @@ class Rollout:
 
 
 def rollout_from_frames(
-    label: str, frames: Any, events: tuple[Any, ...], status: str, final_nodes: np.ndarray, wall_s: float
+    label: str,
+    frames: Frames,
+    events: tuple[TimelineEvent, ...],
+    status: str,
+    final_nodes: np.ndarray,
+    wall_s: float,
 ) -> Rollout:
     from ttviz.knots import crossings, is_overhand
 

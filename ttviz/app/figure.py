@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -19,7 +19,13 @@ from ttviz import assets
 from ttviz.app import compute, scene
 from ttviz.app.config import FigureFig4Config
 from ttviz.errors import InvalidInputError
-from ttviz.trajectory import GRIPPERS
+from ttviz.trajectory import GRIPPERS, Trajectory
+
+if TYPE_CHECKING:
+    from mpl_toolkits.mplot3d import Axes3D
+
+    from ttviz.library import Library, LibraryEntry
+    from ttviz.sim import RopeWorld
 
 
 @dataclass(frozen=True)
@@ -27,20 +33,25 @@ class Fig4Panels:
     """What the four panels show: the entry warped from, the test scene, the three warp views, and how (d)'s
     derived entry was obtained ("library" or "made in simulation")."""
 
-    entry: Any
+    entry: LibraryEntry
     test: compute.TestScene
     views: tuple[compute.WarpView, compute.WarpView, compute.WarpView]
-    derived_source: str
+    derived_source: Literal["library", "made in simulation"]
 
 
-def nearest_original(library: Any, cloud: np.ndarray) -> Any:
+def nearest_original(library: Library, cloud: np.ndarray) -> LibraryEntry:
     """The original entry with the lowest selection cost to `cloud` (what the NN baseline would pick)."""
     originals = library.originals()
     return originals[int(np.argmin(compute.selection_costs(originals, cloud)))]
 
 
 def fig4_panels(
-    world: Any, library: Any, test: compute.TestScene, *, entry_id: str | None = None, quality: compute.Quality
+    world: RopeWorld,
+    library: Library,
+    test: compute.TestScene,
+    *,
+    entry_id: str | None = None,
+    quality: compute.Quality,
 ) -> Fig4Panels:
     """Compute the three warps of Fig. 4 for `test` (entry: `entry_id` or the nearest original)."""
     entry = library.get(entry_id) if entry_id is not None else nearest_original(library, test.cloud)
@@ -62,14 +73,14 @@ def fig4_panels(
 
 
 def _draw_panel(
-    ax: Any,
+    ax: Axes3D,
     title: str,
     *,
     cloud: np.ndarray,
     rgb: tuple[int, int, int],
     segments: np.ndarray,
     colors: np.ndarray | tuple[int, int, int],
-    trajectory: Any,
+    trajectory: Trajectory,
     extra: np.ndarray | None,
     lo: np.ndarray,
     hi: np.ndarray,
