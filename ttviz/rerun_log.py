@@ -83,6 +83,45 @@ def log_attempt(
     rec.log(f"{a}/verdict", rr.TextLog(final, level="INFO" if record.success else "WARN"))
 
 
+class AttemptRecorder:
+    """Writes attempts' `.rrd` files, one recording stream per recording id, reused for every file of that id.
+
+    rerun-sdk 0.41 never releases a dropped stream's batcher and sink threads and their buffers (≈ 1.3 MB per
+    stream, measured), so a stream per attempt made a long run's driver grow without bound; a stream per work
+    unit bounds it by the number of units. Each `save` starts a new, self-contained file.
+    """
+
+    def __init__(self) -> None:
+        self._streams: dict[str, rr.RecordingStream] = {}
+
+    def write(
+        self,
+        path: str | os.PathLike[str],
+        recording_id: str,
+        record: AttemptRecord,
+        *,
+        entry_cloud: Callable[[str], np.ndarray | None],
+        running_success_rate: float,
+    ) -> None:
+        """Write one attempt's recording to `path` atomically (temporary file, then rename)."""
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}.rrd"
+        rec = self._streams.get(recording_id)
+        if rec is None:
+            rec = self._streams[recording_id] = new_recording(recording_id)
+        try:
+            rec.save(tmp)
+            rec.reset_time()  # a reused stream still holds the previous attempt's times
+            log_attempt(rec, record, entry_cloud=entry_cloud, running_success_rate=running_success_rate)
+            rec.flush()
+            rec.disconnect()
+            os.replace(tmp, target)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+
+
 def write_attempt_rrd(
     path: str | os.PathLike[str],
     recording_id: str,
@@ -91,17 +130,7 @@ def write_attempt_rrd(
     entry_cloud: Callable[[str], np.ndarray | None],
     running_success_rate: float,
 ) -> None:
-    """Write one attempt's recording to `path` atomically (temporary file, then rename)."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}.rrd"
-    rec = new_recording(recording_id)
-    try:
-        rec.save(tmp)
-        log_attempt(rec, record, entry_cloud=entry_cloud, running_success_rate=running_success_rate)
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    """Write one attempt's recording to `path` atomically (a one-off; keep an `AttemptRecorder` for many)."""
+    AttemptRecorder().write(
+        path, recording_id, record, entry_cloud=entry_cloud, running_success_rate=running_success_rate
+    )

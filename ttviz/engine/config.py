@@ -21,15 +21,27 @@ class RunConfig:
     """
 
     preset: PresetName = "smoke"
-    """smoke (< 1 min, CI), quick (scaled-down protocol), paper (SPEC §6 exactly)."""
+    """smoke (< 1 min, CI), quick (scaled-down protocol), local (Fig. 3 on one 2-core machine), paper (SPEC §6)."""
     workers: int = 2
     """Worker processes (each builds its own rope world)."""
     out: Path | None = None
     """Run directory; default recordings/<preset>."""
     seed: int = 0
     """Run seed: every attempt's generator derives from (seed, phase, set, attempt)."""
+    sets: int | None = None
+    """Override the preset's number of training sets (train_00, train_01, ... of --tasks)."""
+    burn_in: int | None = None
+    """Override the preset's burn-in attempts per set."""
+    snapshots: tuple[int, ...] | None = None
+    """Override the preset's snapshots: increasing post-burn-in attempt counts; the last is the bootstrapping length."""
+    eval_states: int | None = None
+    """Override how many evaluation states are used (baseline and every snapshot)."""
+    eval_first: int | None = None
+    """Override the first evaluation state used: states eval_first .. eval_first + eval_states - 1."""
     variants: tuple[VariantName, ...] | None = None
     """Override the preset's variants."""
+    max_steps: int | None = None
+    """Override the preset's step limit per attempt."""
     library: Path = REPO_ASSETS / "demos" / "default"
     """Original demonstration library."""
     tasks: Path = REPO_ASSETS / "tasks"

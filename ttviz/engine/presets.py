@@ -18,7 +18,7 @@ SelectionRule = Literal["nn", "eq2"]
 TransferMode = Literal["iterated", "warp_root", "selection_only"]
 Exploration = Literal["greedy", "softmax", "ucb"]
 VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb"]
-PresetName = Literal["smoke", "quick", "paper"]
+PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
 VARIANT_NAMES: tuple[VariantName, ...] = ("iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb")
 
@@ -80,8 +80,10 @@ class Preset:
 
     n_sets training sets (train_00, train_01, ... of the task directory; the first n_burn_in + n_boot states of
     each), snapshots: post-burn-in attempt counts after which the library is frozen and evaluated (the last one
-    is n_boot), n_eval: the first n_eval states of the evaluation set. max_steps per attempt. record_fps: frame
-    rate of the executions kept for the Rerun recordings (None: no frames). rrd: which attempts get a recording.
+    is n_boot), n_eval: how many states of the evaluation set, from state eval_first on (keys and seeds use the
+    state's index, so runs evaluating different ranges agree on the states they share). max_steps per attempt.
+    record_fps: frame rate of the executions kept for the Rerun recordings (None: no frames). rrd: which attempts
+    get a recording.
     """
 
     name: str
@@ -95,6 +97,7 @@ class Preset:
     record_fps: float | None = 10.0
     rrd: RrdMode = "all"
     eval_chunk: int = 4
+    eval_first: int = 0
     description: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
@@ -111,6 +114,8 @@ class Preset:
             raise InvalidInputError(f"variants: expected a non-empty list without repeats, got {self.variants}")
         if self.eval_chunk < 1:
             raise InvalidInputError(f"eval_chunk: expected >= 1, got {self.eval_chunk}")
+        if self.eval_first < 0:
+            raise InvalidInputError(f"eval_first: expected >= 0, got {self.eval_first}")
 
     @property
     def n_boot(self) -> int:
@@ -120,6 +125,11 @@ class Preset:
     def n_train(self) -> int:
         """Training attempts per set (burn-in + bootstrapping)."""
         return self.n_burn_in + self.n_boot
+
+    @property
+    def eval_indices(self) -> range:
+        """Indices of the evaluation states, in the evaluation task set."""
+        return range(self.eval_first, self.eval_first + self.n_eval)
 
     def n_attempts(self) -> int:
         """Total attempts of the run: training, baseline and every snapshot's evaluation."""
@@ -152,6 +162,21 @@ PRESETS: dict[PresetName, Preset] = {
         description=(
             "scaled-down protocol: 2 sets x (10 + 30), one snapshot, 30 evaluation states, the three transfer "
             "variants and UCB exploration side by side (590 attempts)"
+        ),
+    ),
+    "local": Preset(
+        name="local",
+        n_sets=3,
+        n_burn_in=50,
+        snapshots=(60, 120),
+        n_eval=300,
+        variants=("iterated", "ucb"),
+        record_fps=5.0,
+        rrd="train",
+        eval_chunk=10,
+        description=(
+            "Fig. 3 sized for one 2-core machine: 3 sets x (50 burn-in + 120), snapshots 60/120, all 300 evaluation "
+            "states, iterated TPS and iterated + UCB (the quick run's best) (4 920 attempts)"
         ),
     ),
     "paper": Preset(

@@ -17,6 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -73,8 +75,25 @@ def file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def check_or_write_config(run: RunDir, config: dict[str, Any]) -> None:
-    """First run: write config.json. Resume: it must equal `config`, else a clear error naming the field."""
+def _differences(old: Any, new: Any, path: str = "") -> list[tuple[str, Any, Any]]:
+    """(dotted path, old value, new value) of every leaf where two JSON values differ."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in sorted(set(old) | set(new)):
+            sub = f"{path}.{key}" if path else key
+            if key not in old or key not in new:
+                out.append((sub, old.get(key), new.get(key)))
+            else:
+                out += _differences(old[key], new[key], sub)
+        return out
+    return [] if old == new else [(path, old, new)]
+
+
+def check_or_write_config(run: RunDir, config: dict[str, Any], *, flags: dict[str, str] | None = None) -> None:
+    """First run: write config.json. Resume: it must equal `config`, else one error naming every differing field.
+
+    flags: dotted config path -> the command-line option that sets it, named in the error.
+    """
     config = {"format": RUN_FORMAT, "version": RUN_VERSION, **config}
     if not run.config.exists():
         if run.results.exists() and run.results.stat().st_size > 0:
@@ -87,33 +106,51 @@ def check_or_write_config(run: RunDir, config: dict[str, Any]) -> None:
         raise FileFormatError(f"{run.config}: not readable JSON ({exc})") from exc
     if not isinstance(old, dict) or old.get("format") != RUN_FORMAT:
         raise FileFormatError(f"{run.config}: field 'format': expected {RUN_FORMAT!r}; not a ttviz run directory")
-    new = json.loads(json.dumps(config))
-    for key in sorted(set(old) | set(new)):
-        if old.get(key) != new.get(key):
-            raise InvalidInputError(
-                f"out: {run.root} holds a run with a different configuration (field {key!r}: {old.get(key)!r} there, "
-                f"{new.get(key)!r} now); resume with the same settings or choose another --out"
-            )
+    diffs = _differences(old, json.loads(json.dumps(config)))
+    if diffs:
+        flags = flags or {}
+        said = "; ".join(
+            f"{path} is {a!r} there, {b!r} now" + (f" ({flags[path]})" if path in flags else "") for path, a, b in diffs
+        )
+        raise InvalidInputError(
+            f"out: {run.root} holds a run with a different configuration: {said}; resume with the same settings "
+            "or choose another --out"
+        )
+
+
+# Bulky fields of a record that only replays and the failure browser read (they re-read the full line).
+_HEAVY_FIELDS = ("timing", "policy")
+_HEAVY_STEP_FIELDS = ("trajectory", "top")
 
 
 def slim(obj: dict[str, Any]) -> dict[str, Any]:
-    """The fields of a record's JSON the driver keeps in memory (identity, outcome, per-step choice and status)."""
-    keep = ("key", "phase", "variant", "set", "snapshot", "index", "success", "burn_in", "library_size")
-    steps = [{k: s[k] for k in ("chosen", "status", "misgrasp", "knot")} for s in obj["steps"]]
-    return {**{k: obj[k] for k in keep}, "steps": steps}
+    """A record's JSON without its bulky fields (trajectories, top-k lists, timings): what summaries read."""
+    steps = [{k: v for k, v in s.items() if k not in _HEAVY_STEP_FIELDS} for s in obj["steps"]]
+    return {**{k: v for k, v in obj.items() if k not in _HEAVY_FIELDS}, "steps": steps}
 
 
-def _repair_tail(path: Path) -> bytes:
-    """The file's bytes without a trailing unterminated line (an interrupted append), truncating it on disk."""
-    data = path.read_bytes()
-    if data and not data.endswith(b"\n"):
-        cut = data.rfind(b"\n") + 1
-        with open(path, "r+b") as fh:
-            fh.truncate(cut)
-            fh.flush()
-            os.fsync(fh.fileno())
-        data = data[:cut]
-    return data
+def _repair_tail(path: Path) -> None:
+    """Drop a trailing unterminated line (an interrupted append) by truncating the file on disk."""
+    with open(path, "r+b") as fh:
+        size = fh.seek(0, os.SEEK_END)
+        if size == 0:
+            return
+        fh.seek(size - 1)
+        if fh.read(1) == b"\n":
+            return
+        pos = size
+        while pos > 0:  # scan back for the last newline, block by block
+            start = max(0, pos - 65536)
+            fh.seek(start)
+            block = fh.read(pos - start)
+            nl = block.rfind(b"\n")
+            if nl >= 0:
+                pos = start + nl + 1
+                break
+            pos = start
+        fh.truncate(pos)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def _parse_line(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
@@ -129,19 +166,27 @@ def _parse_line(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
     return record, obj
 
 
-def read_results(run: RunDir) -> dict[str, dict[str, Any]]:
-    """Completed attempts by key (`slim` JSON form), every line validated. Drops a trailing unterminated line."""
+def iter_results(run: RunDir) -> Iterator[dict[str, Any]]:
+    """Completed attempts (`slim` JSON form) in file order, streamed: every line validated, a duplicate key is an
+    error. Drops a trailing unterminated line first."""
     path = run.results
     if not path.exists():
-        return {}
-    out: dict[str, dict[str, Any]] = {}
-    for n, line in enumerate(_repair_tail(path).decode("utf-8", errors="replace").splitlines(), start=1):
-        where = f"{path}: line {n}"
-        record, obj = _parse_line(line, where)
-        if record.key in out:
-            raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
-        out[record.key] = slim(obj)
-    return out
+        return
+    _repair_tail(path)
+    seen: set[str] = set()
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for n, line in enumerate(fh, start=1):
+            where = f"{path}: line {n}"
+            record, obj = _parse_line(line, where)
+            if record.key in seen:
+                raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
+            seen.add(record.key)
+            yield slim(obj)
+
+
+def read_results(run: RunDir) -> dict[str, dict[str, Any]]:
+    """Completed attempts by key (`slim` JSON form); see `iter_results`."""
+    return {obj["key"]: obj for obj in iter_results(run)}
 
 
 def read_record(run: RunDir, key: str) -> AttemptRecord:
@@ -176,7 +221,29 @@ class ResultsWriter:
 
 
 def rewrite_sorted(run: RunDir) -> None:
-    """Replace results.jsonl by its lines sorted by key (atomic): identical content for identical runs."""
-    lines = _repair_tail(run.results).decode("utf-8").splitlines()
-    keyed = sorted((json.loads(line)["key"], line) for line in lines)
-    write_text_atomic(run.results, "".join(line + "\n" for _, line in keyed))
+    """Replace results.jsonl by its lines sorted by key (atomic): identical content for identical runs.
+
+    Streams: only (key, offset, length) per line is held, never the lines themselves.
+    """
+    _repair_tail(run.results)
+    index: list[tuple[str, int, int]] = []
+    with open(run.results, "rb") as fh:
+        offset = 0
+        for line in fh:
+            index.append((json.loads(line)["key"], offset, len(line)))
+            offset += len(line)
+        order = sorted(index)
+        if order == index:
+            return
+        tmp = run.results.with_name(f".{RESULTS}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        try:
+            with open(tmp, "wb") as out:
+                for _, start, length in order:
+                    fh.seek(start)
+                    out.write(fh.read(length))
+                out.flush()
+                os.fsync(out.fileno())
+            os.replace(tmp, run.results)
+        finally:
+            if tmp.exists():
+                tmp.unlink()

@@ -12,9 +12,10 @@ fig3.png.
 from __future__ import annotations
 
 import json
+import re
 import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -39,14 +40,13 @@ from ttviz.engine.rundir import (
     RunDir,
     check_or_write_config,
     file_digest,
-    read_results,
+    iter_results,
     rewrite_sorted,
-    slim,
     write_text_atomic,
 )
 from ttviz.engine.work import EvalTask, RunSpec, TrainTask
 from ttviz.errors import FileFormatError, InvalidInputError
-from ttviz.library import Library, load_library, save_library
+from ttviz.library import Library, LibraryEntry, load_library, save_library
 from ttviz.tasks import load_tasks
 
 
@@ -58,14 +58,41 @@ def task_file(tasks_dir: Path, name: str) -> Path:
     return found[0]
 
 
+@dataclass(frozen=True)
+class _EntryRef:
+    """What `derived_entries` reads of a parent entry."""
+
+    id: str
+    step: int
+    root: str
+
+
+class _Lineage:
+    """Parents by id (originals, and refs to a unit's derived entries): the driver's whole view of a growing
+    library. The entries' arrays live in the delta files; snapshots and resumed units read them from there."""
+
+    def __init__(self, originals: Library) -> None:
+        self.originals = originals
+        self.derived: dict[str, _EntryRef] = {}
+
+    def get(self, entry_id: str) -> LibraryEntry | _EntryRef:
+        ref = self.derived.get(entry_id)
+        return ref if ref is not None else self.originals.get(entry_id)
+
+    def add(self, entries: Iterable[LibraryEntry]) -> None:
+        for e in entries:
+            self.derived[e.id] = _EntryRef(e.id, e.step, e.root)
+
+
 @dataclass
 class _Unit:
-    """Driver-side mirror of one (variant, set) training run."""
+    """Driver-side state of one (variant, set) training run: counts and ids, no arrays."""
 
     variant: str
     set_index: int
-    library: Library
+    lineage: _Lineage
     stats: dict[str, list[int]] = field(default_factory=dict)
+    successes: list[int] = field(default_factory=list)  # attempts whose delta holds new entries
     done: int = 0
 
 
@@ -85,7 +112,27 @@ def _unit_id(record_key: str) -> str:
     return record_key.rsplit("/", 1)[0]
 
 
+_DERIVED_ID = re.compile(r"^train/(?P<variant>[^/]+)/set(?P<set>\d+)/a(?P<index>\d+)/s\d+$")
+# Where each part of config.json comes from on the command line (named when a resume finds a difference).
+CONFIG_FLAGS = {
+    "preset.name": "--preset",
+    "preset.n_sets": "--sets",
+    "preset.n_burn_in": "--burn-in",
+    "preset.snapshots": "--snapshots",
+    "preset.n_eval": "--eval-states",
+    "preset.eval_first": "--eval-first",
+    "preset.variants": "--variants",
+    "preset.max_steps": "--max-steps",
+    "seed": "--seed",
+    "library_digest": "--library",
+}
+
+
 class _Driver:
+    """Schedules the work and writes the run directory. Its memory does not grow with the attempts run: per
+    attempt it keeps the key (resume and duplicates) and counters; per unit the lineage of the derived entries
+    (ids), not their arrays; records, with their payloads, are dropped once their line and recording are written."""
+
     def __init__(
         self,
         preset: Preset,
@@ -96,8 +143,9 @@ class _Driver:
         tasks_dir: Path,
         backend: Any,
         progress: bool,
+        on_record: Callable[[int], None] | None = None,
     ) -> None:
-        self.preset, self.seed, self.backend = preset, seed, backend
+        self.preset, self.seed, self.backend, self.on_record = preset, seed, backend, on_record
         self.run = RunDir(Path(out))
         self.library_path = Path(library_path)
         self.originals = load_library(self.library_path)
@@ -106,18 +154,21 @@ class _Driver:
         self.eval_file = task_file(Path(tasks_dir), "eval")
         self.train_files = [task_file(Path(tasks_dir), f"train_{s:02d}") for s in range(preset.n_sets)]
         n_eval = len(load_tasks(self.eval_file))
-        if preset.n_eval > n_eval:
+        if preset.eval_first + preset.n_eval > n_eval:
             raise InvalidInputError(
-                f"preset {preset.name!r}: needs {preset.n_eval} eval states, {self.eval_file} has {n_eval}"
+                f"--eval-first/--eval-states: preset {preset.name!r} evaluates states {preset.eval_first}.."
+                f"{preset.eval_first + preset.n_eval - 1}, {self.eval_file} has {n_eval} (0..{n_eval - 1})"
             )
         for f in self.train_files:
             n = len(load_tasks(f))
             if preset.n_train > n:
-                raise InvalidInputError(f"preset {preset.name!r}: needs {preset.n_train} training states, {f} has {n}")
-        check_or_write_config(self.run, self._config_json())
+                raise InvalidInputError(
+                    f"--burn-in/--snapshots: preset {preset.name!r} needs {preset.n_train} training states "
+                    f"({preset.n_burn_in} burn-in + {preset.n_boot}), {f} has {n}"
+                )
+        check_or_write_config(self.run, self._config_json(), flags=CONFIG_FLAGS)
         inputs = {"library": str(self.library_path.resolve()), "tasks_dir": str(Path(tasks_dir).resolve())}
         write_text_atomic(self.run.root / INPUTS, json.dumps(inputs, indent=1) + "\n")
-        self.results = read_results(self.run)
         self.spec = RunSpec(
             seed,
             preset.max_steps,
@@ -126,19 +177,14 @@ class _Driver:
             preset.n_burn_in,
         )
         self.eval_spec = replace(self.spec, record_fps=self.spec.record_fps if preset.rrd == "all" else None)
+        self.done: set[str] = set()
         self.units: dict[tuple[str, int], _Unit] = {}
         self.rates: dict[str, _Rate] = {}
         self.outstanding: set[str] = set()
         self.writer: ResultsWriter | None = None
-        remaining = preset.n_attempts() - len(self.results)
-        self.bar = tqdm(
-            total=remaining,
-            unit="attempt",
-            disable=not progress,
-            dynamic_ncols=True,
-            file=sys.stderr,
-            desc=f"ttviz run {preset.name}",
-        )
+        self.recorder: Any = None
+        self.bar: Any = None
+        self.progress = progress
         self.rate_train, self.rate_eval = _Rate(), _Rate()
 
     def _config_json(self) -> dict[str, Any]:
@@ -152,53 +198,66 @@ class _Driver:
         }
 
     # ------------------------------------------------------------------------------------------ scheduling
-    def _restore_units(self) -> None:
-        for variant in self.preset.variants:
-            for s in range(self.preset.n_sets):
-                unit = _Unit(variant, s, self.originals)
-                while unit.done < self.preset.n_train:
-                    key = train_key(variant, s, unit.done)
-                    if key not in self.results:
-                        break
-                    obj = self.results[key]
-                    if obj["success"]:
-                        path = self.run.delta(variant, s, unit.done)
-                        if not path.exists():
-                            raise FileFormatError(f"{path}: missing; results.jsonl says attempt {key!r} succeeded")
-                        unit.library = unit.library.with_entries(load_delta(path))
-                    count_choices(unit.stats, (st["chosen"] for st in obj["steps"]), obj["success"])
-                    unit.done += 1
-                    self._ensure_snapshot(unit)
-                later = [k for k in self.results if k.startswith(f"train/{variant}/set{s:02d}/")]
-                if len(later) != unit.done:
-                    raise FileFormatError(
-                        f"{self.run.results}: training records of {variant} set {s} are not a contiguous prefix"
-                    )
-                self.units[(variant, s)] = unit
-        for key, obj in self.results.items():
-            self._rate(key).add(bool(obj["success"]))
+    def _restore(self) -> None:
+        """One streaming pass over results.jsonl: done keys, counters, and each unit's prefix, stats, successes."""
+        self.units = {
+            (v, s): _Unit(v, s, _Lineage(self.originals))
+            for v in self.preset.variants
+            for s in range(self.preset.n_sets)
+        }
+        trained: dict[tuple[str, int], set[int]] = {key: set() for key in self.units}
+        for obj in iter_results(self.run):
+            self.done.add(obj["key"])
+            self._rate(obj["key"]).add(bool(obj["success"]))
             (self.rate_train if obj["phase"] == "train" else self.rate_eval).add(bool(obj["success"]))
+            unit = self.units.get((obj["variant"], obj["set"])) if obj["phase"] == "train" else None
+            if unit is None:
+                continue
+            trained[(unit.variant, unit.set_index)].add(obj["index"])
+            if obj["success"]:
+                unit.successes.append(obj["index"])
+            count_choices(unit.stats, (st["chosen"] for st in obj["steps"]), obj["success"])
+        for key, unit in self.units.items():
+            unit.done = len(trained[key])
+            if trained[key] != set(range(unit.done)):
+                raise FileFormatError(
+                    f"{self.run.results}: training records of {unit.variant} set {unit.set_index} are not a "
+                    "contiguous prefix"
+                )
+            unit.successes.sort()
+            for i in unit.successes:
+                self._delta_path(unit, i)  # a results line always has its delta
+            for snap in self.preset.snapshots:
+                if self.preset.n_burn_in + snap <= unit.done:
+                    self._write_snapshot(unit, snap)
+
+    def _delta_path(self, unit: _Unit, index: int) -> Path:
+        path = self.run.delta(unit.variant, unit.set_index, index)
+        if not path.exists():
+            key = train_key(unit.variant, unit.set_index, index)
+            raise FileFormatError(f"{path}: missing; results.jsonl says attempt {key!r} succeeded")
+        return path
+
+    def _library(self, unit: _Unit, before: int) -> Library:
+        """The unit's library at the start of training attempt `before`, read from its delta files."""
+        entries = [e for i in unit.successes if i < before for e in load_delta(self._delta_path(unit, i))]
+        return self.originals.with_entries(entries)
 
     def _rate(self, key: str) -> _Rate:
         return self.rates.setdefault(_unit_id(key), _Rate())
 
-    def _ensure_snapshot(self, unit: _Unit) -> int | None:
-        snap = snapshot_after(self.preset.n_burn_in, self.preset.snapshots, unit.done - 1)
-        if snap is None:
-            return None
+    def _write_snapshot(self, unit: _Unit, snap: int) -> None:
         path = self.run.snapshot(unit.variant, unit.set_index, snap)
         if not path.exists():
+            library = self._library(unit, self.preset.n_burn_in + snap)
             meta = {
-                **unit.library.meta,
+                **library.meta,
                 "snapshot": {"variant": unit.variant, "set": unit.set_index, "after": snap, "seed": self.seed},
             }
-            save_library(Library(unit.library.entries, unit.library.demos, meta), path)
-        return snap
+            save_library(Library(library.entries, library.demos, meta), path)
 
     def _submit_eval(self, variant: str, set_index: int | None, snapshot: int | None, library_path: Path) -> None:
-        missing = [
-            i for i in range(self.preset.n_eval) if eval_key(variant, set_index, snapshot, i) not in self.results
-        ]
+        missing = [i for i in self.preset.eval_indices if eval_key(variant, set_index, snapshot, i) not in self.done]
         for c in range(0, len(missing), self.preset.eval_chunk):
             chunk = tuple(missing[c : c + self.preset.eval_chunk])
             task_id = f"{eval_key(variant, set_index, snapshot, chunk[0])}+{len(chunk)}"
@@ -214,6 +273,9 @@ class _Driver:
             if unit.done < self.preset.n_train:
                 task_id = f"train/{variant}/set{s:02d}"
                 self.outstanding.add(task_id)
+                # A resumed unit's library is rebuilt from its deltas; a fresh one shares the originals.
+                library = self._library(unit, unit.done) if unit.successes else self.originals
+                unit.lineage.add(library.entries[len(self.originals) :])
                 self.backend.submit(
                     TrainTask(
                         task_id,
@@ -221,7 +283,7 @@ class _Driver:
                         s,
                         unit.done,
                         self.preset.n_train,
-                        unit.library,
+                        library,
                         unit.stats,
                         str(self.train_files[s]),
                         self.spec,
@@ -235,51 +297,50 @@ class _Driver:
                     self._submit_eval(variant, s, snap, path)
 
     # ---------------------------------------------------------------------------------------------- results
-    def _entry_cloud(self, record: AttemptRecord) -> Callable[[str], np.ndarray | None]:
-        library = self.originals if record.set_index is None else self.units[(record.variant, record.set_index)].library
-
-        def lookup(entry_id: str) -> np.ndarray | None:
-            try:
-                return library.get(entry_id).cloud
-            except InvalidInputError:
-                return None
-
-        return lookup
+    def _entry_cloud(self, entry_id: str) -> np.ndarray | None:
+        """An entry's cloud for a recording: originals from memory, derived entries from their delta file."""
+        try:
+            return self.originals.get(entry_id).cloud
+        except InvalidInputError:
+            pass
+        m = _DERIVED_ID.match(entry_id)
+        path = m and self.run.delta(m["variant"], int(m["set"]), int(m["index"]))
+        if not path or not path.exists():
+            return None
+        return next((e.cloud for e in load_delta(path) if e.id == entry_id), None)
 
     def _accept(self, record: AttemptRecord) -> None:
-        if record.key in self.results:  # a retried task re-sent a finished attempt
+        if record.key in self.done:  # a retried task re-sent a finished attempt
             return
         assert self.writer is not None
-        obj = record.to_json()
-        line = json.dumps(obj, sort_keys=True, allow_nan=False, separators=(",", ":"))
+        line = json.dumps(record.to_json(), sort_keys=True, allow_nan=False, separators=(",", ":"))
         snap = None
         if record.phase == "train":
             unit = self.units[(record.variant, record.set_index)]
             if record.index != unit.done:
                 raise RuntimeError(f"training record {record.key} out of order (expected attempt {unit.done})")
-            new = derived_entries(unit.library, record)
+            new = derived_entries(unit.lineage, record)  # type: ignore[arg-type]  # reads parents' id/step/root
             if new:
                 save_delta(new, self.run.delta(unit.variant, unit.set_index, record.index))
-            lookup = self._entry_cloud(record)  # before the library grows: the chosen entries exist already
+                unit.successes.append(record.index)
             self.writer.append(line)
-            unit.library = unit.library.with_entries(new)
+            unit.lineage.add(new)
             update_stats(unit.stats, record)
             unit.done += 1
-            snap = self._ensure_snapshot(unit)
+            snap = snapshot_after(self.preset.n_burn_in, self.preset.snapshots, record.index)
+            if snap is not None:
+                self._write_snapshot(unit, snap)
         else:
-            lookup = self._entry_cloud(record)
             self.writer.append(line)
-        self.results[record.key] = slim(obj)
+        self.done.add(record.key)
         running = self._rate(record.key).add(record.success)
         (self.rate_train if record.phase == "train" else self.rate_eval).add(record.success)
         if self.preset.rrd == "all" or (self.preset.rrd == "train" and record.phase == "train"):
-            from ttviz.rerun_log import write_attempt_rrd
-
-            write_attempt_rrd(
+            self.recorder.write(
                 self.run.rrd(record.key),
                 f"{self.run.root.name}/seed{self.seed}/{_unit_id(record.key)}",
                 record,
-                entry_cloud=lookup,
+                entry_cloud=self._entry_cloud,
                 running_success_rate=running,
             )
         if snap is not None:
@@ -288,14 +349,27 @@ class _Driver:
             )
         self.bar.update(1)
         self.bar.set_postfix(train=f"{self._pct(self.rate_train)}", eval=f"{self._pct(self.rate_eval)}", refresh=False)
+        if self.on_record is not None:
+            self.on_record(len(self.done))
 
     @staticmethod
     def _pct(rate: _Rate) -> str:
         return f"{rate.successes}/{rate.n}" if rate.n else "-"
 
     def execute(self) -> None:
-        self._restore_units()
+        from ttviz.rerun_log import AttemptRecorder
+
+        self._restore()
         self._submit_all()
+        self.recorder = AttemptRecorder()
+        self.bar = tqdm(
+            total=self.preset.n_attempts() - len(self.done),
+            unit="attempt",
+            disable=not self.progress,
+            dynamic_ncols=True,
+            file=sys.stderr,
+            desc=f"ttviz run {self.preset.name}",
+        )
         self.writer = ResultsWriter(self.run)
         try:
             while self.outstanding:
@@ -318,7 +392,7 @@ class _Driver:
         from ttviz.engine.summary import summarise
 
         rewrite_sorted(self.run)
-        summary = summarise(list(self.results.values()), self.preset, seed=self.seed)
+        summary = summarise(list(iter_results(self.run)), self.preset, seed=self.seed)
         write_text_atomic(self.run.root / "summary.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
         plot_fig3(summary, self.run.root / "fig3.png")
         return summary
@@ -347,8 +421,9 @@ def run_experiment(
     backend: str = "local",
     address: str | None = None,
     progress: bool = True,
+    on_record: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) `preset` into `out`; returns the summary."""
+    """Run (or resume) `preset` into `out`; returns the summary. on_record(attempts done) after each new record."""
     if workers < 1:
         raise InvalidInputError(f"workers: expected >= 1, got {workers}")
     back = _make_backend(backend, workers, address)
@@ -357,7 +432,14 @@ def run_experiment(
     signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         driver = _Driver(
-            preset, out=out, seed=seed, library_path=library_path, tasks_dir=tasks_dir, backend=back, progress=progress
+            preset,
+            out=out,
+            seed=seed,
+            library_path=library_path,
+            tasks_dir=tasks_dir,
+            backend=back,
+            progress=progress,
+            on_record=on_record,
         )
         driver.execute()
     finally:
@@ -370,14 +452,43 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+_MINIMA = {"sets": 1, "burn_in": 0, "eval_states": 1, "eval_first": 0, "max_steps": 1}
+_PRESET_FIELD = {
+    "sets": "n_sets",
+    "burn_in": "n_burn_in",
+    "snapshots": "snapshots",
+    "eval_states": "n_eval",
+    "eval_first": "eval_first",
+    "variants": "variants",
+    "max_steps": "max_steps",
+}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
 def resolve_preset(config: RunConfig) -> Preset:
-    preset = PRESETS[config.preset]
-    if config.variants is not None:
-        unknown = [v for v in config.variants if v not in VARIANTS]
+    """The chosen preset with the command line's size overrides applied; a bad value is a one-line error."""
+    changes: dict[str, Any] = {}
+    for name, attr in _PRESET_FIELD.items():
+        value = getattr(config, name)
+        if value is None:
+            continue
+        if name in _MINIMA and (isinstance(value, bool) or not isinstance(value, int) or value < _MINIMA[name]):
+            raise InvalidInputError(f"{_flag(name)}: expected an integer >= {_MINIMA[name]}, got {value!r}")
+        changes[attr] = tuple(value) if isinstance(value, list | tuple) else value
+    snaps = changes.get("snapshots")
+    if snaps is not None and (not snaps or list(snaps) != sorted(set(snaps)) or snaps[0] < 1):
+        raise InvalidInputError(f"--snapshots: expected increasing positive attempt counts, got {list(snaps)}")
+    variants = changes.get("variants")
+    if variants is not None:
+        unknown = [v for v in variants if v not in VARIANTS]
         if unknown:
-            raise InvalidInputError(f"variants: unknown {unknown}; expected some of {', '.join(VARIANTS)}")
-        preset = replace(preset, variants=tuple(config.variants))
-    return preset
+            raise InvalidInputError(f"--variants: unknown {unknown}; expected some of {', '.join(VARIANTS)}")
+        if not variants or len(set(variants)) != len(variants):
+            raise InvalidInputError(f"--variants: expected a non-empty list without repeats, got {list(variants)}")
+    return replace(PRESETS[config.preset], **changes)
 
 
 def _pct(x: float | None) -> str:
