@@ -34,6 +34,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     """Every working subcommand; nested dicts are second-level subcommands (`ttviz bench registration`)."""
     from ttviz.app.config import FigureFig4Config, ViewConfig
     from ttviz.bench.knots import BenchKnotsConfig
+    from ttviz.bench.memory import BenchMemoryConfig
     from ttviz.bench.registration import BenchRegistrationConfig
     from ttviz.bench.rollout import BenchRolloutConfig
     from ttviz.bench.sim import BenchSimConfig
@@ -53,6 +54,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),
             "sim": Command(BenchSimConfig, "ttviz.bench.sim:main", "rope simulator steps/s and real-time factor"),
             "rollout": Command(BenchRolloutConfig, "ttviz.bench.rollout:main", "attempts per hour, 1 and 2 workers"),
+            "memory": Command(BenchMemoryConfig, "ttviz.bench.memory:main", "driver and worker RSS over N attempts"),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
             ),

@@ -50,5 +50,8 @@ class RunConfig:
     """local: a process pool on this machine; ray: Ray tasks (needs the ttviz[ray] extra)."""
     address: str | None = None
     """Ray cluster address (backend ray); default: start a local Ray instance."""
+    cache_mb: int = 384
+    """Cache budget per worker in MiB (prepared registration operators, loaded snapshot libraries); results do not
+    depend on it, lower it to save memory at some speed."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""

@@ -143,6 +143,7 @@ class _Driver:
         tasks_dir: Path,
         backend: Any,
         progress: bool,
+        cache_mb: int = 384,
         on_record: Callable[[int], None] | None = None,
     ) -> None:
         self.preset, self.seed, self.backend, self.on_record = preset, seed, backend, on_record
@@ -175,6 +176,7 @@ class _Driver:
             preset.record_fps if preset.rrd != "none" else None,
             preset.top_k_logged,
             preset.n_burn_in,
+            cache_mb,
         )
         self.eval_spec = replace(self.spec, record_fps=self.spec.record_fps if preset.rrd == "all" else None)
         self.done: set[str] = set()
@@ -421,11 +423,14 @@ def run_experiment(
     backend: str = "local",
     address: str | None = None,
     progress: bool = True,
+    cache_mb: int = 384,
     on_record: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) `preset` into `out`; returns the summary. on_record(attempts done) after each new record."""
     if workers < 1:
         raise InvalidInputError(f"workers: expected >= 1, got {workers}")
+    if cache_mb < 1:
+        raise InvalidInputError(f"cache_mb: expected >= 1, got {cache_mb}")
     back = _make_backend(backend, workers, address)
     previous = signal.getsignal(signal.SIGTERM)
     # SIGTERM unwinds like Ctrl-C so the pool's workers are stopped; what was written stays consistent anyway.
@@ -439,6 +444,7 @@ def run_experiment(
             tasks_dir=tasks_dir,
             backend=back,
             progress=progress,
+            cache_mb=cache_mb,
             on_record=on_record,
         )
         driver.execute()
@@ -508,6 +514,7 @@ def main(config: RunConfig) -> int:
         backend=config.backend,
         address=config.address,
         progress=config.progress,
+        cache_mb=config.cache_mb,
     )
     base = summary["baseline"]
     print(f"baseline: {_pct(base['rate'])} [{_pct(base['ci95'][0])}, {_pct(base['ci95'][1])}] (n={base['n']})")

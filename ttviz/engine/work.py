@@ -26,13 +26,16 @@ TRAIN_PHASE, EVAL_PHASE = 0, 1
 
 @dataclass(frozen=True)
 class RunSpec:
-    """Per-run settings every attempt needs."""
+    """Per-run settings every attempt needs. cache_mb: each worker's cache budget (results do not depend on it),
+    a third each for prepared registration operators of clouds, stacked libraries, and loaded snapshot libraries;
+    a cache always keeps the item in use, so a library larger than its third still works."""
 
     seed: int
     max_steps: int
     record_fps: float | None
     top_k_logged: int
     n_burn_in: int
+    cache_mb: int = 384
 
 
 @dataclass(frozen=True)
@@ -77,14 +80,33 @@ def eval_policy(variant: str) -> Policy:
     return BASELINE if variant == "baseline" else VARIANTS[variant].greedy()
 
 
+def library_nbytes(library: Library) -> int:
+    """Bytes of a library's arrays (clouds, nodes, trajectories, correspondences)."""
+    total = 0
+    for e in library.entries:
+        t = e.trajectory
+        arrays = (e.cloud, e.nodes, e.corr_to_root, t.speed, t.left.T_world_tool, t.left.opening, t.right.T_world_tool)
+        total += sum(a.nbytes for a in (*arrays, t.right.opening) if a is not None)
+    return total
+
+
 class _WorkerState:
-    """Per-process caches: one world (and its pristine state), task sets and libraries by path."""
+    """Per-process caches: one world (and its pristine state), task sets by path, and loaded libraries by path up
+    to `library_bytes` (least recently used out first; the newest always stays)."""
 
     def __init__(self) -> None:
         self.world: Any = None
         self.pristine: Any = None
         self.tasks: dict[str, TaskSet] = {}
-        self.libraries: dict[str, Library] = {}
+        self.libraries: dict[str, tuple[Library, int]] = {}
+        self.library_bytes = 128 * 2**20
+
+    def set_cache_mb(self, cache_mb: int) -> None:
+        from ttviz.registration.batch import set_cache_bytes
+
+        third = cache_mb * 2**20 // 3
+        set_cache_bytes(clouds=third, libraries=third)
+        self.library_bytes = third
 
     def fresh_world(self) -> Any:
         if self.world is None:
@@ -104,17 +126,18 @@ class _WorkerState:
     def library(self, path: str) -> Library:
         if path not in self.libraries:
             self.put_library(path, load_library(path))
-        return self.libraries[path]
+        item = self.libraries.pop(path)
+        self.libraries[path] = item  # most recently used last
+        return item[0]
 
     def put_library(self, path: str, library: Library) -> None:
         self.libraries.pop(path, None)
-        while len(self.libraries) >= _MAX_LIBRARIES:
+        self.libraries[path] = (library, library_nbytes(library))
+        while len(self.libraries) > 1 and sum(n for _, n in self.libraries.values()) > self.library_bytes:
             self.libraries.pop(next(iter(self.libraries)))
-        self.libraries[path] = library
 
 
 _STATE = _WorkerState()
-_MAX_LIBRARIES = 4
 
 
 def cache_inputs(*, tasks: dict[str, TaskSet], libraries: dict[str, Library]) -> None:
@@ -127,6 +150,7 @@ def cache_inputs(*, tasks: dict[str, TaskSet], libraries: dict[str, Library]) ->
 def execute_task(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
     """Run a unit, yielding each attempt's record as it finishes."""
     spec = task.spec
+    _STATE.set_cache_mb(spec.cache_mb)
     tasks = _STATE.taskset(task.tasks_file)
     name = Path(task.tasks_file).name.split(".")[0]
     if isinstance(task, TrainTask):

@@ -29,9 +29,10 @@ from ttviz.registration.tps import TpsBasis, UnitBox
 _FAR = 1e4
 # Entries per chunk: a chunk's (c, N+1, M+1) arrays stay (mostly) in the CPU cache through all iterations.
 _CHUNK = 8
-# Per-cloud operators kept (about N·(N+4)·8 bytes each: 180 kB at N = 150) and stacked libraries kept.
-_CLOUD_CACHE_SIZE = 1024
-_LIBRARY_CACHE_SIZE = 2
+# Byte budgets of the per-cloud operators (about N·(N+4)·8 bytes each: 180 kB at N = 150) and of the stacked
+# libraries (about L·N·(N+4)·8 bytes each) kept; `set_cache_bytes` changes them.
+_CLOUD_CACHE_BYTES = 128 * 2**20
+_LIBRARY_CACHE_BYTES = 128 * 2**20
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,31 +67,63 @@ def prepare_cloud(cloud: np.ndarray, rho: np.ndarray, *, name: str = "cloud") ->
     return prep
 
 
-class _LRU:
-    """A small least-recently-used map, safe to share between threads."""
+def _nbytes(obj: object) -> int:
+    """Bytes held by the arrays and byte strings in a cache key or value."""
+    if isinstance(obj, np.ndarray | bytes):
+        return obj.nbytes if isinstance(obj, np.ndarray) else len(obj)
+    if isinstance(obj, tuple):
+        return sum(_nbytes(o) for o in obj)
+    return sum(_nbytes(v) for v in vars(obj).values()) if hasattr(obj, "__dict__") else 0
 
-    def __init__(self, size: int) -> None:
-        self.size = size
-        self.data: OrderedDict[object, object] = OrderedDict()
+
+class _LRU:
+    """A least-recently-used map holding at most `max_bytes` of keys and values (but always the newest item),
+    safe to share between threads."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self.data: OrderedDict[object, tuple[object, int]] = OrderedDict()
+        self.bytes = 0
         self.lock = threading.Lock()
 
     def get(self, key: object) -> object | None:
         with self.lock:
-            value = self.data.get(key)
-            if value is not None:
-                self.data.move_to_end(key)
-            return value
+            item = self.data.get(key)
+            if item is None:
+                return None
+            self.data.move_to_end(key)
+            return item[0]
 
     def put(self, key: object, value: object) -> None:
         with self.lock:
-            self.data[key] = value
-            self.data.move_to_end(key)
-            while len(self.data) > self.size:
-                self.data.popitem(last=False)
+            if key in self.data:
+                self.bytes -= self.data.pop(key)[1]
+            size = _nbytes(key) + _nbytes(value)
+            self.data[key] = (value, size)
+            self.bytes += size
+            self._evict()
+
+    def resize(self, max_bytes: int) -> None:
+        with self.lock:
+            self.max_bytes = max_bytes
+            self._evict()
+
+    def _evict(self) -> None:
+        while self.bytes > self.max_bytes and len(self.data) > 1:
+            self.bytes -= self.data.popitem(last=False)[1][1]
 
 
-_CLOUD_CACHE = _LRU(_CLOUD_CACHE_SIZE)
-_LIBRARY_CACHE = _LRU(_LIBRARY_CACHE_SIZE)
+_CLOUD_CACHE = _LRU(_CLOUD_CACHE_BYTES)
+_LIBRARY_CACHE = _LRU(_LIBRARY_CACHE_BYTES)
+
+
+def set_cache_bytes(*, clouds: int, libraries: int) -> None:
+    """Byte budgets of this process's caches of prepared cloud operators and stacked libraries (LRU eviction)."""
+    for name, value in (("clouds", clouds), ("libraries", libraries)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise InvalidInputError(f"{name}: expected a byte count >= 0, got {value!r}")
+    _CLOUD_CACHE.resize(clouds)
+    _LIBRARY_CACHE.resize(libraries)
 
 
 def _cloud_key(cloud: np.ndarray, rho: np.ndarray) -> tuple[object, ...]:
