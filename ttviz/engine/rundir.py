@@ -110,7 +110,8 @@ def check_or_write_config(run: RunDir, config: dict[str, Any], *, flags: dict[st
     if diffs:
         flags = flags or {}
         said = "; ".join(
-            f"{path} is {a!r} there, {b!r} now" + (f" ({flags[path]})" if path in flags else "") for path, a, b in diffs
+            f"field {path!r}: {a!r} there, {b!r} now" + (f" ({flags[path]})" if path in flags else "")
+            for path, a, b in diffs
         )
         raise InvalidInputError(
             f"out: {run.root} holds a run with a different configuration: {said}; resume with the same settings "
