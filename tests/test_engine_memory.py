@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ttviz import cli
+from ttviz import assets, cli
 from ttviz.engine import runner, work
-from ttviz.engine.config import REPO_ASSETS, RunConfig
+from ttviz.engine.config import RunConfig
 from ttviz.engine.library_growth import derived_entries
 from ttviz.engine.presets import PRESETS, Policy, Preset
 from ttviz.engine.records import AttemptRecord, StepPayload, StepRecord, comparable, eval_key, train_key
@@ -28,8 +28,8 @@ from ttviz.errors import InvalidInputError
 from ttviz.library import Library, load_library
 from ttviz.registration import batch
 
-LIBRARY = REPO_ASSETS / "demos" / "default"
-TASKS = REPO_ASSETS / "tasks"
+LIBRARY = assets.default_library()
+TASKS = assets.default_tasks_dir()
 PRESET = Preset("fake", n_sets=2, n_burn_in=2, snapshots=(2, 4), n_eval=3, variants=("iterated", "ucb"),
                 max_steps=2, rrd="none", eval_chunk=2)  # fmt: skip
 

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from ttviz.engine.config import REPO_ASSETS
+from ttviz import assets
 from ttviz.engine.presets import RrdMode
 
 _BURN_IN, _SNAPSHOT_EVERY, _STEADY_AFTER = 10, 10, 100
@@ -44,8 +44,10 @@ class BenchMemoryConfig:
     seed: int = 0
     out: Path | None = None
     """Run directory to keep (default: a temporary one, removed afterwards)."""
-    library: Path = REPO_ASSETS / "demos" / "default"
-    tasks: Path = REPO_ASSETS / "tasks"
+    library: Path | None = None
+    """Original demonstration library (default: the shipped one)."""
+    tasks: Path | None = None
+    """Directory of the eval and train_XX task sets (default: the shipped ones)."""
 
 
 def bench_preset(attempts: int, *, workers: int, n_eval_states: int, n_train_states: int, max_steps: int, rrd: str):
@@ -109,17 +111,20 @@ def _growth(samples: list[dict[str, Any]], who: str) -> float | None:
 
 
 def main(config: BenchMemoryConfig) -> int:
-    from ttviz.engine.runner import run_experiment, task_file
+    from ttviz.engine.runner import run_experiment
     from ttviz.errors import InvalidInputError
     from ttviz.tasks import load_tasks
+
+    library = config.library if config.library is not None else assets.default_library()
+    tasks = config.tasks if config.tasks is not None else assets.default_tasks_dir()
 
     if config.attempts < 50 or config.workers < 1 or config.every < 1:
         raise InvalidInputError("attempts, workers, every: expected attempts >= 50, workers >= 1, every >= 1")
     preset = bench_preset(
         config.attempts,
         workers=config.workers,
-        n_eval_states=len(load_tasks(task_file(Path(config.tasks), "eval"))),
-        n_train_states=len(load_tasks(task_file(Path(config.tasks), "train_00"))),
+        n_eval_states=len(load_tasks(assets.task_file(tasks, "eval"))),
+        n_train_states=len(load_tasks(assets.task_file(tasks, "train_00"))),
         max_steps=config.max_steps,
         rrd=config.rrd,
     )
@@ -145,8 +150,8 @@ def main(config: BenchMemoryConfig) -> int:
             out=out,
             workers=config.workers,
             seed=config.seed,
-            library_path=config.library,
-            tasks_dir=config.tasks,
+            library_path=library,
+            tasks_dir=tasks,
             cache_mb=config.cache_mb,
             on_record=sample,
         )
