@@ -11,14 +11,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from ttviz import assets
 from ttviz.app import compute, scene
-from ttviz.app.config import DEFAULT_LIBRARY, FigureFig4Config, default_tasks
+from ttviz.app.config import FigureFig4Config
 from ttviz.errors import InvalidInputError
-from ttviz.trajectory import GRIPPERS
+from ttviz.trajectory import GRIPPERS, Trajectory
+
+if TYPE_CHECKING:
+    from mpl_toolkits.mplot3d import Axes3D
+
+    from ttviz.library import Library, LibraryEntry
+    from ttviz.sim import RopeWorld
 
 
 @dataclass(frozen=True)
@@ -26,20 +33,25 @@ class Fig4Panels:
     """What the four panels show: the entry warped from, the test scene, the three warp views, and how (d)'s
     derived entry was obtained ("library" or "made in simulation")."""
 
-    entry: Any
+    entry: LibraryEntry
     test: compute.TestScene
     views: tuple[compute.WarpView, compute.WarpView, compute.WarpView]
-    derived_source: str
+    derived_source: Literal["library", "made in simulation"]
 
 
-def nearest_original(library: Any, cloud: np.ndarray) -> Any:
+def nearest_original(library: Library, cloud: np.ndarray) -> LibraryEntry:
     """The original entry with the lowest selection cost to `cloud` (what the NN baseline would pick)."""
     originals = library.originals()
-    return originals[int(np.argmin(compute.selection_costs(library, originals, cloud)))]
+    return originals[int(np.argmin(compute.selection_costs(originals, cloud)))]
 
 
 def fig4_panels(
-    world: Any, library: Any, test: compute.TestScene, *, entry_id: str | None = None, quality: compute.Quality
+    world: RopeWorld,
+    library: Library,
+    test: compute.TestScene,
+    *,
+    entry_id: str | None = None,
+    quality: compute.Quality,
 ) -> Fig4Panels:
     """Compute the three warps of Fig. 4 for `test` (entry: `entry_id` or the nearest original)."""
     entry = library.get(entry_id) if entry_id is not None else nearest_original(library, test.cloud)
@@ -50,7 +62,7 @@ def fig4_panels(
     if not entry.is_original:
         derived, source = entry, "library"
     elif candidates:
-        costs = compute.selection_costs(library, candidates, test.cloud)
+        costs = compute.selection_costs(candidates, test.cloud)
         derived, source = candidates[int(np.argmin(costs))], "library"
     else:
         derived = compute.intermediate_entry(world, root, test, quality=quality)
@@ -61,14 +73,14 @@ def fig4_panels(
 
 
 def _draw_panel(
-    ax: Any,
+    ax: Axes3D,
     title: str,
     *,
     cloud: np.ndarray,
     rgb: tuple[int, int, int],
     segments: np.ndarray,
     colors: np.ndarray | tuple[int, int, int],
-    trajectory: Any,
+    trajectory: Trajectory,
     extra: np.ndarray | None,
     lo: np.ndarray,
     hi: np.ndarray,
@@ -153,8 +165,8 @@ def main(config: FigureFig4Config) -> int:
     if out.suffix.lower() != ".png":
         raise InvalidInputError(f"--out: expected a .png path, got {out}")
     compute.single_thread_blas()
-    library = load_library(config.library if config.library is not None else DEFAULT_LIBRARY)
-    tasks = load_tasks(config.tasks if config.tasks is not None else default_tasks())
+    library = load_library(config.library if config.library is not None else assets.default_library())
+    tasks = load_tasks(config.tasks if config.tasks is not None else assets.default_eval_tasks())
     world = RopeWorld()
     test = compute.task_scene(world, tasks, config.index)
     panels = fig4_panels(

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ttviz.engine.config import REPO_ASSETS
+from ttviz import assets
 
 PHASES = ("observe", "select", "transfer", "execute", "settle", "knot")
 
@@ -37,8 +37,10 @@ class BenchRolloutConfig:
     max_steps: int = 3
     """Step limit per attempt (the paper's is 5)."""
     seed: int = 0
-    library: Path = REPO_ASSETS / "demos" / "default"
-    tasks: Path = REPO_ASSETS / "tasks"
+    library: Path | None = None
+    """Library directory (default: the shipped demos/default)."""
+    tasks: Path | None = None
+    """Task-set directory (default: the shipped tasks/)."""
     grow_to: int | None = None
     """Grow the library to this many entries (jittered copies of whole demonstrations) before measuring."""
 
@@ -129,20 +131,19 @@ def _measure(config: BenchRolloutConfig, library: Path, workers: int, eval_file:
 
 
 def main(config: BenchRolloutConfig) -> int:
-    from ttviz.engine.runner import task_file
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library, save_library
     from ttviz.tasks import load_tasks
 
     if config.attempts < 1 or not config.workers or min(config.workers) < 1:
         raise InvalidInputError("attempts, workers: expected attempts >= 1 and worker counts >= 1")
-    eval_file = task_file(Path(config.tasks), "eval")
+    path = config.library if config.library is not None else assets.default_library()
+    eval_file = assets.task_file(config.tasks if config.tasks is not None else assets.default_tasks_dir(), "eval")
     need = max(config.workers) + config.attempts
     if len(load_tasks(eval_file)) < need:
         raise InvalidInputError(f"attempts: needs {need} evaluation states, {eval_file} has fewer")
-    library = load_library(config.library)
+    library = load_library(path)
     with tempfile.TemporaryDirectory(prefix="ttviz-bench-") as tmp:
-        path = Path(config.library)
         if config.grow_to is not None:
             library = grown_library(library, config.grow_to, np.random.default_rng(config.seed))
             path = Path(tmp) / "grown"

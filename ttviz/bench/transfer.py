@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ttviz.engine.config import REPO_ASSETS
+from ttviz import assets
 
 
 @dataclass(frozen=True)
@@ -31,15 +31,16 @@ class BenchTransferConfig:
     """Step limit per attempt (the paper's)."""
     seed: int = 0
     """Run seed (the observation noise of `ttviz run --seed`)."""
-    library: Path = REPO_ASSETS / "demos" / "default"
-    tasks: Path = REPO_ASSETS / "tasks"
+    library: Path | None = None
+    """Library directory (default: the shipped demos/default)."""
+    tasks: Path | None = None
+    """Task-set directory (default: the shipped tasks/)."""
 
 
 def main(config: BenchTransferConfig) -> int:
     from tqdm import tqdm
 
     from ttviz.bench.rollout import baseline_records, phase_breakdown
-    from ttviz.engine.runner import task_file
     from ttviz.engine.summary import outcome_stats
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
@@ -47,19 +48,20 @@ def main(config: BenchTransferConfig) -> int:
 
     if config.start < 0 or config.n < 1 or config.workers < 1 or config.max_steps < 1:
         raise InvalidInputError("start, n, workers, max_steps: expected start >= 0 and n, workers, max_steps >= 1")
-    eval_file = task_file(Path(config.tasks), "eval")
+    library = config.library if config.library is not None else assets.default_library()
+    eval_file = assets.task_file(config.tasks if config.tasks is not None else assets.default_tasks_dir(), "eval")
     available = len(load_tasks(eval_file))
     if config.start + config.n > available:
         raise InvalidInputError(
             f"n: states {config.start} .. {config.start + config.n - 1} requested, {eval_file} has {available}"
         )
-    library_size = len(load_library(config.library))
+    library_size = len(load_library(library))
     indices = list(range(config.start, config.start + config.n))
     records = []
     t0 = time.perf_counter()
     with tqdm(total=config.n, desc="baseline attempts", unit="attempt") as bar:
         for record in baseline_records(
-            Path(config.library), eval_file, indices, workers=config.workers, seed=config.seed,
+            library, eval_file, indices, workers=config.workers, seed=config.seed,
             max_steps=config.max_steps, chunk=5,
         ):  # fmt: skip
             records.append(record)
