@@ -91,7 +91,8 @@ def test_results_do_not_depend_on_worker_count_and_outputs_exist(reference_run, 
 
 
 def test_stored_attempts_replay_from_the_run_directory(reference_run):
-    from ttviz.engine.replay import attempt_context, replay_from_run
+    from ttviz.engine.context import attempt_context, open_run
+    from ttviz.engine.replay import replay_from_run
     from ttviz.sim import RopeWorld
 
     for key in ("train/iterated/set00/a0001", "eval/iterated/set00/after0001/e0000"):
@@ -100,7 +101,7 @@ def test_stored_attempts_replay_from_the_run_directory(reference_run):
         assert comparable(fresh.to_json()) == comparable(stored)
         assert fresh.payload[0].frames is not None
     # A stored record that the replay does not reproduce is reported, not silently replaced.
-    ctx = attempt_context(reference_run, key)
+    ctx = attempt_context(open_run(reference_run), key)
     other = next(e.id for e in ctx.library.entries if e.id != ctx.record.steps[0].chosen)
     tampered = replace(ctx.record, steps=(replace(ctx.record.steps[0], chosen=other), *ctx.record.steps[1:]))
     with pytest.raises(SimulationError, match="diverged"):

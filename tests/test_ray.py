@@ -14,9 +14,8 @@ from typing import Any
 
 import pytest
 
-from ttviz import cli
+from ttviz import assets, cli
 from ttviz.engine import runner
-from ttviz.engine.config import RunConfig
 from ttviz.engine.presets import PRESETS
 from ttviz.engine.ray_backend import RayBackend
 from ttviz.engine.records import comparable
@@ -24,12 +23,17 @@ from ttviz.engine.work import execute_task
 from ttviz.errors import InvalidInputError, MissingDependencyError
 
 SMOKE = PRESETS["smoke"]
-DEFAULTS = RunConfig()
 
 
 def _run(out: Path, **backend: Any) -> dict[str, Any]:
     return runner.run_experiment(
-        SMOKE, out=out, workers=2, library_path=DEFAULTS.library, tasks_dir=DEFAULTS.tasks, progress=False, **backend
+        SMOKE,
+        out=out,
+        workers=2,
+        library_path=assets.default_library(),
+        tasks_dir=assets.default_tasks_dir(),
+        progress=False,
+        **backend,
     )
 
 

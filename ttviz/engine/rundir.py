@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -129,32 +130,35 @@ def _parse_line(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
     return record, obj
 
 
-def read_results(run: RunDir) -> dict[str, dict[str, Any]]:
-    """Completed attempts by key (`slim` JSON form), every line validated. Drops a trailing unterminated line."""
-    path = run.results
-    if not path.exists():
-        return {}
-    out: dict[str, dict[str, Any]] = {}
-    for n, line in enumerate(_repair_tail(path).decode("utf-8", errors="replace").splitlines(), start=1):
+def _parse_all(path: Path, data: bytes) -> Iterator[tuple[AttemptRecord, dict[str, Any]]]:
+    """Every complete line of results.jsonl `data`, validated (a trailing unterminated line is left out)."""
+    seen: set[str] = set()
+    for n, line in enumerate(data.decode("utf-8", errors="replace").split("\n")[:-1], start=1):
         where = f"{path}: line {n}"
         record, obj = _parse_line(line, where)
-        if record.key in out:
+        if record.key in seen:
             raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
-        out[record.key] = slim(obj)
-    return out
+        seen.add(record.key)
+        yield record, obj
 
 
-def read_record(run: RunDir, key: str) -> AttemptRecord:
-    """The full stored record of attempt `key`."""
-    needle = json.dumps(key)
-    if run.results.exists():
-        with open(run.results, encoding="utf-8", errors="replace") as fh:
-            for n, line in enumerate(fh, start=1):
-                if needle in line and line.endswith("\n"):
-                    record, _ = _parse_line(line, f"{run.results}: line {n}")
-                    if record.key == key:
-                        return record
-    raise InvalidInputError(f"key: no attempt {key!r} in {run.results}")
+def read_results(run: RunDir) -> dict[str, dict[str, Any]]:
+    """Completed attempts by key (`slim` JSON form), every line validated. Cuts a trailing unterminated line (the
+    run resumes from before the interrupted append)."""
+    if not run.results.exists():
+        return {}
+    return {record.key: slim(obj) for record, obj in _parse_all(run.results, _repair_tail(run.results))}
+
+
+def read_records(run: RunDir) -> dict[str, AttemptRecord]:
+    """Completed attempts by key (full records), without changing the file: a torn last line is skipped."""
+    if not run.results.exists():
+        return {}
+    try:
+        data = run.results.read_bytes()
+    except OSError as exc:
+        raise FileFormatError(f"{run.results}: cannot read results ({exc.strerror or exc})") from exc
+    return {record.key: record for record, _ in _parse_all(run.results, data)}
 
 
 class ResultsWriter:

@@ -16,6 +16,7 @@ import signal
 import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +26,9 @@ from tqdm import tqdm
 from ttviz import assets
 from ttviz.assets import task_file
 from ttviz.engine.config import RunConfig
+from ttviz.engine.context import training_states
 from ttviz.engine.library_growth import (
-    count_choices,
     derived_entries,
-    load_delta,
     save_delta,
     snapshot_after,
     update_stats,
@@ -150,17 +150,13 @@ class _Driver:
         for variant in self.preset.variants:
             for s in range(self.preset.n_sets):
                 unit = _Unit(variant, s, self.originals)
-                while unit.done < self.preset.n_train:
-                    key = train_key(variant, s, unit.done)
-                    if key not in self.results:
-                        break
-                    obj = self.results[key]
-                    if obj["success"]:
-                        path = self.run.delta(variant, s, unit.done)
-                        if not path.exists():
-                            raise FileFormatError(f"{path}: missing; results.jsonl says attempt {key!r} succeeded")
-                        unit.library = unit.library.with_entries(load_delta(path))
-                    count_choices(unit.stats, (st["chosen"] for st in obj["steps"]), obj["success"])
+                earlier = []
+                while len(earlier) < self.preset.n_train and train_key(variant, s, len(earlier)) in self.results:
+                    obj = self.results[train_key(variant, s, len(earlier))]
+                    earlier.append((bool(obj["success"]), [st["chosen"] for st in obj["steps"]]))
+                for unit.library, unit.stats in training_states(
+                    self.originals, earlier, partial(self.run.delta, variant, s)
+                ):
                     unit.done += 1
                     self._ensure_snapshot(unit)
                 later = [k for k in self.results if k.startswith(f"train/{variant}/set{s:02d}/")]
