@@ -68,12 +68,11 @@ def failure_kind(record: AttemptRecord) -> FailureKind:
 def load_run(run_dir: Path, *, library_path: Path, tasks_dir: Path) -> RunContext:
     """Open a run directory; `library_path` and `tasks_dir` are the base inputs the run was started with."""
     from ttviz.engine.context import open_run
+    from ttviz.engine.rundir import iter_records
 
     reader = open_run(run_dir, library_path=library_path, tasks_dir=tasks_dir)
-    failures = tuple(
-        FailedAttempt(key, failure_kind(r), r) for key, r in sorted(reader.records.items()) if not r.success
-    )
-    return RunContext(reader, failures)
+    failed = sorted((r for r, _ in iter_records(reader.run) if not r.success), key=lambda r: r.key)
+    return RunContext(reader, tuple(FailedAttempt(r.key, failure_kind(r), r) for r in failed))
 
 
 def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Rollout:

@@ -7,14 +7,13 @@ is skipped, not cut) and opens only files inside it, besides the base library an
 gives attempt `key`'s record, the library it ran with (the base library for the baseline, its snapshot for an
 evaluation, the base library plus the deltas of the set's earlier successful attempts for training), the
 snapshot, the initial rope, the UCB statistics and the seed; the base inputs must match the digests in
-config.json. `training_states` is the step shared with the runner: the library and choice counts after each
-training attempt of a set.
+config.json. `training_library` is the step shared with the runner: the library a training attempt starts from.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,25 +24,27 @@ from ttviz.assets import task_file
 from ttviz.engine.library_growth import count_choices, load_delta, stats_array
 from ttviz.engine.policies import EntryStats
 from ttviz.engine.records import AttemptRecord, train_key
-from ttviz.engine.rundir import INPUTS, RunDir, file_digest, read_records
+from ttviz.engine.rundir import INPUTS, RunDir, file_digest, iter_records, read_record, slim
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.library import Library, load_library
 from ttviz.tasks import load_tasks
 
-Outcome = tuple[bool, Sequence[str]]  # (success, chosen entry id of each step) of a finished training attempt
-
 
 @dataclass(frozen=True)
 class RunReader:
-    """A run directory opened read-only: config.json, inputs.json (empty when missing), every record by key, and the
-    base inputs replays use (the ones inputs.json names unless others were given)."""
+    """A run directory opened read-only: config.json, inputs.json (empty when missing), every attempt's slim record
+    by key (`ttviz.engine.rundir.slim`), and the base inputs replays use (the ones inputs.json names unless others
+    were given). Full records are read on demand (`record`): they hold every step's trajectory."""
 
     run: RunDir
     config: dict[str, Any]
     inputs: dict[str, Any]
-    records: dict[str, AttemptRecord]
+    results: dict[str, dict[str, Any]]
     library_path: Path
     tasks_dir: Path
+
+    def record(self, key: str) -> AttemptRecord:
+        return read_record(self.run, key)
 
     def inside(self, path: Path) -> Path:
         """`path` resolved; an error if it leaves the run directory."""
@@ -76,7 +77,8 @@ def open_run(run_dir: str | Path, *, library_path: Path | None = None, tasks_dir
         if given is None and not isinstance(recorded, str):
             raise FileFormatError(f"{run.root / INPUTS}: field {name!r}: missing; name the run's base inputs")
         base[name] = Path(given if given is not None else recorded)
-    return RunReader(run, config, inputs, read_records(run), base["library"], base["tasks_dir"])
+    results = {record.key: slim(obj) for record, obj in iter_records(run)}
+    return RunReader(run, config, inputs, results, base["library"], base["tasks_dir"])
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,20 +94,13 @@ class AttemptContext:
     seed: tuple[int, ...]
 
 
-def training_states(
-    base: Library, earlier: Iterable[Outcome], delta_path: Callable[[int], Path]
-) -> Iterator[tuple[Library, dict[str, list[int]]]]:
-    """(library, choice counts) after each of a set's finished training attempts, in order (Alg. 1): a successful
-    attempt adds the entries of its delta file. The counts dict is the same object each time, updated."""
-    library, counts = base, {}
-    for i, (success, chosen) in enumerate(earlier):
-        if success:
-            path = delta_path(i)
-            if not path.exists():
-                raise FileFormatError(f"{path}: missing; results.jsonl says training attempt {i} succeeded")
-            library = library.with_entries(load_delta(path))
-        count_choices(counts, chosen, success)
-        yield library, counts
+def training_library(
+    base: Library, successes: Iterable[int], before: int, delta_path: Callable[[int], Path]
+) -> Library:
+    """The library training attempt `before` of a set starts from (Alg. 1): `base` plus the entries of the delta
+    files of the set's successful attempts before it, in order."""
+    entries = [e for i in sorted(successes) if i < before for e in load_delta(delta_path(i))]
+    return base.with_entries(entries)
 
 
 def _check_digest(reader: RunReader, path: Path, expected: object, what: str) -> None:
@@ -121,9 +116,7 @@ def _check_digest(reader: RunReader, path: Path, expected: object, what: str) ->
 
 def attempt_context(reader: RunReader, key: str) -> AttemptContext:
     """What attempt `key` of the run ran with (see the module docstring)."""
-    record = reader.records.get(key)
-    if record is None:
-        raise InvalidInputError(f"key: no attempt {key!r} in {reader.run.results}")
+    record = reader.record(key)
     _check_digest(reader, reader.library_path, reader.config.get("library_digest"), "base library")
     base = load_library(reader.library_path)
     if not record.task or Path(record.task).name != record.task or record.task.startswith("."):
@@ -142,17 +135,22 @@ def attempt_context(reader: RunReader, key: str) -> AttemptContext:
             library = load_library(reader.inside(snapshot))
         return AttemptContext(record, library, record.snapshot, nodes, stats, record.seed)
     set_index = record.set_index if record.set_index is not None else 0
-    earlier: list[Outcome] = []
+    successes, counts = [], {}
     for i in range(record.index):
-        prev = reader.records.get(train_key(record.variant, set_index, i))
+        prev = reader.results.get(train_key(record.variant, set_index, i))
         if prev is None:
             raise FileFormatError(f"{reader.run.results}: attempt {i} of {key}'s set is missing; cannot rebuild it")
-        earlier.append((prev.success, [s.chosen for s in prev.steps]))
-    library, counts = base, {}
-    for state in training_states(
-        base, earlier, lambda i: reader.inside(reader.run.delta(record.variant, set_index, i))
-    ):
-        library, counts = state  # the last one is the state this attempt started from
+        if prev["success"]:
+            successes.append(i)
+        count_choices(counts, (st["chosen"] for st in prev["steps"]), prev["success"])
+
+    def delta(i: int) -> Path:
+        path = reader.inside(reader.run.delta(record.variant, set_index, i))
+        if not path.exists():
+            raise FileFormatError(f"{path}: missing; results.jsonl says training attempt {i} succeeded")
+        return path
+
+    library = training_library(base, successes, record.index, delta)
     if record.policy.get("explore") == "ucb":  # burn-in attempts record the greedy policy they ran
         stats = stats_array(library, counts)
     return AttemptContext(record, library, None, nodes, stats, record.seed)
