@@ -296,3 +296,29 @@ def test_worker_library_cache_evicts_by_bytes():
     state.library_bytes = 0
     state.put_library("e", library)
     assert list(state.libraries) == ["e"]  # the library in use always stays
+
+
+# ------------------------------------------------------------------------------------------------ recordings
+def test_recorder_reuses_one_stream_per_unit_and_files_stay_separate(tmp_path):
+    import os
+
+    from rerun.chunk import RrdReader
+
+    from ttviz.rerun_log import AttemptRecorder
+
+    spec = work.RunSpec(seed=0, max_steps=1, record_fps=None, top_k_logged=1, n_burn_in=0)
+    task = TrainTask("t", "iterated", 0, 0, 8, load_library(LIBRARY), {}, "train_00", spec)
+    recorder = AttemptRecorder()
+    threads = []
+    for record in _fake_unit(task):
+        recorder.write(tmp_path / f"a{record.index}.rrd", "unit", record, entry_cloud=lambda eid: None,
+                       running_success_rate=0.5)  # fmt: skip
+        threads.append(len(os.listdir("/proc/self/task")))
+    assert len(recorder._streams) == 1
+    assert threads[-1] == threads[1], "writing recordings leaks threads"
+    for i in (0, 5):
+        reader = RrdReader(str(tmp_path / f"a{i}.rrd"))
+        assert [r.recording_id for r in reader.recordings()] == ["unit"]
+        entities = {c.entity_path for c in reader.stream().to_chunks()}
+        assert f"/a{i:04d}/verdict" in entities
+        assert not any(e.startswith("/a") and not e.startswith(f"/a{i:04d}") for e in entities)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -119,15 +120,22 @@ def check_or_write_config(run: RunDir, config: dict[str, Any], *, flags: dict[st
         )
 
 
-# Bulky fields of a record that only replays and the failure browser read (they re-read the full line).
-_HEAVY_FIELDS = ("timing", "policy")
-_HEAVY_STEP_FIELDS = ("trajectory", "top")
+# Fields that only replays and the failure browser read (they re-read the full line): dropping them makes a slim
+# record of a 5-step attempt ≈ 2 kB instead of ≈ 13 kB, so the summary of the paper's 68 800 attempts fits the
+# driver's memory. Fields not named here (any a later version adds) are kept.
+_BULKY_FIELDS = ("timing", "policy", "seed", "task")
+_BULKY_STEP_FIELDS = ("trajectory", "top", "grasps", "registration", "witness", "probability", "n_candidates",
+                      "n_cloud", "sim_time")  # fmt: skip
+
+
+def _small(value: Any) -> Any:
+    return sys.intern(value) if isinstance(value, str) and len(value) <= 80 else value
 
 
 def slim(obj: dict[str, Any]) -> dict[str, Any]:
-    """A record's JSON without its bulky fields (trajectories, top-k lists, timings): what summaries read."""
-    steps = [{k: v for k, v in s.items() if k not in _HEAVY_STEP_FIELDS} for s in obj["steps"]]
-    return {**{k: v for k, v in obj.items() if k not in _HEAVY_FIELDS}, "steps": steps}
+    """A record's JSON without its bulky fields, repeated strings shared: what summaries and resumes read."""
+    steps = [{k: _small(v) for k, v in s.items() if k not in _BULKY_STEP_FIELDS} for s in obj["steps"]]
+    return {**{k: _small(v) for k, v in obj.items() if k not in _BULKY_FIELDS}, "steps": steps}
 
 
 def _repair_tail(path: Path) -> None:
