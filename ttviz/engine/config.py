@@ -50,7 +50,6 @@ class RunConfig:
     address: str | None = None
     """Ray cluster address (backend ray); default: start a local Ray instance."""
     cache_mb: int = 384
-    """Cache budget per worker in MiB (prepared registration operators, loaded snapshot libraries); results do not
-    depend on it, lower it to save memory at some speed."""
+    """Cache budget per worker in MiB (registration operators, snapshot libraries); lower saves memory, not results."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""

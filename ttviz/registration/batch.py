@@ -69,8 +69,10 @@ def prepare_cloud(cloud: np.ndarray, rho: np.ndarray, *, name: str = "cloud") ->
 
 def _nbytes(obj: object) -> int:
     """Bytes held by the arrays and byte strings in a cache key or value."""
-    if isinstance(obj, np.ndarray | bytes):
-        return obj.nbytes if isinstance(obj, np.ndarray) else len(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.nbytes
+    if isinstance(obj, bytes):
+        return len(obj)
     if isinstance(obj, tuple):
         return sum(_nbytes(o) for o in obj)
     return sum(_nbytes(v) for v in vars(obj).values()) if hasattr(obj, "__dict__") else 0
