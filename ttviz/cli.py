@@ -33,6 +33,7 @@ class Command:
 def _commands() -> dict[str, Command | dict[str, Command]]:
     """Every working subcommand; nested dicts are second-level subcommands (`ttviz bench registration`)."""
     from ttviz.app.config import FigureFig4Config, ViewConfig
+    from ttviz.bench.correspondence import BenchCorrespondenceConfig
     from ttviz.bench.knots import BenchKnotsConfig
     from ttviz.bench.registration import BenchRegistrationConfig
     from ttviz.bench.rollout import BenchRolloutConfig
@@ -55,6 +56,9 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "rollout": Command(BenchRolloutConfig, "ttviz.bench.rollout:main", "attempts per hour, 1 and 2 workers"),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
+            ),
+            "correspondence": Command(
+                BenchCorrespondenceConfig, "ttviz.bench.correspondence:main", "material-point error vs ground truth"
             ),
         },
     }

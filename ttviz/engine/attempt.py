@@ -102,7 +102,9 @@ def run_attempt(
         choice = choose(costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats)
         chosen = library.entries[choice.index]
         t1 = time.perf_counter()
-        tr = transfer(library, chosen, cloud, mode=policy.transfer, settings=execution)
+        tr = transfer(
+            library, chosen, cloud, mode=policy.transfer, settings=execution, registration=policy.registration
+        )
         t2 = time.perf_counter()
         try:
             result = world.execute(tr.trajectory, record_fps=record_fps)

@@ -16,11 +16,12 @@ from ttviz.errors import InvalidInputError
 
 SelectionRule = Literal["nn", "eq2"]
 TransferMode = Literal["iterated", "warp_root", "selection_only"]
+RegistrationMethod = Literal["tps_rpm", "rope"]
 Exploration = Literal["greedy", "softmax", "ucb"]
-VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb"]
+VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope"]
 PresetName = Literal["smoke", "quick", "paper"]
 RrdMode = Literal["all", "train", "none"]
-VARIANT_NAMES: tuple[VariantName, ...] = ("iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb")
+VARIANT_NAMES: tuple[VariantName, ...] = ("iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope")
 
 
 @dataclass(frozen=True)
@@ -34,7 +35,9 @@ class Policy:
     top_k cheapest candidates with p ∝ exp(-(c / c_min - 1) / temperature); "ucb" takes the argmin of
     c / c_min - ucb_weight * (s + 1) / (n + 2) - ucb_c * sqrt(ln(1 + N) / (1 + n)) over the top_k cheapest, with n,
     s an entry's training choices and successes and N all choices so far. originals_only restricts candidates to
-    the original demonstrations (burn-in, baseline).
+    the original demonstrations (burn-in, baseline). registration: the execution registration of the transfer,
+    "tps_rpm" (the paper's) or "rope" (`rope_registration`: arc-length correspondences that do not slide, the
+    entry's rope nodes giving its order).
     """
 
     selection: SelectionRule = "nn"
@@ -45,6 +48,7 @@ class Policy:
     ucb_weight: float = 0.5
     top_k: int = 5
     originals_only: bool = False
+    registration: RegistrationMethod = "tps_rpm"
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -53,6 +57,8 @@ class Policy:
             raise InvalidInputError(f"ucb_c, ucb_weight: expected >= 0, got {self.ucb_c}, {self.ucb_weight}")
         if self.top_k < 1:
             raise InvalidInputError(f"top_k: expected >= 1, got {self.top_k}")
+        if self.registration not in ("tps_rpm", "rope"):
+            raise InvalidInputError(f'registration: expected "tps_rpm" or "rope", got {self.registration!r}')
 
     def greedy(self) -> Policy:
         """The same selection and transfer without exploration (used for evaluation)."""
@@ -70,6 +76,7 @@ VARIANTS: dict[VariantName, Policy] = {
     "eq2": Policy(selection="eq2", transfer="selection_only"),
     "softmax": Policy(transfer="iterated", explore="softmax"),
     "ucb": Policy(transfer="iterated", explore="ucb"),
+    "rope": Policy(transfer="iterated", registration="rope"),
 }
 BASELINE = Policy(originals_only=True)
 

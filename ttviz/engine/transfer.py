@@ -6,6 +6,8 @@
   then one TPS root -> test fitted on those correspondences (`fit_from_correspondence`, execution λ_final and
   ρ), applied to the root's trajectory.
 - selection_only: fresh TPS-RPM root -> test applied to the root's trajectory.
+Every "TPS-RPM" above is `tps_rpm_bij`, or with registration="rope" `rope_registration` (arc-length
+correspondences; the source entry's rope nodes give its cloud's order, so only the test cloud is read as a curve).
 Positions and orientations go through `warp_poses`; the opening sequence (root timing) and speed caps are kept.
 """
 
@@ -15,13 +17,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ttviz.engine.presets import TransferMode
+from ttviz.engine.presets import RegistrationMethod, TransferMode
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
 from ttviz.registration import (
     EXECUTION,
+    Registration,
     RegistrationSettings,
     fit_from_correspondence,
+    order_from_nodes,
+    rope_registration,
     tps_rpm_bij,
     warp_poses,
 )
@@ -57,6 +62,16 @@ def warp_trajectory(warp: object, trajectory: Trajectory) -> Trajectory:
     return Trajectory(parts[0], parts[1], trajectory.speed)
 
 
+def register(
+    source: LibraryEntry, test_cloud: np.ndarray, *, settings: RegistrationSettings, method: RegistrationMethod
+) -> Registration:
+    """The execution registration source.cloud -> test_cloud by `method`."""
+    if method == "rope":
+        x_order = order_from_nodes(source.cloud, source.nodes)
+        return rope_registration(source.cloud, test_cloud, settings=settings, x_order=x_order)
+    return tps_rpm_bij(source.cloud, test_cloud, settings=settings)
+
+
 def transfer(
     library: Library,
     chosen: LibraryEntry,
@@ -64,14 +79,15 @@ def transfer(
     *,
     mode: TransferMode,
     settings: RegistrationSettings = EXECUTION,
+    registration: RegistrationMethod = "tps_rpm",
 ) -> Transfer:
-    """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3)."""
+    """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method)."""
     if mode == "warp_root" and not chosen.is_original:
         if chosen.corr_to_root is None:
             raise InvalidInputError(
                 f"chosen: entry {chosen.id!r} has no corr_to_root; warp_root needs a library grown with warp_root"
             )
-        reg = tps_rpm_bij(chosen.cloud, test_cloud, settings=settings)
+        reg = register(chosen, test_cloud, settings=settings, method=registration)
         root = library.get(chosen.root)
         composed = chosen.corr_to_root @ reg.corr
         # fit_from_correspondence renormalises rows (targets) and weights each root point by its row mass; a row
@@ -91,7 +107,7 @@ def transfer(
             corr,
         )
     source = library.get(chosen.root) if mode == "selection_only" else chosen
-    reg = tps_rpm_bij(source.cloud, test_cloud, settings=settings)
+    reg = register(source, test_cloud, settings=settings, method=registration)
     corr = normalise_rows(reg.corr) if mode == "warp_root" else None
     return Transfer(
         warp_trajectory(reg.f, source.trajectory),

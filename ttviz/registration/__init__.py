@@ -1,6 +1,14 @@
 """Registration engine (SPEC §2–4): thin plate splines, bidirectional TPS-RPM, batched scoring, pose transfer."""
 
 from ttviz.registration.batch import PreparedLibrary, prepare_library, registration_costs
+from ttviz.registration.rope import (
+    RopeOrder,
+    RopeRegistration,
+    RopeShapeError,
+    order_from_nodes,
+    order_rope,
+    rope_registration,
+)
 from ttviz.registration.rpm import IterationInfo, Registration, RegistrationTrace, tps_rpm_bij
 from ttviz.registration.settings import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.registration.tps import ThinPlateSpline, fit_from_correspondence, fit_tps
@@ -15,13 +23,19 @@ __all__ = [
     "Registration",
     "RegistrationSettings",
     "RegistrationTrace",
+    "RopeOrder",
+    "RopeRegistration",
+    "RopeShapeError",
     "ThinPlateSpline",
     "Warp",
     "compose",
     "fit_from_correspondence",
     "fit_tps",
+    "order_from_nodes",
+    "order_rope",
     "prepare_library",
     "registration_costs",
+    "rope_registration",
     "tps_rpm_bij",
     "warp_poses",
 ]

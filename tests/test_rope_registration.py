@@ -1,0 +1,236 @@
+"""Rope-aware registration: orders read off clouds, known warps recovered, fallbacks and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ttviz.errors import InvalidInputError
+from ttviz.geometry import arc_fractions, make_pose, resample_polyline, rot_z
+from ttviz.registration import (
+    EXECUTION,
+    SELECTION,
+    RopeRegistration,
+    RopeShapeError,
+    order_from_nodes,
+    order_rope,
+    rope_registration,
+    tps_rpm_bij,
+)
+
+RADIUS = 0.008
+
+
+def _rope(points_xy: np.ndarray, z: np.ndarray | None = None, length: float = 1.0) -> np.ndarray:
+    """(51,3) nodes of a rope of `length` along a planar polyline, lying on the table (or at heights z)."""
+    p = np.column_stack([points_xy, np.full(len(points_xy), RADIUS) if z is None else z])
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
+    return resample_polyline(p * (length / seg), 51)
+
+
+def _cloud(nodes: np.ndarray, rng: np.random.Generator, *, noise: float = 0.002, voxel: float = 0.025) -> np.ndarray:
+    """Points all round the rope's tube plus noise, voxel-filtered: what the simulator's observer returns."""
+    frac = rng.uniform(0.0, 1.0, 3000)
+    axis = np.stack([np.interp(frac, np.linspace(0, 1, len(nodes)), nodes[:, d]) for d in range(3)], axis=1)
+    pts = axis + RADIUS * _unit(rng.normal(size=axis.shape)) + rng.normal(0.0, noise, axis.shape)
+    _, cell, counts = np.unique(np.floor(pts / voxel), axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, cell.ravel(), pts)
+    return sums / counts[:, None]
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _curved() -> np.ndarray:
+    t = np.linspace(0.0, 1.0, 200)
+    return _rope(np.column_stack([t, 0.25 * np.sin(2.5 * t)]))
+
+
+def _crossing() -> np.ndarray:
+    """A rope with one loop: the nodal cubic (t², t³ − t), strands crossing at right angles, one passing over."""
+    t = np.linspace(-1.45, 1.45, 400)
+    xy = np.column_stack([t**2, t**3 - t])
+    z = RADIUS + 2 * RADIUS * np.exp(-(((t - 1.0) / 0.15) ** 2))
+    return _rope(xy, z)
+
+
+def _fraction_error(order, points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    truth = arc_fractions(points, nodes)
+    a, b = np.abs(order.fraction - truth), np.abs(1.0 - order.fraction - truth)
+    return a if a.mean() < b.mean() else b
+
+
+def _material_error(reg, source_nodes: np.ndarray, target_nodes: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(reg.f.transform(source_nodes) - target_nodes, axis=1)
+
+
+def _rigid(nodes: np.ndarray, theta: float, shift: tuple[float, float, float]) -> np.ndarray:
+    T = make_pose(rot_z(theta), np.asarray(shift))
+    return nodes @ T[:3, :3].T + T[:3, 3]
+
+
+def test_order_of_a_curved_rope_matches_its_arc_length():
+    rng = np.random.default_rng(0)
+    nodes = _curved()
+    cloud = _cloud(nodes, rng)
+    order = order_rope(cloud)
+    assert order.missed <= 0.1 * len(order.beads) and order.fraction.shape == (len(cloud),)
+    assert abs(order.length - 1.0) < 0.05
+    assert np.percentile(_fraction_error(order, cloud, nodes), 95) < 0.015
+
+
+def test_order_goes_straight_through_a_self_crossing():
+    rng = np.random.default_rng(1)
+    nodes = _crossing()
+    cloud = _cloud(nodes, rng)
+    order = order_rope(cloud)
+    err = _fraction_error(order, cloud, nodes)
+    # A shortcut at the crossing would misplace a whole loop (errors of ~0.3); points at the crossing itself are
+    # ambiguous within a rope diameter or two.
+    assert np.percentile(err, 95) < 0.03 and err.max() < 0.06
+
+
+def test_known_rigid_motion_of_a_looped_rope_is_recovered():
+    rng = np.random.default_rng(2)
+    x_nodes = _crossing()
+    y_nodes = _rigid(x_nodes, 0.6, (0.1, -0.05, 0.0))
+    x, y = _cloud(x_nodes, rng), _cloud(y_nodes, rng)
+    reg = rope_registration(x, y)
+    assert isinstance(reg, RopeRegistration) and reg.fallback is None
+    assert np.median(_material_error(reg, x_nodes, y_nodes)) < 0.01
+    # With both orders exact (the true nodes), only the cloud's spread round the rope is left.
+    exact = rope_registration(x, y, x_order=order_from_nodes(x, x_nodes), y_order=order_from_nodes(y, y_nodes))
+    assert np.median(_material_error(exact, x_nodes, y_nodes)) < 0.003
+
+
+def test_material_points_do_not_slide_where_tps_rpm_lets_them():
+    """A straight rope pulled along its own axis into a bow: a material point moves along the rope."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 1.0, 51)
+    x_nodes = _rope(np.column_stack([t, np.zeros_like(t)]))
+    # Same material points, re-spaced non-uniformly (inextensibility aside): node i keeps its fraction on y.
+    y_nodes = _rope(np.column_stack([t, 0.3 * np.sin(np.pi * t)]))
+    x, y = _cloud(x_nodes, rng), _cloud(y_nodes, rng)
+    rope = np.median(_material_error(rope_registration(x, y), x_nodes, y_nodes))
+    plain = np.median(_material_error(tps_rpm_bij(x, y, settings=EXECUTION), x_nodes, y_nodes))
+    assert rope < 0.008 and rope < 0.5 * plain
+
+
+def test_orientation_does_not_depend_on_the_end_an_order_starts_from():
+    from dataclasses import replace
+
+    rng = np.random.default_rng(4)
+    x_nodes = _crossing()
+    y_nodes = _rigid(x_nodes, 0.7, (0.1, 0.3, 0.0))
+    x, y = _cloud(x_nodes, rng), _cloud(y_nodes, rng)
+    y_order = order_rope(y)
+    reversed_order = replace(y_order, beads=y_order.beads[::-1], fraction=1.0 - y_order.fraction)
+    a = rope_registration(x, y, y_order=y_order)
+    b = rope_registration(x, y, y_order=reversed_order)
+    assert a.flipped != b.flipped
+    np.testing.assert_allclose(b.f.transform(x_nodes), a.f.transform(x_nodes), atol=1e-9)
+    assert np.median(_material_error(a, x_nodes, y_nodes)) < 0.008
+    # Reading y's points in another order changes nothing but round-off.
+    again = rope_registration(x, y[::-1])
+    np.testing.assert_allclose(again.f.transform(x_nodes), a.f.transform(x_nodes), atol=1e-6)
+
+
+def test_missing_pieces_and_noise_are_tolerated():
+    rng = np.random.default_rng(5)
+    x_nodes = _crossing()
+    y_nodes = _rigid(x_nodes, -0.4, (0.0, 0.2, 0.0))
+    x = _cloud(x_nodes, rng, noise=0.004)
+    y = _cloud(y_nodes, rng, noise=0.004)
+    frac = arc_fractions(y, y_nodes)
+    y = y[(frac < 0.30) | (frac > 0.35)]  # a 5 cm occlusion
+    reg = rope_registration(x, y)
+    assert reg.fallback is None
+    assert np.median(_material_error(reg, x_nodes, y_nodes)) < 0.01
+
+
+def test_library_nodes_give_the_exact_order():
+    rng = np.random.default_rng(6)
+    nodes = _curved()
+    cloud = _cloud(nodes, rng)
+    order = order_from_nodes(nodes, nodes)
+    np.testing.assert_allclose(order.fraction, np.linspace(0.0, 1.0, 51), atol=1e-4)
+    y_nodes = _rigid(nodes, 0.3, (0.05, 0.0, 0.0))
+    reg = rope_registration(cloud, _cloud(y_nodes, rng), x_order=order_from_nodes(cloud, nodes))
+    assert np.median(_material_error(reg, nodes, y_nodes)) < 0.006
+
+
+def test_result_has_the_registration_shape_and_is_deterministic():
+    rng = np.random.default_rng(7)
+    x, y = _cloud(_curved(), rng), _cloud(_rigid(_curved(), 0.2, (0.0, 0.1, 0.0)), rng)
+    a, b = rope_registration(x, y), rope_registration(x, y)
+    assert a.corr.shape == (len(x), len(y)) and np.all(a.corr >= 0) and np.all(a.corr.sum(axis=1) <= 1 + 1e-9)
+    np.testing.assert_array_equal(a.f.w, b.f.w)
+    np.testing.assert_array_equal(a.g.w, b.g.w)
+    assert a.cost == b.cost and a.cost >= 0
+    # g maps y back onto x.
+    assert np.median(np.linalg.norm(a.g.transform(a.f.transform(x)) - x, axis=1)) < 0.005
+    from dataclasses import replace
+
+    objective = rope_registration(x, y, settings=replace(SELECTION, cost="objective"))
+    assert np.isfinite(objective.cost) and objective.cost > 0
+
+
+def test_too_few_points_and_separate_pieces_fall_back_or_raise():
+    rng = np.random.default_rng(8)
+    nodes = _curved()
+    few = _cloud(nodes, rng)[::20]
+    with pytest.raises(RopeShapeError, match="at least 10"):
+        rope_registration(few, _cloud(nodes, rng), on_failure="raise")
+    reg = rope_registration(few, _cloud(nodes, rng))
+    assert reg.fallback is not None and "at least 10" in reg.fallback
+    # Two ropes 30 cm apart are not one curve.
+    t = np.linspace(0.0, 1.0, 100)
+    half = _rope(np.column_stack([t, np.zeros_like(t)]), length=0.5)
+    two = np.concatenate([_cloud(half, rng), _cloud(half + np.array([0.0, 0.3, 0.0]), rng)])
+    with pytest.raises(RopeShapeError, match="not one curve"):
+        order_rope(two, name="y")
+    x = _cloud(nodes, rng)
+    reg = rope_registration(x, two)
+    assert "not one curve" in reg.fallback
+    np.testing.assert_array_equal(reg.corr, tps_rpm_bij(x, two, settings=EXECUTION).corr)
+
+
+def test_bad_input_is_rejected_clearly():
+    rng = np.random.default_rng(9)
+    x = _cloud(_curved(), rng)
+    with pytest.raises(InvalidInputError, match="x: expected an \\(N, 3\\) array"):
+        rope_registration(x[:, :2], x)
+    bad = x.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(InvalidInputError, match="y: contains NaN"):
+        rope_registration(x, bad)
+    with pytest.raises(InvalidInputError, match="prior_width"):
+        rope_registration(x, x, prior_width=0.0)
+    with pytest.raises(InvalidInputError, match="on_failure"):
+        rope_registration(x, x, on_failure="ignore")  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="settings"):
+        rope_registration(x, x, settings="execution")  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="x_order"):
+        rope_registration(x, x, x_order=order_rope(x[:50]))
+
+
+def test_engine_transfer_and_policy_take_the_rope_option():
+    from ttviz.engine.presets import VARIANTS, Policy
+    from ttviz.engine.transfer import transfer
+    from ttviz.library import Library, LibraryEntry
+    from ttviz.trajectory import GripperTrajectory, Trajectory
+
+    rng = np.random.default_rng(10)
+    nodes = _curved()
+    y_nodes = _rigid(nodes, 0.3, (0.05, 0.02, 0.0))
+    grasp = nodes[[10, 40]]
+    T = np.stack([make_pose(np.eye(3), p) for p in grasp])
+    traj = Trajectory(GripperTrajectory(T, np.array([1.0, 0.0])), GripperTrajectory(T, np.array([1.0, 0.0])), None)
+    entry = LibraryEntry("A", 0, None, "A", _cloud(nodes, rng), nodes, traj)
+    out = transfer(Library((entry,)), entry, _cloud(y_nodes, rng), mode="iterated", registration="rope")
+    np.testing.assert_allclose(out.trajectory.left.T_world_tool[:, :3, 3], y_nodes[[10, 40]], atol=0.01)
+    assert VARIANTS["rope"].registration == "rope"
+    with pytest.raises(InvalidInputError, match="registration"):
+        Policy(registration="cpd")  # type: ignore[arg-type]

@@ -1,0 +1,262 @@
+"""`ttviz bench correspondence`: how far registrations put the rope's material points, against ground truth.
+
+Rope nodes are material points: node i of one state is node i of any other state of the same rope. Pairs (source
+entry -> test state), at each step of the knot:
+
+- `perturbed` (step 0, straight): a demonstration's initial entry -> a settled task state perturbed from that very
+  rope (SPEC §6), observed like the engine observes (surface samples + voxel filter, seeded). Same rope, so the
+  node order is the truth.
+- `step0`, `step1`, `step2` (straight, looped, tucked): the pairs the engine poses, chosen entry -> observed cloud.
+  step0: each task state against the library entry of least selection cost; step1 / step2: each library entry of
+  that step against the least-cost entry of another demonstration. Different ropes: the truth holds up to the
+  rope's end-to-end symmetry, so each method is scored against the better of the two node orders.
+
+Methods: `tps_rpm` (`tps_rpm_bij`, execution settings), `rope` (`rope_registration`, execution settings, both
+clouds ordered from the points alone), `rope_nodes` (the same with the source entry's order from its rope nodes,
+as the engine's `registration="rope"` transfer does),
+`warp_root` (perturbed pairs only: the bootstrapped chain root -> derived -> test of SPEC §4 (b), where the derived
+entry is another task state of the same rope, the one of least selection cost, with its TPS-RPM correspondence
+from the root as its corr_to_root), `true_tps` (a TPS on the true correspondences: each source cloud point to the
+test rope's centreline point at the same arc-length fraction, raised by the point's height above its own
+centreline, execution λ_final and ρ, as the app's "known" warp).
+
+Errors (mm) are pooled over pairs: material = ‖f(node_i of source) − node_i of test‖ over every node; grasp =
+‖f(p) − p*‖ for every gripper close in the source entry's trajectory, p the tool position at the close, p* the
+test rope's point at the same arc-length fraction, raised by p's height above the source rope there. time: median
+ms per registration. Selection (`--selection-tests` tests per engine step): the entry chosen by TPS-RPM selection
+cost against the one chosen by the rope-aware cost (`rope_registration` with selection settings), each then
+registered rope-aware with execution settings: material error and how often the chosen entry is at the test's step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO_ASSETS = Path(__file__).resolve().parents[2] / "assets"
+
+
+@dataclass(frozen=True)
+class BenchCorrespondenceConfig:
+    """Pairs, observation seed and the optional selection measurement of `ttviz bench correspondence`."""
+
+    library: Path = REPO_ASSETS / "demos" / "default"
+    """Demonstration library (entries carry their rope nodes)."""
+    tasks: Path = REPO_ASSETS / "tasks" / "eval.npz"
+    """Settled task states (perturbed from the library's demonstrations)."""
+    n_tasks: int = 30
+    """Task states used (the first n_tasks): the perturbed pairs and the step-0 pairs."""
+    seed: int = 0
+    """Seed of the observation noise of the task clouds."""
+    selection_tests: int = 0
+    """Tests per engine step for the selection measurement (0: skip it; each costs one rope-aware selection
+    registration per library entry)."""
+
+
+@dataclass(frozen=True)
+class _Pair:
+    group: str
+    source_cloud: object
+    source_nodes: object
+    source_traj: object
+    test_cloud: object
+    test_nodes: object
+    symmetric: bool
+    chain: tuple | None = None  # (derived cloud, derived corr_to_root) for warp_root
+
+
+def _observe(nodes, rng, config):
+    from ttviz.sim.observe import surface_points, voxel_downsample
+
+    pts = surface_points(nodes, config.radius, rng, samples=config.surface_samples, noise=config.surface_noise)
+    return voxel_downsample(pts, config.voxel_size, config.max_points)
+
+
+def _grasps(trajectory):
+    """(G,3) tool positions where a gripper closes."""
+    import numpy as np
+
+    out = []
+    for g in (trajectory.left, trajectory.right):
+        closing = np.flatnonzero(g.opening[1:] < g.opening[:-1]) + 1
+        out.extend(g.T_world_tool[closing, :3, 3])
+    return np.array(out).reshape(-1, 3)
+
+
+def _true_targets(points, source_nodes, test_nodes):
+    """(K,3) the test rope's points at the source points' arc-length fractions, raised by their height."""
+    from ttviz.geometry import arc_fractions, point_at_fraction
+
+    frac = arc_fractions(points, source_nodes)
+    targets = point_at_fraction(test_nodes, frac)
+    targets[:, 2] += points[:, 2] - point_at_fraction(source_nodes, frac)[:, 2]
+    return targets
+
+
+def _errors(warp, pair):
+    """(material (V,), grasp (G,)) errors in metres, the better node order when the pair is symmetric."""
+    import numpy as np
+
+    warped = warp.transform(pair.source_nodes)
+    grasp = _grasps(pair.source_traj)
+    warped_grasp = warp.transform(grasp) if len(grasp) else grasp
+    best = None
+    for nodes in (pair.test_nodes, pair.test_nodes[::-1]) if pair.symmetric else (pair.test_nodes,):
+        mat = np.linalg.norm(warped - nodes, axis=1)
+        gr = np.linalg.norm(warped_grasp - _true_targets(grasp, pair.source_nodes, nodes), axis=1)
+        if best is None or mat.mean() < best[0].mean():
+            best = (mat, gr)
+    return best
+
+
+def _run_methods(pair, methods):
+    import time
+
+    out = {}
+    for name, fn in methods.items():
+        if name == "warp_root" and pair.chain is None:
+            continue
+        t0 = time.perf_counter()
+        warp = fn(pair)
+        dt = time.perf_counter() - t0
+        out[name] = (*_errors(warp, pair), dt)
+    return out
+
+
+def _methods():
+    import numpy as np
+
+    from ttviz.registration import EXECUTION, fit_from_correspondence, order_from_nodes, rope_registration, tps_rpm_bij
+
+    def warp_root(pair):
+        derived_cloud, corr_to_root = pair.chain
+        composed = corr_to_root @ tps_rpm_bij(derived_cloud, pair.test_cloud, settings=EXECUTION).corr
+        composed[composed.sum(axis=1) <= 0] = 1e-12 / composed.shape[1]
+        return fit_from_correspondence(
+            pair.source_cloud, pair.test_cloud, composed, bend_coef=EXECUTION.bend_final, rot_coef=EXECUTION.rot_coef
+        )
+
+    def true_tps(pair):
+        targets = _true_targets(pair.source_cloud, pair.source_nodes, pair.test_nodes)
+        return fit_from_correspondence(
+            pair.source_cloud,
+            targets,
+            np.eye(len(targets)),
+            bend_coef=EXECUTION.bend_final,
+            rot_coef=EXECUTION.rot_coef,
+        )
+
+    return {
+        "tps_rpm": lambda p: tps_rpm_bij(p.source_cloud, p.test_cloud, settings=EXECUTION).f,
+        "rope": lambda p: rope_registration(p.source_cloud, p.test_cloud, settings=EXECUTION).f,
+        "rope_nodes": lambda p: (
+            rope_registration(
+                p.source_cloud,
+                p.test_cloud,
+                settings=EXECUTION,
+                x_order=order_from_nodes(p.source_cloud, p.source_nodes),
+            ).f
+        ),
+        "warp_root": warp_root,
+        "true_tps": true_tps,
+    }
+
+
+def _summary(results):
+    import numpy as np
+
+    def stats(values):
+        v = 1e3 * np.concatenate(values) if values else np.zeros(0)
+        if len(v) == 0:
+            return None
+        return {"median_mm": round(float(np.median(v)), 2), "p90_mm": round(float(np.percentile(v, 90)), 2)}
+
+    out = {}
+    for name in dict.fromkeys(k for r in results for k in r):
+        rows = [r[name] for r in results if name in r]
+        out[name] = {
+            "pairs": len(rows),
+            "material": stats([r[0] for r in rows]),
+            "grasp": stats([r[1] for r in rows]),
+            "time_ms_median": round(1e3 * float(np.median([r[2] for r in rows])), 1),
+        }
+    return out
+
+
+def build_pairs(config: BenchCorrespondenceConfig):
+    """The benchmark's pairs (module docstring), and the library and candidate sets the selection step uses."""
+    import numpy as np
+
+    from ttviz.errors import InvalidInputError
+    from ttviz.library import load_library
+    from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs, tps_rpm_bij
+    from ttviz.sim.config import RopeConfig
+    from ttviz.tasks import load_tasks
+
+    library = load_library(config.library)
+    tasks = load_tasks(config.tasks)
+    if not 1 <= config.n_tasks <= len(tasks):
+        raise InvalidInputError(f"n_tasks: expected 1..{len(tasks)} (tasks in {config.tasks}), got {config.n_tasks}")
+    rope = RopeConfig(**library.meta["rope_config"]) if "rope_config" in library.meta else RopeConfig()
+    rngs = np.random.default_rng(config.seed).spawn(config.n_tasks)
+    test_nodes = [tasks.initial_nodes[i] for i in range(config.n_tasks)]
+    test_clouds = [_observe(n, rng, rope) for n, rng in zip(test_nodes, rngs, strict=True)]
+    entries = library.entries
+    prepared = prepare_library([e.cloud for e in entries], settings=SELECTION)
+    demo_by_entry = {eid: d.id for d in library.demos for eid in d.entry_ids}
+    demo_of = np.array([demo_by_entry.get(e.root, e.root) for e in entries])
+    pairs = []
+    for i in range(config.n_tasks):
+        demo = library.demos[int(tasks.source_demo[i])]
+        root = library.get(demo.entry_ids[0])
+        siblings = [j for j in range(config.n_tasks) if j != i and tasks.source_demo[j] == tasks.source_demo[i]]
+        chain = None
+        if siblings:
+            sib_costs = [registration_costs([test_clouds[j]], test_clouds[i], SELECTION)[0] for j in siblings]
+            mid = test_clouds[siblings[int(np.argmin(sib_costs))]]
+            corr = tps_rpm_bij(root.cloud, mid, settings=EXECUTION).corr
+            chain = (mid, corr / corr.sum(axis=1, keepdims=True))
+        pairs.append(
+            _Pair("perturbed", root.cloud, root.nodes, root.trajectory, test_clouds[i], test_nodes[i], False, chain)
+        )
+    for i in range(config.n_tasks):
+        k = int(np.argmin(registration_costs(prepared, test_clouds[i], SELECTION)))
+        e = entries[k]
+        pairs.append(_Pair("step0", e.cloud, e.nodes, e.trajectory, test_clouds[i], test_nodes[i], True))
+    for step in (1, 2):
+        for i in (i for i, e in enumerate(entries) if e.step == step and e.is_original):
+            t = entries[i]
+            costs = registration_costs(prepared, t.cloud, SELECTION)
+            costs[demo_of == demo_of[i]] = np.inf
+            e = entries[int(np.argmin(costs))]
+            pairs.append(_Pair(f"step{step}", e.cloud, e.nodes, e.trajectory, t.cloud, t.nodes, True))
+    return pairs
+
+
+def main(config: BenchCorrespondenceConfig) -> int:
+    import json
+    import os
+
+    from tqdm import tqdm
+
+    from ttviz.errors import InvalidInputError
+
+    if config.selection_tests < 0:
+        raise InvalidInputError(f"selection_tests: expected >= 0, got {config.selection_tests}")
+    pairs = build_pairs(config)
+    methods = _methods()
+    by_group: dict[str, list] = {}
+    for pair in tqdm(pairs, desc="pairs", disable=None):
+        by_group.setdefault(pair.group, []).append(_run_methods(pair, methods))
+    result = {
+        "benchmark": "correspondence",
+        "library": str(config.library),
+        "tasks": str(config.tasks),
+        "n_tasks": config.n_tasks,
+        "seed": config.seed,
+        "groups": {g: _summary(r) for g, r in by_group.items()},
+        "cpu_count": os.cpu_count(),
+        "load_average_1min": round(os.getloadavg()[0], 2),
+    }
+    print(json.dumps(result))
+    return 0

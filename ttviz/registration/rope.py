@@ -1,0 +1,380 @@
+"""Rope-aware registration: thin plate splines x -> y whose correspondences do not slide along the rope.
+
+TPS-RPM (SPEC §3) matches points by proximity only; on a rope every point of the tube is close to many points of
+the other cloud, so the correspondence slides along the rope and a grasp lands centimetres from the material point
+it was meant for. Both clouds here are one curve of the same length, so each point has an arc-length fraction s in
+[0, 1], and a material point keeps its fraction. `rope_registration` reads that fraction off each cloud and fits
+the TPS on it: point n of x corresponds to the points of y near fraction s_n (a Gaussian of `prior_width` metres in
+arc length).
+
+The paper's (Gupta et al. 2014, SPEC §2–3): the TPS model and its fit (`fit_from_correspondence`: unit boxes,
+λ = the execution λ_final, per-axis ρ, each point weighted by its correspondence mass), the bidirectional pair
+f: x -> y and g: y -> x, the cost (bending of f plus that of g, or the fit objectives), the Sinkhorn balancing of the
+returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
+
+- `order_rope`: read a cloud as one curve. Beads by farthest-point sampling (radius 2 median neighbour spacings,
+  one Lloyd step), then a beam search for the open path through the beads that is short and turns little, keeping
+  one state per head bead (direction continuity carries the path straight through a self-crossing, where the
+  nearest bead often belongs to the other strand; the per-head beam keeps a path round a loop alive against the
+  locally cheaper shortcut), started from the ends of the beads' minimum-spanning-tree diameter and its leaves;
+  gaps up to 5 bead spacings (occlusion, the voxel filter) are bridged at a price. A short 2-opt pass and dropping
+  sparse beads the path detours to keep the arc length honest. Each point gets the fraction of its projection onto
+  the path segments beside its own bead, past the end beads included. `order_from_nodes`: the exact order of a
+  cloud whose rope nodes are known (library entries).
+- Orientation: both end-to-end readings of y are fitted; the lower fit cost plus mean squared displacement (so a
+  symmetric straight rope keeps its gripper sides, as TPS-RPM's median alignment does) wins.
+- Fallback: a cloud that cannot be read as one curve (fewer than `MIN_POINTS` points, more than `MAX_MISSED` of
+  its beads off the path, x and y path lengths more than `MAX_LENGTH_RATIO` apart) is registered by plain
+  `tps_rpm_bij`, and the result says why in `fallback`; with `on_failure="raise"` it raises `RopeShapeError`.
+
+Limits: an order misread inside a tight knot (after the tuck) misplaces that stretch; a missing rope end compresses
+the fractions of the rest (a missing stretch inside the rope is bridged and costs only its chord).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
+from scipy.spatial import cKDTree
+
+from ttviz.errors import InvalidInputError
+from ttviz.geometry import arc_fractions, check_points, polyline_length
+from ttviz.registration.rpm import Registration, RegistrationTrace, balance, tps_rpm_bij
+from ttviz.registration.settings import EXECUTION, RegistrationSettings
+from ttviz.registration.tps import ThinPlateSpline, UnitBox, fit_from_correspondence
+
+# Fewest points a cloud needs to be read as a curve.
+MIN_POINTS = 10
+# Bead radius in median nearest-neighbour spacings; path links and bridged gaps in median bead spacings.
+_BEAD_RADIUS = 2.0
+_LINK = 2.0
+_GAP = 5.0
+# Beam search: states kept, children per state, price of a unit turn (1 − cos) relative to one bead spacing, of a
+# bridged gap and of each bead left off the path.
+_BEAM = 8
+_BRANCH = 3
+_TURN = 3.0
+_GAP_PRICE = 2.0
+_MISS_PRICE = 10.0
+# Longest stretch of beads `_untangle` may reverse; detour (in bead spacings) that takes a bead off the path.
+_WINDOW = 4
+_DETOUR = 0.6
+# Fraction of beads the path may leave off and the largest x/y path-length ratio for the cloud to count as a rope.
+MAX_MISSED = 0.1
+MAX_LENGTH_RATIO = 1.35
+
+OnFailure = Literal["tps_rpm", "raise"]
+
+
+class RopeShapeError(InvalidInputError):
+    """A cloud cannot be read as one curve (too few points, separate pieces, lengths that do not match)."""
+
+
+@dataclass(frozen=True, eq=False)
+class RopeOrder:
+    """A cloud read as one curve. beads (K,3) ordered end to end; fraction (N,) in [0, 1] per point; length: the
+    rope's length along the bead path, out to the points past its end beads; missed: beads the path left off
+    (their points are projected onto the nearest segment)."""
+
+    beads: np.ndarray
+    fraction: np.ndarray
+    length: float
+    missed: int
+
+
+@dataclass(frozen=True, eq=False)
+class RopeRegistration(Registration):
+    """`Registration` plus how it was obtained: flipped: y was read end to end against x; fallback: None, or why
+    plain TPS-RPM was used instead (then flipped is False and the orders may be None)."""
+
+    flipped: bool = False
+    fallback: str | None = None
+    x_order: RopeOrder | None = None
+    y_order: RopeOrder | None = None
+
+
+def _beads(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K,3) bead centres covering the (N,3) points within radius, and each point's bead (N,)."""
+    first = int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))
+    seeds = [first]
+    dist = np.linalg.norm(points - points[first], axis=1)
+    while dist.max() > radius:
+        k = int(np.argmax(dist))
+        seeds.append(k)
+        np.minimum(dist, np.linalg.norm(points - points[k], axis=1), out=dist)
+    label = cKDTree(points[seeds]).query(points)[1]
+    counts = np.bincount(label, minlength=len(seeds))
+    sums = np.zeros((len(seeds), 3))
+    np.add.at(sums, label, points)
+    centres = sums / counts[:, None]  # every seed owns at least itself
+    return centres, cKDTree(centres).query(points)[1]
+
+
+def _trace(beads: np.ndarray) -> tuple[list[int], float]:
+    """Bead indices of the cheapest open path found by beam search, and the median bead spacing."""
+    k = len(beads)
+    dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
+    spacing = float(np.median(np.partition(dist + np.diag(np.full(k, np.inf)), 1, axis=1)[:, 0]))
+    tree = minimum_spanning_tree(dist).toarray()
+    tree = tree + tree.T
+    hops = shortest_path(tree, directed=False)
+    a, b = np.unravel_index(np.argmax(hops), hops.shape)
+    leaves = np.flatnonzero((tree > 0).sum(axis=1) == 1)
+    starts = list(dict.fromkeys([int(a), int(b), *leaves.tolist()]))
+    best: tuple[float, list[int]] | None = None
+    for start in starts:
+        visited = np.zeros(k, dtype=bool)
+        visited[start] = True
+        beam: list[tuple[float, list[int], np.ndarray]] = [(0.0, [start], visited)]
+        while beam:
+            children = []
+            for price, path, seen in beam:
+                here = dist[path[-1]]
+                cand = np.flatnonzero(~seen & (here < _GAP * spacing))
+                if len(cand) == 0:
+                    total = price + _MISS_PRICE * float(np.count_nonzero(~seen))
+                    if best is None or total < best[0]:
+                        best = (total, path)
+                    continue
+                step = here[cand] / spacing + np.where(here[cand] > _LINK * spacing, _GAP_PRICE, 0.0)
+                if len(path) > 1:
+                    # Heading over the last two links: one jittery bead does not turn the path.
+                    heading = beads[path[-1]] - beads[path[max(len(path) - 3, 0)]]
+                    heading /= np.linalg.norm(heading)
+                    step += _TURN * (1.0 - (beads[cand] - beads[path[-1]]) @ heading / here[cand])
+                for j in np.argsort(step, kind="stable")[:_BRANCH]:
+                    now = seen.copy()
+                    now[cand[j]] = True
+                    children.append((price + float(step[j]), [*path, int(cand[j])], now))
+            children.sort(key=lambda c: c[0])
+            # One state per head bead: near-duplicates of the locally cheapest path would crowd out a path that
+            # is dearer now (round a loop) but not doomed to leave beads off later.
+            unique: dict[int, tuple[float, list[int], np.ndarray]] = {}
+            for child in children:
+                unique.setdefault(child[1][-1], child)
+            beam = list(unique.values())[:_BEAM]
+    assert best is not None  # every start reaches a dead end
+    return best[1], spacing
+
+
+def _untangle(beads: np.ndarray, path: list[int], spacing: float, sparse: np.ndarray) -> list[int]:
+    """The path with short stretches reversed while that shortens it (2-opt within `_WINDOW` beads: the beam takes
+    two beads side by side across the rope in either order), then without the sparse beads (K,) bool it detours to
+    by more than `_DETOUR` spacings (stray points beside the rope): both would inflate the arc length."""
+    p = list(path)
+    improved = True
+    while improved:
+        improved = False
+        for i in range(1, len(p) - 1):
+            for j in range(i + 1, min(i + _WINDOW, len(p) - 1)):
+                a, b, c, d = beads[p[i - 1]], beads[p[i]], beads[p[j]], beads[p[j + 1]]
+                if (
+                    np.linalg.norm(a - c) + np.linalg.norm(b - d)
+                    < np.linalg.norm(a - b) + np.linalg.norm(c - d) - 1e-12
+                ):
+                    p[i : j + 1] = p[i : j + 1][::-1]
+                    improved = True
+    keep = [p[0]]
+    for i in range(1, len(p) - 1):
+        a, b, c = beads[keep[-1]], beads[p[i]], beads[p[i + 1]]
+        if (
+            not sparse[p[i]]
+            or np.linalg.norm(a - b) + np.linalg.norm(b - c) - np.linalg.norm(a - c) <= _DETOUR * spacing
+        ):
+            keep.append(p[i])
+    keep.append(p[-1])
+    return keep
+
+
+def order_rope(points: np.ndarray, *, name: str = "points") -> RopeOrder:
+    """Read an (N,3) cloud as one curve (see the module docstring); RopeShapeError when it is not one."""
+    pts = check_points(name, points)
+    if len(pts) < MIN_POINTS:
+        raise RopeShapeError(f"{name}: {len(pts)} points; a rope needs at least {MIN_POINTS} to be ordered")
+    point_spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1]))
+    if not point_spacing > 0:
+        raise RopeShapeError(f"{name}: most points coincide; cannot read the cloud as a curve")
+    beads, label = _beads(pts, _BEAD_RADIUS * point_spacing)
+    if len(beads) < 3:
+        raise RopeShapeError(f"{name}: the cloud spans only {len(beads)} beads; too short to order as a rope")
+    path, spacing = _trace(beads)
+    missed = len(beads) - len(path)
+    if missed > MAX_MISSED * len(beads):
+        raise RopeShapeError(
+            f"{name}: not one curve: the rope path reaches {len(path)} of {len(beads)} beads "
+            f"(separate pieces, or a gap wider than {_GAP:g} bead spacings)"
+        )
+    counts = np.bincount(label, minlength=len(beads))
+    path = _untangle(beads, path, spacing, counts < 0.5 * np.median(counts))
+    ordered = beads[path]
+    seg = np.diff(ordered, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    # Each point is projected onto the two segments beside its own bead (not the nearest segment overall: at a
+    # crossing that may belong to the other strand); points of beads off the path onto every segment.
+    position = np.full(len(beads), -1)
+    position[path] = np.arange(len(path))
+    pos = position[label]
+    on = pos >= 0
+    cands = np.where(on[:, None], np.stack([pos - 1, pos], axis=1), -1)
+    cands = np.clip(cands, 0, len(seg) - 1)
+    rel = pts[:, None, :] - ordered[cands]
+    # Past the end beads the projection runs on (beads sit inside the rope's ends, their points beyond them).
+    lo = np.where(cands == 0, -np.inf, 0.0)
+    hi = np.where(cands == len(seg) - 1, np.inf, 1.0)
+    t = np.clip(np.einsum("nkd,nkd->nk", rel, seg[cands]) / np.maximum(seg_len[cands] ** 2, 1e-300), lo, hi)
+    d2 = np.sum((rel - t[..., None] * seg[cands]) ** 2, axis=2)
+    pick = np.argmin(d2, axis=1)
+    rows = np.arange(len(pts))
+    s = cum[cands[rows, pick]] + t[rows, pick] * seg_len[cands[rows, pick]]
+    if not np.all(on):
+        off = ~on
+        rel = pts[off, None, :] - ordered[None, :-1]
+        t_all = np.clip(np.einsum("nkd,kd->nk", rel, seg) / np.maximum(seg_len**2, 1e-300), 0.0, 1.0)
+        d2_all = np.sum((rel - t_all[..., None] * seg[None]) ** 2, axis=2)
+        k = np.argmin(d2_all, axis=1)
+        s[off] = cum[k] + t_all[np.arange(len(k)), k] * seg_len[k]
+    length = float(s.max() - s.min())
+    fraction = (s - s.min()) / length
+    for arr in (ordered, fraction):
+        arr.flags.writeable = False
+    return RopeOrder(beads=ordered, fraction=fraction, length=length, missed=missed)
+
+
+def order_from_nodes(points: np.ndarray, nodes: np.ndarray, *, name: str = "points") -> RopeOrder:
+    """The order of an (N,3) cloud of a rope whose (V,3) nodes are known (a library entry): exact fractions."""
+    pts = check_points(name, points)
+    nd = check_points(f"{name} nodes", nodes, min_points=2)
+    length = polyline_length(nd)
+    if not length > 0:
+        raise InvalidInputError(f"{name} nodes: the rope has zero length")
+    fraction = arc_fractions(pts, nd)
+    beads = nd.copy()
+    for arr in (beads, fraction):
+        arr.flags.writeable = False
+    return RopeOrder(beads=beads, fraction=fraction, length=length, missed=0)
+
+
+def _given_order(order: RopeOrder | None, points: np.ndarray, name: str) -> RopeOrder:
+    if order is None:
+        return order_rope(points, name=name)
+    if not isinstance(order, RopeOrder) or order.fraction.shape != (len(points),):
+        raise InvalidInputError(f"{name}_order: expected the RopeOrder of {name}'s {len(points)} points")
+    return order
+
+
+def _check_width(width: object) -> float:
+    if isinstance(width, bool) or not isinstance(width, int | float | np.floating | np.integer):
+        raise InvalidInputError(f"prior_width: expected a number, got {width!r}")
+    if not (np.isfinite(width) and width > 0):
+        raise InvalidInputError(f"prior_width: expected a finite length > 0 (metres), got {width!r}")
+    return float(width)
+
+
+def arc_prior(s_x: np.ndarray, s_y: np.ndarray, *, length: float, width: float) -> np.ndarray:
+    """(N,M) exp(−(length·(s_x − s_y))² / (2 width²)) for fractions s_x (N,), s_y (M,); a row whose fraction no
+    point of y comes near (missing in y) has little mass, hence little weight in the fit."""
+    diff = (s_x[:, None] - s_y[None, :]) * (length / width)
+    # The floor keeps every row's mass > 0 (a fit needs a target for each point) without weighing in.
+    return np.exp(-0.5 * diff * diff) + 1e-12
+
+
+def _box_cost(
+    f: ThinPlateSpline,
+    x: np.ndarray,
+    targets: np.ndarray,
+    weights: np.ndarray,
+    box_x: UnitBox,
+    box_y: UnitBox,
+    *,
+    settings: RegistrationSettings,
+) -> float:
+    """`settings.cost` of the world-coordinate fit f: x -> targets, in the unit-box coordinates TPS-RPM uses."""
+    ratio = box_x.scale / box_y.scale
+    bending = f.bending_energy() * box_x.scale / ratio**2  # −r is homogeneous: tr(WᵀKW) scales with W² and 1/scale
+    if settings.cost == "bending":
+        return bending
+    residual = float(weights @ np.sum((f.transform(x) - targets) ** 2, axis=1)) * box_y.scale**2
+    rot = float(np.sum(settings.rot_coefs()[:, None] * (f.lin / ratio - np.eye(3)) ** 2))
+    return residual + settings.bend_final * bending + rot
+
+
+def _arc_fit(
+    x: np.ndarray, y: np.ndarray, prior: np.ndarray, settings: RegistrationSettings
+) -> tuple[ThinPlateSpline, float, float]:
+    """(f, cost, motion): the TPS x -> y fitted on the arc-length correspondence prior (N,M), its unit-box cost
+    and the mean squared displacement of the targets after aligning medians (unit-box units)."""
+    f = fit_from_correspondence(x, y, prior, bend_coef=settings.bend_final, rot_coef=settings.rot_coef)
+    mass = prior.sum(axis=1)
+    targets = (prior @ y) / mass[:, None]
+    box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
+    cost = _box_cost(f, x, targets, mass, box_x, box_y, settings=settings)
+    shift = np.median(y, axis=0) - np.median(x, axis=0)
+    motion = float(np.mean(np.sum((targets - x - shift) ** 2, axis=1))) * box_y.scale**2
+    return f, cost, motion
+
+
+def rope_registration(
+    x: np.ndarray,
+    y: np.ndarray,
+    *,
+    settings: RegistrationSettings = EXECUTION,
+    prior_width: float = 0.01,
+    on_failure: OnFailure = "tps_rpm",
+    x_order: RopeOrder | None = None,
+    y_order: RopeOrder | None = None,
+) -> RopeRegistration:
+    """Register rope cloud x (N,3) to rope cloud y (M,3) without sliding correspondences (module docstring).
+
+    prior_width: σ of the arc-length correspondence in world units (metres). on_failure: what to do when a cloud
+    is not one curve: "tps_rpm" = plain `tps_rpm_bij` (the result's `fallback` names the reason), "raise" =
+    RopeShapeError. x_order, y_order: `order_rope` of x / y when already known (a library cloud is ordered once).
+    Returns f: x -> y, g: y -> x (λ = settings.bend_final, ρ = settings.rot_coef), corr (N,M) the balanced
+    arc-length correspondence, cost per `settings.cost` in unit-box coordinates (comparable with `tps_rpm_bij`),
+    and a one-entry trace (one fit, no annealing).
+    """
+    if not isinstance(settings, RegistrationSettings):
+        raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
+    if on_failure not in ("tps_rpm", "raise"):
+        raise InvalidInputError(f'on_failure: expected "tps_rpm" or "raise", got {on_failure!r}')
+    width = _check_width(prior_width)
+    x = check_points("x", x, min_points=2)
+    y = check_points("y", y, min_points=2)
+    try:
+        x_order = _given_order(x_order, x, "x")
+        y_order = _given_order(y_order, y, "y")
+        ratio = max(x_order.length, y_order.length) / min(x_order.length, y_order.length)
+        if ratio > MAX_LENGTH_RATIO:
+            raise RopeShapeError(
+                f"x, y: rope paths of {x_order.length:.3f} and {y_order.length:.3f} differ by more than "
+                f"{MAX_LENGTH_RATIO:g}x; not the same rope seen whole"
+            )
+    except RopeShapeError as exc:
+        if on_failure == "raise":
+            raise
+        reg = tps_rpm_bij(x, y, settings=settings)
+        return RopeRegistration(reg.f, reg.g, reg.corr, reg.cost, reg.trace, fallback=str(exc))
+    length = 0.5 * (x_order.length + y_order.length)
+    fits = []
+    for s_y in (y_order.fraction, 1.0 - y_order.fraction):
+        prior = arc_prior(x_order.fraction, s_y, length=length, width=width)
+        fits.append((prior, *_arc_fit(x, y, prior, settings)))
+    flipped = bool(fits[1][2] + fits[1][3] < fits[0][2] + fits[0][3])
+    prior, f, cost_f, _ = fits[int(flipped)]
+    g, cost_g, _ = _arc_fit(y, x, np.ascontiguousarray(prior.T), settings)
+    corr = balance(
+        prior,
+        outlier_prior=settings.outlier_prior,
+        outlier_frac=settings.outlier_frac,
+        iters=settings.sinkhorn_iters,
+    )
+    cost = cost_f + cost_g
+    trace = RegistrationTrace(
+        bend_coef=np.array([settings.bend_final]), radius=np.array([width / length]), cost=np.array([cost])
+    )
+    for arr in (corr, trace.bend_coef, trace.radius, trace.cost):
+        arr.flags.writeable = False
+    return RopeRegistration(f, g, corr, cost, trace, flipped=flipped, x_order=x_order, y_order=y_order)
