@@ -34,6 +34,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     """Every working subcommand; nested dicts are second-level subcommands (`ttviz bench registration`)."""
     from ttviz.app.config import FigureFig4Config, ViewConfig
     from ttviz.bench.app import BenchAppConfig
+    from ttviz.bench.correspondence import BenchCorrespondenceConfig
     from ttviz.bench.knots import BenchKnotsConfig
     from ttviz.bench.memory import BenchMemoryConfig
     from ttviz.bench.registration import BenchRegistrationConfig
@@ -61,6 +62,9 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "transfer": Command(BenchTransferConfig, "ttviz.bench.transfer:main", "baseline outcomes by cause"),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
+            ),
+            "correspondence": Command(
+                BenchCorrespondenceConfig, "ttviz.bench.correspondence:main", "material-point error vs ground truth"
             ),
         },
     }
