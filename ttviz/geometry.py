@@ -83,3 +83,20 @@ def make_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = p
     return T
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, max_points: int) -> np.ndarray:
+    """(M, 3) centroids of the occupied cells of a world-anchored grid of size `voxel`, in cell order; the cell
+    grows by 10 % steps until at most `max_points` cells are occupied."""
+    if len(points) == 0:
+        return np.zeros((0, 3))
+    size = voxel
+    while True:
+        keys = np.floor(points / size).astype(np.int64)
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        if len(counts) <= max_points:
+            break
+        size *= 1.1
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse.ravel(), points)
+    return sums / counts[:, None]

@@ -8,6 +8,8 @@ from typing import Literal
 import mujoco
 import numpy as np
 
+from ttviz.geometry import voxel_downsample as voxel_downsample  # re-exported: the world downsamples with it
+
 Mode = Literal["surface", "depth"]
 
 
@@ -32,23 +34,6 @@ def surface_points(
     phi = rng.uniform(0.0, 2.0 * math.pi, samples)
     pts = axis_pts + radius * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
     return pts + rng.normal(0.0, noise, pts.shape) if noise > 0 else pts
-
-
-def voxel_downsample(points: np.ndarray, voxel: float, max_points: int) -> np.ndarray:
-    """(M, 3) centroids of the occupied cells of a world-anchored grid of size `voxel`, in cell order; the cell
-    grows by 10 % steps until at most `max_points` cells are occupied."""
-    if len(points) == 0:
-        return np.zeros((0, 3))
-    size = voxel
-    while True:
-        keys = np.floor(points / size).astype(np.int64)
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-        if len(counts) <= max_points:
-            break
-        size *= 1.1
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse.ravel(), points)
-    return sums / counts[:, None]
 
 
 class DepthCamera:

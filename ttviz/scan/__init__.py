@@ -1,0 +1,1 @@
+"""Real scenes in, trajectories out: point-cloud files, the trajectory file format and `ttviz transfer`."""

@@ -1,0 +1,419 @@
+"""Point-cloud files in and out, and their preparation into a test cloud like the simulator's observation.
+
+Readers: `.ply` (ASCII and binary, through trimesh; a mesh's vertices count as the points), `.pcd` (PCL's format,
+DATA ascii, binary and binary_compressed, read here: trimesh has no PCD reader), `.npy` / `.npz` (one (N, 3)
+array; an `.npz` with several arrays must name it `points`) and `.xyz` / `.txt` (whitespace- or comma-separated
+rows, the first three columns x y z, `#` comments). Every failure raises `FileFormatError` naming the file and
+what was expected.
+
+Preparation (`prepare_cloud`), in this order: units to metres, the non-finite check, an optional crop box, an
+optional height-above-table filter, then the voxel grid and point cap of the library's own observations (the
+same `voxel_downsample` the rope world observes with), so a scan is registered at the density the library was
+recorded at.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.geometry import voxel_downsample
+
+Units = Literal["m", "mm"]
+CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".npz", ".xyz", ".txt")
+_SUFFIX_LIST = ", ".join(CLOUD_SUFFIXES)
+_UNIT_SCALE: dict[str, float] = {"m": 1.0, "mm": 1e-3}
+# A scene a rope is tied in spans about a metre; one read in metres that spans this much was written in mm.
+MM_EXTENT = 20.0
+MIN_POINTS = 10
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reading
+
+
+def read_cloud(path: str | os.PathLike[str]) -> np.ndarray:
+    """(N, 3) float64 points of a cloud file, as stored (no unit conversion, non-finite rows kept)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in CLOUD_SUFFIXES:
+        raise FileFormatError(f"{path}: unknown cloud file type {suffix!r}; expected one of {_SUFFIX_LIST}")
+    if not path.is_file():
+        raise FileFormatError(f"{path}: no such file")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise FileFormatError(f"{path}: unreadable ({exc.strerror})") from exc
+    reader = {".ply": _read_ply, ".pcd": _read_pcd, ".npy": _read_npy, ".npz": _read_npz}.get(suffix, _read_text)
+    points = reader(path, data)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise FileFormatError(f"{path}: expected an (N, 3) array of x y z points, got shape {points.shape}")
+    if len(points) == 0:
+        raise FileFormatError(f"{path}: the cloud is empty (0 points)")
+    return points.astype(np.float64)
+
+
+def _read_ply(path: Path, data: bytes) -> np.ndarray:
+    import trimesh
+
+    if not data.startswith(b"ply"):
+        raise FileFormatError(f"{path}: not a PLY file (expected the magic line 'ply')")
+    try:
+        geometry = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
+    except Exception as exc:  # trimesh raises anything from ValueError to struct.error on corrupt files
+        raise FileFormatError(f"{path}: unreadable PLY ({type(exc).__name__}: {exc})") from exc
+    vertices = getattr(geometry, "vertices", None)
+    if vertices is None:
+        raise FileFormatError(f"{path}: expected a PLY with a 'vertex' element holding x y z, found none")
+    return np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+
+
+def _read_npy(path: Path, data: bytes) -> np.ndarray:
+    try:
+        arr = np.load(io.BytesIO(data), allow_pickle=False)
+    except ValueError as exc:
+        raise FileFormatError(f"{path}: unreadable .npy ({exc})") from exc
+    return _numeric(path, arr)
+
+
+def _read_npz(path: Path, data: bytes) -> np.ndarray:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            names = list(npz.files)
+            if len(names) == 1:
+                return _numeric(path, npz[names[0]], field=names[0])
+            if "points" in names:
+                return _numeric(path, npz["points"], field="points")
+    except (ValueError, zipfile.BadZipFile, OSError) as exc:
+        raise FileFormatError(f"{path}: unreadable .npz ({exc})") from exc
+    raise FileFormatError(f"{path}: expected one array or an array named 'points', found {names}")
+
+
+def _numeric(path: Path, arr: np.ndarray, *, field: str | None = None) -> np.ndarray:
+    where = f"{path}" if field is None else f"{path}: field {field!r}"
+    if arr.dtype.kind not in "iuf":
+        raise FileFormatError(f"{where}: expected a numeric (N, 3) array, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise FileFormatError(f"{where}: expected an (N, 3) array of x y z points, got shape {arr.shape}")
+    return arr
+
+
+def _read_text(path: Path, data: bytes) -> np.ndarray:
+    try:
+        text = data.decode()
+    except UnicodeDecodeError as exc:
+        raise FileFormatError(f"{path}: expected a text file of x y z rows, found binary data") from exc
+    rows = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        fields = re.split(r"[,\s]+", line)
+        if len(fields) < 3:
+            raise FileFormatError(f"{path}: line {lineno}: expected at least 3 columns (x y z), got {len(fields)}")
+        try:
+            rows.append([float(v) for v in fields[:3]])
+        except ValueError as exc:
+            raise FileFormatError(f"{path}: line {lineno}: expected numbers in the x y z columns ({exc})") from exc
+    return np.array(rows, dtype=np.float64).reshape(-1, 3)
+
+
+# PCD: https://pointclouds.org/documentation/tutorials/pcd_file_format.html
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8"}
+_PCD_TYPES |= {("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
+_PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
+
+
+def _pcd_header(path: Path, data: bytes) -> tuple[dict[str, list[str]], int]:
+    """The header's fields and the byte offset where the data starts."""
+    header: dict[str, list[str]] = {}
+    pos = 0
+    while "DATA" not in header:
+        end = data.find(b"\n", pos)
+        if end < 0:
+            raise FileFormatError(f"{path}: PCD header ends before its DATA line")
+        line = data[pos:end].decode("ascii", errors="replace").strip()
+        pos = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        if key not in _PCD_KEYS:
+            raise FileFormatError(f"{path}: not a PCD header line: {line[:60]!r}")
+        header[key] = values
+    for key in ("FIELDS", "SIZE", "TYPE"):
+        if key not in header:
+            raise FileFormatError(f"{path}: PCD header has no {key} line")
+    return header, pos
+
+
+def _read_pcd(path: Path, data: bytes) -> np.ndarray:
+    header, start = _pcd_header(path, data)
+    names, sizes, types = header["FIELDS"], header["SIZE"], header["TYPE"]
+    counts = header.get("COUNT", ["1"] * len(names))
+    if not len(names) == len(sizes) == len(types) == len(counts):
+        raise FileFormatError(f"{path}: PCD header: FIELDS, SIZE, TYPE and COUNT must have one value per field")
+    missing = [axis for axis in "xyz" if axis not in names]
+    if missing:
+        raise FileFormatError(f"{path}: field 'FIELDS': expected x y z among {names}, missing {' '.join(missing)}")
+    try:
+        columns = [(n, _PCD_TYPES[(t, int(s))], int(c)) for n, s, t, c in zip(names, sizes, types, counts, strict=True)]
+        n_points = (
+            int(header["POINTS"][0]) if "POINTS" in header else int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
+        )
+    except (KeyError, ValueError, IndexError) as exc:
+        raise FileFormatError(f"{path}: PCD header: bad SIZE/TYPE/COUNT/POINTS values ({exc})") from exc
+    # Fields are made unique: PCL writes padding fields all named "_".
+    dtype = np.dtype([(f"{n}#{i}", "<" + t, (c,)) for i, (n, t, c) in enumerate(columns)])
+    xyz = [f"{n}#{i}" for i, (n, _, _) in enumerate(columns) if n in ("x", "y", "z")]
+    xyz = sorted(xyz, key=lambda f: "xyz".index(f.split("#")[0]))
+    kind = header["DATA"][0] if header["DATA"] else ""
+    body = data[start:]
+    if n_points == 0:
+        return np.zeros((0, 3))
+    if kind == "ascii":
+        try:
+            table = np.loadtxt(io.StringIO(body.decode("ascii")), dtype=np.float64, ndmin=2)
+        except ValueError as exc:
+            raise FileFormatError(f"{path}: PCD ascii data: expected numbers ({exc})") from exc
+        width = sum(c for _, _, c in columns)
+        if table.shape != (n_points, width):
+            raise FileFormatError(
+                f"{path}: PCD ascii data: expected {n_points} rows of {width} numbers, got {table.shape}"
+            )
+        offsets = np.cumsum([0] + [c for _, _, c in columns])
+        return np.stack([table[:, offsets[names.index(a)]] for a in "xyz"], axis=1)
+    if kind == "binary":
+        need = n_points * dtype.itemsize
+        if len(body) < need:
+            raise FileFormatError(f"{path}: PCD binary data: {n_points} points need {need} bytes, got {len(body)}")
+        rows = np.frombuffer(body, dtype=dtype, count=n_points)
+    elif kind == "binary_compressed":
+        if len(body) < 8:
+            raise FileFormatError(f"{path}: PCD binary_compressed data: missing the two size words")
+        packed, unpacked = (int(v) for v in np.frombuffer(body[:8], dtype="<u4"))
+        raw = _lzf_decompress(path, body[8 : 8 + packed], unpacked)
+        if unpacked != n_points * dtype.itemsize:
+            raise FileFormatError(
+                f"{path}: PCD binary_compressed data: {unpacked} bytes do not hold {n_points} points of "
+                f"{dtype.itemsize} bytes"
+            )
+        # Compressed data is stored field by field (all x, then all y, ...), not point by point.
+        rows = np.empty(n_points, dtype=dtype)
+        offset = 0
+        for name in dtype.names or ():
+            sub = dtype.fields[name][0]
+            size = n_points * sub.itemsize
+            rows[name] = np.frombuffer(raw[offset : offset + size], dtype=sub.base).reshape(n_points, *sub.shape)
+            offset += size
+    else:
+        raise FileFormatError(f"{path}: field 'DATA': expected ascii, binary or binary_compressed, got {kind!r}")
+    return np.stack([rows[f][:, 0].astype(np.float64) for f in xyz], axis=1)
+
+
+def _lzf_decompress(path: Path, src: bytes, size: int) -> bytes:
+    """LZF (liblzf) decompression, as PCL's binary_compressed uses."""
+    out = bytearray()
+    i, n = 0, len(src)
+    while i < n:
+        ctrl = src[i]
+        i += 1
+        if ctrl < 32:  # a literal run of ctrl + 1 bytes
+            out += src[i : i + ctrl + 1]
+            i += ctrl + 1
+            continue
+        length = ctrl >> 5
+        if length == 7:
+            length += src[i]
+            i += 1
+        ref = len(out) - ((ctrl & 0x1F) << 8) - src[i] - 1
+        i += 1
+        if ref < 0 or i > n:
+            raise FileFormatError(f"{path}: PCD binary_compressed data: corrupt LZF stream")
+        for k in range(length + 2):  # back references may overlap what they produce
+            out.append(out[ref + k])
+    if len(out) != size:
+        raise FileFormatError(f"{path}: PCD binary_compressed data: expected {size} bytes, decompressed {len(out)}")
+    return bytes(out)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Writing (simulated observations to files; every reader's round trip is tested against these)
+
+
+def save_cloud(
+    path: str | os.PathLike[str], points: np.ndarray, *, encoding: Literal["binary", "ascii"] = "binary"
+) -> None:
+    """Write (N, 3) points in the format of the file's suffix, as float64 (exactly recoverable) in every format
+    but ASCII ones, which print 17 significant digits (also exact). Written atomically."""
+    path = Path(path)
+    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InvalidInputError(f"points: expected an (N, 3) array, got shape {pts.shape}")
+    suffix = path.suffix.lower()
+    n = len(pts)
+    text_rows = "".join(f"{x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in pts.tolist())
+    if suffix == ".ply":
+        fmt = "binary_little_endian" if encoding == "binary" else "ascii"
+        head = f"ply\nformat {fmt} 1.0\nelement vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
+        body = pts.astype("<f8").tobytes() if encoding == "binary" else text_rows.encode()
+        data = (head + "end_header\n").encode() + body
+    elif suffix == ".pcd":
+        head = (
+            "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\n"
+            f"COUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {encoding}\n"
+        )
+        data = head.encode() + (pts.astype("<f8").tobytes() if encoding == "binary" else text_rows.encode())
+    elif suffix in (".npy", ".npz"):
+        buf = io.BytesIO()
+        np.save(buf, pts) if suffix == ".npy" else np.savez(buf, points=pts)
+        data = buf.getvalue()
+    elif suffix in (".xyz", ".txt"):
+        data = text_rows.encode()
+    else:
+        raise InvalidInputError(f"path: unknown cloud file type {suffix!r}; expected one of {_SUFFIX_LIST}")
+    write_bytes_atomically(path, data)
+
+
+def write_bytes_atomically(path: Path, data: bytes) -> None:
+    """Write a temporary sibling, then rename it over `path`: readers see the old file or the new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Preparation
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """Axis-aligned box in the world frame (metres): lo (3,) and hi (3,) corners, points on the faces kept."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.lo, dtype=float), np.asarray(self.hi, dtype=float)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo) & np.isfinite(hi)) or np.any(lo >= hi):
+            raise InvalidInputError(f"crop: expected finite corners lo < hi on every axis, got {self.lo}, {self.hi}")
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool for (N, 3) points."""
+        return np.all((points >= self.lo) & (points <= self.hi), axis=1)
+
+
+@dataclass(frozen=True)
+class ObservationDensity:
+    """The library's observation grid: voxel size (m), point cap and the table top's height (m)."""
+
+    voxel_size: float
+    max_points: int
+    table_height: float
+
+    @staticmethod
+    def of(rope_config: Any) -> ObservationDensity:
+        """The density a `ttviz.sim.RopeConfig` observes at."""
+        return ObservationDensity(
+            float(rope_config.voxel_size), int(rope_config.max_points), float(rope_config.table_height)
+        )
+
+
+@dataclass(frozen=True)
+class PreparedCloud:
+    """points: (M, 3) metres, downsampled, the test cloud. raw: (K, 3) metres, the cropped and filtered points
+    before downsampling (for fitting a rope). n_read, n_finite, n_cropped: points in the file, finite, inside the
+    crop box and above the table (all equal when no filter applies)."""
+
+    points: np.ndarray
+    raw: np.ndarray
+    n_read: int
+    n_finite: int
+    n_cropped: int
+    source: str
+
+
+def prepare_cloud(
+    points: np.ndarray,
+    density: ObservationDensity,
+    *,
+    source: str,
+    units: Units = "m",
+    crop: CropBox | None = None,
+    min_height: float | None = None,
+    drop_nonfinite: bool = False,
+) -> PreparedCloud:
+    """Turn read points into a test cloud. source: the file name, for messages. min_height: keep only points
+    higher than this above the table top (removes a scanned table). drop_nonfinite: drop NaN/inf rows (organised
+    depth clouds mark missing pixels so) instead of rejecting the file."""
+    if units not in _UNIT_SCALE:
+        raise InvalidInputError(f"units: expected one of {', '.join(_UNIT_SCALE)}, got {units!r}")
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
+        raise FileFormatError(f"{source}: expected a non-empty (N, 3) array of points, got shape {pts.shape}")
+    n_read = len(pts)
+    finite = np.all(np.isfinite(pts), axis=1)
+    if not finite.all():
+        if not drop_nonfinite:
+            raise FileFormatError(
+                f"{source}: {n_read - int(finite.sum())} of {n_read} points are NaN or inf "
+                "(pass --drop-nonfinite to drop them)"
+            )
+        pts = pts[finite]
+        if len(pts) == 0:
+            raise FileFormatError(f"{source}: every point is NaN or inf")
+    n_finite = len(pts)
+    pts = pts * _UNIT_SCALE[units]
+    extent = float(np.ptp(pts, axis=0).max())
+    if units == "m" and extent > MM_EXTENT:
+        raise FileFormatError(
+            f"{source}: the cloud spans {extent:.1f} m, which looks like millimetres; pass --units mm "
+            "(clouds are read in metres)"
+        )
+    keep = np.ones(len(pts), dtype=bool)
+    if crop is not None:
+        keep &= crop.contains(pts)
+    if min_height is not None:
+        keep &= pts[:, 2] > density.table_height + min_height
+    pts = pts[keep]
+    if len(pts) == 0:
+        raise FileFormatError(f"{source}: no points left after the crop box / height filter (of {n_finite})")
+    down = voxel_downsample(pts, density.voxel_size, density.max_points)
+    if len(down) < MIN_POINTS:
+        raise FileFormatError(
+            f"{source}: only {len(down)} voxels of {density.voxel_size} m are occupied; expected at least "
+            f"{MIN_POINTS} for a registration (is the cloud a rope, in metres?)"
+        )
+    return PreparedCloud(down, pts, n_read, n_finite, len(pts), source)
+
+
+def load_test_cloud(
+    path: str | os.PathLike[str],
+    density: ObservationDensity,
+    *,
+    units: Units = "m",
+    crop: CropBox | None = None,
+    min_height: float | None = None,
+    drop_nonfinite: bool = False,
+) -> PreparedCloud:
+    """`read_cloud` then `prepare_cloud`: a cloud file as a test cloud at the library's density."""
+    return prepare_cloud(
+        read_cloud(path),
+        density,
+        source=str(path),
+        units=units,
+        crop=crop,
+        min_height=min_height,
+        drop_nonfinite=drop_nonfinite,
+    )

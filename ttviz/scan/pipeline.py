@@ -1,0 +1,118 @@
+"""From a test cloud to a warped trajectory, and that trajectory executed on a rope fitted to the cloud.
+
+The same steps as one step of an attempt (`ttviz.engine.attempt.run_attempt`): score every library entry with
+the selection settings, choose greedily by the policy, register with the execution settings and warp the
+trajectory, all with single-threaded BLAS (as attempts run) so a cloud saved from a simulated observation gives
+the attempt's choice and trajectory bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from ttviz.engine.attempt import library_table
+from ttviz.engine.policies import choose, top_k
+from ttviz.engine.presets import Policy
+from ttviz.engine.transfer import Transfer, transfer
+from ttviz.library import Library
+from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, tps_rpm_bij
+from ttviz.registration.transfer import Warp
+from ttviz.scan.rope_fit import RopeFit, fit_rope
+from ttviz.scan.trajectory_file import Simulation
+from ttviz.trajectory import Trajectory
+
+
+@dataclass(frozen=True, eq=False)
+class CloudTransfer:
+    """costs: (L,) selection cost per library entry. top: ((entry id, cost), ...) the k cheapest. chosen: the
+    entry picked. transfer: the execution registration's result (warped trajectory, costs)."""
+
+    costs: np.ndarray
+    top: tuple[tuple[str, float], ...]
+    chosen: str
+    transfer: Transfer
+
+
+def library_rope_config(library: Library) -> Any:
+    """The `RopeConfig` a generated library was recorded with (its meta), the defaults where it records none."""
+    from ttviz.sim.config import RopeConfig
+
+    recorded = library.meta.get("rope_config")
+    if not isinstance(recorded, dict):
+        return RopeConfig()
+    names = {f.name for f in dataclasses.fields(RopeConfig)}
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items() if k in names}
+    return RopeConfig(**values)
+
+
+@threadpool_limits.wrap(limits=1, user_api="blas")
+def transfer_to_cloud(
+    library: Library,
+    cloud: np.ndarray,
+    policy: Policy,
+    *,
+    selection: RegistrationSettings = SELECTION,
+    execution: RegistrationSettings = EXECUTION,
+    k: int = 5,
+) -> CloudTransfer:
+    """Select over `library` for the (M, 3) test cloud and warp the chosen entry's trajectory onto it.
+    The policy is used greedily (exploration needs a training history a scan does not have)."""
+    from ttviz.registration import registration_costs
+
+    clouds, roots, is_original = library_table(library)
+    costs = np.asarray(registration_costs(clouds, cloud, selection), dtype=np.float64)
+    # Greedy choices never draw from the generator; it is only the argument `choose` requires.
+    choice = choose(costs, roots=roots, is_original=is_original, policy=policy.greedy(), rng=np.random.default_rng(0))
+    chosen = library.entries[choice.index]
+    tr = transfer(library, chosen, cloud, mode=policy.transfer, settings=execution)
+    top = tuple((library.entries[i].id, float(costs[i])) for i in top_k(costs, k))
+    return CloudTransfer(costs, top, chosen.id, tr)
+
+
+@threadpool_limits.wrap(limits=1, user_api="blas")
+def display_warp(library: Library, result: CloudTransfer, cloud: np.ndarray, execution: RegistrationSettings) -> Warp:
+    """The registration of the warped trajectory's source entry onto the cloud, for drawing (a second fit, made
+    only when a picture is asked for; under warp_root from a derived entry the applied warp is the composed one,
+    which this approximates by a fresh fit from the root)."""
+    return tps_rpm_bij(library.get(result.transfer.source).cloud, cloud, settings=execution).f
+
+
+def fit_rope_to_cloud(points: np.ndarray, rope_config: Any) -> RopeFit:
+    """A rope of the world's vertex count along (M, 3) cloud points (see `ttviz.scan.rope_fit`)."""
+    return fit_rope(
+        points,
+        n_vertices=rope_config.n_vertices,
+        length=rope_config.length,
+        radius=rope_config.radius,
+        table_height=rope_config.table_height,
+        spacing=rope_config.voxel_size,
+    )
+
+
+def simulate(
+    world: Any, rope_nodes: np.ndarray, trajectory: Trajectory, *, record_fps: float | None = None
+) -> tuple[Simulation, Any]:
+    """Lay the rope along `rope_nodes` (V, 3), execute the trajectory, settle, check the knot.
+
+    Returns the verdict and the execution's frames (None unless record_fps). A trajectory leaving the workspace
+    is the verdict "invalid_transfer", as in an attempt.
+    """
+    from ttviz.errors import InvalidInputError
+    from ttviz.knots import is_overhand
+
+    world.reset(rope_nodes)
+    try:
+        result = world.execute(trajectory, record_fps=record_fps)
+    except InvalidInputError as exc:
+        return Simulation("invalid_transfer", False, str(exc)), None
+    status, sim_error = result.status, result.sim_error
+    if status == "ok":
+        settled = world.settle()
+        status, sim_error = settled.status, settled.sim_error
+    grasps = tuple((g.gripper, g.waypoint, g.kind, g.vertex) for g in result.grasps)
+    return Simulation(status, bool(is_overhand(world.rope_nodes())), sim_error, grasps), result.frames

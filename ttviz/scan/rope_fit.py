@@ -1,0 +1,142 @@
+"""A rope laid along a cloud: order the cloud's points along the curve, resample to the rope's vertex count.
+
+Ordering (numpy/scipy only): the walk starts at one end of the minimum spanning tree's longest path (an end of
+the rope) and repeatedly steps to the nearest unvisited point ahead, nearness discounted by the turn it takes,
+so at a self-crossing it goes straight on instead of turning into the other strand; it may jump over the points
+the first pass through a crossing already took. Points never reached (voxels beside the ones walked through) are
+dropped; a cloud with points far from the walked path is not one curve and is rejected. The ordered points are smoothed
+with a 3-point moving average and resampled evenly in arc length. Where the curve crosses itself in plan view,
+the strand lying higher in the cloud is lifted over the other so the simulated rope starts with the crossing the
+scan shows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
+
+from ttviz.errors import InvalidInputError
+from ttviz.geometry import check_points, polyline_length, resample_polyline
+
+
+@dataclass(frozen=True)
+class RopeFit:
+    """order: (K,) indices of the cloud points the walk visited, along the rope. nodes: (V, 3) the rope's
+    vertices. dropped: cloud points left out of the walk. lifted: vertices raised to pass over a crossing."""
+
+    order: np.ndarray
+    nodes: np.ndarray
+    dropped: int
+    lifted: int
+
+
+def order_along_curve(points: np.ndarray, *, spacing: float, turn_weight: float = 2.0) -> np.ndarray:
+    """(K,) indices of (M, 3) points along the curve they sample, starting at one end.
+
+    spacing: the points' typical spacing (the voxel size). The walk steps at most 3 spacings (it must jump over
+    a crossing's points the first pass took); points within a spacing of where it stands are absorbed (left
+    out: side-by-side voxels of one stretch of rope). A step to q from c costs |q - c| * (1 + turn_weight *
+    (1 - cos a)), a the angle between q - c and the heading over the last spacing walked; steps turning back by
+    more than 90 degrees are not taken.
+    """
+    pts = check_points("points", points, min_points=2)
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    # Coincident points would be missing edges in the sparse MST input: separate them by a negligible amount.
+    tree = minimum_spanning_tree(np.where(dist > 0, dist, 1e-12) * ~np.eye(len(pts), dtype=bool))
+    hops = shortest_path(tree, directed=False)
+    start = int(np.argmax(hops[int(np.argmax(hops[0]))]))
+    order = [start]
+    visited = np.zeros(len(pts), dtype=bool)
+    while True:
+        c = order[-1]
+        visited |= dist[c] < spacing
+        d = dist[c]
+        ok = ~visited & (d <= 3.0 * spacing)
+        if not ok.any():
+            break
+        step = pts - pts[c]
+        back = next((k for k in reversed(order) if dist[c, k] >= spacing), None)
+        if back is None:
+            score = d
+        else:
+            heading = (pts[c] - pts[back]) / dist[c, back]
+            cos = (step @ heading) / np.maximum(d, 1e-12)
+            ok &= cos > 0.0
+            score = d * (1.0 + turn_weight * (1.0 - cos))
+        if not ok.any():
+            break
+        nxt = int(np.argmin(np.where(ok, score, np.inf)))
+        order.append(nxt)
+    return np.asarray(order)
+
+
+def fit_rope(
+    points: np.ndarray,
+    *,
+    n_vertices: int,
+    length: float,
+    radius: float,
+    table_height: float,
+    spacing: float,
+    min_coverage: float = 0.85,
+) -> RopeFit:
+    """(V, 3) rope vertices along the (M, 3) cloud.
+
+    length: the rope's length. spacing: the cloud's point spacing (the voxel size). The cloud counts as not one
+    curve, and is rejected, when a point lies farther than 2 spacings from the walked path (a second piece, a
+    branch, a gap) or the path covers less than `min_coverage` of the rope's length (the walk cut a corner: in a
+    tight knot's tangle of crossings it often does).
+    """
+    pts = check_points("points", points, min_points=3)
+    order = order_along_curve(pts, spacing=spacing)
+    if len(order) < 3:
+        raise InvalidInputError(f"cloud: not one curve: the walk along it stopped after {len(order)} points")
+    far = _distance_to_polyline(pts, pts[order]) > 2.0 * spacing
+    if far.any():
+        raise InvalidInputError(
+            f"cloud: not one curve: {int(far.sum())} of {len(pts)} points lie farther than {2.0 * spacing:.3f} m "
+            "from the path walked along the rope from one end (a gap, a branch or a second object?)"
+        )
+    walked = polyline_length(pts[order])
+    if walked < min_coverage * length:
+        raise InvalidInputError(
+            f"cloud: not one curve of the rope's length: the path walked along it is {walked:.3f} m of the rope's "
+            f"{length:.3f} m (at least {min_coverage:.0%} expected)"
+        )
+    dropped = len(pts) - len(order)
+    path = pts[order]
+    smooth = path.copy()
+    smooth[1:-1] = (path[:-2] + path[1:-1] + path[2:]) / 3.0
+    nodes = resample_polyline(smooth, n_vertices)
+    nodes, lifted = _lift_crossings(nodes, radius=radius, table_height=table_height)
+    return RopeFit(order, nodes, dropped, lifted)
+
+
+def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """(M,) distance of each of (M, 3) points to the (K, 3) polyline."""
+    a, ab = nodes[:-1], np.diff(nodes, axis=0)
+    t = np.einsum("mkd,kd->mk", points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-18)
+    closest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.linalg.norm(points[:, None] - closest, axis=-1).min(axis=1)
+
+
+def _lift_crossings(nodes: np.ndarray, *, radius: float, table_height: float) -> tuple[np.ndarray, int]:
+    """Vertices of two strands closer than a rope diameter in plan view, far apart along the rope: the higher
+    strand's go to a diameter above the lower's, so the rope does not start interpenetrating itself."""
+    out = nodes.copy()
+    n = len(nodes)
+    xy = nodes[:, :2]
+    plan = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    spacing = float(np.linalg.norm(np.diff(nodes, axis=0), axis=1).mean())
+    apart = np.abs(np.arange(n)[:, None] - np.arange(n)[None]) * spacing > 6.0 * radius
+    close = (plan < 2.0 * radius) & apart
+    lifted = np.zeros(n, dtype=bool)
+    for i, j in zip(*np.nonzero(np.triu(close)), strict=True):
+        hi, lo = (i, j) if nodes[i, 2] >= nodes[j, 2] else (j, i)
+        floor = max(nodes[lo, 2], table_height + radius)
+        if out[hi, 2] < floor + 2.0 * radius:
+            out[hi, 2] = floor + 2.0 * radius
+            lifted[hi] = True
+    return out, int(lifted.sum())
