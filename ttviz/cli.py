@@ -39,6 +39,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.sim import BenchSimConfig
     from ttviz.demos_cli import DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
     from ttviz.engine.config import RunConfig
+    from ttviz.scan.command import TransferConfig
 
     return {
         "demos": {
@@ -48,6 +49,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
         "tasks": {"generate": Command(TasksGenerateConfig, "ttviz.demos_cli:run_tasks_generate", "SPEC §6 states")},
         "view": Command(ViewConfig, "ttviz.app.app:main", "inspection app (viser): registrations, warps, rollouts"),
         "figure": {"fig4": Command(FigureFig4Config, "ttviz.app.figure:main", "the paper's Fig. 4, four warps (PNG)")},
+        "transfer": Command(TransferConfig, "ttviz.scan.command:main", "scan file in, warped trajectory file out"),
         "run": Command(RunConfig, "ttviz.engine.runner:main", "the paper's experiment: bootstrap, evaluate, summarise"),
         "bench": {
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),

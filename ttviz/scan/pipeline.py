@@ -94,7 +94,7 @@ def fit_rope_to_cloud(points: np.ndarray, rope_config: Any) -> RopeFit:
     )
 
 
-def simulate(
+def execute_on_rope(
     world: Any, rope_nodes: np.ndarray, trajectory: Trajectory, *, record_fps: float | None = None
 ) -> tuple[Simulation, Any]:
     """Lay the rope along `rope_nodes` (V, 3), execute the trajectory, settle, check the knot.

@@ -1,7 +1,7 @@
 """A rope laid along a cloud: order the cloud's points along the curve, resample to the rope's vertex count.
 
-Ordering (numpy/scipy only): the walk starts at one end of the minimum spanning tree's longest path (an end of
-the rope) and repeatedly steps to the nearest unvisited point ahead, nearness discounted by the turn it takes,
+Ordering (numpy only): a walk starts at a point whose neighbours all lie to one side (an end of the rope)
+and repeatedly steps to the nearest unvisited point ahead, nearness discounted by the turn it takes,
 so at a self-crossing it goes straight on instead of turning into the other strand; it may jump over the points
 the first pass through a crossing already took. Points never reached (voxels beside the ones walked through) are
 dropped; a cloud with points far from the walked path is not one curve and is rejected. The ordered points are smoothed
@@ -15,7 +15,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points, polyline_length, resample_polyline
@@ -32,21 +31,33 @@ class RopeFit:
     lifted: int
 
 
-def order_along_curve(points: np.ndarray, *, spacing: float, turn_weight: float = 2.0) -> np.ndarray:
+def order_along_curve(points: np.ndarray, *, spacing: float, turn_weight: float = 4.0, n_starts: int = 6) -> np.ndarray:
     """(K,) indices of (M, 3) points along the curve they sample, starting at one end.
 
     spacing: the points' typical spacing (the voxel size). The walk steps at most 3 spacings (it must jump over
     a crossing's points the first pass took); points within a spacing of where it stands are absorbed (left
     out: side-by-side voxels of one stretch of rope). A step to q from c costs |q - c| * (1 + turn_weight *
     (1 - cos a)), a the angle between q - c and the heading over the last spacing walked; steps turning back by
-    more than 90 degrees are not taken.
+    more than 90 degrees are not taken. Walks start from the `n_starts` most end-like points (neighbours all to
+    one side) and the one leaving the fewest points far from its path wins, then the longest.
     """
     pts = check_points("points", points, min_points=2)
     dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
-    # Coincident points would be missing edges in the sparse MST input: separate them by a negligible amount.
-    tree = minimum_spanning_tree(np.where(dist > 0, dist, 1e-12) * ~np.eye(len(pts), dtype=bool))
-    hops = shortest_path(tree, directed=False)
-    start = int(np.argmax(hops[int(np.argmax(hops[0]))]))
+    near = (dist < 2.0 * spacing) & (dist > 0)
+    unit = (pts[None] - pts[:, None]) / np.maximum(dist, 1e-12)[..., None]
+    one_sided = np.linalg.norm((unit * near[..., None]).sum(1), axis=1) / np.maximum(near.sum(1), 1)
+    best: tuple[int, float, np.ndarray] | None = None
+    for start in np.argsort(-one_sided, kind="stable")[:n_starts]:
+        order = _walk(pts, dist, int(start), spacing, turn_weight)
+        missed = int((_distance_to_polyline(pts, pts[order]) > 2.0 * spacing).sum()) if len(order) > 1 else len(pts)
+        walked = polyline_length(pts[order])
+        if best is None or (missed, -walked) < (best[0], -best[1]):
+            best = (missed, walked, order)
+    assert best is not None
+    return best[2]
+
+
+def _walk(pts: np.ndarray, dist: np.ndarray, start: int, spacing: float, turn_weight: float) -> np.ndarray:
     order = [start]
     visited = np.zeros(len(pts), dtype=bool)
     while True:
@@ -54,22 +65,17 @@ def order_along_curve(points: np.ndarray, *, spacing: float, turn_weight: float 
         visited |= dist[c] < spacing
         d = dist[c]
         ok = ~visited & (d <= 3.0 * spacing)
-        if not ok.any():
-            break
-        step = pts - pts[c]
         back = next((k for k in reversed(order) if dist[c, k] >= spacing), None)
         if back is None:
             score = d
         else:
             heading = (pts[c] - pts[back]) / dist[c, back]
-            cos = (step @ heading) / np.maximum(d, 1e-12)
+            cos = ((pts - pts[c]) @ heading) / np.maximum(d, 1e-12)
             ok &= cos > 0.0
             score = d * (1.0 + turn_weight * (1.0 - cos))
         if not ok.any():
-            break
-        nxt = int(np.argmin(np.where(ok, score, np.inf)))
-        order.append(nxt)
-    return np.asarray(order)
+            return np.asarray(order)
+        order.append(int(np.argmin(np.where(ok, score, np.inf))))
 
 
 def fit_rope(
