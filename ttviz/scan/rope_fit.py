@@ -117,7 +117,17 @@ def fit_rope(
     smooth[1:-1] = (path[:-2] + path[1:-1] + path[2:]) / 3.0
     nodes = resample_polyline(smooth, n_vertices)
     nodes, lifted = _lift_crossings(nodes, radius=radius, table_height=table_height)
-    return RopeFit(order, nodes, dropped, lifted)
+    # Points a diameter above the table lie on a strand crossing over another: the fit must cross there too.
+    stacked = pts[pts[:, 2] > table_height + 2.5 * radius, :2]
+    if len(stacked):
+        gap = np.linalg.norm(stacked[:, None] - nodes[lifted][None, :, :2], axis=-1).min(axis=1, initial=np.inf)
+        unexplained = int((gap > 2.0 * spacing).sum())
+        if unexplained:
+            raise InvalidInputError(
+                f"cloud: {unexplained} points show the rope lying on itself where the fitted rope does not cross "
+                "itself (a knot or a tangle the ordering cannot follow)"
+            )
+    return RopeFit(order, nodes, dropped, int(lifted.sum()))
 
 
 def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
@@ -128,9 +138,10 @@ def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     return np.linalg.norm(points[:, None] - closest, axis=-1).min(axis=1)
 
 
-def _lift_crossings(nodes: np.ndarray, *, radius: float, table_height: float) -> tuple[np.ndarray, int]:
+def _lift_crossings(nodes: np.ndarray, *, radius: float, table_height: float) -> tuple[np.ndarray, np.ndarray]:
     """Vertices of two strands closer than a rope diameter in plan view, far apart along the rope: the higher
-    strand's go to a diameter above the lower's, so the rope does not start interpenetrating itself."""
+    strand's go to a diameter above the lower's, so the rope does not start interpenetrating itself. Returns the
+    vertices and which of them (V,) bool were lifted."""
     out = nodes.copy()
     n = len(nodes)
     xy = nodes[:, :2]
@@ -145,4 +156,4 @@ def _lift_crossings(nodes: np.ndarray, *, radius: float, table_height: float) ->
         if out[hi, 2] < floor + 2.0 * radius:
             out[hi, 2] = floor + 2.0 * radius
             lifted[hi] = True
-    return out, int(lifted.sum())
+    return out, lifted

@@ -1,0 +1,165 @@
+"""Scan transfer: a saved observation gives the attempt's own choice and trajectory; ropes fitted to clouds;
+`ttviz transfer` end to end (file, recording, simulated knot)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ttviz import cli
+from ttviz.app.config import DEFAULT_LIBRARY
+from ttviz.engine.attempt import AttemptIdentity, run_attempt
+from ttviz.engine.presets import VARIANTS
+from ttviz.errors import InvalidInputError
+from ttviz.geometry import arc_fractions
+from ttviz.library import Library, load_library
+from ttviz.scan.clouds import ObservationDensity, load_test_cloud, save_cloud
+from ttviz.scan.pipeline import library_rope_config, transfer_to_cloud
+from ttviz.scan.rope_fit import fit_rope, order_along_curve
+from ttviz.scan.trajectory_file import load_trajectory_file
+
+
+@pytest.fixture(scope="module")
+def library() -> Library:
+    return load_library(DEFAULT_LIBRARY)
+
+
+@pytest.fixture(scope="module")
+def small_library(library: Library) -> Library:
+    """The first four demonstrations (12 entries): selection over them takes a fraction of a second."""
+    return Library(library.entries[:12], library.demos[:4], library.meta)
+
+
+class _ObserveOnly:
+    """A rope world whose execution is refused, so an attempt stops after selection and transfer."""
+
+    def __init__(self, world: object) -> None:
+        self._world = world
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._world, name)
+
+    def execute(self, trajectory: object, **_: object) -> object:
+        raise InvalidInputError("execution skipped by the test")
+
+
+@pytest.mark.parametrize("suffix", [".pcd", ".ply"])
+def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path, small_library, suffix):
+    from ttviz.sim import RopeWorld
+    from ttviz.tasks import load_tasks
+
+    rope_config = library_rope_config(small_library)
+    world = RopeWorld(rope_config)
+    nodes = load_tasks(Path(DEFAULT_LIBRARY).parents[1] / "tasks" / "eval.npz").initial_nodes[3]
+    policy = VARIANTS["iterated"]
+    identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
+    record = run_attempt(_ObserveOnly(world), small_library, nodes, policy, (7, 3), identity=identity, max_steps=1)
+    step = record.steps[0]
+    assert step.status == "invalid_transfer"  # the proxy refused to execute: selection and transfer ran
+    path = tmp_path / f"observed{suffix}"
+    save_cloud(path, record.payload[0].cloud)
+
+    cloud = load_test_cloud(path, ObservationDensity.of(rope_config))
+    assert np.array_equal(cloud.points, record.payload[0].cloud)
+    result = transfer_to_cloud(small_library, cloud.points, policy, k=len(step.top))
+    assert result.chosen == step.chosen
+    assert result.top == step.top
+    assert result.transfer.reg_cost == step.reg_cost
+    for g in ("left", "right"):
+        ours, theirs = result.transfer.trajectory.gripper(g), step.trajectory.gripper(g)
+        assert np.array_equal(ours.T_world_tool, theirs.T_world_tool)
+        assert np.array_equal(ours.opening, theirs.opening)
+
+
+def _loop_curve(n: int = 600) -> tuple[np.ndarray, int, int]:
+    """(n, 3) points of a rope with one loop, and the indices of its two points over the crossing in plan view:
+    the strand of the first lies a rope diameter (16 mm) above the second there."""
+    t = np.linspace(0, 1, n)
+    xy = np.stack([0.6 * (t - 0.5) + 0.15 * np.sin(2 * np.pi * t), 0.15 * (1 - np.cos(2 * np.pi * t))], axis=1)
+    plan = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    far = np.abs(t[:, None] - t[None]) > 0.2
+    i, j = sorted(np.unravel_index(np.argmin(np.where(far, plan, np.inf)), plan.shape))
+    z = 0.008 + 0.016 * np.exp(-(((t - t[i]) / 0.03) ** 2))
+    return np.concatenate([xy, z[:, None]], axis=1), int(i), int(j)
+
+
+def _length(pts: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+
+def test_ordering_follows_the_rope_through_its_crossing():
+    pts, _, _ = _loop_curve()
+    sample = np.sort(np.random.default_rng(0).permutation(len(pts))[:200])
+    order = order_along_curve(pts[sample], spacing=0.025)
+    along = sample[order] if sample[order][0] < sample[order][-1] else sample[order][::-1]
+    assert along[0] < 0.05 * len(pts) and along[-1] > 0.95 * len(pts)
+    assert np.all(np.diff(along) > 0), "the walk must not turn into the other strand at the crossing"
+
+
+def test_fitted_rope_keeps_the_crossing_the_cloud_shows():
+    pts, i, j = _loop_curve()
+    fit = fit_rope(pts, n_vertices=51, length=_length(pts), radius=0.008, table_height=0.0, spacing=0.025)
+    assert fit.lifted >= 1
+    frac = arc_fractions(fit.nodes, pts)
+    cross = arc_fractions(pts[[i, j]], pts)
+    if frac[0] > frac[-1]:
+        frac = frac[::-1]
+        nodes = fit.nodes[::-1]
+    else:
+        nodes = fit.nodes
+    assert np.all(np.diff(frac) > 0)
+    over = np.abs(frac - cross[0]) < 0.03
+    under = np.abs(frac - cross[1]) < 0.03
+    assert over.any() and under.any()
+    assert nodes[over, 2].max() >= nodes[under, 2].max() + 2 * 0.008 - 1e-9
+
+
+def test_clouds_that_are_not_one_rope_are_rejected():
+    s = np.linspace(0, 1, 60)
+    two = np.concatenate([np.stack([s * 0.4, 0 * s, 0 * s + 0.008], 1), np.stack([s * 0.4, 0 * s + 0.3, 0 * s], 1)])
+    with pytest.raises(InvalidInputError, match=r"not one curve: .* points lie farther"):
+        fit_rope(two, n_vertices=51, length=0.8, radius=0.008, table_height=0.0, spacing=0.025)
+    short = np.stack([s * 0.4, 0 * s, 0 * s + 0.008], 1)
+    with pytest.raises(InvalidInputError, match=r"walked along it is 0\.3\d\d m of the rope's 1\.000 m"):
+        fit_rope(short, n_vertices=51, length=1.0, radius=0.008, table_height=0.0, spacing=0.025)
+    # Raised points (a strand on top of another) where the ordered path does not cross itself: a tangle.
+    bump = np.stack([s, 0 * s, 0.008 + 0.03 * (np.abs(s - 0.5) < 0.05)], 1)
+    with pytest.raises(InvalidInputError, match="lying on itself where the fitted rope does not cross"):
+        fit_rope(bump, n_vertices=51, length=1.0, radius=0.008, table_height=0.0, spacing=0.025)
+
+
+@pytest.mark.slow
+def test_transfer_command_simulates_a_knot_from_a_scanned_loop(tmp_path, library, capsys):
+    """The loop state of a demonstration, scanned densely with a table under it: the library's loop-step entry is
+    chosen, and its warped trajectory ties the knot on the rope fitted to the scan."""
+    from ttviz.sim import RopeWorld
+    from ttviz.sim.observe import surface_points
+
+    world = RopeWorld(library_rope_config(library))
+    world.reset(library.get("demo02.step1").nodes)
+    rng = np.random.default_rng(11)
+    rope = surface_points(world.rope_nodes(), 0.008, rng, samples=20000, noise=0.001)
+    table = rng.uniform([-0.8, -0.6, -0.003], [0.8, 0.6, 0.001], (20000, 3))
+    scan = tmp_path / "scan.pcd"
+    save_cloud(scan, np.concatenate([rope, table]) * 1000.0)
+    out, rrd = tmp_path / "traj.json", tmp_path / "t.rrd"
+    args = ["transfer", "--cloud", str(scan), "--units", "mm", "--min-height", "0.004", "--simulate"]
+    assert cli.main([*args, "--out", str(out), "--rrd", str(rrd)]) == 0
+    printed = capsys.readouterr().out
+    assert "KNOT (overhand)" in printed
+    doc = load_trajectory_file(out)
+    assert doc.chosen == "demo02.step1" and doc.simulation is not None and doc.simulation.knot
+    assert doc.n_read == 40000 and len(doc.trajectory) == len(library.get("demo02.step1").trajectory)
+    assert json.loads(out.read_text())["settings"]["cloud"] == {"units": "mm", "crop": None, "min_height": 0.004}
+    assert rrd.stat().st_size > 10_000
+
+
+def test_transfer_command_rejects_a_bad_file_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "scan.xyz"
+    bad.write_text("1 2 nan\n3 4 5\n")
+    assert cli.main(["transfer", "--cloud", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"ttviz: error: {bad}: 1 of 2 points are NaN or inf")
