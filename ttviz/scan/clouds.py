@@ -43,22 +43,35 @@ MIN_POINTS = 10
 def read_cloud(path: str | os.PathLike[str]) -> np.ndarray:
     """(N, 3) float64 points of a cloud file, as stored (no unit conversion, non-finite rows kept)."""
     path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in CLOUD_SUFFIXES:
-        raise FileFormatError(f"{path}: unknown cloud file type {suffix!r}; expected one of {_SUFFIX_LIST}")
+    _check_suffix(path)
     if not path.is_file():
         raise FileFormatError(f"{path}: no such file")
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise FileFormatError(f"{path}: unreadable ({exc.strerror})") from exc
-    reader = {".ply": _read_ply, ".pcd": _read_pcd, ".npy": _read_npy, ".npz": _read_npz}.get(suffix, _read_text)
+    return parse_cloud(path, data)
+
+
+def parse_cloud(name: str | os.PathLike[str], data: bytes) -> np.ndarray:
+    """`read_cloud` of bytes already in memory (an upload); `name`'s suffix gives the format."""
+    path = Path(name)
+    reader = {".ply": _read_ply, ".pcd": _read_pcd, ".npy": _read_npy, ".npz": _read_npz}.get(
+        _check_suffix(path), _read_text
+    )
     points = reader(path, data)
     if points.ndim != 2 or points.shape[1] != 3:
         raise FileFormatError(f"{path}: expected an (N, 3) array of x y z points, got shape {points.shape}")
     if len(points) == 0:
         raise FileFormatError(f"{path}: the cloud is empty (0 points)")
     return points.astype(np.float64)
+
+
+def _check_suffix(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix not in CLOUD_SUFFIXES:
+        raise FileFormatError(f"{path}: unknown cloud file type {suffix!r}; expected one of {_SUFFIX_LIST}")
+    return suffix
 
 
 def _read_ply(path: Path, data: bytes) -> np.ndarray:
