@@ -20,6 +20,7 @@ from ttviz.scan.clouds import ObservationDensity, load_test_cloud, save_cloud
 from ttviz.scan.pipeline import library_rope_config, transfer_to_cloud
 from ttviz.scan.rope_fit import fit_rope, order_along_curve
 from ttviz.scan.trajectory_file import load_trajectory_file
+from ttviz.scan.upload import scan_scene, trajectory_download
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +155,30 @@ def test_transfer_command_simulates_a_knot_from_a_scanned_loop(tmp_path, library
     assert doc.chosen == "demo02.step1" and doc.simulation is not None and doc.simulation.knot
     assert doc.n_read == 40000 and len(doc.trajectory) == len(library.get("demo02.step1").trajectory)
     assert json.loads(out.read_text())["settings"]["cloud"] == {"units": "mm", "crop": None, "min_height": 0.004}
-    assert rrd.stat().st_size > 10_000
+    from rerun.chunk import RrdReader
+
+    entities = {c.entity_path for c in RrdReader(str(rrd)).stream().to_chunks()}
+    expected = {"/scan/cloud", "/scan/chosen_cloud", "/scan/warped_cloud", "/scan/warp_grid", "/scan/fitted_rope",
+                "/scan/trajectory/left", "/scan/trajectory/right", "/sim/rope", "/scan/verdict"}  # fmt: skip
+    assert expected <= entities, expected - entities
+
+
+def test_app_download_is_the_file_the_command_writes(tmp_path, small_library, capsys):
+    from ttviz.library import save_library
+
+    lib_dir = tmp_path / "lib"
+    save_library(small_library, lib_dir)
+    scan = tmp_path / "loop.ply"
+    save_cloud(scan, small_library.get("demo01.step1").cloud + np.array([0.02, -0.01, 0.0]))
+    out = tmp_path / "loop.json"
+    assert cli.main(["transfer", "--cloud", str(scan), "--library", str(lib_dir), "--out", str(out)]) == 0
+    assert "chosen demo01.step1" in capsys.readouterr().out
+    library = load_library(lib_dir)
+    scene = scan_scene(str(scan), scan.read_bytes(), library)
+    assert scene.nodes is not None and scene.fit_error is None and scene.nodes.shape == (51, 3)
+    name, data = trajectory_download(library, scene, library_info=json.loads(out.read_text())["library"])
+    assert name == "loop.trajectory.json"
+    assert data == out.read_bytes()
 
 
 def test_transfer_command_rejects_a_bad_file_in_one_line(tmp_path, capsys):
