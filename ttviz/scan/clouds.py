@@ -17,6 +17,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,6 +125,14 @@ def _read_text(path: Path, data: bytes) -> np.ndarray:
         text = data.decode()
     except UnicodeDecodeError as exc:
         raise FileFormatError(f"{path}: expected a text file of x y z rows, found binary data") from exc
+    try:  # numpy's C parser first; the line-by-line pass below only finds what is wrong
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported as empty below
+            table = np.loadtxt(io.StringIO(text.replace(",", " ")), comments="#", ndmin=2, dtype=np.float64)
+        if table.shape[1] >= 3 or table.size == 0:
+            return table[:, :3].reshape(-1, 3)
+    except ValueError:
+        pass
     rows = []
     for lineno, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
@@ -250,8 +259,12 @@ def _lzf_decompress(path: Path, src: bytes, size: int) -> bytes:
         i += 1
         if ref < 0 or i > n:
             raise FileFormatError(f"{path}: PCD binary_compressed data: corrupt LZF stream")
-        for k in range(length + 2):  # back references may overlap what they produce
-            out.append(out[ref + k])
+        length += 2
+        if ref + length <= len(out):
+            out += out[ref : ref + length]
+        else:  # an overlapping reference repeats what it is producing
+            for k in range(length):
+                out.append(out[ref + k])
     if len(out) != size:
         raise FileFormatError(f"{path}: PCD binary_compressed data: expected {size} bytes, decompressed {len(out)}")
     return bytes(out)

@@ -20,7 +20,7 @@ from ttviz.engine.policies import choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.transfer import Transfer, transfer
 from ttviz.library import Library
-from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, tps_rpm_bij
+from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs, tps_rpm_bij
 from ttviz.registration.transfer import Warp
 from ttviz.scan.rope_fit import RopeFit, fit_rope
 from ttviz.scan.trajectory_file import Simulation
@@ -62,8 +62,6 @@ def transfer_to_cloud(
 ) -> CloudTransfer:
     """Select over `library` for the (M, 3) test cloud and warp the chosen entry's trajectory onto it.
     The policy is used greedily (exploration needs a training history a scan does not have)."""
-    from ttviz.registration import registration_costs
-
     clouds, roots, is_original = library_table(library)
     costs = np.asarray(registration_costs(clouds, cloud, selection), dtype=np.float64)
     # Greedy choices never draw from the generator; it is only the argument `choose` requires.
