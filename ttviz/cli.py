@@ -36,6 +36,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.knots import BenchKnotsConfig
     from ttviz.bench.registration import BenchRegistrationConfig
     from ttviz.bench.rollout import BenchRolloutConfig
+    from ttviz.bench.ropefit import BenchRopeFitConfig
     from ttviz.bench.sim import BenchSimConfig
     from ttviz.demos_cli import DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
     from ttviz.engine.config import RunConfig
@@ -55,6 +56,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),
             "sim": Command(BenchSimConfig, "ttviz.bench.sim:main", "rope simulator steps/s and real-time factor"),
             "rollout": Command(BenchRolloutConfig, "ttviz.bench.rollout:main", "attempts per hour, 1 and 2 workers"),
+            "ropefit": Command(BenchRopeFitConfig, "ttviz.bench.ropefit:main", "ropes fitted to clouds: right/wrong"),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
             ),
