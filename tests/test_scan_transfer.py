@@ -103,7 +103,7 @@ def test_ordering_follows_the_rope_through_its_crossing():
 def test_fitted_rope_keeps_the_crossing_the_cloud_shows():
     pts, i, j = _loop_curve()
     fit = fit_rope(pts, n_vertices=51, length=_length(pts), radius=0.008, table_height=0.0, spacing=0.025)
-    assert fit.lifted >= 1
+    assert fit.crossings == 1
     frac = arc_fractions(fit.nodes, pts)
     cross = arc_fractions(pts[[i, j]], pts)
     if frac[0] > frac[-1]:

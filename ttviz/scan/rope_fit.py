@@ -23,15 +23,15 @@ from ttviz.geometry import check_points, polyline_length, resample_polyline
 @dataclass(frozen=True)
 class RopeFit:
     """order: (K,) indices of the cloud points the walk visited, along the rope. nodes: (V, 3) the rope's
-    vertices. dropped: cloud points left out of the walk. lifted: vertices raised to pass over a crossing."""
+    vertices. dropped: cloud points left out of the walk. crossings: where the rope crosses itself in plan view."""
 
     order: np.ndarray
     nodes: np.ndarray
     dropped: int
-    lifted: int
+    crossings: int
 
 
-def order_along_curve(points: np.ndarray, *, spacing: float, turn_weight: float = 4.0, n_starts: int = 6) -> np.ndarray:
+def order_along_curve(points: np.ndarray, *, spacing: float, turn_weight: float = 8.0, n_starts: int = 6) -> np.ndarray:
     """(K,) indices of (M, 3) points along the curve they sample, starting at one end.
 
     spacing: the points' typical spacing (the voxel size). The walk steps at most 3 spacings (it must jump over
@@ -116,18 +116,18 @@ def fit_rope(
     smooth = path.copy()
     smooth[1:-1] = (path[:-2] + path[1:-1] + path[2:]) / 3.0
     nodes = resample_polyline(smooth, n_vertices)
-    nodes, lifted = _lift_crossings(nodes, radius=radius, table_height=table_height)
+    nodes, over, n_crossings = _lift_crossings(nodes, radius=radius, table_height=table_height)
     # Points a diameter above the table lie on a strand crossing over another: the fit must cross there too.
     stacked = pts[pts[:, 2] > table_height + 2.5 * radius, :2]
     if len(stacked):
-        gap = np.linalg.norm(stacked[:, None] - nodes[lifted][None, :, :2], axis=-1).min(axis=1, initial=np.inf)
+        gap = np.linalg.norm(stacked[:, None] - nodes[over][None, :, :2], axis=-1).min(axis=1, initial=np.inf)
         unexplained = int((gap > 2.0 * spacing).sum())
         if unexplained:
             raise InvalidInputError(
                 f"cloud: {unexplained} points show the rope lying on itself where the fitted rope does not cross "
                 "itself (a knot or a tangle the ordering cannot follow)"
             )
-    return RopeFit(order, nodes, dropped, int(lifted.sum()))
+    return RopeFit(order, nodes, dropped, n_crossings)
 
 
 def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
@@ -138,22 +138,28 @@ def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     return np.linalg.norm(points[:, None] - closest, axis=-1).min(axis=1)
 
 
-def _lift_crossings(nodes: np.ndarray, *, radius: float, table_height: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices of two strands closer than a rope diameter in plan view, far apart along the rope: the higher
-    strand's go to a diameter above the lower's, so the rope does not start interpenetrating itself. Returns the
-    vertices and which of them (V,) bool were lifted."""
+def _lift_crossings(nodes: np.ndarray, *, radius: float, table_height: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Where two segments cross in plan view, the higher one's vertices go at least a diameter above the lower
+    one, so the rope does not start interpenetrating itself. Returns the vertices, which of them (V,) bool are on
+    top at a crossing, and the number of crossings."""
     out = nodes.copy()
     n = len(nodes)
-    xy = nodes[:, :2]
-    plan = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-    spacing = float(np.linalg.norm(np.diff(nodes, axis=0), axis=1).mean())
-    apart = np.abs(np.arange(n)[:, None] - np.arange(n)[None]) * spacing > 6.0 * radius
-    close = (plan < 2.0 * radius) & apart
-    lifted = np.zeros(n, dtype=bool)
-    for i, j in zip(*np.nonzero(np.triu(close)), strict=True):
-        hi, lo = (i, j) if nodes[i, 2] >= nodes[j, 2] else (j, i)
-        floor = max(nodes[lo, 2], table_height + radius)
-        if out[hi, 2] < floor + 2.0 * radius:
-            out[hi, 2] = floor + 2.0 * radius
-            lifted[hi] = True
-    return out, lifted
+    a, d = nodes[:-1, :2], np.diff(nodes[:, :2], axis=0)
+    # Segment k at parameter u in [0, 1] meets segment l at v in [0, 1]: a_k + u d_k = a_l + v d_l.
+    cross = d[:, None, 0] * d[None, :, 1] - d[:, None, 1] * d[None, :, 0]
+    diff = a[None] - a[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (diff[..., 0] * d[None, :, 1] - diff[..., 1] * d[None, :, 0]) / cross
+        v = (diff[..., 0] * d[:, None, 1] - diff[..., 1] * d[:, None, 0]) / cross
+    k_idx = np.arange(n - 1)
+    apart = np.abs(k_idx[:, None] - k_idx[None]) > 1
+    hits = apart & (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
+    over = np.zeros(n, dtype=bool)
+    for k, m in zip(*np.nonzero(np.triu(hits)), strict=True):
+        zk = nodes[k, 2] + u[k, m] * (nodes[k + 1, 2] - nodes[k, 2])
+        zm = nodes[m, 2] + v[k, m] * (nodes[m + 1, 2] - nodes[m, 2])
+        hi, z_lo = (k, zm) if zk >= zm else (m, zk)
+        top = max(z_lo, table_height + radius) + 2.0 * radius
+        out[hi : hi + 2, 2] = np.maximum(out[hi : hi + 2, 2], top)
+        over[hi : hi + 2] = True
+    return out, over, int(np.triu(hits).sum())
