@@ -1,13 +1,14 @@
 """A rope laid along a cloud: order the cloud's points along the curve, resample to the rope's vertex count.
 
-Ordering (numpy only): a walk starts at a point whose neighbours all lie to one side (an end of the rope)
-and repeatedly steps to the nearest unvisited point ahead, nearness discounted by the turn it takes,
-so at a self-crossing it goes straight on instead of turning into the other strand; it may jump over the points
-the first pass through a crossing already took. Points never reached (voxels beside the ones walked through) are
-dropped; a cloud with points far from the walked path is not one curve and is rejected. The ordered points are smoothed
-with a 3-point moving average and resampled evenly in arc length. Where the curve crosses itself in plan view,
-the strand lying higher in the cloud is lifted over the other so the simulated rope starts with the crossing the
-scan shows.
+Ordering (numpy only): a walk starts at a point whose neighbours all lie to one side (an end of the rope) and
+repeatedly steps to the nearest unvisited point ahead, nearness discounted by the turn it takes, so at a
+self-crossing it goes straight on instead of turning into the other strand; it may jump over the points the first
+pass through a crossing already took. Points never reached (voxels beside the ones walked through) are dropped; a
+cloud with points far from the walked path, or a path much shorter than the rope, is not one curve and is
+rejected. The ordered points are smoothed with a 3-point moving average and resampled evenly in arc length. Where
+the curve crosses itself in plan view, the strand lying higher in the cloud is lifted over the other so the
+simulated rope starts with the crossing the scan shows; points lying a diameter above the table where the fit does
+not cross itself (a knot's tangle the walk could not follow) reject the cloud rather than simulate a wrong rope.
 """
 
 from __future__ import annotations
@@ -46,15 +47,14 @@ def order_along_curve(points: np.ndarray, *, spacing: float, turn_weight: float 
     near = (dist < 2.0 * spacing) & (dist > 0)
     unit = (pts[None] - pts[:, None]) / np.maximum(dist, 1e-12)[..., None]
     one_sided = np.linalg.norm((unit * near[..., None]).sum(1), axis=1) / np.maximum(near.sum(1), 1)
-    best: tuple[int, float, np.ndarray] | None = None
-    for start in np.argsort(-one_sided, kind="stable")[:n_starts]:
-        order = _walk(pts, dist, int(start), spacing, turn_weight)
-        missed = int((_distance_to_polyline(pts, pts[order]) > 2.0 * spacing).sum()) if len(order) > 1 else len(pts)
-        walked = polyline_length(pts[order])
-        if best is None or (missed, -walked) < (best[0], -best[1]):
-            best = (missed, walked, order)
-    assert best is not None
-    return best[2]
+    starts = np.argsort(-one_sided, kind="stable")[:n_starts]
+    walks = [_walk(pts, dist, int(start), spacing, turn_weight) for start in starts]
+
+    def rank(order: np.ndarray) -> tuple[int, float]:
+        far = _distance_to_polyline(pts, pts[order]) > 2.0 * spacing if len(order) > 1 else np.ones(len(pts))
+        return int(far.sum()), -polyline_length(pts[order])
+
+    return min(walks, key=rank)
 
 
 def _walk(pts: np.ndarray, dist: np.ndarray, start: int, spacing: float, turn_weight: float) -> np.ndarray:
