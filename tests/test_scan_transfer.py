@@ -187,3 +187,18 @@ def test_transfer_command_rejects_a_bad_file_in_one_line(tmp_path, capsys):
     assert cli.main(["transfer", "--cloud", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"ttviz: error: {bad}: 1 of 2 points are NaN or inf")
+
+
+def test_a_scan_no_rope_fits_still_gets_its_trajectory_file(tmp_path, small_library, capsys):
+    from ttviz.library import save_library
+
+    lib_dir = tmp_path / "lib"
+    save_library(small_library, lib_dir)
+    scan = tmp_path / "knot.npy"
+    save_cloud(scan, small_library.get("demo00.step2").cloud)  # a tied knot: its crossings defeat the ordering
+    out = tmp_path / "knot.json"
+    assert cli.main(["transfer", "--cloud", str(scan), "--library", str(lib_dir), "--out", str(out), "--simulate"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"ttviz: error: {scan}: not simulated: cloud: ")
+    doc = load_trajectory_file(out)
+    assert doc.simulation is None and doc.chosen == "demo00.step2"

@@ -107,4 +107,7 @@ def main(config: TransferConfig) -> int:
     out = default_out(config.cloud) if config.out is None else config.out
     save_trajectory_file(out, doc)
     print(f"wrote {out}" + (f" and {config.rrd}" if config.rrd is not None else ""))
+    if outcome.not_simulated is not None:
+        print(f"ttviz: error: {outcome.not_simulated}", file=sys.stderr)
+        return 1
     return 0

@@ -30,11 +30,13 @@ from ttviz.scan.trajectory_file import TrajectoryDocument
 @dataclass(frozen=True, eq=False)
 class ScanOutcome:
     """document: what the trajectory file holds. result: the selection and transfer. fit: the rope fitted to the
-    cloud (only when simulated)."""
+    cloud (when simulated). not_simulated: why a simulation that was asked for did not run (no rope fits the
+    cloud, or the fitted rope does not lie on the table)."""
 
     document: TrajectoryDocument
     result: CloudTransfer
     fit: RopeFit | None
+    not_simulated: str | None = None
 
 
 def make_document(
@@ -96,19 +98,18 @@ def run_scan_transfer(
     with tqdm(total=stages, desc="transfer", unit="stage", disable=not progress) as bar:
         result = transfer_to_cloud(library, cloud.points, policy, selection=selection, execution=execution, k=k)
         bar.update()
-        fit = frames = verdict = None
+        fit = frames = verdict = not_simulated = None
         if simulate:
             from ttviz.sim import RopeWorld
 
             rope_config = library_rope_config(library)
-            try:
-                fit = fit_rope_to_cloud(cloud.points, rope_config)
-            except InvalidInputError as exc:
-                raise InvalidInputError(f"{cloud.source}: no rope to simulate on: {exc}") from exc
             world = RopeWorld(rope_config)
             try:
+                fit = fit_rope_to_cloud(cloud.points, rope_config)
                 record_fps = 10.0 if rrd is not None else None
                 verdict, frames = execute_on_rope(world, fit.nodes, result.transfer.trajectory, record_fps=record_fps)
+            except InvalidInputError as exc:  # the trajectory is still worth writing: say why it was not simulated
+                not_simulated = f"{cloud.source}: not simulated: {exc}"
             finally:
                 world.close()
             bar.update()
@@ -137,4 +138,4 @@ def run_scan_transfer(
                 frames=frames,
             )
             bar.update()
-    return ScanOutcome(doc, result, fit)
+    return ScanOutcome(doc, result, fit, not_simulated)
