@@ -4,13 +4,12 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ttviz import cli
-from ttviz.app.config import DEFAULT_LIBRARY
+from ttviz.assets import default_eval_tasks, default_library
 from ttviz.engine.attempt import AttemptIdentity, run_attempt
 from ttviz.engine.presets import VARIANTS
 from ttviz.errors import InvalidInputError
@@ -25,7 +24,7 @@ from ttviz.scan.upload import scan_scene, trajectory_download
 
 @pytest.fixture(scope="module")
 def library() -> Library:
-    return load_library(DEFAULT_LIBRARY)
+    return load_library(default_library())
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +53,7 @@ def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path,
 
     rope_config = library_rope_config(small_library)
     world = RopeWorld(rope_config)
-    nodes = load_tasks(Path(DEFAULT_LIBRARY).parents[1] / "tasks" / "eval.npz").initial_nodes[3]
+    nodes = load_tasks(default_eval_tasks()).initial_nodes[3]
     policy = VARIANTS["iterated"]
     identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
     record = run_attempt(_ObserveOnly(world), small_library, nodes, policy, (7, 3), identity=identity, max_steps=1)

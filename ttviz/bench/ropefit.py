@@ -30,14 +30,14 @@ def main(config: BenchRopeFitConfig) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from ttviz.app.config import DEFAULT_LIBRARY
+    from ttviz.assets import default_library
     from ttviz.errors import InvalidInputError
     from ttviz.knots import crossings, knot_determinant
     from ttviz.library import load_library
     from ttviz.scan.pipeline import fit_rope_to_cloud, library_rope_config
     from ttviz.sim import RopeWorld
 
-    library = load_library(DEFAULT_LIBRARY if config.library is None else config.library)
+    library = load_library(default_library() if config.library is None else config.library)
     demos = library.demos if config.n_demos is None else library.demos[: config.n_demos]
     if not demos:
         raise InvalidInputError("n_demos: expected at least one demonstration")

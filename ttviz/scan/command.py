@@ -50,7 +50,7 @@ def default_out(cloud: Path) -> Path:
 
 
 def main(config: TransferConfig) -> int:
-    from ttviz.app.config import DEFAULT_LIBRARY
+    from ttviz.assets import default_library
     from ttviz.engine.presets import Policy
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
@@ -62,7 +62,7 @@ def main(config: TransferConfig) -> int:
     if config.top_k < 1:
         raise InvalidInputError(f"--top-k: expected >= 1, got {config.top_k}")
     crop = None if config.crop is None else CropBox(config.crop[:3], config.crop[3:])
-    library_dir = DEFAULT_LIBRARY if config.library is None else config.library
+    library_dir = default_library() if config.library is None else config.library
     library = load_library(library_dir)
     rope_config = library_rope_config(library)
     cloud = load_test_cloud(
