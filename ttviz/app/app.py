@@ -33,7 +33,7 @@ from ttviz.app.draw_rollout import RolloutDrawing
 from ttviz.app.gui import build_gui
 from ttviz.app.handles import Camera
 from ttviz.app.jobs import Jobs
-from ttviz.app.state import AppState, Execute, RedrawTiming, Replay, Request, Selection
+from ttviz.app.state import AppState, Download, Execute, RedrawTiming, Replay, Request, Selection
 
 if TYPE_CHECKING:
     from ttviz.app.plan import Panel
@@ -48,7 +48,9 @@ class App:
     def __init__(self, config: ViewConfig) -> None:
         self.config = config
         compute.single_thread_blas()
-        self.data: AppData = load_data(library=config.library, tasks=config.tasks, run=config.run)
+        self.data: AppData = load_data(
+            library=config.library, tasks=config.tasks, run=config.run, cloud=config.cloud, units=config.units
+        )
         self.library = self.data.library
         self.tasks = self.data.tasks
         self.state = AppState(load_errors="\n".join(self.data.errors))
@@ -68,7 +70,8 @@ class App:
         self._stop = threading.Event()
         self.loop_thread = threading.Thread(target=self._loop, name="ttviz-redraw", daemon=True)
         first = self.library.originals()[0].id if self.library is not None else None
-        self.state.select("start", entry_id=first, scene_key=("task", 0) if self.tasks is not None else ("seed", 0))
+        start = ("scan", 0) if self.data.scan is not None else ("task", 0) if self.tasks is not None else ("seed", 0)
+        self.state.select("start", entry_id=first, scene_key=start)
         self.state.set_status("ready", error=self.state.load_errors)
 
     # ---- lifecycle
@@ -186,6 +189,11 @@ class App:
                 waiting.append(req)
             elif isinstance(req, Replay):
                 self.jobs.replay(req.index)
+            elif isinstance(req, Download):
+                if (test := self.state.scenes.get(sel.scene_key)) is None:
+                    waiting.append(req)  # the scene is still being made
+                else:
+                    self.jobs.download(test, req.send)
         if waiting:
             with self.state.lock:
                 self.state.requests[:0] = waiting[-1:]

@@ -26,8 +26,8 @@ if TYPE_CHECKING:
 
 
 Quality = Literal["preview", "execution"]
-SceneKind = Literal["task", "seed"]
-SceneKey = tuple[SceneKind, int]  # ("task", index in the task set) | ("seed", seed of a fresh state)
+SceneKind = Literal["task", "seed", "scan"]
+SceneKey = tuple[SceneKind, int]  # ("task", index in the task set) | ("seed", seed of a fresh state) | ("scan", n)
 
 
 def settings_for(quality: Quality) -> RegistrationSettings:
@@ -52,14 +52,22 @@ def single_thread_blas() -> None:
 
 @dataclass(frozen=True)
 class TestScene:
-    """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation."""
+    """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation. A scan's nodes
+    are the rope fitted to its cloud, None when none fits (rope_error says why; the views needing a rope fail)."""
 
     label: str
     source: SceneKind
     key: SceneKey
-    nodes: np.ndarray
+    nodes: np.ndarray | None
     cloud: np.ndarray
     seed: int
+    rope_error: str | None = None
+
+    def rope(self) -> np.ndarray:
+        """(V, 3) the rope, or the one-line reason there is none."""
+        if self.nodes is None:
+            raise InvalidInputError(f"{self.label}: no rope fitted to the scan: {self.rope_error}")
+        return self.nodes
 
 
 @dataclass(frozen=True)
@@ -197,7 +205,7 @@ def known_view(entry: LibraryEntry, test: TestScene) -> WarpView:
     from ttviz.registration import EXECUTION, fit_from_correspondence
 
     t0 = time.perf_counter()
-    targets = scene.known_targets(entry.cloud, entry.nodes, test.nodes)
+    targets = scene.known_targets(entry.cloud, entry.nodes, test.rope())
     corr = np.eye(len(targets))
     # One-to-one correspondences through the unit-box fit, so λ and ρ mean what they mean in TPS-RPM.
     f = fit_from_correspondence(entry.cloud, targets, corr, bend_coef=EXECUTION.bend_final, rot_coef=EXECUTION.rot_coef)
@@ -290,8 +298,8 @@ def intermediate_entry(
     from ttviz.library import LibraryEntry
     from ttviz.registration import tps_rpm_bij
 
-    n = max(len(root.nodes), len(test.nodes))
-    blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.nodes, n)
+    n = max(len(root.nodes), len(test.rope()))
+    blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.rope(), n)
     nodes, cloud = observe_scene(world, blend, test.seed + 1)
     reg = tps_rpm_bij(root.cloud, cloud, settings=settings_for(quality))
     return LibraryEntry(
@@ -380,7 +388,7 @@ def rollout_from_frames(
 def execute_view(world: RopeWorld, test: TestScene, view: WarpView, *, record_fps: float = 30.0) -> Rollout:
     """Execute the view's warped trajectory from the test state in MuJoCo, recording frames."""
     t0 = time.perf_counter()
-    world.reset(test.nodes)
+    world.reset(test.rope())
     world.move_grippers_away()
     result = world.execute(view.trajectory, record_fps=record_fps)
     world.settle()

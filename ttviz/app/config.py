@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -20,6 +21,10 @@ class ViewConfig:
     """task-set file (default: the shipped tasks/eval.*)"""
     run: Path | None = None
     """experiment run directory: lists its failed attempts for replay"""
+    cloud: Path | None = None
+    """a scanned rope cloud (.ply .pcd .npy .npz .xyz .txt) shown as the test scene; more can be uploaded"""
+    units: Literal["m", "mm"] = "m"
+    """units of --cloud's coordinates"""
     host: str = "127.0.0.1"
     """interface to bind (0.0.0.0 exposes the app to the network)"""
     port: int = 8080

@@ -10,11 +10,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ttviz import assets
+from ttviz.app.state import ScanFile
 from ttviz.errors import FileFormatError, TtvizError
 
 if TYPE_CHECKING:
     from ttviz.app.failures import FailedAttempt, RunContext
     from ttviz.library import Library
+    from ttviz.scan.clouds import Units
     from ttviz.tasks import TaskSet
 
 
@@ -24,13 +26,16 @@ class AppData:
     tasks: TaskSet | None
     run: RunContext | None
     errors: tuple[str, ...]
+    scan: ScanFile | None = None  # `--cloud`: shown as the first test scene
 
     @property
     def failures(self) -> tuple[FailedAttempt, ...]:
         return self.run.failures if self.run is not None else ()
 
 
-def load_data(*, library: Path | None, tasks: Path | None, run: Path | None) -> AppData:
+def load_data(
+    *, library: Path | None, tasks: Path | None, run: Path | None, cloud: Path | None = None, units: Units = "m"
+) -> AppData:
     """Load the inputs of `ttviz view` (defaults: the shipped library and evaluation tasks)."""
     from ttviz.library import load_library
     from ttviz.tasks import load_tasks
@@ -59,4 +64,10 @@ def load_data(*, library: Path | None, tasks: Path | None, run: Path | None) -> 
             run_context = failures.load_run(Path(run), library_path=lib_path, tasks_dir=tasks_path.parent)
         except (TtvizError, OSError) as exc:
             errors.append(f"run: {exc}")
-    return AppData(lib, task_set, run_context, tuple(errors))
+    scan = None
+    if cloud is not None:
+        try:
+            scan = ScanFile(Path(cloud).name, Path(cloud).read_bytes(), units)
+        except OSError as exc:
+            errors.append(f"cloud: {cloud}: unreadable ({exc.strerror})")
+    return AppData(lib, task_set, run_context, tuple(errors), scan)

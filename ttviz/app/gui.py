@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import viser
 
-from ttviz.app import compute, scene
+from ttviz.app import compute, scans, scene
 from ttviz.app.data import AppData
 from ttviz.app.state import AppState, Execute, Replay, SceneKey, ViewName
 
@@ -72,7 +72,14 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
         task_index = g.add_slider("Task index", 0, max(n_tasks - 1, 1), 1, 0, disabled=tasks is None)
         seed = g.add_number("Seed", 0, min=0, step=1)
 
+        scan_keys: dict[str, SceneKey] = {}  # the dropdown's scan options
+        scans.add_scan_controls(g, st, source, scan_keys)
+        if data.scan is not None:
+            scans.add_scan(st, source, scan_keys, data.scan)
+
         def scene_key() -> SceneKey:
+            if source.value in scan_keys:
+                return scan_keys[source.value]
             if source.value == SCENE_TASK and tasks is not None:
                 return ("task", int(task_index.value))
             return ("seed", int(seed.value))

@@ -16,10 +16,11 @@ from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
 
-from ttviz.app import compute, plan, scene
+from ttviz.app import compute, plan, scans, scene
 from ttviz.app.state import (
     AppState,
     CostsJob,
+    DownloadJob,
     ExecuteJob,
     HalfwayJob,
     JobKey,
@@ -44,7 +45,7 @@ RECORD_FPS = 30.0
 
 def pool_for(key: JobKey) -> Pool:
     """The worker a job runs on."""
-    if isinstance(key, CostsJob):
+    if isinstance(key, CostsJob | DownloadJob):
         return "score"
     if isinstance(key, ViewJob):
         return "fit" if key.quality == "execution" and key.method != "known" else "fast"
@@ -118,6 +119,8 @@ class Jobs:
             if self.tasks is None:
                 raise TtvizError("test scene: no task set is loaded")
             made = compute.task_scene(self.world(), self.tasks, value)
+        elif kind == "scan":
+            made = scans.scan_test_scene(self._library(), value, self.state.scans[value])
         else:
             made = compute.seed_scene(self.world(), self._library(), value)
         with self.state.lock:
@@ -163,6 +166,17 @@ class Jobs:
             f"replaying failed attempt #{index}",
             lambda: failures.replay(run, attempt, record_fps=RECORD_FPS),
             lambda rollout: self._show(rollout, "replay ready"),
+        )
+
+    def download(self, test: TestScene, send: Callable[[str, bytes], None]) -> None:
+        """Transfer onto `test`'s cloud as `ttviz transfer` does and send the trajectory file via `send`."""
+        library = self._library()
+        scan = self.state.scans[test.key[1]] if test.key[0] == "scan" else None
+        self._submit(
+            DownloadJob(test.key, time.monotonic()),
+            f"transferring onto {test.label} for the download",
+            lambda: scans.trajectory_file(library, test, scan),
+            lambda file: send(*file),
         )
 
     def _show(self, rollout: Rollout, what: str) -> None:

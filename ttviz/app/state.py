@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal
 
@@ -66,6 +67,14 @@ class ExecuteJob:
 
 
 @dataclass(frozen=True)
+class DownloadJob:
+    """Transfer onto the scene's cloud and send the trajectory file to a browser; `started` as for ExecuteJob."""
+
+    scene: SceneKey
+    started: float
+
+
+@dataclass(frozen=True)
 class ReplayJob:
     """Replay failed attempt `index` of the run exactly."""
 
@@ -73,7 +82,7 @@ class ReplayJob:
     started: float
 
 
-JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob
+JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob | DownloadJob
 
 
 @dataclass(frozen=True)
@@ -97,7 +106,23 @@ class Replay:
     index: int
 
 
-Request = Execute | Replay
+@dataclass(frozen=True)
+class Download:
+    """Send the selected scene's trajectory file through `send(file name, bytes)` (a browser's download)."""
+
+    send: Callable[[str, bytes], None]
+
+
+Request = Execute | Replay | Download
+
+
+@dataclass(frozen=True)
+class ScanFile:
+    """An uploaded (or `--cloud`) cloud file: its name, bytes and the units of its coordinates."""
+
+    name: str
+    data: bytes
+    units: Literal["m", "mm"] = "m"
 
 
 # ------------------------------------------------------------------------------------------- the state
@@ -140,6 +165,7 @@ class AppState:
     views: dict[ViewJob, WarpView] = field(default_factory=dict)
     costs: dict[SceneKey, dict[str, float]] = field(default_factory=dict)
     made: dict[HalfwayJob, MadeState] = field(default_factory=dict)
+    scans: list[ScanFile] = field(default_factory=list)  # ("scan", i) is scans[i]
     pending: set[JobKey] = field(default_factory=set)
     failed: dict[JobKey, str] = field(default_factory=dict)
     requests: list[Request] = field(default_factory=list)
@@ -171,6 +197,12 @@ class AppState:
     def snapshot(self) -> tuple[Selection, int]:
         with self.lock:
             return self.selection, self.version
+
+    def add_scan(self, scan: ScanFile) -> SceneKey:
+        """Keep an uploaded cloud file; its scene key (select it to show it)."""
+        with self.lock:
+            self.scans.append(scan)
+            return ("scan", len(self.scans) - 1)
 
     def request(self, request: Request) -> None:
         """Ask the loop for work that is more than a selection change (execute, replay)."""

@@ -1,4 +1,5 @@
-"""Scans as the app's test scenes, and the app's trajectory download (no viser here: the app wires these in).
+"""Scans as the app's test scenes, and the app's trajectory download (no viser here: `ttviz.app.scans` wires
+these in).
 
 A scan scene is the prepared cloud plus a rope fitted to it: the fitted rope stands in for the true rope where a
 view needs one (known correspondences, rollouts); a cloud that is not one rope still gives a scene for the
@@ -26,52 +27,43 @@ from ttviz.scan.trajectory_file import document_json
 
 @dataclass(frozen=True, eq=False)
 class ScanScene:
-    """name: the file's name. cloud: prepared at the library's density. nodes: (V, 3) rope fitted to the cloud,
-    None when the fit failed (fit_error says why). units: of the file's coordinates."""
+    """cloud: prepared at the library's density. nodes: (V, 3) rope fitted to the cloud, None when the fit
+    failed (fit_error says why)."""
 
-    name: str
     cloud: PreparedCloud
     nodes: np.ndarray | None
     fit_error: str | None
-    units: Units = "m"
+
+
+def scan_cloud(name: str, data: bytes, library: Library, *, units: Units = "m") -> PreparedCloud:
+    """A cloud file's bytes (an upload, or the file of `ttviz view --cloud`) prepared at the library's density."""
+    density = ObservationDensity.of(library_rope_config(library))
+    return prepare_cloud(parse_cloud(name, data), density, source=os.path.basename(name), units=units)
 
 
 def scan_scene(name: str, data: bytes, library: Library, *, units: Units = "m") -> ScanScene:
-    """A test scene from a cloud file's bytes (an upload, or a file read by `ttviz view --cloud`)."""
-    rope_config = library_rope_config(library)
-    cloud = prepare_cloud(
-        parse_cloud(name, data), ObservationDensity.of(rope_config), source=os.path.basename(name), units=units
-    )
+    """`scan_cloud` and a rope fitted to it."""
+    cloud = scan_cloud(name, data, library, units=units)
     try:
-        nodes, error = fit_rope_to_cloud(cloud.points, rope_config).nodes, None
+        return ScanScene(cloud, fit_rope_to_cloud(cloud.points, library_rope_config(library)).nodes, None)
     except InvalidInputError as exc:
-        nodes, error = None, str(exc)
-    return ScanScene(os.path.basename(name), cloud, nodes, error, units)
+        return ScanScene(cloud, None, str(exc))
 
 
-def scan_scene_from_file(path: str | os.PathLike[str], library: Library, *, units: Units = "m") -> ScanScene:
-    from ttviz.errors import FileFormatError
-
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise FileFormatError(f"{path}: unreadable ({exc.strerror})") from exc
-    return scan_scene(str(path), data, library, units=units)
-
-
-def trajectory_download(library: Library, scene: ScanScene, *, library_info: dict[str, Any]) -> tuple[str, bytes]:
-    """(file name, bytes) of the trajectory file `ttviz transfer` writes for this scan (default policy)."""
+def trajectory_download(
+    library: Library, cloud: PreparedCloud, *, units: Units, library_info: dict[str, Any]
+) -> tuple[str, bytes]:
+    """(file name, bytes) of the trajectory file `ttviz transfer` writes for this cloud (default policy)."""
     policy = Policy()
-    result = transfer_to_cloud(library, scene.cloud.points, policy)
+    result = transfer_to_cloud(library, cloud.points, policy)
     doc = make_document(
         library,
-        scene.cloud,
+        cloud,
         policy,
         result,
         selection=SELECTION,
         execution=EXECUTION,
         library_info=library_info,
-        filters={"units": scene.units, "crop": None, "min_height": None},
+        filters={"units": units, "crop": None, "min_height": None},
     )
-    return f"{Path(scene.name).stem}.trajectory.json", document_json(doc).encode()
+    return f"{Path(cloud.source).stem}.trajectory.json", document_json(doc).encode()

@@ -1,0 +1,131 @@
+"""Scans in the app: `ttviz view --cloud`, an upload through the browser, the trajectory download."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ttviz.assets import default_library
+from ttviz.library import Library, load_library, save_library
+from ttviz.scan.clouds import save_cloud
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A 12-entry library and two scans of its loop states, in two formats (one in millimetres)."""
+    root = tmp_path_factory.mktemp("scans")
+    full = load_library(default_library())
+    small = Library(full.entries[:12], full.demos[:4], full.meta)
+    save_library(small, root / "lib")
+    save_cloud(root / "loop1.pcd", small.get("demo01.step1").cloud + np.array([0.02, -0.01, 0.0]))
+    save_cloud(root / "loop2.xyz", 1000.0 * small.get("demo02.step1").cloud, encoding="ascii")
+    (root / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    return {"library": root / "lib", "scan": root / "loop1.pcd", "mm": root / "loop2.xyz", "bad": root / "broken.ply"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(**kwargs: object):
+    from ttviz.app.app import App
+    from ttviz.app.config import ViewConfig
+
+    return App(ViewConfig(port=_free_port(), **kwargs)).start()  # type: ignore[arg-type]
+
+
+def _wait(predicate, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def test_view_cloud_makes_the_scan_the_test_scene_and_downloads_its_trajectory(files):
+    from ttviz.app.state import Download, ScanFile
+    from ttviz.scan.upload import scan_cloud, trajectory_download
+
+    app = _start(library=files["library"], cloud=files["scan"])
+    st = app.state
+    try:
+        assert st.selection.scene_key == ("scan", 0)
+        assert app.wait_drawn(timeout=120), st.error
+        test = st.scenes[("scan", 0)]
+        assert test.label == "scan loop1.pcd" and test.nodes is not None and test.nodes.shape == (51, 3)
+        assert app.gui.chain.content.endswith(f"test: scan loop1.pcd, {len(test.cloud)} points")
+        sent: list[tuple[str, bytes]] = []
+        st.request(Download(lambda name, data: sent.append((name, data))))
+        _wait(lambda: bool(sent), 120, "the download")
+        name, data = sent[0]
+        library = load_library(files["library"])
+        cloud = scan_cloud("loop1.pcd", files["scan"].read_bytes(), library)
+        info = {"path": None, "command": library.meta.get("command")}
+        assert (name, data) == trajectory_download(library, cloud, units="m", library_info=info)
+        assert json.loads(data)["selection"]["chosen"] == "demo01.step1"
+
+        # A bad upload is reported in one line naming the file; the app keeps serving.
+        from ttviz.app import scans
+
+        key = st.add_scan(ScanFile("broken.ply", files["bad"].read_bytes()))
+        st.select("scene", scene_key=key)
+        _wait(lambda: "broken.ply" in st.error, 60, "the bad file's error")
+        assert "\n" not in st.error and "PLY" in st.error
+        assert app.loop_thread.is_alive()
+        assert scans.scan_label(1, "broken.ply") == "scan 1: broken.ply"
+    finally:
+        app.stop()
+
+
+@pytest.mark.browser
+def test_browser_uploads_a_scan_and_downloads_the_trajectory(files, tmp_path):
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    from ttviz.scan.trajectory_file import parse_trajectory_document
+
+    app = _start(library=files["library"])
+    st = app.state
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(
+                executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox", "--enable-unsafe-swiftshader"]
+            )
+            page = browser.new_page(viewport={"width": 1280, "height": 800}, accept_downloads=True)
+            page.goto(app.url)
+            upload = page.get_by_role("button", name="Upload scan")
+            upload.wait_for(timeout=30_000)
+            # The scan is in millimetres: pick the units first.
+            row = page.locator("div.mantine-Flex-root", has=page.locator("label", has_text="Scan units")).last
+            row.get_by_role("combobox").click()
+            page.get_by_role("option", name="mm", exact=True).click()
+            with page.expect_file_chooser() as chooser:
+                upload.click()
+            chooser.value.set_files(str(files["mm"]))
+            _wait(lambda: st.selection.scene_key == ("scan", 0), 30, "the upload selecting its scene")
+            assert st.scans[0].name == "loop2.xyz" and st.scans[0].units == "mm"
+            assert app.wait_drawn(timeout=120), st.error
+            assert st.scenes[("scan", 0)].label == "scan loop2.xyz"
+            with page.expect_download(timeout=120_000) as download:
+                page.get_by_role("button", name="Download trajectory").click()
+            assert download.value.suggested_filename == "loop2.trajectory.json"
+            saved = tmp_path / "downloaded.json"
+            download.value.save_as(saved)
+            browser.close()
+        doc = parse_trajectory_document(saved.read_text(), source=str(saved))
+        assert doc.chosen == "demo02.step1" and doc.cloud_source == "loop2.xyz"
+        assert doc.settings["cloud"]["units"] == "mm"
+        np.testing.assert_allclose(doc.cloud, st.scenes[("scan", 0)].cloud)
+    finally:
+        app.stop()
