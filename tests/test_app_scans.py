@@ -26,8 +26,10 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     save_library(small, root / "lib")
     save_cloud(root / "loop1.pcd", small.get("demo01.step1").cloud + np.array([0.02, -0.01, 0.0]))
     save_cloud(root / "loop2.xyz", 1000.0 * small.get("demo02.step1").cloud, encoding="ascii")
+    save_cloud(root / "knot.npy", small.get("demo00.step2").cloud)  # a tied knot: no rope fits it
     (root / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
-    return {"library": root / "lib", "scan": root / "loop1.pcd", "mm": root / "loop2.xyz", "bad": root / "broken.ply"}
+    names = {"scan": "loop1.pcd", "mm": "loop2.xyz", "knot": "knot.npy", "bad": "broken.ply"}
+    return {"library": root / "lib", **{k: root / v for k, v in names.items()}}
 
 
 def _free_port() -> int:
@@ -74,6 +76,14 @@ def test_view_cloud_makes_the_scan_the_test_scene_and_downloads_its_trajectory(f
         assert (name, data) == trajectory_download(library, cloud, units="m", library_info=info)
         assert json.loads(data)["selection"]["chosen"] == "demo01.step1"
 
+        # Fig. 4 side by side on the scan: the known-correspondence and bootstrapped panels use the fitted rope.
+        st.select("side by side", side_by_side=True)
+        assert app.wait_drawn(timeout=240), st.error
+        handles = set(app.registration_view.handles)
+        assert {"/reg/tps_rpm/label", "/reg/known/label", "/reg/bootstrapped/grid"} <= handles
+        assert "+halfway" in app.registration_view.handles["/reg/bootstrapped/label"].text
+        st.select("side by side", side_by_side=False)
+
         # A bad upload is reported in one line naming the file; the app keeps serving.
         from ttviz.app import scans
 
@@ -83,6 +93,14 @@ def test_view_cloud_makes_the_scan_the_test_scene_and_downloads_its_trajectory(f
         assert "\n" not in st.error and "PLY" in st.error
         assert app.loop_thread.is_alive()
         assert scans.scan_label(1, "broken.ply") == "scan 1: broken.ply"
+
+        # A knot no rope fits: registration still works; the known-correspondence view says why it cannot.
+        key = st.add_scan(ScanFile("knot.npy", files["knot"].read_bytes()))
+        st.select("scene", scene_key=key, method="known")
+        _wait(lambda: "no rope fitted to the scan" in st.error, 60, "the known view's error")
+        assert st.error.startswith("Known correspondences (execution)") and "scan knot.npy" in st.error
+        st.select("method", method="tps_rpm")
+        assert app.wait_drawn(timeout=120), st.error
     finally:
         app.stop()
 
