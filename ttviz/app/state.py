@@ -205,7 +205,7 @@ class AppState:
             return ("scan", len(self.scans) - 1)
 
     def request(self, request: Request) -> None:
-        """Ask the loop for work that is more than a selection change (execute, replay)."""
+        """Ask the loop for work that is more than a selection change (execute, replay, download)."""
         with self.lock:
             self.requests.append(request)
 
