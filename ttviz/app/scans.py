@@ -49,7 +49,7 @@ def trajectory_file(library: Library, test: TestScene, scan: ScanFile | None) ->
         return trajectory_download(library, cloud, units=scan.units, library_info=info)
     n = len(test.cloud)
     name = test.label.replace(",", "").replace(" ", "_")
-    cloud = PreparedCloud(np.asarray(test.cloud), np.asarray(test.cloud), n, n, n, name)
+    cloud = PreparedCloud(np.asarray(test.cloud), n, n, n, name)
     return trajectory_download(library, cloud, units="m", library_info=info)
 
 

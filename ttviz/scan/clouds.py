@@ -280,29 +280,34 @@ def save_cloud(
     """Write (N, 3) points in the format of the file's suffix, as float64 (exactly recoverable) in every format
     but ASCII ones, which print 17 significant digits (also exact). Written atomically."""
     path = Path(path)
-    pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+    pts = np.ascontiguousarray(np.asarray(points, dtype="<f8"))
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InvalidInputError(f"points: expected an (N, 3) array, got shape {pts.shape}")
     suffix = path.suffix.lower()
     n = len(pts)
-    text_rows = "".join(f"{x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in pts.tolist())
+    # The rows of the ascii formats and of .xyz/.txt, or the little-endian doubles of the binary ones.
+    text = encoding == "ascii" or suffix in (".xyz", ".txt")
+    body = "".join(f"{x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in pts.tolist()).encode() if text else pts.tobytes()
     if suffix == ".ply":
         fmt = "binary_little_endian" if encoding == "binary" else "ascii"
         head = f"ply\nformat {fmt} 1.0\nelement vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
-        body = pts.astype("<f8").tobytes() if encoding == "binary" else text_rows.encode()
         data = (head + "end_header\n").encode() + body
     elif suffix == ".pcd":
         head = (
             "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\n"
             f"COUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {encoding}\n"
         )
-        data = head.encode() + (pts.astype("<f8").tobytes() if encoding == "binary" else text_rows.encode())
-    elif suffix in (".npy", ".npz"):
+        data = head.encode() + body
+    elif suffix == ".npy":
         buf = io.BytesIO()
-        np.save(buf, pts) if suffix == ".npy" else np.savez(buf, points=pts)
+        np.save(buf, pts)
+        data = buf.getvalue()
+    elif suffix == ".npz":
+        buf = io.BytesIO()
+        np.savez(buf, points=pts)
         data = buf.getvalue()
     elif suffix in (".xyz", ".txt"):
-        data = text_rows.encode()
+        data = body
     else:
         raise InvalidInputError(f"path: unknown cloud file type {suffix!r}; expected one of {_SUFFIX_LIST}")
     write_bytes_atomically(path, data)
@@ -358,12 +363,10 @@ class ObservationDensity:
 
 @dataclass(frozen=True)
 class PreparedCloud:
-    """points: (M, 3) metres, downsampled, the test cloud. raw: (K, 3) metres, the cropped and filtered points
-    before downsampling (for fitting a rope). n_read, n_finite, n_cropped: points in the file, finite, inside the
-    crop box and above the table (all equal when no filter applies)."""
+    """points: (M, 3) metres, downsampled, the test cloud. n_read, n_finite, n_cropped: points in the file,
+    finite, inside the crop box and above the table (all equal when no filter applies)."""
 
     points: np.ndarray
-    raw: np.ndarray
     n_read: int
     n_finite: int
     n_cropped: int
@@ -421,7 +424,7 @@ def prepare_cloud(
             f"{source}: only {len(down)} voxels of {density.voxel_size} m are occupied; expected at least "
             f"{MIN_POINTS} for a registration (is the cloud a rope, in metres?)"
         )
-    return PreparedCloud(down, pts, n_read, n_finite, len(pts), source)
+    return PreparedCloud(down, n_read, n_finite, len(pts), source)
 
 
 def load_test_cloud(
