@@ -225,16 +225,16 @@ def test_batched_costs_equal_per_entry_costs(cost: str, monkeypatch: pytest.Monk
     flat[:, 2] = 0.01  # a coplanar entry takes the rank-deficient path
     lib.append(flat)
     test = rope_cloud(rng, 70)
-    settings = dataclasses.replace(SELECTION, cost=cost)
+    settings = dataclasses.replace(SELECTION, cost=cost, precision="float64")
     per_entry = np.array([tps_rpm_bij(x, test, settings=settings).cost for x in lib])
     batched = registration_costs(lib, test, settings)
     assert batched.shape == (10,)
-    assert _rel(batched, per_entry) <= 1e-6
+    assert _rel(batched, per_entry) <= 1e-9
     prepared = prepare_library(lib, settings=settings)
     np.testing.assert_array_equal(registration_costs(prepared, test, settings), batched)
     other = dataclasses.replace(settings, rot_coef=(1e-3, 1e-3, 1e-2), n_iter=4)
     per_entry = np.array([tps_rpm_bij(x, test, settings=other).cost for x in lib[:3]])
-    assert _rel(registration_costs(lib[:3], test, other), per_entry) <= 1e-6
+    assert _rel(registration_costs(lib[:3], test, other), per_entry) <= 1e-9
 
 
 def test_weighted_settings_score_per_entry() -> None:

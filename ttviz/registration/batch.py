@@ -15,12 +15,15 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import cached_property
+from types import ModuleType
 
 import numpy as np
 import scipy.linalg
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
+from ttviz.registration.fast import LANES, kernels
 from ttviz.registration.rpm import CORR_FLOOR, augment, pairwise_distance, tps_rpm_bij
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 from ttviz.registration.tps import TpsBasis, UnitBox
@@ -111,7 +114,7 @@ class PreparedLibrary:
     """Padded per-entry fit operators of L library clouds (keep it and pass it to `registration_costs`).
 
     points (L,N,3) scaled (padded rows far away), u (L,N,Z), sigma (L,Z), h (L,Z,3), lin (L,3,Z), sizes (L,),
-    medians (L,3), sums (L,3) of the real scaled points.
+    zsizes (L,) basis columns, medians (L,3), sums (L,3) of the real scaled points.
     """
 
     rho: np.ndarray
@@ -121,6 +124,7 @@ class PreparedLibrary:
     h: np.ndarray
     lin: np.ndarray
     sizes: np.ndarray
+    zsizes: np.ndarray
     medians: np.ndarray
     sums: np.ndarray
 
@@ -130,6 +134,23 @@ class PreparedLibrary:
 
     def __len__(self) -> int:
         return len(self.sizes)
+
+    @cached_property
+    def u32(self) -> tuple[np.ndarray, np.ndarray]:
+        """(flat, offsets (L,)): entry i's u as a float32 (sizes[i], Zp) block at flat[offsets[i]:], row-major, its
+        Zp = zsizes[i] columns zero-padded to the compiled kernels' vector width (so every row loop vectorises)."""
+        dims = zip(self.sizes, self.zsizes, strict=True)
+        blocks = [_padded32(self.u[i, :n, :z]).ravel() for i, (n, z) in enumerate(dims)]
+        offsets = np.cumsum([0] + [len(b) for b in blocks[:-1]])
+        return np.concatenate(blocks), offsets
+
+
+def _padded32(u: np.ndarray) -> np.ndarray:
+    """float32 copy of (..., Z) u with the last axis zero-padded to a multiple of the kernels' `LANES`."""
+    z = u.shape[-1]
+    out = np.zeros((*u.shape[:-1], -(-z // LANES) * LANES), dtype=np.float32)
+    out[..., :z] = u
+    return out
 
 
 def prepare_library(
@@ -166,6 +187,7 @@ def prepare_library(
         h=h,
         lin=lin,
         sizes=np.array([len(p.points) for p in preps]),
+        zsizes=np.array([p.u.shape[1] for p in preps]),
         medians=np.array([np.median(p.points, axis=0) for p in preps]),
         sums=np.array([p.points.sum(axis=0) for p in preps]),
     )
@@ -215,11 +237,34 @@ def registration_costs(
         lib = prepare_library(library_clouds, settings=settings)
     test = check_points("test_cloud", test_cloud, min_points=2)
     prep = prepare_cloud(test, lib.rho, name="test_cloud")
+    compiled = kernels() if settings.precision == "float32" else None
+    if compiled is not None:
+        return _score_compiled(compiled, lib, prep, settings, workers)
     chunks = [slice(start, start + _CHUNK) for start in range(0, len(lib), _CHUNK)]
     if workers == 1 or len(chunks) == 1:
         return np.concatenate([_score_chunk(lib, sl, prep, settings) for sl in chunks])
     with ThreadPoolExecutor(min(workers, len(chunks))) as pool:
         return np.concatenate(list(pool.map(lambda sl: _score_chunk(lib, sl, prep, settings), chunks)))
+
+
+def _score_compiled(
+    compiled: ModuleType, lib: PreparedLibrary, test: PreparedCloud, settings: RegistrationSettings, workers: int
+) -> np.ndarray:
+    """`registration_costs` by the compiled float32 kernel, entries split between `workers` threads."""
+    out = np.empty(len(lib))
+    args = (
+        lib.points, lib.sizes, lib.zsizes, *lib.u32, lib.sigma, lib.h, lib.lin, lib.medians,
+        test.points, _padded32(test.u), test.sigma, test.h, test.lin, np.median(test.points, axis=0),
+        lib.rho, settings.bend_schedule(), settings.radius_schedule(), settings.outlier_prior, settings.outlier_frac,
+        settings.sinkhorn_iters, CORR_FLOOR, settings.cost == "objective", out,
+    )  # fmt: skip
+    parts = np.array_split(np.arange(len(lib)), min(workers, len(lib)))
+    if len(parts) == 1:
+        compiled.score_entries(parts[0], *args)
+    else:
+        with ThreadPoolExecutor(len(parts)) as pool:
+            list(pool.map(lambda part: compiled.score_entries(part, *args), parts))
+    return out
 
 
 def _score_chunk(lib: PreparedLibrary, sl: slice, test: PreparedCloud, settings: RegistrationSettings) -> np.ndarray:

@@ -12,6 +12,8 @@ from ttviz.errors import InvalidInputError
 
 CostKind = Literal["bending", "objective"]
 COST_KINDS: tuple[str, ...] = ("bending", "objective")
+Precision = Literal["float32", "float64"]
+PRECISIONS: tuple[str, ...] = ("float32", "float64")
 
 
 @dataclass(frozen=True)
@@ -24,6 +26,9 @@ class RegistrationSettings:
     "objective" = the value of both final fit objectives (residual + λ·bending + rotation penalty, the paper's Eq. 1).
     `weighted_fit`: weight each point's fit term by its correspondence mass (the authors' CPU code); False fits with
     unit weights, which lets `registration_costs` precompute each cloud's fit operator (the authors' GPU code).
+    `precision`: "float32" computes correspondences (distances, exponentials, Sinkhorn) in float32 with compiled
+    kernels and the TPS fits in float64 (the default, ≈ 1e-6 relative to "float64"); "float64" is the exact numpy
+    reference path. Without a working numba, "float32" falls back to "float64" (with one warning).
     """
 
     n_iter: int
@@ -37,6 +42,7 @@ class RegistrationSettings:
     sinkhorn_iters: int = 10
     cost: CostKind = "bending"
     weighted_fit: bool = False
+    precision: Precision = "float32"
 
     def __post_init__(self) -> None:
         for name in ("n_iter", "sinkhorn_iters"):
@@ -54,6 +60,8 @@ class RegistrationSettings:
             raise InvalidInputError(f"settings.cost: expected one of {COST_KINDS}, got {self.cost!r}")
         if not isinstance(self.weighted_fit, bool):
             raise InvalidInputError(f"settings.weighted_fit: expected a bool, got {self.weighted_fit!r}")
+        if self.precision not in PRECISIONS:
+            raise InvalidInputError(f"settings.precision: expected one of {PRECISIONS}, got {self.precision!r}")
 
     def bend_schedule(self) -> np.ndarray:
         """(n_iter,) λ per iteration, geometric from bend_init to bend_final."""
