@@ -137,13 +137,15 @@ def main(config: BenchRolloutConfig) -> int:
 
     if config.attempts < 1 or not config.workers or min(config.workers) < 1:
         raise InvalidInputError("attempts, workers: expected attempts >= 1 and worker counts >= 1")
-    path = config.library if config.library is not None else assets.default_library()
-    eval_file = assets.task_file(config.tasks if config.tasks is not None else assets.default_tasks_dir(), "eval")
+    library_path = config.library if config.library is not None else assets.default_library()
+    tasks_dir = config.tasks if config.tasks is not None else assets.default_tasks_dir()
+    eval_file = assets.task_file(tasks_dir, "eval")
     need = max(config.workers) + config.attempts
     if len(load_tasks(eval_file)) < need:
         raise InvalidInputError(f"attempts: needs {need} evaluation states, {eval_file} has fewer")
-    library = load_library(path)
+    library = load_library(library_path)
     with tempfile.TemporaryDirectory(prefix="ttviz-bench-") as tmp:
+        path = Path(library_path)
         if config.grow_to is not None:
             library = grown_library(library, config.grow_to, np.random.default_rng(config.seed))
             path = Path(tmp) / "grown"

@@ -49,7 +49,8 @@ def main(config: BenchTransferConfig) -> int:
     if config.start < 0 or config.n < 1 or config.workers < 1 or config.max_steps < 1:
         raise InvalidInputError("start, n, workers, max_steps: expected start >= 0 and n, workers, max_steps >= 1")
     library = config.library if config.library is not None else assets.default_library()
-    eval_file = assets.task_file(config.tasks if config.tasks is not None else assets.default_tasks_dir(), "eval")
+    tasks_dir = config.tasks if config.tasks is not None else assets.default_tasks_dir()
+    eval_file = assets.task_file(tasks_dir, "eval")
     available = len(load_tasks(eval_file))
     if config.start + config.n > available:
         raise InvalidInputError(
@@ -61,7 +62,7 @@ def main(config: BenchTransferConfig) -> int:
     t0 = time.perf_counter()
     with tqdm(total=config.n, desc="baseline attempts", unit="attempt") as bar:
         for record in baseline_records(
-            library, eval_file, indices, workers=config.workers, seed=config.seed,
+            Path(library), eval_file, indices, workers=config.workers, seed=config.seed,
             max_steps=config.max_steps, chunk=5,
         ):  # fmt: skip
             records.append(record)

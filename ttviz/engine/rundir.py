@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -119,15 +120,22 @@ def check_or_write_config(run: RunDir, config: dict[str, Any], *, flags: dict[st
         )
 
 
-# Bulky fields of a record that only replays and the failure browser read (they re-read the full line).
-_HEAVY_FIELDS = ("timing", "policy")
-_HEAVY_STEP_FIELDS = ("trajectory", "top")
+# Fields that only replays and the failure browser read (they re-read the full line): dropping them makes a slim
+# record of a 5-step attempt ≈ 2 kB instead of ≈ 13 kB, so the summary of the paper's 68 800 attempts fits the
+# driver's memory. Fields not named here (any a later version adds) are kept.
+_BULKY_FIELDS = ("timing", "policy", "seed", "task")
+_BULKY_STEP_FIELDS = ("trajectory", "top", "grasps", "registration", "witness", "probability", "n_candidates",
+                      "n_cloud", "sim_time")  # fmt: skip
+
+
+def _small(value: Any) -> Any:
+    return sys.intern(value) if isinstance(value, str) and len(value) <= 80 else value
 
 
 def slim(obj: dict[str, Any]) -> dict[str, Any]:
-    """A record's JSON without its bulky fields (trajectories, top-k lists, timings): what summaries read."""
-    steps = [{k: v for k, v in s.items() if k not in _HEAVY_STEP_FIELDS} for s in obj["steps"]]
-    return {**{k: v for k, v in obj.items() if k not in _HEAVY_FIELDS}, "steps": steps}
+    """A record's JSON without its bulky fields, repeated strings shared: what summaries and resumes read."""
+    steps = [{k: _small(v) for k, v in s.items() if k not in _BULKY_STEP_FIELDS} for s in obj["steps"]]
+    return {**{k: _small(v) for k, v in obj.items() if k not in _BULKY_FIELDS}, "steps": steps}
 
 
 def _repair_tail(path: Path) -> None:
@@ -167,22 +175,32 @@ def _parse_line(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
     return record, obj
 
 
-def iter_results(run: RunDir) -> Iterator[dict[str, Any]]:
-    """Completed attempts (`slim` JSON form) in file order, streamed: every line validated, a duplicate key is an
-    error. Drops a trailing unterminated line first."""
+def iter_records(run: RunDir) -> Iterator[tuple[AttemptRecord, dict[str, Any]]]:
+    """Completed attempts (record and its JSON) in file order, streamed and read-only: every line validated, a
+    duplicate key is an error, a trailing unterminated line (an interrupted append) is skipped."""
     path = run.results
     if not path.exists():
         return
-    _repair_tail(path)
     seen: set[str] = set()
     with open(path, encoding="utf-8", errors="replace") as fh:
         for n, line in enumerate(fh, start=1):
+            if not line.endswith("\n"):  # only the last line can lack its newline
+                return
             where = f"{path}: line {n}"
             record, obj = _parse_line(line, where)
             if record.key in seen:
                 raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
             seen.add(record.key)
-            yield slim(obj)
+            yield record, obj
+
+
+def iter_results(run: RunDir) -> Iterator[dict[str, Any]]:
+    """Completed attempts (`slim` JSON form) in file order, streamed (see `iter_records`). Cuts a trailing
+    unterminated line first: the run resumes from before the interrupted append."""
+    if run.results.exists():
+        _repair_tail(run.results)
+    for _, obj in iter_records(run):
+        yield slim(obj)
 
 
 def read_results(run: RunDir) -> dict[str, dict[str, Any]]:

@@ -17,6 +17,7 @@ import signal
 import sys
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ from tqdm import tqdm
 from ttviz import assets
 from ttviz.assets import task_file
 from ttviz.engine.config import RunConfig
+from ttviz.engine.context import training_library
 from ttviz.engine.library_growth import (
     count_choices,
     derived_entries,
@@ -236,8 +238,7 @@ class _Driver:
 
     def _library(self, unit: _Unit, before: int) -> Library:
         """The unit's library at the start of training attempt `before`, read from its delta files."""
-        entries = [e for i in unit.successes if i < before for e in load_delta(self._delta_path(unit, i))]
-        return self.originals.with_entries(entries)
+        return training_library(self.originals, unit.successes, before, partial(self._delta_path, unit))
 
     def _rate(self, key: str) -> _Rate:
         return self.rates.setdefault(_unit_id(key), _Rate())
