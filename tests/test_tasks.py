@@ -201,7 +201,11 @@ def _tiny_library():
 
 
 def _check_states(ts: TaskSet) -> None:
+    from ttviz.sim import RopeWorld
+
+    world = RopeWorld()
     for nodes in ts.initial_nodes:
+        world.laid_vertices(nodes)  # an attempt's reset accepts it (raises otherwise)
         assert abs(polyline_length(nodes) - 1.0) < 0.02
         assert not xy_self_intersects(nodes)
         assert np.all(np.abs(nodes[:, 0]) < 0.8) and np.all(np.abs(nodes[:, 1]) < 0.6)

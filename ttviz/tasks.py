@@ -8,7 +8,8 @@ restore the rope's length; reject and redraw from the unperturbed rope (never ac
 projection self-intersects; rotate about the vertical axis through the median by θ ~ U[0, π/4]; settle in the
 simulator. *ttviz choice*: θ is one-way (counter-clockwise) like the authors by default; `rotation="both_ways"`
 draws θ ~ U[-π/4, π/4]. A settled rope whose projection crosses itself (strands rolled over while settling) is
-also rejected and redrawn from the same task's generator.
+also rejected and redrawn from the same task's generator, and so is one that settled so near the table's edge that
+`RopeWorld.reset` would refuse it as an attempt's initial state.
 
 Each task i draws from its own generator `rng.spawn(n)[i]` (for `rng = default_rng(S)` these are the children of
 `SeedSequence(S)`), so a task set does not depend on the number of worker processes.
@@ -315,6 +316,10 @@ def _make_task(index: int, rng: np.random.Generator) -> tuple[int, np.ndarray, i
             continue  # rotated or pushed off the table: redraw
         settled = world.rope_nodes()
         if np.all(np.isfinite(settled)) and not xy_self_intersects(settled):
+            try:
+                world.laid_vertices(settled)  # an attempt resets the world to this state: it must be accepted
+            except InvalidInputError:
+                continue  # settled against the table's edge: redraw
             return index, settled, seed, demo, pert.theta, draws
     raise InvalidInputError(f"task {index}: no settled rope free of self-crossings in {settings.max_draws} draws")
 

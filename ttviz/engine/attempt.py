@@ -115,13 +115,8 @@ def run_attempt(
         except InvalidInputError as exc:
             invalid = str(exc)  # a warp that sends a waypoint outside the workspace: a failed transfer
         else:
-            fault, grasps, slips, frames, sim_execute = (
-                result.fault,
-                result.grasps,
-                result.slips,
-                result.frames,
-                result.sim_time,
-            )
+            fault, grasps, slips, frames = result.fault, result.grasps, result.slips, result.frames
+            sim_execute = result.sim_time
         t3 = time.perf_counter()
         if invalid is None and fault is None:
             settled = world.settle()

@@ -6,6 +6,13 @@ discrete integrator, Newton solver. The prototype's rope (SPEC §9) had 51 verti
 same knots (the expert, `ttviz demos generate`) at 2.7x the simulated seconds per CPU second (measured with
 `ttviz bench sim`'s dragging scenario: 51 vertices at 2 ms 3.3, 51 at 4 ms 6.1, 31 at 4 ms 9.1 sim s per CPU s;
 the CG solver was slower than Newton here, 6.3).
+
+grip_force_limit (4 N): a held rope pulled harder than this slides through the fingers (`RopeWorld._slide`). Chosen
+between what the expert needs and what tears the rope. With the limit off, the expert's first 8 demonstrations of
+`ttviz demos generate --seed 0` pulled at most 2.6 to 9.0 N (peak per demonstration, while tightening; median
+pull about 0.1 N) and still tied; a slow two-handed pull apart of this rope reached 5.8 N at an edge stretch of 1.05
+and tore it (stretch 1.3) at about 12 N; a lifted rope pulls about 0.2 N. With 4 N the expert tied 36 of 36
+candidates of the shipped library, slips taking over the end of its tightening pull.
 """
 
 from __future__ import annotations

@@ -182,11 +182,27 @@ class RopeWorld:
 
     # ------------------------------------------------------------------------------------------ reset/settle
     def reset(self, rope_nodes: np.ndarray) -> None:
-        """Lay the rope along the (K, 3) polyline (scaled about its arc midpoint to the rope's length, resampled
-        to the vertex count, lifted to rest on the table where below it), park the grippers open, and settle.
+        """Lay the rope along the (K, 3) polyline (`laid_vertices`), park the grippers open, and settle.
 
         Raises InvalidInputError for a bad polyline, one off the table, or one that faults while settling.
         """
+        verts = self.laid_vertices(rope_nodes)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self._vert_qpos] = verts - self._vert_body_pos
+        self._park_grippers()
+        mujoco.mj_forward(m, d)
+        result = self.settle()
+        if result.fault is not None:
+            raise InvalidInputError(
+                f"rope_nodes: the rope laid along this polyline faulted while settling: {result.fault.message}"
+            )
+        self.last_settle = result
+
+    def laid_vertices(self, rope_nodes: np.ndarray) -> np.ndarray:
+        """(V, 3) vertices `reset` lays the rope at for the (K, 3) polyline: scaled about its arc midpoint to the
+        rope's length, resampled to the vertex count, lifted to rest on the table where below it. Raises
+        InvalidInputError for a bad polyline or one that does not lie within the table."""
         c = self.config
         nodes = check_points("rope_nodes", rope_nodes, min_points=2)
         length = polyline_length(nodes)
@@ -204,17 +220,7 @@ class RopeWorld:
             )
         if verts[:, 2].max() > c.table_height + c.workspace_top:
             raise InvalidInputError(f"rope_nodes: z must stay below table_height + {c.workspace_top} m")
-        m, d = self.model, self.data
-        mujoco.mj_resetData(m, d)
-        d.qpos[self._vert_qpos] = verts - self._vert_body_pos
-        self._park_grippers()
-        mujoco.mj_forward(m, d)
-        result = self.settle()
-        if result.fault is not None:
-            raise InvalidInputError(
-                f"rope_nodes: the rope laid along this polyline faulted while settling: {result.fault.message}"
-            )
-        self.last_settle = result
+        return verts
 
     def settle(self) -> SettleResult:
         """Step with the grippers still until the largest vertex motion over `settle_window` is below
