@@ -74,41 +74,22 @@ def test_wheel_installed_outside_the_repository_finds_its_assets(tmp_path: Path)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
 
-    where = subprocess.run(
-        [str(python), "-c", "import ttviz.assets as a; print(a.assets_dir())"],
-        cwd=elsewhere,
-        env=_clean_env(),
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=120,
-    )
-    assert Path(where.stdout.strip()) == _venv_site_packages(venv).resolve() / "ttviz" / "_assets"
+    def run(program: Path, *args: str) -> str:
+        """stdout of `program args` run from outside the repository, with no path to the source."""
+        proc = subprocess.run(
+            [str(program), *args], cwd=elsewhere, env=_clean_env(), capture_output=True, text=True, timeout=300
+        )
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout
 
+    where = run(python, "-c", "import ttviz.assets as a; print(a.assets_dir())")
+    assert Path(where.strip()) == _venv_site_packages(venv).resolve() / "ttviz" / "_assets"
     # A worker process (spawn) builds the rope world from the installed gripper model.
-    bench = subprocess.run(
-        [str(venv / "bin" / "ttviz"), "bench", "sim", "--drag-time", "0.05", "--repeats", "1", "--processes", "1"],
-        cwd=elsewhere,
-        env=_clean_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert bench.returncode == 0, bench.stderr
-    report = json.loads(bench.stdout)
+    ttviz = venv / "bin" / "ttviz"
+    report = json.loads(run(ttviz, "bench", "sim", "--drag-time", "0.05", "--repeats", "1", "--processes", "1"))
     assert report["bench"] == "sim" and report["parallel"]["processes"] == 1
-
     # The app loads the shipped library and tasks, serves, selects and plays a rollout, and exits.
-    view = subprocess.run(
-        [str(venv / "bin" / "ttviz"), "bench", "app", "--port", "18731"],
-        cwd=elsewhere,
-        env=_clean_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert view.returncode == 0, view.stderr
-    assert json.loads(view.stdout)["bench"] == "app"
+    assert json.loads(run(ttviz, "bench", "app", "--port", "18731"))["bench"] == "app"
 
 
 def test_environment_variable_overrides_the_lookup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.jsonfields import Fields, read_json_object
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
 FORMAT_NAME = "ttviz-library"
@@ -355,37 +356,8 @@ def save_library(library: Library, path: str | os.PathLike[str]) -> None:
 # Reading
 
 
-class _Reader:
-    """Field access on the parsed manifest that raises FileFormatError naming file, item and field."""
-
-    def __init__(self, manifest_path: Path) -> None:
-        self.path = manifest_path
-
-    def fail(self, where: str, message: str) -> FileFormatError:
-        return FileFormatError(f"{self.path}: {where}: {message}")
-
-    def get(self, obj: Any, key: str, kind: type | tuple[type, ...], where: str) -> Any:
-        if not isinstance(obj, dict):
-            raise self.fail(where, f"expected a JSON object, got {type(obj).__name__}")
-        if key not in obj:
-            raise self.fail(where, f"missing field {key!r}")
-        value = obj[key]
-        if isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
-            raise self.fail(where, f"field {key!r}: expected {kind}, got a boolean")
-        if not isinstance(value, kind):
-            raise self.fail(where, f"field {key!r}: expected {kind}, got {type(value).__name__}")
-        return value
-
-    def count(self, obj: Any, key: str, where: str) -> int:
-        value = self.get(obj, key, int, where)
-        if value < 0:
-            raise self.fail(where, f"field {key!r}: expected a non-negative integer, got {value}")
-        return value
-
-
-def _load_array(root: Path, name: str, spec: Any, reader: _Reader) -> np.ndarray:
-    where = f"files[{name!r}]"
-    digest = reader.get(spec, "sha256", str, where)
+def _load_array(root: Path, name: str, spec: Fields) -> np.ndarray:
+    digest = spec.get("sha256", str)
     path = root / name
     try:
         data = path.read_bytes()
@@ -429,39 +401,33 @@ def load_library(path: str | os.PathLike[str]) -> Library:
     """Read and validate a library directory written by `save_library`."""
     root = Path(path)
     mpath = root / MANIFEST
-    reader = _Reader(mpath)
-    try:
-        manifest = json.loads(mpath.read_text())
-    except OSError as exc:
-        raise FileFormatError(f"{mpath}: cannot read library manifest ({exc.strerror})") from exc
-    except ValueError as exc:
-        raise FileFormatError(f"{mpath}: not valid JSON ({exc})") from exc
-    fmt = reader.get(manifest, "format", str, "manifest")
+    manifest = Fields(read_json_object(mpath, "library manifest").obj, f"{mpath}: manifest")
+    fmt = manifest.get("format", str)
     if fmt != FORMAT_NAME:
-        raise reader.fail("manifest", f"field 'format': expected {FORMAT_NAME!r}, got {fmt!r}")
-    version = reader.get(manifest, "version", int, "manifest")
+        raise manifest.fail(f"field 'format': expected {FORMAT_NAME!r}, got {fmt!r}")
+    version = manifest.get("version", int)
     if version != FORMAT_VERSION:
-        raise reader.fail("manifest", f"field 'version': this ttviz reads version {FORMAT_VERSION}, got {version}")
-    meta = reader.get(manifest, "meta", dict, "manifest")
-    files = reader.get(manifest, "files", dict, "manifest")
+        raise manifest.fail(f"field 'version': this ttviz reads version {FORMAT_VERSION}, got {version}")
+    meta = manifest.get("meta", dict)
+    files = Fields(manifest.get("files", dict), f"{mpath}: field 'files'")
     cursors = {}
     for name in _ARRAY_FILES:
-        spec = reader.get(files, name, dict, "field 'files'")
-        cursors[name] = _Cursor(_load_array(root, name, spec, reader), root / name)
+        spec = Fields(files.get(name, dict), f"{mpath}: files[{name!r}]")
+        cursors[name] = _Cursor(_load_array(root, name, spec), root / name)
 
     entries: list[LibraryEntry] = []
-    for i, raw in enumerate(reader.get(manifest, "entries", list, "manifest")):
-        where = f"entries[{i}]"
-        eid = reader.get(raw, "id", str, where)
+    for i, obj in enumerate(manifest.items("entries")):
+        eid = Fields(obj, f"{mpath}: entries[{i}]").get("id", str)
         where = f"entry {eid!r}"
-        step = reader.count(raw, "step", where)
-        parent = reader.get(raw, "parent", (str, type(None)), where)
-        root_id = reader.get(raw, "root", str, where)
-        n_cloud = reader.count(raw, "n_cloud", where)
-        n_nodes = reader.count(raw, "n_nodes", where)
-        n_wp = reader.count(raw, "n_waypoints", where)
-        has_speed = reader.get(raw, "has_speed", bool, where)
-        corr_shape = reader.get(raw, "corr_to_root_shape", (list, type(None)), where)
+        raw = Fields(obj, f"{mpath}: {where}")
+        step = raw.count("step")
+        parent = raw.get("parent", (str, type(None)))
+        root_id = raw.get("root", str)
+        n_cloud = raw.count("n_cloud")
+        n_nodes = raw.count("n_nodes")
+        n_wp = raw.count("n_waypoints")
+        has_speed = raw.get("has_speed", bool)
+        corr_shape = raw.get("corr_to_root_shape", (list, type(None)))
         cloud = cursors["clouds.npy"].take(n_cloud, where, "cloud")
         nodes = cursors["nodes.npy"].take(n_nodes, where, "nodes")
         parts = {k: cursors[f"{k}.npy"].take(n_wp, where, k) for k in _TRAJ_KEYS}
@@ -469,34 +435,34 @@ def load_library(path: str | os.PathLike[str]) -> Library:
         corr = None
         if corr_shape is not None:
             if len(corr_shape) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) for s in corr_shape):
-                raise reader.fail(where, f"field 'corr_to_root_shape': expected [rows, cols], got {corr_shape}")
+                raise raw.fail(f"field 'corr_to_root_shape': expected [rows, cols], got {corr_shape}")
             corr = cursors["corr_to_root.npy"].take(corr_shape[0] * corr_shape[1], where, "corr_to_root")
             corr = corr.reshape(corr_shape)
         try:
             left = GripperTrajectory(parts["left_T_world_tool"], parts["left_opening"])
         except InvalidInputError as exc:
-            raise reader.fail(where, f"field 'trajectory.left': {exc}") from exc
+            raise raw.fail(f"field 'trajectory.left': {exc}") from exc
         try:
             right = GripperTrajectory(parts["right_T_world_tool"], parts["right_opening"])
         except InvalidInputError as exc:
-            raise reader.fail(where, f"field 'trajectory.right': {exc}") from exc
+            raise raw.fail(f"field 'trajectory.right': {exc}") from exc
         try:
             entries.append(LibraryEntry(eid, step, parent, root_id, cloud, nodes, Trajectory(left, right, speed), corr))
         except InvalidInputError as exc:
-            raise reader.fail(where, f"field {exc}") from exc
+            raise raw.fail(f"field {exc}") from exc
 
     demos: list[Demonstration] = []
-    for i, raw in enumerate(reader.get(manifest, "demos", list, "manifest")):
-        where = f"demos[{i}]"
-        did = reader.get(raw, "id", str, where)
+    for i, obj in enumerate(manifest.items("demos")):
+        did = Fields(obj, f"{mpath}: demos[{i}]").get("id", str)
         where = f"demo {did!r}"
-        n_nodes = reader.count(raw, "n_nodes", where)
-        ids = reader.get(raw, "entry_ids", list, where)
+        raw = Fields(obj, f"{mpath}: {where}")
+        n_nodes = raw.count("n_nodes")
+        ids = raw.items("entry_ids")
         initial = cursors["demo_initial_nodes.npy"].take(n_nodes, where, "initial_nodes")
         try:
             demos.append(Demonstration(did, initial, tuple(ids)))
         except InvalidInputError as exc:
-            raise reader.fail(where, f"field {exc}") from exc
+            raise raw.fail(f"field {exc}") from exc
     for cursor in cursors.values():
         cursor.finish()
     problem = _library_problem(tuple(entries), tuple(demos))

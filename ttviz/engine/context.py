@@ -12,7 +12,6 @@ config.json. `training_library` is the step shared with the runner: the library 
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +25,7 @@ from ttviz.engine.policies import EntryStats
 from ttviz.engine.records import AttemptRecord, train_key
 from ttviz.engine.rundir import INPUTS, RunDir, file_digest, iter_records, read_record, slim
 from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.jsonfields import read_json_object
 from ttviz.library import Library, load_library
 from ttviz.tasks import load_tasks
 
@@ -54,23 +54,11 @@ class RunReader:
         return resolved
 
 
-def _json_object(path: Path, what: str) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise FileFormatError(f"{path}: cannot read the run's {what} ({exc.strerror or exc})") from exc
-    except ValueError as exc:
-        raise FileFormatError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(data, dict):
-        raise FileFormatError(f"{path}: expected a JSON object")
-    return data
-
-
 def open_run(run_dir: str | Path, *, library_path: Path | None = None, tasks_dir: Path | None = None) -> RunReader:
     """Open `run_dir` read-only. library_path, tasks_dir: the base inputs (default: those in inputs.json)."""
     run = RunDir(Path(run_dir).resolve())
-    config = _json_object(run.config, "config")
-    inputs = _json_object(run.root / INPUTS, "inputs") if (run.root / INPUTS).exists() else {}
+    config = read_json_object(run.config, "the run's config").obj
+    inputs = read_json_object(run.root / INPUTS, "the run's inputs").obj if (run.root / INPUTS).exists() else {}
     base: dict[str, Path] = {}
     for name, given in (("library", library_path), ("tasks_dir", tasks_dir)):
         recorded = inputs.get(name)
