@@ -4,7 +4,7 @@ summary and Fig. 3 (no simulator; the end-to-end runs are in test_engine_runner.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, replace
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,7 +21,15 @@ from ttviz.engine.library_growth import (
 )
 from ttviz.engine.policies import EntryStats, choose
 from ttviz.engine.presets import PRESETS, VARIANTS, Policy, Preset
-from ttviz.engine.records import AttemptRecord, StepPayload, StepRecord, comparable, decode_trajectory, train_key
+from ttviz.engine.records import (
+    AttemptIdentity,
+    AttemptRecord,
+    StepPayload,
+    StepRecord,
+    comparable,
+    decode_trajectory,
+    train_key,
+)
 from ttviz.engine.rundir import ResultsWriter, RunDir, check_or_write_config, read_results
 from ttviz.engine.summary import outcome_stats, summarise, wilson
 from ttviz.errors import FileFormatError, InvalidInputError
@@ -72,9 +80,9 @@ def _step(
 def _record(key_index: int, steps: tuple[StepRecord, ...], rng: np.random.Generator, *, success: bool) -> AttemptRecord:
     payload = tuple(StepPayload(rng.normal(size=(20, 3)), rng.normal(size=(51, 3)), None) for _ in steps)
     return AttemptRecord(
-        key=train_key("iterated", 0, key_index), phase="train", variant="iterated", set_index=0, snapshot=None,
-        index=key_index, task="train_00", task_index=key_index, seed=(0, 0, 0, key_index), burn_in=False,
-        library_size=2, max_steps=5, policy=asdict(Policy()), success=success, steps=steps,
+        identity=AttemptIdentity(train_key("iterated", 0, key_index), "train", "iterated", 0, None, key_index,
+                                 "train_00", key_index, burn_in=False),
+        seed=(0, 0, 0, key_index), library_size=2, max_steps=5, policy=Policy(), success=success, steps=steps,
         timing={"total": 1.0}, payload=payload,
     )  # fmt: skip
 
@@ -274,7 +282,7 @@ def test_training_loop_burn_in_selects_originals_but_adds_successes(monkeypatch,
         chosen = library.entries[-1].id
         success = identity.index in (0, 2)
         return replace(_record(identity.index, (_step(0, chosen, rng, knot=success),), rng, success=success),
-                       key=identity.key, variant="ucb", burn_in=identity.burn_in)  # fmt: skip
+                       identity=identity)  # fmt: skip
 
     class Tasks:
         initial_nodes = np.zeros((5, 51, 3))
@@ -453,3 +461,27 @@ def test_transfer_variants_on_real_registration():
     with pytest.raises(InvalidInputError, match="corr_to_root"):
         transfer(Library((root, replace(child, corr_to_root=None))), replace(child, corr_to_root=None), z,
                  mode="warp_root")  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "says"),
+    [
+        (("policy", "explore"), "greedy-ish", r"line 7\.policy: field 'explore': expected one of"),
+        (("policy", "top_k"), "5", r"line 7\.policy: field 'top_k': expected int, got str"),
+        (("seed",), [0, "1"], r"line 7: field 'seed': expected a list of non-negative integers"),
+        (("steps", 0, "top", 0), ["a", "cheap"], r"line 7\.steps\[0\]\.top\[0\]: expected \[entry id, cost or null\]"),
+        (("steps", 0, "grasps", 0, "gripper"), "middle", r"line 7\.steps\[0\]\.grasps\[0\]: field 'gripper'"),
+        (("steps", 0, "registration"), [], r"line 7\.steps\[0\]: field 'registration': expected dict, got list"),
+        (("set",), "0", r"line 7: field 'set': expected int or null, got str"),
+    ],
+)
+def test_a_malformed_record_field_names_the_line_and_the_field(path, value, says):
+    rng = np.random.default_rng(3)
+    obj = json.loads(_record(1, (_step(0, "A", rng),), rng, success=False).to_line())
+    assert AttemptRecord.from_json(json.loads(json.dumps(obj)), "r.jsonl: line 7").policy == Policy()
+    target = obj
+    for part in path[:-1]:
+        target = target[part]
+    target[path[-1]] = value
+    with pytest.raises(FileFormatError, match=says):
+        AttemptRecord.from_json(obj, "r.jsonl: line 7")

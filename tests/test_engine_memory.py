@@ -9,7 +9,7 @@ import json
 import weakref
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,15 @@ from ttviz.engine import runner, work
 from ttviz.engine.config import RunConfig
 from ttviz.engine.library_growth import derived_entries
 from ttviz.engine.presets import PRESETS, Policy, Preset
-from ttviz.engine.records import AttemptRecord, StepPayload, StepRecord, comparable, eval_key, train_key
+from ttviz.engine.records import (
+    AttemptIdentity,
+    AttemptRecord,
+    StepPayload,
+    StepRecord,
+    comparable,
+    eval_key,
+    train_key,
+)
 from ttviz.engine.rundir import RunDir, iter_results, rewrite_sorted
 from ttviz.engine.summary import summarise
 from ttviz.engine.work import EvalTask, TrainTask
@@ -49,10 +57,11 @@ def _fake_record(task: TrainTask | EvalTask, library: Library, index: int, key: 
     corr = np.full((len(root.cloud), len(cloud)), 1.0 / len(cloud))
     train = isinstance(task, TrainTask)
     return AttemptRecord(
-        key=key, phase="train" if train else "eval", variant=task.variant, set_index=task.set_index,
-        snapshot=None if train else task.snapshot, index=index, task="x", task_index=index, seed=(0, index),
-        burn_in=train and index < task.spec.n_burn_in, library_size=len(library), max_steps=2,
-        policy=asdict(Policy()), success=success, steps=(step,), timing={"total": 0.0},
+        identity=AttemptIdentity(key, "train" if train else "eval", task.variant, task.set_index,
+                                 None if train else task.snapshot, index, "x", index,
+                                 burn_in=train and index < task.spec.n_burn_in),
+        seed=(0, index), library_size=len(library), max_steps=2,
+        policy=Policy(), success=success, steps=(step,), timing={"total": 0.0},
         payload=(StepPayload(cloud, chosen.nodes, corr),),
     )  # fmt: skip
 

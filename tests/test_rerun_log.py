@@ -5,14 +5,13 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ttviz.engine.presets import Policy
-from ttviz.engine.records import AttemptRecord, StepPayload, StepRecord, train_key
+from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, train_key
 from ttviz.geometry import make_pose
 from ttviz.rerun_log import write_attempt_rrd
 from ttviz.sim.types import Frames, GraspEvent, SlipEvent
@@ -39,9 +38,9 @@ def _record(index: int, *, success: bool) -> AttemptRecord:
         slips=(SlipEvent("right", 4, 10.9, 2, 14, 4.6),), knot=success, sim_time=2.0, n_cloud=30,
     )  # fmt: skip
     return AttemptRecord(
-        key=train_key("iterated", 0, index), phase="train", variant="iterated", set_index=0, snapshot=None,
-        index=index, task="train_00", task_index=index, seed=(0, 0, 0, index), burn_in=True, library_size=3,
-        max_steps=5, policy=asdict(Policy()), success=success, steps=(step,),
+        identity=AttemptIdentity(train_key("iterated", 0, index), "train", "iterated", 0, None, index, "train_00",
+                                 index, burn_in=True),
+        seed=(0, 0, 0, index), library_size=3, max_steps=5, policy=Policy(), success=success, steps=(step,),
         payload=(StepPayload(rng.normal(size=(30, 3)), rng.normal(size=(51, 3)), None, frames),),
     )  # fmt: skip
 

@@ -14,34 +14,18 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ttviz.engine.policies import EntryStats, choose, top_k
 from ttviz.engine.presets import Policy
-from ttviz.engine.records import AttemptRecord, Phase, StepPayload, StepRecord, StepStatus
+from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
 from ttviz.engine.transfer import transfer
 from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import is_overhand
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
-
-
-@dataclass(frozen=True)
-class AttemptIdentity:
-    """Where an attempt belongs: see `AttemptRecord` for the fields."""
-
-    key: str
-    phase: Phase
-    variant: str
-    set_index: int | None
-    snapshot: int | None
-    index: int
-    task: str
-    task_index: int
-    burn_in: bool = False
 
 
 def attempt_generators(seed: Sequence[int]) -> tuple[np.random.Generator, np.random.Generator]:
@@ -175,19 +159,11 @@ def run_attempt(
             # State restored to before the step: retrying would repeat the same choice and fault.
             break
     return AttemptRecord(
-        key=identity.key,
-        phase=identity.phase,
-        variant=identity.variant,
-        set_index=identity.set_index,
-        snapshot=identity.snapshot,
-        index=identity.index,
-        task=identity.task,
-        task_index=identity.task_index,
+        identity=identity,
         seed=tuple(int(s) for s in seed),
-        burn_in=identity.burn_in,
         library_size=len(library),
         max_steps=max_steps,
-        policy=asdict(policy),
+        policy=policy,
         success=success,
         steps=tuple(steps),
         timing={"total": time.perf_counter() - t_start, "steps": timing_steps},
@@ -209,17 +185,6 @@ def replay_attempt(
 
     Raises SimulationError if the replay diverges from the stored record (chosen entries, knot verdicts, success).
     """
-    identity = AttemptIdentity(
-        record.key,
-        record.phase,
-        record.variant,
-        record.set_index,
-        record.snapshot,
-        record.index,
-        record.task,
-        record.task_index,
-        record.burn_in,
-    )
     if len(library) != record.library_size:
         raise InvalidInputError(
             f"library: record {record.key!r} ran with {record.library_size} entries, this library has {len(library)}"
@@ -228,9 +193,9 @@ def replay_attempt(
         world,
         library,
         initial_nodes,
-        Policy(**record.policy),
+        record.policy,
         record.seed,
-        identity=identity,
+        identity=record.identity,
         max_steps=record.max_steps,
         stats=stats,
         record_fps=record_fps,

@@ -139,6 +139,6 @@ def attempt_context(reader: RunReader, key: str) -> AttemptContext:
         return path
 
     library = training_library(base, successes, record.index, delta)
-    if record.policy.get("explore") == "ucb":  # burn-in attempts record the greedy policy they ran
+    if record.policy.explore == "ucb":  # burn-in attempts record the greedy policy they ran
         stats = stats_array(library, counts)
     return AttemptContext(record, library, None, nodes, stats, record.seed)

@@ -19,12 +19,14 @@ import json
 import math
 import zlib
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_type_hints
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ttviz.engine.presets import Policy
 from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.jsonfields import Fields
 from ttviz.sim.types import FAULT_KINDS, FaultKind, GraspEvent, SlipEvent
 from ttviz.trajectory import GRIPPERS, GripperTrajectory, Trajectory
 
@@ -171,80 +173,72 @@ class StepRecord:
 
     @staticmethod
     def from_json(d: Any, where: str) -> StepRecord:
-        r = _Fields(d, where)
-        reg = _Fields(r.get("registration", dict), f"{where}.registration")
+        r = Fields(d, where)
+        reg = r.sub("registration")
         try:
-            return StepRecord._from_fields(r, reg, where)
+            return StepRecord(
+                step=r.get("step", int),
+                chosen=r.get("chosen", str),
+                witness=r.get("witness", str),
+                probability=r.number("probability"),
+                n_candidates=r.get("n_candidates", int),
+                top=tuple(_top_item(item, f"{where}.top[{i}]") for i, item in enumerate(r.items("top"))),
+                transfer=r.get("transfer", str),
+                reg_cost=reg.number("cost"),
+                bending_f=reg.number("bending_f"),
+                bending_g=reg.number("bending_g"),
+                trajectory=decode_trajectory(r.get("trajectory", dict), f"{where}.trajectory"),
+                status=r.choice("status", STEP_STATUSES),  # type: ignore[arg-type]
+                fault=None if r.get("fault", (str, type(None))) is None else r.choice("fault", FAULT_KINDS),  # type: ignore[arg-type]
+                detail=r.get("detail", (str, type(None))),
+                grasps=tuple(_grasp(g, f"{where}.grasps[{i}]") for i, g in enumerate(r.items("grasps"))),
+                slips=tuple(_slip(g, f"{where}.slips[{i}]") for i, g in enumerate(r.items("slips"))),
+                knot=r.get("knot", bool),
+                sim_time=r.number("sim_time"),
+                n_cloud=r.get("n_cloud", int),
+            )
         except InvalidInputError as exc:
             raise FileFormatError(f"{where}: {exc}") from exc
 
-    @staticmethod
-    def _from_fields(r: _Fields, reg: _Fields, where: str) -> StepRecord:
-        return StepRecord(
-            step=r.get("step", int),
-            chosen=r.get("chosen", str),
-            witness=r.get("witness", str),
-            probability=float(r.get("probability", (int, float))),
-            n_candidates=r.get("n_candidates", int),
-            top=tuple((str(i), math.inf if c is None else float(c)) for i, c in r.get("top", list)),
-            transfer=r.get("transfer", str),
-            reg_cost=float(reg.get("cost", (int, float))),
-            bending_f=float(reg.get("bending_f", (int, float))),
-            bending_g=float(reg.get("bending_g", (int, float))),
-            trajectory=decode_trajectory(r.get("trajectory", dict), f"{where}.trajectory"),
-            status=_choice(r, "status", STEP_STATUSES),
-            fault=None if r.get("fault", (str, type(None))) is None else _choice(r, "fault", FAULT_KINDS),
-            detail=r.get("detail", (str, type(None))),
-            grasps=tuple(_grasp(g, f"{where}.grasps[{i}]") for i, g in enumerate(r.get("grasps", list))),
-            slips=tuple(_slip(g, f"{where}.slips[{i}]") for i, g in enumerate(r.get("slips", list))),
-            knot=r.get("knot", bool),
-            sim_time=float(r.get("sim_time", (int, float))),
-            n_cloud=r.get("n_cloud", int),
-        )
 
-
-def _choice(r: _Fields, key: str, allowed: tuple[str, ...]) -> Any:
-    value = r.get(key, str)
-    if value not in allowed:
-        raise FileFormatError(f"{r.where}: field {key!r}: expected one of {allowed}, got {value!r}")
-    return value
-
-
-def _gripper(r: _Fields) -> Any:
-    return _choice(r, "gripper", GRIPPERS)
+def _top_item(item: Any, where: str) -> tuple[str, float]:
+    """One [entry id, cost or null (infinite)] pair of a step's top-k list."""
+    ok = isinstance(item, list) and len(item) == 2 and isinstance(item[0], str)
+    cost = item[1] if ok else None
+    if not ok or (cost is not None and (isinstance(cost, bool) or not isinstance(cost, int | float))):
+        raise FileFormatError(f"{where}: expected [entry id, cost or null], got {item!r}")
+    return item[0], math.inf if cost is None else float(cost)
 
 
 def _grasp(d: Any, where: str) -> GraspEvent:
-    r = _Fields(d, where)
+    r = Fields(d, where)
     return GraspEvent(
-        gripper=_gripper(r),
+        gripper=r.choice("gripper", GRIPPERS),  # type: ignore[arg-type]
         waypoint=r.get("waypoint", int),
-        time=float(r.get("time", (int, float))),
-        kind=_choice(r, "kind", ("grasp", "release", "misgrasp")),
+        time=r.number("time"),
+        kind=r.choice("kind", ("grasp", "release", "misgrasp")),  # type: ignore[arg-type]
         vertex=r.get("vertex", (int, type(None))),
     )
 
 
 def _slip(d: Any, where: str) -> SlipEvent:
-    r = _Fields(d, where)
+    r = Fields(d, where)
     return SlipEvent(
-        gripper=_gripper(r),
+        gripper=r.choice("gripper", GRIPPERS),  # type: ignore[arg-type]
         waypoint=r.get("waypoint", int),
-        time=float(r.get("time", (int, float))),
+        time=r.number("time"),
         vertices=r.get("vertices", int),
         vertex=r.get("vertex", (int, type(None))),
-        force=float(r.get("force", (int, float))),
+        force=r.number("force"),
     )
 
 
 @dataclass(frozen=True)
-class AttemptRecord:
-    """One attempt. key: unique, sortable id (see `train_key`, `eval_key`). variant: a variant name or
-    "baseline". set_index/snapshot: None for the baseline; snapshot None for training. index: attempt index in
+class AttemptIdentity:
+    """Where an attempt belongs. key: unique, sortable id (see `train_key`, `eval_key`). variant: a variant name
+    or "baseline". set_index/snapshot: None for the baseline; snapshot None for training. index: attempt index in
     the set (training) or evaluation state index. task/task_index: task set name and row of the initial state.
-    seed: SeedSequence entropy the attempt's generators derive from. library_size: entries at the attempt's
-    start. max_steps: the step limit. policy: the `Policy` fields used. timing: wall-clock seconds (total, per
-    step); not compared."""
+    burn_in: a training attempt of the burn-in (originals only)."""
 
     key: str
     phase: Phase
@@ -254,15 +248,99 @@ class AttemptRecord:
     index: int
     task: str
     task_index: int
+    burn_in: bool = False
+
+    @staticmethod
+    def from_fields(r: Fields) -> AttemptIdentity:
+        return AttemptIdentity(
+            key=r.get("key", str),
+            phase=r.choice("phase", get_args(Phase)),  # type: ignore[arg-type]
+            variant=r.get("variant", str),
+            set_index=r.get("set", (int, type(None))),
+            snapshot=r.get("snapshot", (int, type(None))),
+            index=r.get("index", int),
+            task=r.get("task", str),
+            task_index=r.get("task_index", int),
+            burn_in=r.get("burn_in", bool),
+        )
+
+
+def _policy(r: Fields) -> Policy:
+    """The `Policy` stored in field 'policy': its fields, each of its type (string choices among their values)."""
+    p = r.sub("policy")
+    values: dict[str, Any] = {}
+    for f, hint in get_type_hints(Policy).items():
+        choices = get_args(hint)
+        if choices and all(isinstance(c, str) for c in choices):
+            values[f] = p.choice(f, choices)
+        elif hint is bool:
+            values[f] = p.get(f, bool)
+        elif hint is int:
+            values[f] = p.get(f, int)
+        else:
+            values[f] = p.number(f)
+    extra = sorted(set(p.obj) - set(values))
+    if extra:
+        raise p.fail(f"unknown field(s) {', '.join(map(repr, extra))}")
+    try:
+        return Policy(**values)
+    except InvalidInputError as exc:
+        raise p.fail(str(exc)) from exc
+
+
+@dataclass(frozen=True)
+class AttemptRecord:
+    """One attempt: where it belongs (`identity`, whose fields read through as `record.key`, `record.phase`, ...),
+    seed: the SeedSequence entropy its generators derive from; library_size: entries at its start; max_steps: the
+    step limit; policy: the `Policy` it ran (burn-in attempts: the greedy originals-only one); timing: wall-clock
+    seconds (total, per step), never compared."""
+
+    identity: AttemptIdentity
     seed: tuple[int, ...]
-    burn_in: bool
     library_size: int
     max_steps: int
-    policy: dict[str, Any]
+    policy: Policy
     success: bool
     steps: tuple[StepRecord, ...]
     timing: dict[str, Any] = field(default_factory=dict, compare=False)
     payload: tuple[StepPayload, ...] | None = field(default=None, compare=False, repr=False)
+
+    # The identity's fields, read through (stored once, in `identity`).
+    @property
+    def key(self) -> str:
+        return self.identity.key
+
+    @property
+    def phase(self) -> Phase:
+        return self.identity.phase
+
+    @property
+    def variant(self) -> str:
+        return self.identity.variant
+
+    @property
+    def set_index(self) -> int | None:
+        return self.identity.set_index
+
+    @property
+    def snapshot(self) -> int | None:
+        return self.identity.snapshot
+
+    @property
+    def index(self) -> int:
+        return self.identity.index
+
+    @property
+    def task(self) -> str:
+        return self.identity.task
+
+    @property
+    def task_index(self) -> int:
+        return self.identity.task_index
+
+    @property
+    def burn_in(self) -> bool:
+        return self.identity.burn_in
 
     @property
     def outcome(self) -> Outcome:
@@ -286,21 +364,15 @@ class AttemptRecord:
         return sum(len(s.slips) for s in self.steps)
 
     def to_json(self) -> dict[str, Any]:
+        identity = asdict(self.identity)
+        identity["set"] = identity.pop("set_index")
         return {
             "version": RECORD_VERSION,
-            "key": self.key,
-            "phase": self.phase,
-            "variant": self.variant,
-            "set": self.set_index,
-            "snapshot": self.snapshot,
-            "index": self.index,
-            "task": self.task,
-            "task_index": self.task_index,
+            **identity,
             "seed": list(self.seed),
-            "burn_in": self.burn_in,
             "library_size": self.library_size,
             "max_steps": self.max_steps,
-            "policy": self.policy,
+            "policy": asdict(self.policy),
             "success": self.success,
             "outcome": self.outcome,
             "fault": self.fault,
@@ -315,58 +387,31 @@ class AttemptRecord:
 
     @staticmethod
     def from_json(d: Any, where: str) -> AttemptRecord:
-        r = _Fields(d, where)
+        """The record of one parsed results.jsonl line; `where` names the file and line in every error."""
+        r = Fields(d, where)
         version = r.get("version", int)
         if version != RECORD_VERSION:
             raise FileFormatError(
                 f"{where}: record version {version}, this ttviz reads version {RECORD_VERSION} only"
                 + (" (version 1 predates slipping grasps and outcomes by cause: re-run it)" if version == 1 else "")
             )
-        phase = r.get("phase", str)
-        if phase not in ("train", "eval"):
-            raise FileFormatError(f"{where}: field 'phase': expected 'train' or 'eval', got {phase!r}")
+        seed = r.items("seed")
+        if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seed):
+            raise r.fail(f"field 'seed': expected a list of non-negative integers, got {seed!r}")
         record = AttemptRecord(
-            key=r.get("key", str),
-            phase=phase,
-            variant=r.get("variant", str),
-            set_index=r.get("set", (int, type(None))),
-            snapshot=r.get("snapshot", (int, type(None))),
-            index=r.get("index", int),
-            task=r.get("task", str),
-            task_index=r.get("task_index", int),
-            seed=tuple(int(s) for s in r.get("seed", list)),
-            burn_in=r.get("burn_in", bool),
-            library_size=r.get("library_size", int),
-            max_steps=r.get("max_steps", int),
-            policy=r.get("policy", dict),
+            identity=AttemptIdentity.from_fields(r),
+            seed=tuple(seed),
+            library_size=r.count("library_size"),
+            max_steps=r.count("max_steps"),
+            policy=_policy(r),
             success=r.get("success", bool),
-            steps=tuple(StepRecord.from_json(s, f"{where}.steps[{i}]") for i, s in enumerate(r.get("steps", list))),
+            steps=tuple(StepRecord.from_json(s, f"{where}.steps[{i}]") for i, s in enumerate(r.items("steps"))),
             timing=r.get("timing", dict),
         )
         for key in ("outcome", "fault", "misgrasps", "slips"):
             if r.get(key, (str, int, type(None))) != getattr(record, key):
-                raise FileFormatError(
-                    f"{where}: field {key!r}: {r.d[key]!r} disagrees with the steps ({getattr(record, key)!r})"
-                )
+                raise r.fail(f"field {key!r}: {r.obj[key]!r} disagrees with the steps ({getattr(record, key)!r})")
         return record
-
-
-class _Fields:
-    """Typed field access raising FileFormatError that names the location and the field."""
-
-    def __init__(self, d: Any, where: str) -> None:
-        if not isinstance(d, dict):
-            raise FileFormatError(f"{where}: expected a JSON object, got {type(d).__name__}")
-        self.d, self.where = d, where
-
-    def get(self, key: str, kind: type | tuple[type, ...]) -> Any:
-        if key not in self.d:
-            raise FileFormatError(f"{self.where}: missing field {key!r}")
-        v = self.d[key]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if (isinstance(v, bool) and bool not in kinds) or not isinstance(v, kinds):
-            raise FileFormatError(f"{self.where}: field {key!r}: expected {kind}, got {type(v).__name__}")
-        return v
 
 
 def comparable(line_json: dict[str, Any]) -> dict[str, Any]:
