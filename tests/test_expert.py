@@ -11,8 +11,7 @@ from ttviz.errors import InvalidInputError
 from ttviz.expert import (
     INITIAL_KINDS,
     ExpertSettings,
-    _footprint,
-    crossing_pattern,
+    StepContext,
     initial_rope,
     make_candidate,
     plan_loop,
@@ -20,6 +19,7 @@ from ttviz.expert import (
     tie_overhand,
     xy_crossings,
 )
+from ttviz.expert.steps import _step_loop
 from ttviz.geometry import polyline_length
 from ttviz.knots import is_overhand, knot_determinant
 from ttviz.library import load_library
@@ -41,18 +41,29 @@ def test_initial_ropes_fit_the_table_and_are_seeded(kind) -> None:
         initial_rope("spiral", np.random.default_rng(0))  # type: ignore[arg-type]
 
 
-def test_loop_plan_keeps_the_sweep_on_the_table() -> None:
+@pytest.mark.slow
+def test_the_loop_step_stays_on_the_table_for_ropes_along_its_edges(world) -> None:
+    """The executed loop step (not the planner's own footprint) keeps both grippers inside the table's margin, for
+    straight ropes along both long edges, where an unturned sweep would leave the table."""
     s = ExpertSettings()
-    for y in (0.45, -0.45, 0.0):
-        x = np.linspace(-0.5, 0.5, 51)  # straight ropes along the table's edges and across its middle
-        nodes = np.stack([x, np.full(51, y), np.full(51, 0.008)], axis=1)
-        plan = plan_loop(nodes, (0.8, 0.6), s)
-        n = nodes[::-1] if plan.flip else nodes
-        work_len = (1 - s.pin_fraction) * s.straight_fraction
-        pts = _footprint(n[10, :2], plan.u, plan.side, work_len, s)
-        assert np.all(np.abs(pts[:, 0]) <= 0.8 - s.table_margin) and np.all(np.abs(pts[:, 1]) <= 0.6 - s.table_margin)
-        # near an edge the sweep (loop one side, pulled tail the other) does not fit unturned
-        assert (abs(plan.u[0]) > 0.99) == (y == 0.0)
+    hx, hy = world.config.table_size[0] / 2, world.config.table_size[1] / 2
+    for y in (0.45, -0.45):
+        x = np.linspace(-0.5, 0.5, 51)
+        world.reset(np.stack([x, np.full(51, y), np.full(51, 0.008)], axis=1))
+        plan = plan_loop(world.rope_nodes(), (hx, hy), s)
+        assert abs(plan.u[0]) < 0.99  # turned away from the edge
+        world.move_grippers_away()
+        executed = _step_loop(StepContext.start(world, plan, s))
+        for g in ("left", "right"):  # every waypoint where the gripper holds the rope
+            gt = executed.gripper(g)
+            xy = gt.positions[gt.opening < 0.5, :2]
+            assert len(xy) > 3
+            assert np.all(np.abs(xy[:, 0]) <= hx - s.table_margin + 1e-9)
+            assert np.all(np.abs(xy[:, 1]) <= hy - s.table_margin + 1e-9)
+    # across the middle of the table the plan keeps the rope's own direction
+    x = np.linspace(-0.5, 0.5, 51)
+    middle = plan_loop(np.stack([x, np.zeros(51), np.full(51, 0.008)], axis=1), (hx, hy), s)
+    assert abs(middle.u[0]) > 0.99
 
 
 def test_xy_crossings_over_under() -> None:
@@ -62,7 +73,6 @@ def test_xy_crossings_over_under() -> None:
     assert len(cs) == 1 and cs[0].over == "upper"
     np.testing.assert_allclose([cs[0].lower, cs[0].upper], [0.5 / 4.5, 3.5 / 4.5], rtol=1e-3)
     np.testing.assert_allclose(cs[0].position, [0.5, 0.0])
-    assert crossing_pattern(nodes) == "uo"
 
 
 @pytest.fixture(scope="module")
