@@ -172,6 +172,7 @@ def test_record_json_round_trip_and_comparable():
     line = rec.to_line()
     back = AttemptRecord.from_json(json.loads(line), "test")
     assert back == rec  # trajectories and timings are not compared
+    assert back.identity == rec.identity and back.policy == Policy()
     assert back.steps[0].top[1] == ("B", np.inf)
     for a, b in zip(rec.steps, back.steps, strict=True):
         np.testing.assert_allclose(b.trajectory.left.T_world_tool, a.trajectory.left.T_world_tool, atol=2e-6)
@@ -190,6 +191,12 @@ def test_record_json_round_trip_and_comparable():
         (("steps", 0, "slips", 0, "gripper"), "middle", r"slips\[0\]: field 'gripper'"),
         (("outcome",), "no_knot", "field 'outcome': 'no_knot' disagrees with the steps \\('knot'\\)"),
         (("slips",), 5, "field 'slips'"),
+        (("policy", "explore"), "greedy-ish", r"where\.policy: field 'explore': expected one of"),
+        (("policy", "top_k"), "5", r"where\.policy: field 'top_k': expected int, got str"),
+        (("seed",), [0, "1"], r"where: field 'seed': expected a list of non-negative integers"),
+        (("steps", 0, "top", 0), ["a", "cheap"], r"steps\[0\]\.top\[0\]: expected \[entry id, cost or null\]"),
+        (("steps", 0, "registration"), [], r"steps\[0\]: field 'registration': expected dict, got list"),
+        (("set",), "0", r"where: field 'set': expected int or null, got str"),
     ):
         bad = json.loads(line)
         target = bad
@@ -461,27 +468,3 @@ def test_transfer_variants_on_real_registration():
     with pytest.raises(InvalidInputError, match="corr_to_root"):
         transfer(Library((root, replace(child, corr_to_root=None))), replace(child, corr_to_root=None), z,
                  mode="warp_root")  # fmt: skip
-
-
-@pytest.mark.parametrize(
-    ("path", "value", "says"),
-    [
-        (("policy", "explore"), "greedy-ish", r"line 7\.policy: field 'explore': expected one of"),
-        (("policy", "top_k"), "5", r"line 7\.policy: field 'top_k': expected int, got str"),
-        (("seed",), [0, "1"], r"line 7: field 'seed': expected a list of non-negative integers"),
-        (("steps", 0, "top", 0), ["a", "cheap"], r"line 7\.steps\[0\]\.top\[0\]: expected \[entry id, cost or null\]"),
-        (("steps", 0, "grasps", 0, "gripper"), "middle", r"line 7\.steps\[0\]\.grasps\[0\]: field 'gripper'"),
-        (("steps", 0, "registration"), [], r"line 7\.steps\[0\]: field 'registration': expected dict, got list"),
-        (("set",), "0", r"line 7: field 'set': expected int or null, got str"),
-    ],
-)
-def test_a_malformed_record_field_names_the_line_and_the_field(path, value, says):
-    rng = np.random.default_rng(3)
-    obj = json.loads(_record(1, (_step(0, "A", rng),), rng, success=False).to_line())
-    assert AttemptRecord.from_json(json.loads(json.dumps(obj)), "r.jsonl: line 7").policy == Policy()
-    target = obj
-    for part in path[:-1]:
-        target = target[part]
-    target[path[-1]] = value
-    with pytest.raises(FileFormatError, match=says):
-        AttemptRecord.from_json(obj, "r.jsonl: line 7")

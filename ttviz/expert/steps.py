@@ -35,19 +35,25 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class StepContext:
-    """What a step works with: the world, the plan and settings, the rope read in the plan's parameterisation,
-    the step's segment builder and the height of the rope lying on the table. One per step (`start`)."""
+    """What a step works with: the world, the plan and settings, the rope read in the plan's parameterisation
+    (its nodes (V, 3) and length L at the step's start), the step's segment builder and the height of the rope
+    lying on the table. One per step (`start`)."""
 
     world: RopeWorld
     plan: LoopPlan
     s: ExpertSettings
     rope: Rope
+    nodes: np.ndarray
+    L: float
     seg: Segments
     z0: float
 
     @staticmethod
     def start(world: RopeWorld, plan: LoopPlan, s: ExpertSettings) -> StepContext:
-        return StepContext(world, plan, s, Rope(world, plan.flip), Segments(world), table_z(world))
+        rope = Rope(world, plan.flip)
+        seg = Segments(world)
+        nodes = rope.nodes()
+        return StepContext(world, plan, s, rope, nodes, polyline_length(nodes), seg, table_z(world))
 
 
 def _loop_crossing(nodes: np.ndarray, s: ExpertSettings) -> XYCrossing:
@@ -59,9 +65,7 @@ def _loop_crossing(nodes: np.ndarray, s: ExpertSettings) -> XYCrossing:
 
 
 def _step_loop(ctx: StepContext) -> Trajectory:
-    plan, s, rope, seg, z0 = ctx.plan, ctx.s, ctx.rope, ctx.seg, ctx.z0
-    nodes = rope.nodes()
-    L = polyline_length(nodes)
+    plan, s, rope, seg, z0, L = ctx.plan, ctx.s, ctx.rope, ctx.seg, ctx.z0, ctx.L
     seg.grasp("left", rope, s.pin_fraction, s)
     seg.grasp("right", rope, s.end_fraction, s)
     pin = point_at_fraction(rope.nodes(), s.pin_fraction)
@@ -102,9 +106,7 @@ def _step_loop(ctx: StepContext) -> Trajectory:
 
 
 def _step_tuck(ctx: StepContext) -> Trajectory:
-    world, s, rope, seg, z0 = ctx.world, ctx.s, ctx.rope, ctx.seg, ctx.z0
-    nodes = rope.nodes()
-    L = polyline_length(nodes)
+    world, s, rope, seg, z0, nodes, L = ctx.world, ctx.s, ctx.rope, ctx.seg, ctx.z0, ctx.nodes, ctx.L
     cross = _loop_crossing(nodes, s)
     f_strand = cross.lower + s.tunnel_offset / L
     # take the tail end first: with the strand lifted the rope keeps sliding for a while
@@ -136,9 +138,7 @@ def _step_tuck(ctx: StepContext) -> Trajectory:
 
 
 def _step_tighten(ctx: StepContext) -> Trajectory:
-    world, s, rope, seg, z0 = ctx.world, ctx.s, ctx.rope, ctx.seg, ctx.z0
-    nodes = rope.nodes()
-    L = polyline_length(nodes)
+    world, s, rope, seg, z0, nodes, L = ctx.world, ctx.s, ctx.rope, ctx.seg, ctx.z0, ctx.nodes, ctx.L
     seg.grasp("left", rope, 1.0 - s.tighten_fraction, s)
     seg.grasp("right", rope, s.tighten_fraction, s)
     # pull each end away from the knot, blended with the line through both ends so that ends leaving the knot at
