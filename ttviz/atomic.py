@@ -1,4 +1,4 @@
-"""Atomic writes of files and directories: a reader sees the old one or the new one, never a torn one (stdlib only)."""
+"""Atomic writes of files and directories: a reader sees the old or the new one, never a torn one (stdlib only)."""
 
 from __future__ import annotations
 
