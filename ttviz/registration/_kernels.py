@@ -69,11 +69,10 @@ def exp32(x):
 
 @_jit(fastmath=_FASTMATH)
 def exp32_array(x):
-    """Elementwise `exp32` of a float32 array (tests pin it to np.exp)."""
+    """`exp32` of each element of a (n,) float32 array (tests pin it to np.exp)."""
     out = np.empty_like(x)
-    flat_in, flat_out = x.ravel(), out.ravel()
-    for i in range(flat_in.size):
-        flat_out[i] = exp32(flat_in[i])
+    for i in range(x.shape[0]):
+        out[i] = exp32(x[i])
     return out
 
 
@@ -84,13 +83,19 @@ def padded(count):
 
 
 @_jit(fastmath=_FASTMATH)
-def soa(points, width):
-    """(3, width) float32 copy of (N, 3) points, unit-stride rows for vector loops; columns N.. sit far away."""
-    out = np.full((3, width), _FAR, dtype=np.float32)
+def split_soa(points, width):
+    """(hi, lo), each (3, width) float32, hi + lo = the (N, 3) float64 points to ≈ 1e-15; columns N.. sit far away.
+
+    Differences (a_hi − b_hi) + (a_lo − b_lo) are then accurate relative to the difference, not to the coordinates:
+    near pairs, whose weights exp(-d / 2r) matter, keep their distances to float32 precision.
+    """
+    hi = np.full((3, width), _FAR, dtype=np.float32)
+    lo = np.zeros((3, width), dtype=np.float32)
     for i in range(points.shape[0]):
         for d in range(3):
-            out[d, i] = points[i, d]
-    return out
+            hi[d, i] = points[i, d]
+            lo[d, i] = points[i, d] - np.float64(hi[d, i])
+    return hi, lo
 
 
 @_jit(fastmath=_FASTMATH, inline="always")
@@ -102,38 +107,55 @@ def _axpy(a, x, y):
 
 @_jit(fastmath=_FASTMATH, inline="always")
 def _dot(x, y):
+    """float32 x · y."""
     s = _ZERO
     for j in range(y.shape[0]):
         s += x[j] * y[j]
     return s
 
 
+@_jit(fastmath=_FASTMATH, inline="always")
+def _dot64(x, y):
+    """float64 x · y."""
+    s = 0.0
+    for j in range(y.shape[0]):
+        s += x[j] * y[j]
+    return s
+
+
 @_jit(fastmath=_FASTMATH)
-def correspond(xw, xs, ys_t, yw_t, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m):
+def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m):
     """One TPS-RPM correspondence step: fills P = prob (n,W) and c (W,), returns r (n,) (float32 scalings).
 
-    xw (n,3) = f(x), xs (n,3) = x, ys_t (3,W) = y, yw_t (3,W) = g(y) in unit-box coordinates, the m real columns
-    of ys_t / yw_t padded far away to W = padded(m). Writes the fit targets and weights of corr = r_i P_ij c_j + floor:
-    x_target (n,3), y_target (m,3), w_n (n,), w_m (m,), as `balance` and `tps_rpm_bij` compute them (Sinkhorn with
-    an outlier row and column). Each Sinkhorn pass reads P once: the row pass accumulates the next column sums.
+    xw (n,3) = f(x), xs (n,3) = x (float64), ys = y, yw = g(y) as `split_soa` pairs of width W = padded(m) (the m
+    real columns first), unit-box coordinates. Writes the fit targets and weights of corr = r_i P_ij c_j + floor:
+    x_target (n,3), y_target (m,3), w_n (n,), w_m (m,) (float64), as `balance` and `tps_rpm_bij` compute them
+    (Sinkhorn with an outlier row and column). Each Sinkhorn pass reads P once: the row pass accumulates the next
+    column sums.
     """
-    n, width = xw.shape[0], ys_t.shape[1]
+    n, width = xw.shape[0], ys[0].shape[1]
     col_sum = np.zeros(width, dtype=np.float32)
     new_col = np.empty(width, dtype=np.float32)
-    y0, y1, y2 = ys_t[0], ys_t[1], ys_t[2]
-    g0, g1, g2 = yw_t[0], yw_t[1], yw_t[2]
+    # Rows by explicit index: unpacking a 2-D array would type them non-contiguous (no vector loads).
+    y0, y1, y2, l0, l1, l2 = ys[0][0], ys[0][1], ys[0][2], ys[1][0], ys[1][1], ys[1][2]
+    g0, g1, g2, k0, k1, k2 = yw[0][0], yw[0][1], yw[0][2], yw[1][0], yw[1][1], yw[1][2]
     neg = -inv_2r
     for i in range(n):
         a0, a1, a2 = _F32(xw[i, 0]), _F32(xw[i, 1]), _F32(xw[i, 2])
         b0, b1, b2 = _F32(xs[i, 0]), _F32(xs[i, 1]), _F32(xs[i, 2])
+        p0, p1, p2 = _F32(xw[i, 0] - a0), _F32(xw[i, 1] - a1), _F32(xw[i, 2] - a2)
+        q0, q1, q2 = _F32(xs[i, 0] - b0), _F32(xs[i, 1] - b1), _F32(xs[i, 2] - b2)
         row = prob[i]
         for j in range(width):
-            e0, e1, e2 = a0 - y0[j], a1 - y1[j], a2 - y2[j]
-            f0, f1, f2 = b0 - g0[j], b1 - g1[j], b2 - g2[j]
+            e0 = (a0 - y0[j]) + (p0 - l0[j])
+            e1 = (a1 - y1[j]) + (p1 - l1[j])
+            e2 = (a2 - y2[j]) + (p2 - l2[j])
+            f0 = (b0 - g0[j]) + (q0 - k0[j])
+            f1 = (b1 - g1[j]) + (q1 - k1[j])
+            f2 = (b2 - g2[j]) + (q2 - k2[j])
             d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) + np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-            p = exp32(d * neg)
-            row[j] = p
-            col_sum[j] += p
+            row[j] = exp32(d * neg)
+        _axpy(_ONE, row, col_sum)  # a separate loop: one output per loop keeps both vectorised
     prior32 = _F32(prior)
     corner = _F32(prior * np.sqrt(n * m))
     a_out, b_out = _F32(m * frac), _F32(n * frac)
@@ -160,93 +182,97 @@ def correspond(xw, xs, ys_t, yw_t, m, inv_2r, prior, frac, iters, floor, prob, c
         for j in range(m):
             col_sum[j] = new_col[j] + prior32 * r_out
         col_out = prior32 * sum_r + corner * r_out
-    return _last_pass(xs, ys_t, m, prior32 * c_out, floor, prob, c, x_target, y_target, w_n, w_m)
+    return _last_pass(xs, ys, m, prior32 * c_out, floor, prob, c, x_target, y_target, w_n, w_m)
 
 
 @_jit(fastmath=_FASTMATH)
-def _last_pass(xs, ys_t, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m):
-    """The last Sinkhorn row pass, r_i = 1 / (Σ_j P_ij c_j + out_mass), fused with the targets and weights."""
+def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m):
+    """The last Sinkhorn row pass, r_i = 1 / (Σ_j P_ij c_j + out_mass), fused with the targets and weights.
+
+    Their sums run in float64: targets are weighted means of points, needed to better than float32 coordinates.
+    """
     n, width = prob.shape
-    cy0, cy1, cy2 = c * ys_t[0], c * ys_t[1], c * ys_t[2]
-    bwd0, bwd1 = np.zeros(width, dtype=np.float32), np.zeros(width, dtype=np.float32)
-    bwd2, bwd_w = np.zeros(width, dtype=np.float32), np.zeros(width, dtype=np.float32)
+    hi, lo = ys
+    y64 = np.empty((3, width))
+    for d in range(3):
+        for j in range(width):
+            y64[d, j] = (np.float64(hi[d, j]) + lo[d, j]) * c[j]  # c = 0 on padding
+    c64 = c.astype(np.float64)
+    bwd = np.zeros((4, width))
     r = np.empty(n, dtype=np.float32)
     sum_y0, sum_y1, sum_y2 = 0.0, 0.0, 0.0
     for j in range(m):
-        sum_y0 += ys_t[0, j]
-        sum_y1 += ys_t[1, j]
-        sum_y2 += ys_t[2, j]
+        sum_y0 += np.float64(hi[0, j]) + lo[0, j]
+        sum_y1 += np.float64(hi[1, j]) + lo[1, j]
+        sum_y2 += np.float64(hi[2, j]) + lo[2, j]
     sum_x0, sum_x1, sum_x2 = 0.0, 0.0, 0.0
+    row64 = np.empty(width)
     for i in range(n):
         row = prob[i]
-        s, s0, s1, s2 = _ZERO, _ZERO, _ZERO, _ZERO
         for j in range(width):
-            p = row[j]
-            s += p * c[j]
-            s0 += p * cy0[j]
-            s1 += p * cy1[j]
-            s2 += p * cy2[j]
-        ri = _ONE / (s + out_mass)
-        r[i] = ri
+            row64[j] = row[j]
+        s = _dot64(row64, c64)
+        s0, s1, s2 = _dot64(row64, y64[0]), _dot64(row64, y64[1]), _dot64(row64, y64[2])
+        ri64 = 1.0 / (s + out_mass)
+        r[i] = ri64
         sum_x0 += xs[i, 0]
         sum_x1 += xs[i, 1]
         sum_x2 += xs[i, 2]
         # One output per loop, so that each vectorises.
-        _axpy(ri, row, bwd_w)
-        _axpy(ri * _F32(xs[i, 0]), row, bwd0)
-        _axpy(ri * _F32(xs[i, 1]), row, bwd1)
-        _axpy(ri * _F32(xs[i, 2]), row, bwd2)
-        ri64 = np.float64(ri)
+        _axpy(ri64, row64, bwd[3])
+        _axpy(ri64 * xs[i, 0], row64, bwd[0])
+        _axpy(ri64 * xs[i, 1], row64, bwd[1])
+        _axpy(ri64 * xs[i, 2], row64, bwd[2])
         w = ri64 * s + floor * m
         w_n[i] = w
         x_target[i, 0] = (ri64 * s0 + floor * sum_y0) / w
         x_target[i, 1] = (ri64 * s1 + floor * sum_y1) / w
         x_target[i, 2] = (ri64 * s2 + floor * sum_y2) / w
     for j in range(m):
-        cj = np.float64(c[j])
-        w = cj * bwd_w[j] + floor * n
+        cj = c64[j]
+        w = cj * bwd[3, j] + floor * n
         w_m[j] = w
-        y_target[j, 0] = (cj * bwd0[j] + floor * sum_x0) / w
-        y_target[j, 1] = (cj * bwd1[j] + floor * sum_x1) / w
-        y_target[j, 2] = (cj * bwd2[j] + floor * sum_x2) / w
+        y_target[j, 0] = (cj * bwd[0, j] + floor * sum_x0) / w
+        y_target[j, 1] = (cj * bwd[1, j] + floor * sum_x1) / w
+        y_target[j, 2] = (cj * bwd[2, j] + floor * sum_x2) / w
     return r
 
 
 @_jit(fastmath=_FASTMATH)
-def _fit_values(u, scale, h, target, values):
-    """Unit-weight TPS fit in a cloud's eigenbasis (see `batch`): returns z (3,Z) f32, writes values = U z (N,3).
+def _fit_values(u, nrow, nz, scale, h, target, values):
+    """Unit-weight TPS fit in a cloud's eigenbasis (see `batch`): returns z (3,nz), writes values = U z (nrow,3).
 
-    u (N,Z) f32 (zero-padded columns), scale (Z,) = 1 / (1 + λσ), h (Z,3), target (N,3);
-    z[d,k] = (Σ_i U_ik target_id + h_kd) scale_k.
+    u (≥ nrow, ≥ nz) (columns nz.. zero up to padded(nz)), scale (nz,) = 1 / (1 + λσ), h (nz,3), target (nrow,3):
+    z[d,k] = (Σ_i U_ik target_id + h_kd) scale_k. float64.
     """
-    nrow, nz = u.shape
-    z = np.zeros((3, nz), dtype=np.float32)
+    nzp = padded(nz)
+    z = np.zeros((3, nzp))
     for d in range(3):
         zd = z[d]
         for i in range(nrow):
-            _axpy(_F32(target[i, d]), u[i], zd)
+            _axpy(target[i, d], u[i, :nzp], zd)
         for k in range(nz):
-            zd[k] = (zd[k] + _F32(h[k, d])) * _F32(scale[k])
+            zd[k] = (zd[k] + h[k, d]) * scale[k]
     for i in range(nrow):
-        ui = u[i]
-        values[i, 0] = _dot(ui, z[0])
-        values[i, 1] = _dot(ui, z[1])
-        values[i, 2] = _dot(ui, z[2])
-    return z
+        ui = u[i, :nzp]
+        values[i, 0] = _dot64(ui, z[0])
+        values[i, 1] = _dot64(ui, z[1])
+        values[i, 2] = _dot64(ui, z[2])
+    return z[:, :nz]
 
 
 @_jit(fastmath=_FASTMATH)
 def _fit_cost(z, values, target, sigma, lin, rho, lam, objective):
-    """tr(WᵀKW) = Σ_k σ_k ‖z_k‖² of a fit (float64 sums), plus residual, λ and rotation terms when objective."""
+    """tr(WᵀKW) = Σ_k σ_k ‖z_k‖² of a fit, plus its residual, λ and rotation terms when objective."""
     bend = 0.0
     for k in range(sigma.shape[0]):
-        bend += sigma[k] * (np.float64(z[0, k]) ** 2 + np.float64(z[1, k]) ** 2 + np.float64(z[2, k]) ** 2)
+        bend += sigma[k] * (z[0, k] ** 2 + z[1, k] ** 2 + z[2, k] ** 2)
     if not objective:
         return bend
     res = 0.0
     for i in range(values.shape[0]):
         for d in range(3):
-            res += (np.float64(values[i, d]) - target[i, d]) ** 2
+            res += (values[i, d] - target[i, d]) ** 2
     rot = 0.0
     for a in range(3):
         for b in range(3):
@@ -259,36 +285,28 @@ def _fit_cost(z, values, target, sigma, lin, rho, lam, objective):
 
 @_jit(fastmath=_FASTMATH, nogil=True)
 def score_entries(
-    entries, points, sizes, zsizes, u32, u32_offsets, sigma, h, lin, medians,
-    ys, test_u32, test_sigma, test_h, test_lin, test_median,
+    entries, points, sizes, zsizes, u, sigma, h, lin, medians,
+    ys, test_u, test_sigma, test_h, test_lin, test_median,
     rho, lams, rads, prior, frac, iters, floor, objective, out,
 ):  # fmt: skip
     """out[e] = selection cost (unit-weight fits) of library entry e against the test cloud, for each e in entries.
 
-    Library arrays as in `PreparedLibrary` (u32, u32_offsets = `PreparedLibrary.u32`); test cloud ys (M,3) with
-    test_u32 (M,padded(Zg)) float32, test_sigma (Zg,), test_h (Zg,3), test_lin (3,Zg).
+    Library arrays as in `PreparedLibrary` (entry e uses sizes[e] rows and zsizes[e] basis columns, u zero-padded to
+    a multiple of LANES columns); test cloud ys (M,3) with its fit operator test_u (M,Zg'), test_sigma (Zg,),
+    test_h (Zg,3), test_lin (3,Zg).
     """
     m, n_max = ys.shape[0], points.shape[1]
+    zg = test_sigma.shape[0]
     width = padded(m)
-    ys_t = soa(ys, width)
+    ys_split = split_soa(ys, width)
     prob = np.empty((n_max, width), dtype=np.float32)
     c = np.empty(width, dtype=np.float32)
     x_target, y_target = np.empty((n_max, 3)), np.empty((m, 3))
     w_n, w_m = np.empty(n_max), np.empty(m)
     x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
-    zg = test_sigma.shape[0]
-    h_g = np.zeros((test_u32.shape[1], 3))
-    h_g[:zg] = test_h
-    scale_g = np.ones(test_u32.shape[1])
     for e in entries:
         n, nz = sizes[e], zsizes[e]
-        nzp = padded(nz)
-        xs = points[e, :n]
-        uf = u32[u32_offsets[e] : u32_offsets[e] + n * nzp].reshape(n, nzp)
-        xw, xt = x_warped[:n], x_target[:n]
-        h_f = np.zeros((nzp, 3))
-        h_f[:nz] = h[e, :nz]
-        scale_f = np.ones(nzp)
+        xs, xw, xt = points[e, :n], x_warped[:n], x_target[:n]
         for d in range(3):
             shift = test_median[d] - medians[e, d]
             for i in range(n):
@@ -297,14 +315,66 @@ def score_entries(
                 y_warped[j, d] = ys[j, d] - shift
         for it in range(lams.shape[0]):
             correspond(
-                xw, xs, ys_t, soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters, floor,
+                xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters, floor,
                 prob[:n], c, xt, y_target, w_n[:n], w_m,
             )  # fmt: skip
-            scale_f[:nz] = 1.0 / (1.0 + lams[it] * sigma[e, :nz])
-            scale_g[:zg] = 1.0 / (1.0 + lams[it] * test_sigma)
-            z_f = _fit_values(uf, scale_f, h_f, xt, xw)
-            z_g = _fit_values(test_u32, scale_g, h_g, y_target, y_warped)
+            z_f = _fit_values(u[e], n, nz, 1.0 / (1.0 + lams[it] * sigma[e, :nz]), h[e], xt, xw)
+            z_g = _fit_values(test_u, m, zg, 1.0 / (1.0 + lams[it] * test_sigma), test_h, y_target, y_warped)
         lam = lams[lams.shape[0] - 1]
-        out[e] = _fit_cost(z_f[:, :nz], xw, xt, sigma[e, :nz], lin[e, :, :nz], rho, lam, objective) + _fit_cost(
-            z_g[:, :zg], y_warped, y_target, test_sigma, test_lin, rho, lam, objective
+        out[e] = _fit_cost(z_f, xw, xt, sigma[e, :nz], lin[e, :, :nz], rho, lam, objective) + _fit_cost(
+            z_g, y_warped, y_target, test_sigma, test_lin, rho, lam, objective
         )
+
+
+@_jit(fastmath=_FASTMATH)
+def value_fit(g, g_rot, h, lam, weights, target, values):
+    """Weighted TPS fit on the values (see `TpsBasis.values_operators`), float64: returns tr(WᵀKW) = Σ_d u_dᵀ G u_d.
+
+    Solves (diag(weights) + λG + g_rot) u = weights ∘ target + h by Cholesky; g, g_rot (N,N), h, target (N,3);
+    writes u to values (N,3). Raises np.linalg.LinAlgError when the system is not positive definite.
+    """
+    n = g.shape[0]
+    lhs = np.empty((n, n))
+    for i in range(n):
+        gi, ri, li = g[i], g_rot[i], lhs[i]
+        for j in range(n):
+            li[j] = lam * gi[j] + ri[j]
+        li[i] += weights[i]
+    chol = np.linalg.cholesky(lhs)
+    u = np.empty((3, n))
+    u0, u1, u2 = u[0], u[1], u[2]
+    for i in range(n):
+        u0[i] = weights[i] * target[i, 0] + h[i, 0]
+        u1[i] = weights[i] * target[i, 1] + h[i, 1]
+        u2[i] = weights[i] * target[i, 2] + h[i, 2]
+    for i in range(n):  # L y = b, by rows (dot products)
+        row = chol[i]
+        s0, s1, s2 = 0.0, 0.0, 0.0
+        for k in range(i):
+            s0 += row[k] * u0[k]
+            s1 += row[k] * u1[k]
+            s2 += row[k] * u2[k]
+        inv = 1.0 / row[i]
+        u0[i] = (u0[i] - s0) * inv
+        u1[i] = (u1[i] - s1) * inv
+        u2[i] = (u2[i] - s2) * inv
+    for i in range(n - 1, -1, -1):  # Lᵀ u = y, by rows of L (axpy)
+        row = chol[i]
+        inv = 1.0 / row[i]
+        a0, a1, a2 = u0[i] * inv, u1[i] * inv, u2[i] * inv
+        u0[i], u1[i], u2[i] = a0, a1, a2
+        for k in range(i):
+            u0[k] -= row[k] * a0
+            u1[k] -= row[k] * a1
+            u2[k] -= row[k] * a2
+    bend = 0.0
+    for i in range(n):
+        gi = g[i]
+        s0, s1, s2 = 0.0, 0.0, 0.0
+        for k in range(n):
+            s0 += gi[k] * u0[k]
+            s1 += gi[k] * u1[k]
+            s2 += gi[k] * u2[k]
+        bend += u0[i] * s0 + u1[i] * s1 + u2[i] * s2
+        values[i, 0], values[i, 1], values[i, 2] = u0[i], u1[i], u2[i]
+    return bend

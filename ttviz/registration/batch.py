@@ -15,7 +15,6 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import cached_property
 from types import ModuleType
 
 import numpy as np
@@ -135,20 +134,11 @@ class PreparedLibrary:
     def __len__(self) -> int:
         return len(self.sizes)
 
-    @cached_property
-    def u32(self) -> tuple[np.ndarray, np.ndarray]:
-        """(flat, offsets (L,)): entry i's u as a float32 (sizes[i], Zp) block at flat[offsets[i]:], row-major, its
-        Zp = zsizes[i] columns zero-padded to the compiled kernels' vector width (so every row loop vectorises)."""
-        dims = zip(self.sizes, self.zsizes, strict=True)
-        blocks = [_padded32(self.u[i, :n, :z]).ravel() for i, (n, z) in enumerate(dims)]
-        offsets = np.cumsum([0] + [len(b) for b in blocks[:-1]])
-        return np.concatenate(blocks), offsets
 
-
-def _padded32(u: np.ndarray) -> np.ndarray:
-    """float32 copy of (..., Z) u with the last axis zero-padded to a multiple of the kernels' `LANES`."""
+def _padded_columns(u: np.ndarray) -> np.ndarray:
+    """(..., Z) u with its last axis zero-padded to a multiple of the compiled kernels' `LANES`."""
     z = u.shape[-1]
-    out = np.zeros((*u.shape[:-1], -(-z // LANES) * LANES), dtype=np.float32)
+    out = np.zeros((*u.shape[:-1], -(-z // LANES) * LANES))
     out[..., :z] = u
     return out
 
@@ -166,7 +156,7 @@ def prepare_library(
         return lib
     preps = [_cached_cloud(c, rho, f"library_clouds[{i}]") for i, c in enumerate(clouds)]
     count, n_max = len(preps), max(len(p.points) for p in preps)
-    z_max = max(p.u.shape[1] for p in preps)
+    z_max = -(-max(p.u.shape[1] for p in preps) // LANES) * LANES  # whole vectors for the compiled kernels
     points = np.full((count, n_max, 3), _FAR)
     u = np.zeros((count, n_max, z_max))
     sigma = np.zeros((count, z_max))
@@ -253,8 +243,8 @@ def _score_compiled(
     """`registration_costs` by the compiled float32 kernel, entries split between `workers` threads."""
     out = np.empty(len(lib))
     args = (
-        lib.points, lib.sizes, lib.zsizes, *lib.u32, lib.sigma, lib.h, lib.lin, lib.medians,
-        test.points, _padded32(test.u), test.sigma, test.h, test.lin, np.median(test.points, axis=0),
+        lib.points, lib.sizes, lib.zsizes, lib.u, lib.sigma, lib.h, lib.lin, lib.medians,
+        test.points, _padded_columns(test.u), test.sigma, test.h, test.lin, np.median(test.points, axis=0),
         lib.rho, settings.bend_schedule(), settings.radius_schedule(), settings.outlier_prior, settings.outlier_frac,
         settings.sinkhorn_iters, CORR_FLOOR, settings.cost == "objective", out,
     )  # fmt: skip

@@ -6,6 +6,7 @@ executable memory) sends the float32 path to the float64 one: slower, never an e
 
 from __future__ import annotations
 
+import importlib
 import threading
 import warnings
 from types import ModuleType
@@ -28,9 +29,8 @@ def kernels() -> ModuleType | None:
 
 def _load() -> ModuleType | None:
     try:
-        from ttviz.registration import _kernels
-
-        _kernels.exp32_array(np.zeros(1, dtype=np.float32))
+        compiled = importlib.import_module("ttviz.registration._kernels")
+        compiled.exp32_array(np.zeros(1, dtype=np.float32))
     except Exception as exc:  # whatever broke, the float64 path still works
         warnings.warn(
             f"ttviz.registration: compiled kernels unavailable ({type(exc).__name__}: {exc}); "
@@ -39,4 +39,4 @@ def _load() -> ModuleType | None:
             stacklevel=4,
         )
         return None
-    return _kernels
+    return compiled

@@ -75,6 +75,7 @@ class TpsBasis:
     """Per-source-cloud precomputation shared by every fit on the same points x (N,3)."""
 
     def __init__(self, x: np.ndarray, *, name: str = "x") -> None:
+        self.name = name
         n = len(x)
         dist = cdist(x, x)
         off = dist + np.diag(np.full(n, np.inf))
@@ -112,23 +113,40 @@ class TpsBasis:
         return self.phi.T @ self.phi
 
     @cached_property
-    def _values(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(Φ⁻¹ (N,N), G = Φ⁻ᵀK̃Φ⁻¹ (N,N)) when Φ is square (source points not coplanar), else None.
+    def values_operators(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(G (N,N), A (4,N)) when the source points are not coplanar (Φ square), else None.
 
-        Then a weighted fit is posed on the values u = f(X) directly, (D + λG + Φ⁻ᵀR̃Φ⁻¹) u = D y + Φ⁻ᵀR̃Φ⁻¹ X,
-        which needs no (N,N,N) product per fit: the weighted fits of `EXECUTION` are 2-3x faster this way.
+        Values u = f(X) = P a + K N v (P = [1 X]) give v = K̃⁻¹Nᵀu, so tr(WᵀKW) = uᵀGu with G = N K̃⁻¹ Nᵀ, and
+        a = [c; B] = A u with A = (PᵀP)⁻¹Pᵀ(I − KG). A weighted fit is then posed on the values directly,
+        (D + λG + AᵀR̃A) u = D y + AᵀR̃A X, which needs no (N,N,N) product per fit.
         """
-        if self.phi.shape[0] != self.phi.shape[1]:
+        if self.rank < 4:
             return None
-        phi_inv = scipy.linalg.lu_solve(scipy.linalg.lu_factor(self.phi, check_finite=False), np.eye(len(self.x)))
-        g = phi_inv[4:].T @ self.bend[4:, 4:] @ phi_inv[4:]
-        return phi_inv, 0.5 * (g + g.T)
+        m = scipy.linalg.solve_triangular(self._bend_chol, self.null.T, lower=True, check_finite=False)
+        g = m.T @ m  # N L⁻ᵀ L⁻¹ Nᵀ = N K̃⁻¹ Nᵀ
+        p = self.phi[:, :4]
+        a = np.linalg.solve(p.T @ p, p.T - (p.T @ self.kernel) @ g)
+        return 0.5 * (g + g.T), a
 
-    def _rotation_terms(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Φ⁻ᵀR̃Φ⁻¹ (N,N), Φ⁻ᵀR̃Φ⁻¹ X (N,3)) for rho (3,), cached for the last rho."""
+    @cached_property
+    def _bend_chol(self) -> np.ndarray:
+        """Lower Cholesky factor of K̃ = NᵀKN (positive definite for distinct points: −r is conditionally PD)."""
+        chol, info = scipy.linalg.lapack.dpotrf(self.bend[4:, 4:], lower=True, clean=True)
+        if info != 0:
+            raise InvalidInputError(f"{self.name}: the TPS kernel is singular (nearly duplicate points?)")
+        return chol
+
+    def z_of_values(self, values: np.ndarray) -> np.ndarray:
+        """z (Z,3) of the TPS (non-coplanar points) whose values at X are values (N,3): [A u; K̃⁻¹Nᵀu]."""
+        a = self.values_operators[1] @ values  # type: ignore[index]
+        v = scipy.linalg.cho_solve((self._bend_chol, True), self.null.T @ values, check_finite=False)
+        return np.concatenate([a, v])
+
+    def rotation_terms(self, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(AᵀR̃A (N,N), AᵀR̃A X (N,3)) for rho (3,), cached for the last rho (non-coplanar points)."""
         key = rho.tobytes()
         if self._rot is None or self._rot[0] != key:
-            rows = self._values[0][1:4]  # type: ignore[index]
+            rows = self.values_operators[1][1:4]  # type: ignore[index]
             g_rot = rows.T @ (rho[:, None] * rows)
             self._rot = (key, g_rot, g_rot @ self.x)
         return self._rot[1], self._rot[2]
@@ -137,16 +155,16 @@ class TpsBasis:
         self, y: np.ndarray, *, bend_coef: float, rho: np.ndarray, weights: np.ndarray | None, name: str = "x"
     ) -> tuple[np.ndarray, np.ndarray]:
         """(f(X) (N,3), z (Z,3)) of the TPS fit to targets y (N,3), unit weights when weights is None."""
-        if weights is None or self._values is None:
+        if weights is None or self.values_operators is None:
             z = self._solve_z(y, bend_coef=bend_coef, rho=rho, weights=weights, name=name)
             return self.phi @ z, z
-        phi_inv, g = self._values
-        g_rot, h = self._rotation_terms(rho)
+        g, _ = self.values_operators
+        g_rot, h = self.rotation_terms(rho)
         lhs = bend_coef * g
         lhs += g_rot
         lhs.flat[:: len(lhs) + 1] += weights
         u = _spd_solve(lhs, weights[:, None] * y + h, name=name)
-        return u, phi_inv @ u
+        return u, self.z_of_values(u)
 
     def _solve_z(
         self, y: np.ndarray, *, bend_coef: float, rho: np.ndarray, weights: np.ndarray | None, name: str

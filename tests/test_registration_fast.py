@@ -1,0 +1,170 @@
+"""The compiled float32 registration path pinned to the float64 numpy path: exp, costs, argmin on task clouds, fits,
+thread-count independence, and the fallback without numba."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+from ttviz.bench.registration import rope_cloud
+from ttviz.errors import InvalidInputError
+from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs, tps_rpm_bij
+from ttviz.registration import fast as fast_module
+from ttviz.registration.tps import TpsBasis, UnitBox
+
+F64_SELECTION = dataclasses.replace(SELECTION, precision="float64")
+F64_EXECUTION = dataclasses.replace(EXECUTION, precision="float64")
+
+
+@pytest.fixture(scope="module")
+def compiled():
+    module = fast_module.kernels()
+    assert module is not None, "numba is a dependency: the compiled kernels must load here"
+    return module
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(np.asarray(a) - b) / np.abs(b)))
+
+
+def test_exp32_matches_np_exp(compiled) -> None:
+    rng = np.random.default_rng(0)
+    x = np.concatenate(
+        [np.linspace(-87.33, 0.0, 200_001), rng.uniform(-87.33, 0.0, 100_000), [0.0, -0.0, -1e-8, -87.3, 1.0, 10.0]]
+    ).astype(np.float32)
+    ref = np.exp(x.astype(np.float64))
+    assert _rel(compiled.exp32_array(x), ref) <= 4e-7  # ≈ 3 float32 ulp
+    # Below 2^-126 (where float32 turns subnormal) the kernel returns exactly 0.
+    tiny = np.array([-87.34, -88.0, -1e4, -np.inf], dtype=np.float32)
+    np.testing.assert_array_equal(compiled.exp32_array(tiny), 0.0)
+    assert np.all(np.exp(tiny.astype(np.float64)) < np.finfo(np.float32).tiny)
+
+
+def _library_and_tests(seed: int, entries: int, tests: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    lib = [rope_cloud(rng, int(n)) for n in rng.integers(40, 81, entries)]
+    flat = rope_cloud(rng, 50)
+    flat[:, 2] = 0.01  # coplanar: the rank-deficient fit operator
+    return [*lib, flat], [rope_cloud(rng, int(n)) for n in rng.integers(50, 91, tests)]
+
+
+@pytest.mark.parametrize("cost", ["bending", "objective"])
+def test_fast_scoring_matches_float64(compiled, cost: str) -> None:
+    lib, tests = _library_and_tests(20, 9, 3)
+    fast = dataclasses.replace(SELECTION, cost=cost)
+    exact = dataclasses.replace(F64_SELECTION, cost=cost)
+    prepared = prepare_library(lib, settings=fast)
+    for test in tests:
+        expected = registration_costs(prepared, test, exact)
+        costs = registration_costs(prepared, test, fast)
+        assert costs.shape == (10,)
+        assert _rel(costs, expected) <= 1e-4
+        assert np.argmin(costs) == np.argmin(expected)
+
+
+def test_fast_costs_do_not_depend_on_threads(compiled) -> None:
+    lib, (test, *_) = _library_and_tests(21, 7, 1)
+    costs = registration_costs(lib, test)
+    for workers in (2, 3, 8):
+        np.testing.assert_array_equal(registration_costs(lib, test, workers=workers), costs)
+    np.testing.assert_array_equal(registration_costs([c.copy() for c in lib], test.copy()), costs)
+
+
+@pytest.mark.parametrize("settings", [SELECTION, EXECUTION], ids=["selection", "execution"])
+def test_fast_pair_registration_matches_float64(compiled, settings) -> None:
+    rng = np.random.default_rng(22)
+    x, y = rope_cloud(rng, 90), rope_cloud(rng, 80)
+    exact = tps_rpm_bij(x, y, settings=dataclasses.replace(settings, precision="float64"))
+    infos = []
+    reg = tps_rpm_bij(x, y, settings=settings, iter_callback=infos.append)
+    assert _rel(reg.cost, exact.cost) <= 1e-4
+    assert _rel(reg.trace.cost, exact.trace.cost) <= 1e-4
+    np.testing.assert_allclose(reg.corr, exact.corr, atol=1e-4)
+    np.testing.assert_allclose(reg.f.transform(x), exact.f.transform(x), atol=1e-5)  # metres
+    np.testing.assert_allclose(reg.g.transform(y), exact.g.transform(y), atol=1e-5)
+    np.testing.assert_allclose(infos[-1].x_warped, reg.f.transform(x), atol=1e-9)
+    np.testing.assert_array_equal(infos[-1].corr, reg.corr)
+    again = tps_rpm_bij(x, y, settings=settings)
+    assert again.cost == reg.cost
+    np.testing.assert_array_equal(again.corr, reg.corr)
+
+
+def test_compiled_value_fit_matches_numpy_fit(compiled) -> None:
+    rng = np.random.default_rng(23)
+    x = rope_cloud(rng, 70)
+    basis = TpsBasis(UnitBox.of(x).apply(x))
+    rho = EXECUTION.rot_coefs()
+    target = basis.x + rng.normal(0.0, 0.01, basis.x.shape)
+    weights = rng.uniform(1e-3, 1.0, len(x))
+    g, _ = basis.values_operators
+    g_rot, h = basis.rotation_terms(rho)
+    for lam in (10.0, 0.01):
+        values, z = basis.fit(target, bend_coef=lam, rho=rho, weights=weights)
+        out = np.empty_like(target)
+        bend = compiled.value_fit(g, g_rot, h, lam, weights, target, out)
+        np.testing.assert_allclose(out, values, rtol=0, atol=1e-12)
+        assert bend == pytest.approx(basis.bending(z), rel=1e-10)
+        np.testing.assert_allclose(basis.z_of_values(out), z, atol=1e-9)
+
+
+def test_bad_precision_is_rejected() -> None:
+    with pytest.raises(InvalidInputError, match=r"settings\.precision: expected one of \('float32', 'float64'\)"):
+        dataclasses.replace(SELECTION, precision="float16")
+
+
+def test_without_numba_float32_falls_back_to_float64_with_one_warning(monkeypatch: pytest.MonkeyPatch) -> None:
+    lib, (test, *_) = _library_and_tests(24, 3, 1)
+    expected = registration_costs(lib, test, F64_SELECTION)
+    monkeypatch.setitem(sys.modules, "numba", None)  # `import numba` raises ImportError
+    monkeypatch.delitem(sys.modules, "ttviz.registration._kernels", raising=False)
+    monkeypatch.setattr(fast_module, "_LOADED", {})
+    with pytest.warns(
+        RuntimeWarning, match=r'compiled kernels unavailable \(ModuleNotFoundError.*precision="float32" runs'
+    ):
+        costs = registration_costs(lib, test)
+    np.testing.assert_array_equal(costs, expected)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        reg = tps_rpm_bij(lib[0], test, settings=EXECUTION)
+        np.testing.assert_array_equal(registration_costs(lib, test), expected)
+    assert reg.cost == tps_rpm_bij(lib[0], test, settings=F64_EXECUTION).cost
+
+
+def _task_clouds(per_set: int) -> list[np.ndarray]:
+    """Observed clouds of the first `per_set` tasks of every shipped task set, as `RopeWorld.observe` samples a
+    settled rope (surface points + noise, voxel-downsampled), from each task's own seed."""
+    from ttviz.engine.config import REPO_ASSETS
+    from ttviz.sim.config import RopeConfig
+    from ttviz.sim.observe import surface_points, voxel_downsample
+    from ttviz.tasks import load_tasks
+
+    c = RopeConfig()
+    clouds = []
+    for path in sorted((REPO_ASSETS / "tasks").glob("*.npz")):
+        tasks = load_tasks(path)
+        for nodes, seed in zip(tasks.initial_nodes[:per_set], tasks.seeds[:per_set], strict=True):
+            rng = np.random.default_rng(int(seed))
+            points = surface_points(nodes, c.radius, rng, samples=c.surface_samples, noise=c.surface_noise)
+            clouds.append(voxel_downsample(points, c.voxel_size, c.max_points))
+    return clouds
+
+
+@pytest.mark.slow
+def test_fast_scoring_agrees_with_float64_on_task_clouds_against_the_shipped_library(compiled) -> None:
+    from ttviz.engine.config import REPO_ASSETS
+    from ttviz.library import load_library
+
+    library = prepare_library([e.cloud for e in load_library(REPO_ASSETS / "demos" / "default").entries])
+    queries = _task_clouds(per_set=20)
+    assert len(queries) >= 200
+    worst = 0.0
+    for i, cloud in enumerate(queries):
+        expected = registration_costs(library, cloud, F64_SELECTION, workers=2)
+        costs = registration_costs(library, cloud, workers=2)
+        worst = max(worst, _rel(costs, expected))
+        assert np.argmin(costs) == np.argmin(expected), f"query {i}"
+    assert worst <= 1e-4
