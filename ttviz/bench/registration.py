@@ -1,9 +1,12 @@
-"""`ttviz bench registration`: TPS-RPM timings and batched library-scoring throughput, printed as one JSON object.
+"""`ttviz bench registration`: TPS-RPM timings and library-scoring throughput, printed as one JSON object.
 
-Figures: ms per `tps_rpm_bij` (N = M = points) for SELECTION and EXECUTION; library scoring (`registration_costs`
-on a prepared library, each repeat against a fresh test cloud, its own preparation included) in fits/s, where one fit
-is one bidirectional TPS-RPM registration of one entry; the plain per-pair loop (`tps_rpm_bij` per entry) in the same
-run and the ratio, by wall clock and by this process's CPU time (steadier when other processes share the cores).
+Figures: ms per `tps_rpm_bij` (N = M = points, a fresh pair each repeat, bases included) for SELECTION and
+EXECUTION, fast (precision="float32", compiled) and float64; library scoring (`registration_costs`) in fits/s, one
+fit being one bidirectional TPS-RPM registration of one entry, for both precisions, 1 and 2 threads, on a prepared
+library (each repeat against a fresh test cloud, its preparation included) and cold (per-cloud caches emptied, the
+library's preparation included), for `entries` and `big_entries` entries; the agreement of fast and float64 costs
+(every scored test cloud); the plain per-pair float64 loop; the compiled kernels' first call (compilation or cache
+load). Wall-clock figures are the best repeat; CPU-time ones (this process) are steadier on a shared machine.
 Clouds are deterministic rope-like curves from a seeded generator.
 """
 
@@ -15,10 +18,12 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class BenchRegistrationConfig:
-    """Library size, cloud size and repeats of `ttviz bench registration`."""
+    """Library sizes, cloud size and repeats of `ttviz bench registration`."""
 
     entries: int = 150
     """Library entries scored against each test cloud."""
+    big_entries: int = 470
+    """A second, larger library (bootstrapping grows the library to about this size)."""
     points: int = 150
     """Points per cloud (library clouds have 80-100 % of it, so they differ in size)."""
     repeats: int = 3
@@ -46,83 +51,105 @@ def rope_cloud(rng, n_points: int):
 
 
 def main(config: BenchRegistrationConfig) -> int:
+    import dataclasses
     import json
     import time
 
     import numpy as np
 
     from ttviz.errors import InvalidInputError
-    from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs, tps_rpm_bij
+    from ttviz.registration import EXECUTION, SELECTION, batch, prepare_library, registration_costs, tps_rpm_bij
+    from ttviz.registration.fast import kernels
 
-    for name in ("entries", "points", "repeats", "plain_entries"):
+    for name in ("entries", "big_entries", "repeats", "plain_entries"):
         if getattr(config, name) < 1:
             raise InvalidInputError(f"{name}: expected >= 1, got {getattr(config, name)}")
     if config.points < 5:
         raise InvalidInputError(f"points: expected >= 5, got {config.points}")
     rng = np.random.default_rng(config.seed)
     low = max(5, int(0.8 * config.points))
-    library = [rope_cloud(rng, int(rng.integers(low, config.points + 1))) for _ in range(config.entries)]
-    # Fresh test clouds for every scoring repeat (serial, then threaded): their preparation is part of the cost.
-    tests = [rope_cloud(rng, config.points) for _ in range(2 * config.repeats)]
-    pair = (rope_cloud(rng, config.points), tests[0])
+    size = max(config.entries, config.big_entries)
+    clouds = [rope_cloud(rng, int(rng.integers(low, config.points + 1))) for _ in range(size)]
+    libraries = {"": clouds[: config.entries], "_big": clouds[: config.big_entries]}
+    precisions = {"fast": SELECTION, "float64": dataclasses.replace(SELECTION, precision="float64")}
+    fresh = iter(rope_cloud(rng, config.points) for _ in range(10**6))
 
-    cpu: dict[str, float] = {}
+    def timed(fn) -> tuple[float, float]:
+        """(wall s, CPU s of this process) of one fn()."""
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        return time.perf_counter() - t0, time.process_time() - c0
 
-    def best(fn, repeats: int, name: str = "") -> float:
-        """Best wall time of `repeats` calls; the best CPU time of this process goes to cpu[name]."""
-        walls, cpus = [], []
-        for i in range(repeats):
-            t0, c0 = time.perf_counter(), time.process_time()
-            fn(i)
-            walls.append(time.perf_counter() - t0)
-            cpus.append(time.process_time() - c0)
-        cpu[name] = min(cpus)
-        return min(walls)
+    def best(fn, repeats: int) -> tuple[float, float]:
+        """Best (wall s, CPU s) of `repeats` calls of fn(), each on fresh inputs."""
+        runs = [timed(fn) for _ in range(repeats)]
+        return min(w for w, _ in runs), min(c for _, c in runs)
 
-    selection_s = best(lambda _: tps_rpm_bij(*pair, settings=SELECTION), config.repeats)
-    execution_s = best(lambda _: tps_rpm_bij(*pair, settings=EXECUTION), config.repeats)
     t0 = time.perf_counter()
-    prepared = prepare_library(library, settings=SELECTION)
-    prepare_s = time.perf_counter() - t0
-    batched, threaded = {}, {}
-
-    def score(i: int) -> None:
-        batched[i] = registration_costs(prepared, tests[i], SELECTION)
-
-    def score_threads(i: int) -> None:
-        threaded[i] = registration_costs(prepared, tests[config.repeats + i], SELECTION, workers=2)
-
-    batched_s = best(score, config.repeats, "batched")
-    threads_s = best(score_threads, config.repeats)
-    subset = library[: config.plain_entries]
-    plain = {}
-
-    def loop(_: int) -> None:
-        plain[0] = np.array([tps_rpm_bij(x, tests[0], settings=SELECTION).cost for x in subset])
-
-    plain_s = best(loop, 1, "plain")
-    rel = np.abs(batched[0][: len(subset)] - plain[0]) / np.abs(plain[0])
-    batched_fps = config.entries / batched_s
-    plain_fps = len(subset) / plain_s
-    result = {
+    compiled = kernels()
+    registration_costs(clouds[:2], clouds[2])
+    tps_rpm_bij(clouds[0], clouds[1], settings=EXECUTION)
+    first_call_s = time.perf_counter() - t0
+    result: dict[str, object] = {
         "benchmark": "registration",
+        "compiled_kernels": compiled is not None,
+        "kernels_first_call_s": round(first_call_s, 2),
         "entries": config.entries,
+        "big_entries": config.big_entries,
         "points": config.points,
         "iterations": SELECTION.n_iter,
-        "selection_ms_per_registration": round(selection_s * 1e3, 2),
-        "execution_ms_per_registration": round(execution_s * 1e3, 2),
-        "library_prepare_s": round(prepare_s, 3),
-        "library_scoring_fits_per_s": round(batched_fps, 1),
-        "library_scoring_fits_per_s_2_threads": round(config.entries / threads_s, 1),
-        "plain_loop_fits_per_s": round(plain_fps, 1),
-        "speedup_vs_plain_loop": round(batched_fps / plain_fps, 2),
-        "library_scoring_fits_per_cpu_s": round(config.entries / cpu["batched"], 1),
-        "plain_loop_fits_per_cpu_s": round(len(subset) / cpu["plain"], 1),
-        "speedup_vs_plain_loop_cpu": round(config.entries / cpu["batched"] / (len(subset) / cpu["plain"]), 2),
-        "max_rel_diff_batched_vs_plain": float(rel.max()),
-        "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
-        "cpu_count": os.cpu_count(),
-        "load_average_1min": round(os.getloadavg()[0], 2),
     }
+    for kind, settings in (("selection", SELECTION), ("execution", EXECUTION)):
+        for label, precision in (("fast", "float32"), ("float64", "float64")):
+            s = dataclasses.replace(settings, precision=precision)
+            wall, cpu = best(lambda s=s: tps_rpm_bij(next(fresh), next(fresh), settings=s), config.repeats)
+            result[f"{kind}_ms_{label}"] = round(wall * 1e3, 2)
+            result[f"{kind}_ms_{label}_cpu"] = round(cpu * 1e3, 2)
+
+    def scoring(library, settings, threads: int, tests: list, *, cold: bool) -> tuple[float, float, list]:
+        """Best (wall s, CPU s) of scoring `library` against each test cloud, and the costs."""
+        costs, runs = [], []
+        source = library if cold else prepare_library(library)
+        for test in tests:
+            if cold:
+                batch.clear_caches()
+            t0, c0 = time.perf_counter(), time.process_time()
+            costs.append(registration_costs(source, test, settings, workers=threads))
+            runs.append((time.perf_counter() - t0, time.process_time() - c0))
+        return min(w for w, _ in runs), min(c for _, c in runs), costs
+
+    worst, argmin_same, queries = 0.0, 0, 0
+    for suffix, lib in libraries.items():
+        for threads in (1, 2):
+            tests = [next(fresh) for _ in range(config.repeats)]
+            costs = {}
+            for label, settings in precisions.items():
+                wall, cpu, costs[label] = scoring(lib, settings, threads, tests, cold=False)
+                result[f"fits_per_s_{label}_{threads}t{suffix}"] = round(len(lib) / wall, 1)
+                result[f"fits_per_cpu_s_{label}_{threads}t{suffix}"] = round(len(lib) / cpu, 1)
+                wall, _, _ = scoring(lib, settings, threads, [next(fresh)], cold=True)
+                result[f"fits_per_s_{label}_{threads}t_cold{suffix}"] = round(len(lib) / wall, 1)
+            for fast, exact in zip(costs["fast"], costs["float64"], strict=True):
+                worst = max(worst, float(np.max(np.abs(fast - exact) / np.abs(exact))))
+                argmin_same += int(np.argmin(fast) == np.argmin(exact))
+                queries += 1
+            ratio = result[f"fits_per_s_fast_{threads}t{suffix}"] / result[f"fits_per_s_float64_{threads}t{suffix}"]
+            result[f"speedup_fast_vs_float64_{threads}t{suffix}"] = round(ratio, 2)
+    result["agreement_queries"] = queries
+    result["agreement_max_rel_diff"] = worst
+    result["agreement_same_argmin"] = argmin_same
+
+    subset, test = clouds[: config.plain_entries], next(fresh)
+    plain: list[np.ndarray] = []
+    wall, cpu = timed(
+        lambda: plain.append(np.array([tps_rpm_bij(x, test, settings=precisions["float64"]).cost for x in subset]))
+    )
+    batched = registration_costs(subset, test, precisions["float64"])
+    result["plain_loop_fits_per_s_float64"] = round(len(subset) / wall, 1)
+    result["plain_loop_fits_per_cpu_s_float64"] = round(len(subset) / cpu, 1)
+    result["max_rel_diff_batched_vs_plain_float64"] = float(np.max(np.abs(batched - plain[0]) / np.abs(plain[0])))
+    result["openblas_num_threads"] = os.environ.get("OPENBLAS_NUM_THREADS")
+    result["cpu_count"] = os.cpu_count()
+    result["load_average_1min"] = round(os.getloadavg()[0], 2)
     print(json.dumps(result))
     return 0

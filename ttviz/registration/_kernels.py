@@ -134,8 +134,9 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
     column sums.
     """
     n, width = xw.shape[0], ys[0].shape[1]
-    col_sum = np.zeros(width, dtype=np.float32)
-    new_col = np.empty(width, dtype=np.float32)
+    # Column sums run over rows one by one, so they accumulate in float64 (float32 would lose ≈ 1e-6).
+    col_sum = np.zeros(width)
+    new_col = np.empty(width)
     # Rows by explicit index: unpacking a 2-D array would type them non-contiguous (no vector loads).
     y0, y1, y2, l0, l1, l2 = ys[0][0], ys[0][1], ys[0][2], ys[1][0], ys[1][1], ys[1][2]
     g0, g1, g2, k0, k1, k2 = yw[0][0], yw[0][1], yw[0][2], yw[1][0], yw[1][1], yw[1][2]
@@ -155,34 +156,34 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
             f2 = (b2 - g2[j]) + (q2 - k2[j])
             d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) + np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
             row[j] = exp32(d * neg)
-        _axpy(_ONE, row, col_sum)  # a separate loop: one output per loop keeps both vectorised
-    prior32 = _F32(prior)
-    corner = _F32(prior * np.sqrt(n * m))
-    a_out, b_out = _F32(m * frac), _F32(n * frac)
+        _axpy(1.0, row, col_sum)  # a separate loop: one output per loop keeps both vectorised
+    corner = prior * np.sqrt(n * m)
+    a_out, b_out = m * frac, n * frac
     # The first column pass sees scalings 1 (every row and the outlier row).
     for j in range(m):
-        col_sum[j] += prior32
-    col_out = prior32 * _F32(n) + corner
+        col_sum[j] += prior
+    col_out = prior * n + corner
     c[m:] = _ZERO
     for it in range(iters):
-        sum_c = _ZERO
+        sum_c = 0.0
         for j in range(m):
-            c[j] = _ONE / col_sum[j]
-            sum_c += c[j]
+            cj = 1.0 / col_sum[j]
+            c[j] = cj
+            sum_c += cj
         c_out = b_out / col_out
         if it == iters - 1:
             break
-        sum_r = _ZERO
-        new_col[:] = _ZERO
+        sum_r = 0.0
+        new_col[:] = 0.0
         for i in range(n):
-            ri = _ONE / (_dot(prob[i], c) + prior32 * c_out)
+            ri = 1.0 / (_dot(prob[i], c) + prior * c_out)
             sum_r += ri
             _axpy(ri, prob[i], new_col)
-        r_out = a_out / (prior32 * sum_c + corner * c_out)
+        r_out = a_out / (prior * sum_c + corner * c_out)
         for j in range(m):
-            col_sum[j] = new_col[j] + prior32 * r_out
-        col_out = prior32 * sum_r + corner * r_out
-    return _last_pass(xs, ys, m, prior32 * c_out, floor, prob, c, x_target, y_target, w_n, w_m)
+            col_sum[j] = new_col[j] + prior * r_out
+        col_out = prior * sum_r + corner * r_out
+    return _last_pass(xs, ys, m, prior * c_out, floor, prob, c, x_target, y_target, w_n, w_m)
 
 
 @_jit(fastmath=_FASTMATH)

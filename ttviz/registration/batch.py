@@ -95,6 +95,13 @@ _CLOUD_CACHE = _LRU(_CLOUD_CACHE_SIZE)
 _LIBRARY_CACHE = _LRU(_LIBRARY_CACHE_SIZE)
 
 
+def clear_caches() -> None:
+    """Forget every prepared cloud and library (for cold-start measurements)."""
+    for cache in (_CLOUD_CACHE, _LIBRARY_CACHE):
+        with cache.lock:
+            cache.data.clear()
+
+
 def _cloud_key(cloud: np.ndarray, rho: np.ndarray) -> tuple[object, ...]:
     return (cloud.shape, cloud.tobytes(), rho.tobytes())
 
@@ -144,9 +151,10 @@ def _padded_columns(u: np.ndarray) -> np.ndarray:
 
 
 def prepare_library(
-    library_clouds: Sequence[np.ndarray], *, settings: RegistrationSettings = SELECTION
+    library_clouds: Sequence[np.ndarray], *, settings: RegistrationSettings = SELECTION, workers: int = 1
 ) -> PreparedLibrary:
-    """PreparedLibrary of library clouds (each (Nᵢ,3)); per-cloud operators are cached by content."""
+    """PreparedLibrary of library clouds (each (Nᵢ,3)); per-cloud operators are cached by content and prepared by
+    `workers` threads (LAPACK releases the GIL)."""
     _check_settings(settings)
     rho = settings.rot_coefs()
     clouds = _check_clouds(library_clouds)
@@ -154,7 +162,13 @@ def prepare_library(
     lib = _LIBRARY_CACHE.get(key)
     if lib is not None:
         return lib
-    preps = [_cached_cloud(c, rho, f"library_clouds[{i}]") for i, c in enumerate(clouds)]
+    _check_workers(workers)
+    jobs = [(c, f"library_clouds[{i}]") for i, c in enumerate(clouds)]
+    if workers == 1:
+        preps = [_cached_cloud(c, rho, name) for c, name in jobs]
+    else:
+        with ThreadPoolExecutor(workers) as pool:
+            preps = list(pool.map(lambda job: _cached_cloud(job[0], rho, job[1]), jobs))
     count, n_max = len(preps), max(len(p.points) for p in preps)
     z_max = -(-max(p.u.shape[1] for p in preps) // LANES) * LANES  # whole vectors for the compiled kernels
     points = np.full((count, n_max, 3), _FAR)
@@ -197,6 +211,11 @@ def _check_settings(settings: object) -> None:
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
 
 
+def _check_workers(workers: object) -> None:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InvalidInputError(f"workers: expected an integer >= 1, got {workers!r}")
+
+
 def registration_costs(
     library_clouds: Sequence[np.ndarray] | PreparedLibrary,
     test_cloud: np.ndarray,
@@ -207,12 +226,12 @@ def registration_costs(
     """(L,) `tps_rpm_bij(library_clouds[i], test_cloud, settings=settings).cost` for every entry, batched.
 
     library_clouds: (Nᵢ,3) clouds or a `PreparedLibrary` (keep one to skip even the cache look-up). workers: threads
-    sharing the chunks (numpy releases the GIL; results do not depend on it). Settings with `weighted_fit=True` have
-    no fixed fit operator; they run `tps_rpm_bij` per entry.
+    sharing the entries (compiled kernels and numpy release the GIL; each entry is computed alone, so results do not
+    depend on it). `settings.precision` picks the compiled float32 path (default) or the float64 numpy one. Settings
+    with `weighted_fit=True` have no fixed fit operator; they run `tps_rpm_bij` per entry.
     """
     _check_settings(settings)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise InvalidInputError(f"workers: expected an integer >= 1, got {workers!r}")
+    _check_workers(workers)
     if settings.weighted_fit:
         if isinstance(library_clouds, PreparedLibrary):
             raise InvalidInputError("library_clouds: a PreparedLibrary needs settings with weighted_fit=False")
@@ -224,7 +243,7 @@ def registration_costs(
         if not np.array_equal(lib.rho, settings.rot_coefs()):
             raise InvalidInputError("library_clouds: PreparedLibrary was prepared with a different settings.rot_coef")
     else:
-        lib = prepare_library(library_clouds, settings=settings)
+        lib = prepare_library(library_clouds, settings=settings, workers=workers)
     test = check_points("test_cloud", test_cloud, min_points=2)
     prep = prepare_cloud(test, lib.rho, name="test_cloud")
     compiled = kernels() if settings.precision == "float32" else None
