@@ -100,12 +100,12 @@ def test_compiled_value_fit_matches_numpy_fit(compiled) -> None:
     rho = EXECUTION.rot_coefs()
     target = basis.x + rng.normal(0.0, 0.01, basis.x.shape)
     weights = rng.uniform(1e-3, 1.0, len(x))
-    g, _ = basis.values_operators
+    g, a = basis.values_operators
     g_rot, h = basis.rotation_terms(rho)
     for lam in (10.0, 0.01):
         values, z = basis.fit(target, bend_coef=lam, rho=rho, weights=weights)
         out = np.empty_like(target)
-        bend = compiled.value_fit(g, g_rot, h, lam, weights, target, out)
+        bend = compiled.value_fit(g, g_rot, np.ascontiguousarray(a[1:4]), rho, h, lam, weights, target, out)
         np.testing.assert_allclose(out, values, rtol=0, atol=1e-12)
         assert bend == pytest.approx(basis.bending(z), rel=1e-10)
         np.testing.assert_allclose(basis.z_of_values(out), z, atol=1e-9)

@@ -328,11 +328,11 @@ def score_entries(
 
 
 @_jit(fastmath=_FASTMATH)
-def value_fit(g, g_rot, h, lam, weights, target, values):
+def value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values):
     """Weighted TPS fit on the values (see `TpsBasis.values_operators`), float64: returns tr(WᵀKW) = Σ_d u_dᵀ G u_d.
 
-    Solves (diag(weights) + λG + g_rot) u = weights ∘ target + h by Cholesky; g, g_rot (N,N), h, target (N,3);
-    writes u to values (N,3). Raises np.linalg.LinAlgError when the system is not positive definite.
+    Solves (diag(w) + λG + R) u = w ∘ target + h by Cholesky, with R = g_rot = rot_rowsᵀ diag(rho) rot_rows (N,N),
+    g (N,N), h, target (N,3); writes u to values (N,3). Raises np.linalg.LinAlgError when not positive definite.
     """
     n = g.shape[0]
     lhs = np.empty((n, n))
@@ -368,14 +368,13 @@ def value_fit(g, g_rot, h, lam, weights, target, values):
             u0[k] -= row[k] * a0
             u1[k] -= row[k] * a1
             u2[k] -= row[k] * a2
+    # λ G u = w ∘ (target − u) + h − R u (the normal equations), so uᵀGu needs no (N,N) product; R is rank 3.
+    lin = rot_rows @ u.T  # (3,3)
+    rot_u = rot_rows.T @ (rho.reshape(3, 1) * lin)  # (N,3)
     bend = 0.0
     for i in range(n):
-        gi = g[i]
-        s0, s1, s2 = 0.0, 0.0, 0.0
-        for k in range(n):
-            s0 += gi[k] * u0[k]
-            s1 += gi[k] * u1[k]
-            s2 += gi[k] * u2[k]
-        bend += u0[i] * s0 + u1[i] * s1 + u2[i] * s2
+        ui = (u0[i], u1[i], u2[i])
+        for d in range(3):
+            bend += ui[d] * (weights[i] * (target[i, d] - ui[d]) + h[i, d] - rot_u[i, d])
         values[i, 0], values[i, 1], values[i, 2] = u0[i], u1[i], u2[i]
-    return bend
+    return bend / lam

@@ -129,7 +129,7 @@ class _Fitter:
         w = np.ones(len(target)) if weights is None else weights
         values = np.empty_like(target)
         try:
-            bend = self.compiled.value_fit(g, g_rot, h, bend_coef, w, target, values)
+            bend = self.compiled.value_fit(g, g_rot, a[1:4], rho, h, bend_coef, w, target, values)
         except np.linalg.LinAlgError:
             bend = np.nan
         if not (np.isfinite(bend) and np.all(np.isfinite(values))):
