@@ -378,3 +378,49 @@ def value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values):
             bend += ui[d] * (weights[i] * (target[i, d] - ui[d]) + h[i, d] - rot_u[i, d])
         values[i, 0], values[i, 1], values[i, 2] = u0[i], u1[i], u2[i]
     return bend / lam
+
+
+@_jit(fastmath=_FASTMATH)
+def _value_fit_cost(ops, rho, lam, weights, target, values, objective):
+    """`value_fit` with ops = (G, R, h, rows 1..3 of A); returns its bending energy, or its objective."""
+    g, g_rot, h, rot_rows = ops
+    bend = value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values)
+    if not objective:
+        return bend
+    res = 0.0
+    for i in range(values.shape[0]):
+        for d in range(3):
+            res += weights[i] * (values[i, d] - target[i, d]) ** 2
+    lin = rot_rows @ values  # (3,3): the linear part B
+    rot = 0.0
+    for a in range(3):
+        for b in range(3):
+            rot += rho[a] * (lin[a, b] - (1.0 if a == b else 0.0)) ** 2
+    return res + lam * bend + rot
+
+
+@_jit(fastmath=_FASTMATH, nogil=True)
+def rpm_iterations(
+    start, stop, xs, ys, x_warped, y_warped, lams, rads, prior, frac, iters, floor, weighted, objective,
+    ops_f, ops_g, rho, prob, c, costs,
+):  # fmt: skip
+    """Iterations start..stop-1 of `tps_rpm_bij` (non-coplanar clouds): updates x_warped (n,3), y_warped (m,3),
+    prob and c, writes costs[i] = (cost of f, cost of g); returns the row scalings r (n,) of the last one.
+
+    xs (n,3) float64, ys its `split_soa` (width W); ops_f, ops_g as `_value_fit_cost` takes them; unit weights
+    unless weighted.
+    """
+    n, m, width = xs.shape[0], y_warped.shape[0], prob.shape[1]
+    x_target, y_target = np.empty((n, 3)), np.empty((m, 3))
+    w_n, w_m = np.empty(n), np.empty(m)
+    ones_n, ones_m = np.ones(n), np.ones(m)
+    r = np.empty(n, dtype=np.float32)
+    for it in range(start, stop):
+        r = correspond(
+            x_warped, xs, ys, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters, floor,
+            prob, c, x_target, y_target, w_n, w_m,
+        )  # fmt: skip
+        lam = lams[it]
+        costs[it, 0] = _value_fit_cost(ops_f, rho, lam, w_n if weighted else ones_n, x_target, x_warped, objective)
+        costs[it, 1] = _value_fit_cost(ops_g, rho, lam, w_m if weighted else ones_m, y_target, y_warped, objective)
+    return r

@@ -5,6 +5,7 @@ This is the per-pair reference implementation; `registration_costs` computes the
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
@@ -104,110 +105,111 @@ def check_clouds(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return check_points("x", x, min_points=2), check_points("y", y, min_points=2)
 
 
-class _Fitter:
-    """One direction's TPS fits in `tps_rpm_bij`: (f(X) (N,3), the fit's `settings.cost` term) per call."""
-
-    def __init__(
-        self, basis: TpsBasis, settings: RegistrationSettings, compiled: ModuleType | None, *, name: str
-    ) -> None:
-        self.basis, self.settings, self.name = basis, settings, name
-        self.rho = settings.rot_coefs()
-        # The compiled fit works on the values (non-coplanar points); z is only formed at the end.
-        self.compiled = compiled if basis.values_operators is not None else None
-        self._values: np.ndarray | None = None
-        self._z: np.ndarray | None = None
-
-    def __call__(self, target: np.ndarray, *, bend_coef: float, weights: np.ndarray | None) -> tuple[np.ndarray, float]:
-        basis, rho = self.basis, self.rho
-        if self.compiled is None:
-            values, self._z = basis.fit(target, bend_coef=bend_coef, rho=rho, weights=weights, name=self.name)
-            if self.settings.cost == "bending":
-                return values, basis.bending(self._z)
-            return values, basis.objective(self._z, values, target, bend_coef=bend_coef, rho=rho, weights=weights)
-        g, a = basis.values_operators  # type: ignore[misc]
-        g_rot, h = basis.rotation_terms(rho)
-        w = np.ones(len(target)) if weights is None else weights
-        values = np.empty_like(target)
-        try:
-            bend = self.compiled.value_fit(g, g_rot, a[1:4], rho, h, bend_coef, w, target, values)
-        except np.linalg.LinAlgError:
-            bend = np.nan
-        if not (np.isfinite(bend) and np.all(np.isfinite(values))):
-            raise InvalidInputError(f"{self.name}: the TPS fit is singular (nearly duplicate points?)")
-        self._values, self._z = values, None
-        if self.settings.cost == "bending":
-            return values, bend
-        res = np.sum((values - target) ** 2, axis=1) @ w
-        rot = np.sum(rho[:, None] * (a[1:4] @ values - np.eye(3)) ** 2)
-        return values, float(res + bend_coef * bend + rot)
-
-    def z(self) -> np.ndarray:
-        """z (Z,3) of the last fit."""
-        if self._z is None:
-            self._z = self.basis.z_of_values(self._values)
-        return self._z
+def _direction_cost(
+    basis: TpsBasis,
+    z: np.ndarray,
+    values: np.ndarray,
+    target: np.ndarray,
+    *,
+    settings: RegistrationSettings,
+    bend_coef: float,
+    rho: np.ndarray,
+    weights: np.ndarray | None,
+) -> float:
+    if settings.cost == "bending":
+        return basis.bending(z)
+    return basis.objective(z, values, target, bend_coef=bend_coef, rho=rho, weights=weights)
 
 
-class _NumpyStep:
-    """The float64 correspondence step of `tps_rpm_bij`: (targets, weights) of f(x) (N,3), g(y) (M,3), radius."""
+# on_iteration(i, f(x) (N,3), g(y) (M,3), corr () -> (N,M)), unit-box coordinates.
+OnIteration = Callable[[int, np.ndarray, np.ndarray, Callable[[], np.ndarray]], None]
 
-    def __init__(self, xs: np.ndarray, ys: np.ndarray, settings: RegistrationSettings) -> None:
-        self.xs, self.ys, self.settings = xs, ys, settings
-        self.xs_left, self.ys_right = augment(xs, side="left"), augment(ys, side="right")
-        self._corr = np.empty((len(xs), len(ys)))
 
-    def __call__(
-        self, x_warped: np.ndarray, y_warped: np.ndarray, rad: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(x_target (N,3), y_target (M,3), row weights (N,), column weights (M,)) of this iteration's corr."""
-        dist = pairwise_distance(augment(x_warped, side="left"), self.ys_right)
-        dist += pairwise_distance(self.xs_left, augment(y_warped, side="right"))
+def _run_numpy(
+    basis_f: TpsBasis,
+    basis_g: TpsBasis,
+    settings: RegistrationSettings,
+    x_warped: np.ndarray,
+    y_warped: np.ndarray,
+    costs: np.ndarray,
+    on_iteration: OnIteration | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The float64 reference iterations of `tps_rpm_bij`: writes costs (n_iter,), returns (z_f, z_g, corr (N,M))."""
+    xs, ys, rho = basis_f.x, basis_g.x, settings.rot_coefs()
+    xs_left, ys_right = augment(xs, side="left"), augment(ys, side="right")
+    lams, rads = settings.bend_schedule(), settings.radius_schedule()
+    for i, (lam, rad) in enumerate(zip(lams, rads, strict=True)):
+        dist = pairwise_distance(augment(x_warped, side="left"), ys_right)
+        dist += pairwise_distance(xs_left, augment(y_warped, side="right"))
         corr = balance(
             np.exp(dist * (-0.5 / rad)),
-            outlier_prior=self.settings.outlier_prior,
-            outlier_frac=self.settings.outlier_frac,
-            iters=self.settings.sinkhorn_iters,
+            outlier_prior=settings.outlier_prior,
+            outlier_frac=settings.outlier_frac,
+            iters=settings.sinkhorn_iters,
         )
         corr += CORR_FLOOR
-        self._corr = corr
         wt_n, wt_m = corr.sum(axis=1), corr.sum(axis=0)
-        return (corr @ self.ys) / wt_n[:, None], (corr.T @ self.xs) / wt_m[:, None], wt_n, wt_m
+        x_target = (corr @ ys) / wt_n[:, None]
+        y_target = (corr.T @ xs) / wt_m[:, None]
+        w_f, w_g = (wt_n, wt_m) if settings.weighted_fit else (None, None)
+        x_warped, z_f = basis_f.fit(x_target, bend_coef=lam, rho=rho, weights=w_f, name="x")
+        y_warped, z_g = basis_g.fit(y_target, bend_coef=lam, rho=rho, weights=w_g, name="y")
+        kw = {"settings": settings, "bend_coef": lam, "rho": rho}
+        costs[i] = _direction_cost(basis_f, z_f, x_warped, x_target, weights=w_f, **kw) + _direction_cost(
+            basis_g, z_g, y_warped, y_target, weights=w_g, **kw
+        )
+        if on_iteration is not None:
+            on_iteration(i, x_warped, y_warped, lambda corr=corr: corr)
+    return z_f, z_g, np.ascontiguousarray(corr)
 
-    def corr(self) -> np.ndarray:
-        """(N,M) soft correspondence of the last call."""
-        return np.ascontiguousarray(self._corr)
 
+def _run_compiled(
+    compiled: ModuleType,
+    basis_f: TpsBasis,
+    basis_g: TpsBasis,
+    settings: RegistrationSettings,
+    x_warped: np.ndarray,
+    y_warped: np.ndarray,
+    costs: np.ndarray,
+    on_iteration: OnIteration | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_run_numpy` by the compiled kernel (float32 correspondences, float64 fits on the values; non-coplanar
+    clouds), all iterations in one call unless on_iteration wants each."""
+    xs, ys, rho = basis_f.x, basis_g.x, settings.rot_coefs()
+    n, m = len(xs), len(ys)
+    width = compiled.padded(m)
+    prob, c = np.empty((n, width), dtype=np.float32), np.empty(width, dtype=np.float32)
+    ops = []
+    for basis in (basis_f, basis_g):
+        g, a = basis.values_operators  # type: ignore[misc]
+        ops.append((g, *basis.rotation_terms(rho), np.ascontiguousarray(a[1:4])))
+    x_warped, y_warped = np.ascontiguousarray(x_warped), np.ascontiguousarray(y_warped)
+    direction_costs = np.empty((settings.n_iter, 2))
+    args = (
+        xs, compiled.split_soa(ys, width), x_warped, y_warped, settings.bend_schedule(), settings.radius_schedule(),
+        settings.outlier_prior, settings.outlier_frac, settings.sinkhorn_iters, CORR_FLOOR, settings.weighted_fit,
+        settings.cost == "objective", ops[0], ops[1], rho, prob, c, direction_costs,
+    )  # fmt: skip
 
-class _CompiledStep:
-    """`_NumpyStep` by the compiled float32 kernel (same outputs, float32 correspondences)."""
+    def corr() -> np.ndarray:
+        out = r[:, None].astype(np.float64) * prob[:, :m]
+        out *= c[:m]
+        out += CORR_FLOOR
+        return out
 
-    def __init__(self, compiled: ModuleType, xs: np.ndarray, ys: np.ndarray, settings: RegistrationSettings) -> None:
-        self.kernels, self.xs, self.settings = compiled, xs, settings
-        self.m = len(ys)
-        self.width = compiled.padded(self.m)
-        self.ys = compiled.split_soa(ys, self.width)
-        self.prob = np.empty((len(xs), self.width), dtype=np.float32)
-        self.c = np.empty(self.width, dtype=np.float32)
-        self.r = np.zeros(len(xs), dtype=np.float32)
-
-    def __call__(
-        self, x_warped: np.ndarray, y_warped: np.ndarray, rad: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        n, m, s = len(self.xs), self.m, self.settings
-        x_target, y_target, wt_n, wt_m = np.empty((n, 3)), np.empty((m, 3)), np.empty(n), np.empty(m)
-        y_split = self.kernels.split_soa(np.ascontiguousarray(y_warped), self.width)
-        self.r = self.kernels.correspond(
-            np.ascontiguousarray(x_warped), self.xs, self.ys, y_split, m, np.float32(0.5 / rad),
-            s.outlier_prior, s.outlier_frac, s.sinkhorn_iters, CORR_FLOOR,
-            self.prob, self.c, x_target, y_target, wt_n, wt_m,
-        )  # fmt: skip
-        return x_target, y_target, wt_n, wt_m
-
-    def corr(self) -> np.ndarray:
-        corr = self.r[:, None].astype(np.float64) * self.prob[:, : self.m]
-        corr *= self.c[: self.m]
-        corr += CORR_FLOOR
-        return corr
+    steps = [(i, i + 1) for i in range(settings.n_iter)] if on_iteration else [(0, settings.n_iter)]
+    for start, stop in steps:
+        try:
+            r = compiled.rpm_iterations(start, stop, *args)
+        except np.linalg.LinAlgError:
+            direction_costs[start:stop] = np.nan
+        bad = ~np.isfinite(direction_costs[start:stop]).all(axis=0)
+        if bad.any():
+            raise InvalidInputError(f"{'x' if bad[0] else 'y'}: the TPS fit is singular (nearly duplicate points?)")
+        costs[start:stop] = direction_costs[start:stop].sum(axis=1)
+        if on_iteration is not None:
+            on_iteration(start, x_warped, y_warped, corr)
+    return basis_f.z_of_values(x_warped), basis_g.z_of_values(y_warped), corr()
 
 
 def tps_rpm_bij(
@@ -225,37 +227,34 @@ def tps_rpm_bij(
     xs, ys = box_x.apply(x), box_y.apply(y)
     basis_f, basis_g = TpsBasis(xs, name="x"), TpsBasis(ys, name="y")
     shift = np.median(ys, axis=0) - np.median(xs, axis=0)
-    x_warped, y_warped = xs + shift, ys - shift
     lams, rads = settings.bend_schedule(), settings.radius_schedule()
-    compiled = kernels() if settings.precision == "float32" else None
-    step = _NumpyStep(xs, ys, settings) if compiled is None else _CompiledStep(compiled, xs, ys, settings)
-    fit_f = _Fitter(basis_f, settings, compiled, name="x")
-    fit_g = _Fitter(basis_g, settings, compiled, name="y")
     costs = np.empty(settings.n_iter)
-    for i, (lam, rad) in enumerate(zip(lams, rads, strict=True)):
-        x_target, y_target, wt_n, wt_m = step(x_warped, y_warped, rad)
-        w_f, w_g = (wt_n, wt_m) if settings.weighted_fit else (None, None)
-        x_warped, cost_f = fit_f(x_target, bend_coef=lam, weights=w_f)
-        y_warped, cost_g = fit_g(y_target, bend_coef=lam, weights=w_g)
-        costs[i] = cost_f + cost_g
-        if iter_callback is not None:
-            iter_callback(
-                IterationInfo(
-                    index=i,
-                    bend_coef=float(lam),
-                    radius=float(rad),
-                    cost=float(costs[i]),
-                    x_warped=x_warped / box_y.scale + np.asarray(box_y.center),
-                    y_warped=y_warped / box_x.scale + np.asarray(box_x.center),
-                    corr=step.corr(),
-                )
+
+    def on_iteration(i: int, x_warped: np.ndarray, y_warped: np.ndarray, corr: Callable[[], np.ndarray]) -> None:
+        iter_callback(  # type: ignore[misc]
+            IterationInfo(
+                index=i,
+                bend_coef=float(lams[i]),
+                radius=float(rads[i]),
+                cost=float(costs[i]),
+                x_warped=x_warped / box_y.scale + np.asarray(box_y.center),
+                y_warped=y_warped / box_x.scale + np.asarray(box_x.center),
+                corr=corr(),
             )
-    corr = step.corr()
+        )
+
+    compiled = kernels() if settings.precision == "float32" else None
+    if basis_f.values_operators is None or basis_g.values_operators is None:
+        compiled = None  # coplanar points: only the z-space fits of the float64 path handle them
+    run = _run_numpy if compiled is None else functools.partial(_run_compiled, compiled)
+    z_f, z_g, corr = run(
+        basis_f, basis_g, settings, xs + shift, ys - shift, costs, None if iter_callback is None else on_iteration
+    )
     for arr in (corr, lams, rads, costs):
         arr.flags.writeable = False
     return Registration(
-        f=unscale_spline(basis_f.spline(fit_f.z()), box_x, box_y),
-        g=unscale_spline(basis_g.spline(fit_g.z()), box_y, box_x),
+        f=unscale_spline(basis_f.spline(z_f), box_x, box_y),
+        g=unscale_spline(basis_g.spline(z_g), box_y, box_x),
         corr=corr,
         cost=float(costs[-1]),
         trace=RegistrationTrace(bend_coef=lams, radius=rads, cost=costs),
