@@ -34,6 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 REPO_ASSETS = Path(__file__).resolve().parents[2] / "assets"
+# Candidate derived entries per perturbed pair (task states of the same rope).
+_SIBLINGS = 8
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,7 @@ class _Pair:
     test_nodes: object
     symmetric: bool
     chain: tuple | None = None  # (derived cloud, derived corr_to_root) for warp_root
+    candidates: object = None  # (L,) bool: library entries the engine could choose from (engine pairs)
 
 
 def _observe(nodes, rng, config):
@@ -183,8 +186,57 @@ def _summary(results):
     return out
 
 
+def _selection(library, tests):
+    """For each test: the entry TPS-RPM selection costs choose and the one rope-aware costs choose, each then
+    registered rope-aware (execution, entry order from its nodes): material error and whether it is at the test's
+    step (the step of the entry TPS-RPM chose for the benchmark pair stands in for the test's own at step 0)."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from ttviz.registration import (
+        EXECUTION,
+        SELECTION,
+        order_from_nodes,
+        order_rope,
+        registration_costs,
+        rope_registration,
+    )
+
+    entries = library.entries
+    orders = [order_from_nodes(e.cloud, e.nodes) for e in entries]
+    out = {"tests": len(tests)}
+    rows = {"tps_rpm": [], "rope": []}
+    for pair in tqdm(tests, desc="selection", disable=None):
+        allowed = np.asarray(pair.candidates)
+        y_order = order_rope(pair.test_cloud)
+        tps = np.where(allowed, registration_costs([e.cloud for e in entries], pair.test_cloud, SELECTION), np.inf)
+        rope = np.array(
+            [
+                rope_registration(e.cloud, pair.test_cloud, settings=SELECTION, x_order=o, y_order=y_order).cost
+                if ok
+                else np.inf
+                for e, o, ok in zip(entries, orders, allowed, strict=True)
+            ]
+        )
+        step = entries[int(np.argmin(tps))].step if pair.group == "step0" else int(pair.group[-1])
+        for name, costs in (("tps_rpm", tps), ("rope", rope)):
+            k = int(np.argmin(costs))
+            e = entries[k]
+            reg = rope_registration(e.cloud, pair.test_cloud, settings=EXECUTION, x_order=orders[k], y_order=y_order)
+            chosen = _Pair(pair.group, e.cloud, e.nodes, e.trajectory, pair.test_cloud, pair.test_nodes, True)
+            rows[name].append((_errors(reg.f, chosen)[0], e.step == step))
+    for name, r in rows.items():
+        errs = 1e3 * np.concatenate([m for m, _ in r])
+        out[f"{name}_costs"] = {
+            "material_median_mm": round(float(np.median(errs)), 2),
+            "material_p90_mm": round(float(np.percentile(errs, 90)), 2),
+            "same_step_rate": round(float(np.mean([same for _, same in r])), 3),
+        }
+    return out
+
+
 def build_pairs(config: BenchCorrespondenceConfig):
-    """The benchmark's pairs (module docstring), and the library and candidate sets the selection step uses."""
+    """(pairs, library): the benchmark's pairs (module docstring) and the library they were drawn from."""
     import numpy as np
 
     from ttviz.errors import InvalidInputError
@@ -209,28 +261,30 @@ def build_pairs(config: BenchCorrespondenceConfig):
     for i in range(config.n_tasks):
         demo = library.demos[int(tasks.source_demo[i])]
         root = library.get(demo.entry_ids[0])
-        siblings = [j for j in range(config.n_tasks) if j != i and tasks.source_demo[j] == tasks.source_demo[i]]
+        # The derived entry of the chain: another task state perturbed from the same rope (from the whole file).
+        siblings = [j for j in np.flatnonzero(tasks.source_demo == tasks.source_demo[i]) if j != i][:_SIBLINGS]
         chain = None
         if siblings:
-            sib_costs = [registration_costs([test_clouds[j]], test_clouds[i], SELECTION)[0] for j in siblings]
-            mid = test_clouds[siblings[int(np.argmin(sib_costs))]]
+            clouds = [
+                _observe(tasks.initial_nodes[j], np.random.default_rng([config.seed, int(j)]), rope) for j in siblings
+            ]
+            mid = clouds[int(np.argmin(registration_costs(clouds, test_clouds[i], SELECTION)))]
             corr = tps_rpm_bij(root.cloud, mid, settings=EXECUTION).corr
             chain = (mid, corr / corr.sum(axis=1, keepdims=True))
-        pairs.append(
-            _Pair("perturbed", root.cloud, root.nodes, root.trajectory, test_clouds[i], test_nodes[i], False, chain)
-        )
+        pair = _Pair("perturbed", root.cloud, root.nodes, root.trajectory, test_clouds[i], test_nodes[i], False, chain)
+        pairs.append(pair)
+    every = np.ones(len(entries), dtype=bool)
     for i in range(config.n_tasks):
-        k = int(np.argmin(registration_costs(prepared, test_clouds[i], SELECTION)))
-        e = entries[k]
-        pairs.append(_Pair("step0", e.cloud, e.nodes, e.trajectory, test_clouds[i], test_nodes[i], True))
+        e = entries[int(np.argmin(registration_costs(prepared, test_clouds[i], SELECTION)))]
+        pairs.append(_Pair("step0", e.cloud, e.nodes, e.trajectory, test_clouds[i], test_nodes[i], True, None, every))
     for step in (1, 2):
         for i in (i for i, e in enumerate(entries) if e.step == step and e.is_original):
             t = entries[i]
-            costs = registration_costs(prepared, t.cloud, SELECTION)
-            costs[demo_of == demo_of[i]] = np.inf
+            allowed = demo_of != demo_of[i]
+            costs = np.where(allowed, registration_costs(prepared, t.cloud, SELECTION), np.inf)
             e = entries[int(np.argmin(costs))]
-            pairs.append(_Pair(f"step{step}", e.cloud, e.nodes, e.trajectory, t.cloud, t.nodes, True))
-    return pairs
+            pairs.append(_Pair(f"step{step}", e.cloud, e.nodes, e.trajectory, t.cloud, t.nodes, True, None, allowed))
+    return pairs, library
 
 
 def main(config: BenchCorrespondenceConfig) -> int:
@@ -243,11 +297,16 @@ def main(config: BenchCorrespondenceConfig) -> int:
 
     if config.selection_tests < 0:
         raise InvalidInputError(f"selection_tests: expected >= 0, got {config.selection_tests}")
-    pairs = build_pairs(config)
+    pairs, library = build_pairs(config)
     methods = _methods()
     by_group: dict[str, list] = {}
     for pair in tqdm(pairs, desc="pairs", disable=None):
         by_group.setdefault(pair.group, []).append(_run_methods(pair, methods))
+    selection = {}
+    if config.selection_tests:
+        for group in ("step0", "step1", "step2"):
+            tests = [p for p in pairs if p.group == group][: config.selection_tests]
+            selection[group] = _selection(library, tests)
     result = {
         "benchmark": "correspondence",
         "library": str(config.library),
@@ -255,6 +314,7 @@ def main(config: BenchCorrespondenceConfig) -> int:
         "n_tasks": config.n_tasks,
         "seed": config.seed,
         "groups": {g: _summary(r) for g, r in by_group.items()},
+        "selection": selection,
         "cpu_count": os.cpu_count(),
         "load_average_1min": round(os.getloadavg()[0], 2),
     }

@@ -21,8 +21,10 @@ returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
   sparse beads the path detours to keep the arc length honest. Each point gets the fraction of its projection onto
   the path segments beside its own bead, past the end beads included. `order_from_nodes`: the exact order of a
   cloud whose rope nodes are known (library entries).
-- Orientation: both end-to-end readings of y are fitted; the lower fit cost plus mean squared displacement (so a
-  symmetric straight rope keeps its gripper sides, as TPS-RPM's median alignment does) wins.
+- Cross-check: TPS-RPM (the paper's, same settings) slides along the rope but keeps its topology, so x's curve
+  warped by it reads y in x's fractions to within a few centimetres. That reading fixes the orientation (which end
+  of y's order is x's first end), and where y's own order disagrees with it by more than `TEMPLATE_TOL` (a stretch
+  misread inside a knot) the reading is taken instead. This costs one `tps_rpm_bij`.
 - Fallback: a cloud that cannot be read as one curve (fewer than `MIN_POINTS` points, more than `MAX_MISSED` of
   its beads off the path, x and y path lengths more than `MAX_LENGTH_RATIO` apart) is registered by plain
   `tps_rpm_bij`, and the result says why in `fallback`; with `on_failure="raise"` it raises `RopeShapeError`.
@@ -41,8 +43,8 @@ from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
 from scipy.spatial import cKDTree
 
 from ttviz.errors import InvalidInputError
-from ttviz.geometry import arc_fractions, check_points, polyline_length
-from ttviz.registration.rpm import Registration, RegistrationTrace, balance, tps_rpm_bij
+from ttviz.geometry import arc_fractions, check_points, cumulative_arclength, polyline_length
+from ttviz.registration.rpm import Registration, balance, tps_rpm_bij
 from ttviz.registration.settings import EXECUTION, RegistrationSettings
 from ttviz.registration.tps import ThinPlateSpline, UnitBox, fit_from_correspondence
 
@@ -65,6 +67,8 @@ _DETOUR = 0.6
 # Fraction of beads the path may leave off and the largest x/y path-length ratio for the cloud to count as a rope.
 MAX_MISSED = 0.1
 MAX_LENGTH_RATIO = 1.35
+# Arc length (metres) by which y's own order may disagree with TPS-RPM's reading before the reading wins.
+TEMPLATE_TOL = 0.04
 
 OnFailure = Literal["tps_rpm", "raise"]
 
@@ -77,23 +81,27 @@ class RopeShapeError(InvalidInputError):
 class RopeOrder:
     """A cloud read as one curve. beads (K,3) ordered end to end; fraction (N,) in [0, 1] per point; length: the
     rope's length along the bead path, out to the points past its end beads; missed: beads the path left off
-    (their points are projected onto the nearest segment)."""
+    (their points are projected onto the nearest segment); bead_fraction (K,): each bead's fraction."""
 
     beads: np.ndarray
     fraction: np.ndarray
     length: float
     missed: int
+    bead_fraction: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
 class RopeRegistration(Registration):
-    """`Registration` plus how it was obtained: flipped: y was read end to end against x; fallback: None, or why
-    plain TPS-RPM was used instead (then flipped is False and the orders may be None)."""
+    """`Registration` plus how it was obtained. flipped: y's order runs against x's. fallback: None, or why plain
+    TPS-RPM was used instead (then the orders may be None). agreement: share of y's points whose own order agreed
+    with TPS-RPM's warp of x's order (the rest took the warp's). y_fraction (M,): the fractions of y fitted on."""
 
     flipped: bool = False
     fallback: str | None = None
     x_order: RopeOrder | None = None
     y_order: RopeOrder | None = None
+    agreement: float = 1.0
+    y_fraction: np.ndarray | None = None
 
 
 def _beads(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
@@ -239,9 +247,10 @@ def order_rope(points: np.ndarray, *, name: str = "points") -> RopeOrder:
         s[off] = cum[k] + t_all[np.arange(len(k)), k] * seg_len[k]
     length = float(s.max() - s.min())
     fraction = (s - s.min()) / length
-    for arr in (ordered, fraction):
+    bead_fraction = (cum - s.min()) / length
+    for arr in (ordered, fraction, bead_fraction):
         arr.flags.writeable = False
-    return RopeOrder(beads=ordered, fraction=fraction, length=length, missed=missed)
+    return RopeOrder(beads=ordered, fraction=fraction, length=length, missed=missed, bead_fraction=bead_fraction)
 
 
 def order_from_nodes(points: np.ndarray, nodes: np.ndarray, *, name: str = "points") -> RopeOrder:
@@ -253,9 +262,10 @@ def order_from_nodes(points: np.ndarray, nodes: np.ndarray, *, name: str = "poin
         raise InvalidInputError(f"{name} nodes: the rope has zero length")
     fraction = arc_fractions(pts, nd)
     beads = nd.copy()
-    for arr in (beads, fraction):
+    bead_fraction = cumulative_arclength(nd) / length
+    for arr in (beads, fraction, bead_fraction):
         arr.flags.writeable = False
-    return RopeOrder(beads=beads, fraction=fraction, length=length, missed=0)
+    return RopeOrder(beads=beads, fraction=fraction, length=length, missed=0, bead_fraction=bead_fraction)
 
 
 def _given_order(order: RopeOrder | None, points: np.ndarray, name: str) -> RopeOrder:
@@ -302,19 +312,27 @@ def _box_cost(
     return residual + settings.bend_final * bending + rot
 
 
-def _arc_fit(
+def _fit_on_prior(
     x: np.ndarray, y: np.ndarray, prior: np.ndarray, settings: RegistrationSettings
-) -> tuple[ThinPlateSpline, float, float]:
-    """(f, cost, motion): the TPS x -> y fitted on the arc-length correspondence prior (N,M), its unit-box cost
-    and the mean squared displacement of the targets after aligning medians (unit-box units)."""
+) -> tuple[ThinPlateSpline, float]:
+    """The TPS x -> y fitted on the arc-length correspondence prior (N,M), and its unit-box cost."""
     f = fit_from_correspondence(x, y, prior, bend_coef=settings.bend_final, rot_coef=settings.rot_coef)
     mass = prior.sum(axis=1)
     targets = (prior @ y) / mass[:, None]
     box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
-    cost = _box_cost(f, x, targets, mass, box_x, box_y, settings=settings)
-    shift = np.median(y, axis=0) - np.median(x, axis=0)
-    motion = float(np.mean(np.sum((targets - x - shift) ** 2, axis=1))) * box_y.scale**2
-    return f, cost, motion
+    return f, _box_cost(f, x, targets, mass, box_x, box_y, settings=settings)
+
+
+def curve_fractions(points: np.ndarray, curve: np.ndarray, curve_fraction: np.ndarray) -> np.ndarray:
+    """(M,) fraction of each of (M,3) points at its closest point on the (K,3) polyline whose vertices have
+    fractions curve_fraction (K,) (linear along each segment)."""
+    a, ab = curve[:-1], np.diff(curve, axis=0)
+    seg_len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-300)
+    t = np.clip(np.einsum("mkd,kd->mk", points[:, None, :] - a[None], ab) / seg_len2, 0.0, 1.0)
+    d2 = np.sum((points[:, None, :] - (a[None] + t[..., None] * ab[None])) ** 2, axis=2)
+    k = np.argmin(d2, axis=1)
+    t_k = t[np.arange(len(points)), k]
+    return curve_fraction[k] + t_k * (curve_fraction[k + 1] - curve_fraction[k])
 
 
 def rope_registration(
@@ -331,10 +349,10 @@ def rope_registration(
 
     prior_width: σ of the arc-length correspondence in world units (metres). on_failure: what to do when a cloud
     is not one curve: "tps_rpm" = plain `tps_rpm_bij` (the result's `fallback` names the reason), "raise" =
-    RopeShapeError. x_order, y_order: `order_rope` of x / y when already known (a library cloud is ordered once).
-    Returns f: x -> y, g: y -> x (λ = settings.bend_final, ρ = settings.rot_coef), corr (N,M) the balanced
-    arc-length correspondence, cost per `settings.cost` in unit-box coordinates (comparable with `tps_rpm_bij`),
-    and a one-entry trace (one fit, no annealing).
+    RopeShapeError. x_order, y_order: `order_rope` / `order_from_nodes` of x / y when already known (a library
+    cloud is ordered once, or exactly from its nodes). Returns f: x -> y, g: y -> x (λ = settings.bend_final,
+    ρ = settings.rot_coef), corr (N,M) the balanced arc-length correspondence, cost per `settings.cost` in unit-box
+    coordinates (comparable with `tps_rpm_bij`'s), and the cross-check's TPS-RPM trace.
     """
     if not isinstance(settings, RegistrationSettings):
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
@@ -357,24 +375,38 @@ def rope_registration(
             raise
         reg = tps_rpm_bij(x, y, settings=settings)
         return RopeRegistration(reg.f, reg.g, reg.corr, reg.cost, reg.trace, fallback=str(exc))
+    # Cross-check: TPS-RPM slides along the rope but keeps its topology, so x's curve warped by it reads y in x's
+    # fractions, right to a few centimetres. It sets the orientation, and where y's own order disagrees by more than
+    # `TEMPLATE_TOL` (a stretch misread inside a knot) the warp's reading is taken.
+    rpm = tps_rpm_bij(x, y, settings=settings)
+    s_warp = curve_fractions(y, rpm.f.transform(x_order.beads), x_order.bead_fraction)
+    s_own = y_order.fraction
+    flipped = bool(np.mean(np.abs(1.0 - s_own - s_warp)) < np.mean(np.abs(s_own - s_warp)))
+    if flipped:
+        s_own = 1.0 - s_own
     length = 0.5 * (x_order.length + y_order.length)
-    fits = []
-    for s_y in (y_order.fraction, 1.0 - y_order.fraction):
-        prior = arc_prior(x_order.fraction, s_y, length=length, width=width)
-        fits.append((prior, *_arc_fit(x, y, prior, settings)))
-    flipped = bool(fits[1][2] + fits[1][3] < fits[0][2] + fits[0][3])
-    prior, f, cost_f, _ = fits[int(flipped)]
-    g, cost_g, _ = _arc_fit(y, x, np.ascontiguousarray(prior.T), settings)
+    agree = np.abs(s_own - s_warp) * length < TEMPLATE_TOL
+    s_y = np.where(agree, s_own, s_warp)
+    prior = arc_prior(x_order.fraction, s_y, length=length, width=width)
+    f, cost_f = _fit_on_prior(x, y, prior, settings)
+    g, cost_g = _fit_on_prior(y, x, np.ascontiguousarray(prior.T), settings)
     corr = balance(
         prior,
         outlier_prior=settings.outlier_prior,
         outlier_frac=settings.outlier_frac,
         iters=settings.sinkhorn_iters,
     )
-    cost = cost_f + cost_g
-    trace = RegistrationTrace(
-        bend_coef=np.array([settings.bend_final]), radius=np.array([width / length]), cost=np.array([cost])
+    corr.flags.writeable = False
+    s_y.flags.writeable = False
+    return RopeRegistration(
+        f,
+        g,
+        corr,
+        cost_f + cost_g,
+        rpm.trace,
+        flipped=flipped,
+        x_order=x_order,
+        y_order=y_order,
+        agreement=float(np.mean(agree)),
+        y_fraction=s_y,
     )
-    for arr in (corr, trace.bend_coef, trace.radius, trace.cost):
-        arr.flags.writeable = False
-    return RopeRegistration(f, g, corr, cost, trace, flipped=flipped, x_order=x_order, y_order=y_order)
