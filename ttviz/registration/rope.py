@@ -57,6 +57,7 @@ _GAP = 5.0
 # Beam search: states kept, children per state, price of a unit turn (1 − cos) relative to one bead spacing, of a
 # bridged gap and of each bead left off the path.
 _BEAM = 8
+_STARTS = 4
 _BRANCH = 3
 _TURN = 3.0
 _GAP_PRICE = 2.0
@@ -131,8 +132,12 @@ def _trace(beads: np.ndarray) -> tuple[list[int], float]:
     hops = shortest_path(tree, directed=False)
     a, b = np.unravel_index(np.argmax(hops), hops.shape)
     leaves = np.flatnonzero((tree > 0).sum(axis=1) == 1)
-    starts = list(dict.fromkeys([int(a), int(b), *leaves.tolist()]))
-    best: tuple[float, list[int]] | None = None
+    starts = list(dict.fromkeys([int(a), int(b), *leaves.tolist()]))[:_STARTS]
+    reach = dist < _GAP * spacing
+    np.fill_diagonal(reach, False)
+    link_price = dist / spacing + np.where(dist > _LINK * spacing, _GAP_PRICE, 0.0)
+    unit = (beads[None] - beads[:, None]) / np.maximum(dist, 1e-300)[..., None]  # unit[i, j]: direction i -> j
+    best: tuple[float, list[int]] = (np.inf, [starts[0]])
     for start in starts:
         visited = np.zeros(k, dtype=bool)
         visited[start] = True
@@ -140,19 +145,19 @@ def _trace(beads: np.ndarray) -> tuple[list[int], float]:
         while beam:
             children = []
             for price, path, seen in beam:
-                here = dist[path[-1]]
-                cand = np.flatnonzero(~seen & (here < _GAP * spacing))
+                head = path[-1]
+                cand = np.flatnonzero(reach[head] & ~seen)
                 if len(cand) == 0:
                     total = price + _MISS_PRICE * float(np.count_nonzero(~seen))
-                    if best is None or total < best[0]:
+                    if total < best[0]:
                         best = (total, path)
                     continue
-                step = here[cand] / spacing + np.where(here[cand] > _LINK * spacing, _GAP_PRICE, 0.0)
+                step = link_price[head, cand]
                 if len(path) > 1:
                     # Heading over the last two links: one jittery bead does not turn the path.
-                    heading = beads[path[-1]] - beads[path[max(len(path) - 3, 0)]]
+                    heading = beads[head] - beads[path[max(len(path) - 3, 0)]]
                     heading /= np.linalg.norm(heading)
-                    step += _TURN * (1.0 - (beads[cand] - beads[path[-1]]) @ heading / here[cand])
+                    step = step + _TURN * (1.0 - unit[head, cand] @ heading)
                 for j in np.argsort(step, kind="stable")[:_BRANCH]:
                     now = seen.copy()
                     now[cand[j]] = True
@@ -164,7 +169,6 @@ def _trace(beads: np.ndarray) -> tuple[list[int], float]:
             for child in children:
                 unique.setdefault(child[1][-1], child)
             beam = list(unique.values())[:_BEAM]
-    assert best is not None  # every start reaches a dead end
     return best[1], spacing
 
 
