@@ -234,3 +234,19 @@ def test_engine_transfer_and_policy_take_the_rope_option():
     assert VARIANTS["rope"].registration == "rope"
     with pytest.raises(InvalidInputError, match="registration"):
         Policy(registration="cpd")  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_correspondence_bench_prints_one_json_object(capsys):
+    import json
+
+    from ttviz.bench.correspondence import BenchCorrespondenceConfig, main
+
+    assert main(BenchCorrespondenceConfig(n_tasks=1, n_entries=1)) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["groups"]) == {"perturbed", "step0", "step1", "step2"}
+    for group in out["groups"].values():
+        assert {"tps_rpm", "rope", "rope_nodes", "true_tps"} <= set(group)
+        assert group["true_tps"]["material"]["median_mm"] < 5.0
+    with pytest.raises(InvalidInputError, match="n_tasks"):
+        main(BenchCorrespondenceConfig(n_tasks=0))

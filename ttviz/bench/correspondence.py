@@ -48,6 +48,8 @@ class BenchCorrespondenceConfig:
     """Settled task states (perturbed from the library's demonstrations)."""
     n_tasks: int = 30
     """Task states used (the first n_tasks): the perturbed pairs and the step-0 pairs."""
+    n_entries: int = 36
+    """Library entries per step (the first n_entries of step 1 and of step 2) used as step-1 / step-2 tests."""
     seed: int = 0
     """Seed of the observation noise of the task clouds."""
     selection_tests: int = 0
@@ -278,7 +280,7 @@ def build_pairs(config: BenchCorrespondenceConfig):
         e = entries[int(np.argmin(registration_costs(prepared, test_clouds[i], SELECTION)))]
         pairs.append(_Pair("step0", e.cloud, e.nodes, e.trajectory, test_clouds[i], test_nodes[i], True, None, every))
     for step in (1, 2):
-        for i in (i for i, e in enumerate(entries) if e.step == step and e.is_original):
+        for i in [i for i, e in enumerate(entries) if e.step == step and e.is_original][: config.n_entries]:
             t = entries[i]
             allowed = demo_of != demo_of[i]
             costs = np.where(allowed, registration_costs(prepared, t.cloud, SELECTION), np.inf)
@@ -295,8 +297,10 @@ def main(config: BenchCorrespondenceConfig) -> int:
 
     from ttviz.errors import InvalidInputError
 
-    if config.selection_tests < 0:
-        raise InvalidInputError(f"selection_tests: expected >= 0, got {config.selection_tests}")
+    if config.selection_tests < 0 or config.n_entries < 1:
+        raise InvalidInputError(
+            f"selection_tests, n_entries: expected >= 0 and >= 1, got {config.selection_tests}, {config.n_entries}"
+        )
     pairs, library = build_pairs(config)
     methods = _methods()
     by_group: dict[str, list] = {}
@@ -312,6 +316,7 @@ def main(config: BenchCorrespondenceConfig) -> int:
         "library": str(config.library),
         "tasks": str(config.tasks),
         "n_tasks": config.n_tasks,
+        "n_entries": config.n_entries,
         "seed": config.seed,
         "groups": {g: _summary(r) for g, r in by_group.items()},
         "selection": selection,
