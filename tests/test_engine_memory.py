@@ -322,3 +322,14 @@ def test_recorder_reuses_one_stream_per_unit_and_files_stay_separate(tmp_path):
         entities = {c.entity_path for c in reader.stream().to_chunks()}
         assert f"/a{i:04d}/verdict" in entities
         assert not any(e.startswith("/a") and not e.startswith(f"/a{i:04d}") for e in entities)
+
+
+def test_bench_memory_sizes_its_run_to_the_attempts_asked():
+    from ttviz.bench.memory import bench_preset
+
+    sizes = {"workers": 2, "n_eval_states": 300, "n_train_states": 170, "max_steps": 1, "rrd": "train"}
+    p = bench_preset(1000, **sizes)
+    assert p.n_sets == 2 and p.snapshots == (10, 20) and 1000 <= p.n_attempts() < 1000 + 1 + 2 * 2
+    assert bench_preset(300, **sizes).n_attempts() == 301
+    with pytest.raises(InvalidInputError, match="do not fit"):
+        bench_preset(10**6, **sizes)

@@ -143,30 +143,36 @@ def main(config: BenchMemoryConfig) -> int:
                 pass
         samples.append(point)
 
+    interrupted = False
     with tempfile.TemporaryDirectory(prefix="ttviz-bench-memory-") as tmp:
         out = Path(config.out) if config.out is not None else Path(tmp) / "run"
-        run_experiment(
-            preset,
-            out=out,
-            workers=config.workers,
-            seed=config.seed,
-            library_path=library,
-            tasks_dir=tasks,
-            cache_mb=config.cache_mb,
-            on_record=sample,
-        )
+        try:
+            run_experiment(
+                preset,
+                out=out,
+                workers=config.workers,
+                seed=config.seed,
+                library_path=library,
+                tasks_dir=tasks,
+                cache_mb=config.cache_mb,
+                on_record=sample,
+            )
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: report the curve so far (the run resumes with --out)
+            interrupted = True
         elapsed = time.perf_counter() - t0
-        results_mb = (out / "results.jsonl").stat().st_size / 2**20
+        results_mb = (out / "results.jsonl").stat().st_size / 2**20 if (out / "results.jsonl").exists() else 0.0
+    done = samples[-1]["attempts"] if samples else 0
     workers = sorted({k for s in samples for k in s if k.startswith("worker")})
     report = {
         "bench": "memory",
-        "attempts": preset.n_attempts(),
+        "attempts": done,
+        "interrupted": interrupted,
         "workers": config.workers,
         "max_steps": config.max_steps,
         "cache_mb": config.cache_mb,
         "preset": {k: v for k, v in asdict(preset).items() if k != "description"},
         "elapsed_s": round(elapsed, 1),
-        "attempts_per_hour": round(3600 * preset.n_attempts() / elapsed, 1),
+        "attempts_per_hour": round(3600 * done / elapsed, 1),
         "results_jsonl_mb": round(results_mb, 2),
         # after the run: finishing (sorting results.jsonl, the summary, fig3.png) included in the peak
         "driver_after_finish": _rss_mb(os.getpid()),
