@@ -42,7 +42,7 @@ def _fake_record(task: TrainTask | EvalTask, library: Library, index: int, key: 
     step = StepRecord(
         step=0, chosen=chosen.id, witness=chosen.id, probability=1.0, n_candidates=len(library),
         top=((chosen.id, 0.1),), transfer="iterated", reg_cost=0.1, bending_f=0.0, bending_g=0.0,
-        trajectory=chosen.trajectory, misgrasp=False, status="ok", sim_error=None, grasps=(), knot=success,
+        trajectory=chosen.trajectory, status="ok", fault=None, detail=None, grasps=(), slips=(), knot=success,
         sim_time=1.0, n_cloud=len(chosen.cloud),
     )  # fmt: skip
     cloud = chosen.cloud + 0.001 * (index + 1)

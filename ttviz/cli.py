@@ -34,13 +34,17 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     """Every working subcommand; nested dicts are second-level subcommands (`ttviz bench registration`)."""
     from ttviz.app.config import FigureFig4Config, ViewConfig
     from ttviz.bench.app import BenchAppConfig
+    from ttviz.bench.correspondence import BenchCorrespondenceConfig
     from ttviz.bench.knots import BenchKnotsConfig
     from ttviz.bench.memory import BenchMemoryConfig
     from ttviz.bench.registration import BenchRegistrationConfig
     from ttviz.bench.rollout import BenchRolloutConfig
+    from ttviz.bench.ropefit import BenchRopeFitConfig
     from ttviz.bench.sim import BenchSimConfig
+    from ttviz.bench.transfer import BenchTransferConfig
     from ttviz.demos_cli import DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
     from ttviz.engine.config import RunConfig
+    from ttviz.scan.command import TransferConfig
 
     return {
         "demos": {
@@ -50,15 +54,21 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
         "tasks": {"generate": Command(TasksGenerateConfig, "ttviz.demos_cli:run_tasks_generate", "SPEC §6 states")},
         "view": Command(ViewConfig, "ttviz.app.app:main", "inspection app (viser): registrations, warps, rollouts"),
         "figure": {"fig4": Command(FigureFig4Config, "ttviz.app.figure:main", "the paper's Fig. 4, four warps (PNG)")},
+        "transfer": Command(TransferConfig, "ttviz.scan.command:main", "scan file in, warped trajectory file out"),
         "run": Command(RunConfig, "ttviz.engine.runner:main", "the paper's experiment: bootstrap, evaluate, summarise"),
         "bench": {
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),
             "app": Command(BenchAppConfig, "ttviz.bench.app:main", "app redraw ms per selection change, playback fps"),
             "sim": Command(BenchSimConfig, "ttviz.bench.sim:main", "rope simulator steps/s and real-time factor"),
             "rollout": Command(BenchRolloutConfig, "ttviz.bench.rollout:main", "attempts per hour, 1 and 2 workers"),
+            "ropefit": Command(BenchRopeFitConfig, "ttviz.bench.ropefit:main", "ropes fitted to clouds: right/wrong"),
             "memory": Command(BenchMemoryConfig, "ttviz.bench.memory:main", "driver and worker RSS over N attempts"),
+            "transfer": Command(BenchTransferConfig, "ttviz.bench.transfer:main", "baseline outcomes by cause"),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
+            ),
+            "correspondence": Command(
+                BenchCorrespondenceConfig, "ttviz.bench.correspondence:main", "material-point error vs ground truth"
             ),
         },
     }

@@ -175,22 +175,32 @@ def _parse_line(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
     return record, obj
 
 
-def iter_results(run: RunDir) -> Iterator[dict[str, Any]]:
-    """Completed attempts (`slim` JSON form) in file order, streamed: every line validated, a duplicate key is an
-    error. Drops a trailing unterminated line first."""
+def iter_records(run: RunDir) -> Iterator[tuple[AttemptRecord, dict[str, Any]]]:
+    """Completed attempts (record and its JSON) in file order, streamed and read-only: every line validated, a
+    duplicate key is an error, a trailing unterminated line (an interrupted append) is skipped."""
     path = run.results
     if not path.exists():
         return
-    _repair_tail(path)
     seen: set[str] = set()
     with open(path, encoding="utf-8", errors="replace") as fh:
         for n, line in enumerate(fh, start=1):
+            if not line.endswith("\n"):  # only the last line can lack its newline
+                return
             where = f"{path}: line {n}"
             record, obj = _parse_line(line, where)
             if record.key in seen:
                 raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
             seen.add(record.key)
-            yield slim(obj)
+            yield record, obj
+
+
+def iter_results(run: RunDir) -> Iterator[dict[str, Any]]:
+    """Completed attempts (`slim` JSON form) in file order, streamed (see `iter_records`). Cuts a trailing
+    unterminated line first: the run resumes from before the interrupted append."""
+    if run.results.exists():
+        _repair_tail(run.results)
+    for _, obj in iter_records(run):
+        yield slim(obj)
 
 
 def read_results(run: RunDir) -> dict[str, dict[str, Any]]:
