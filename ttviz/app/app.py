@@ -30,7 +30,7 @@ from ttviz.app.config import ViewConfig
 from ttviz.app.data import AppData, load_data
 from ttviz.app.draw_registration import RegistrationDrawing, write_panel_text
 from ttviz.app.draw_rollout import RolloutDrawing
-from ttviz.app.gui import build_gui
+from ttviz.app.gui import build_gui, legend_html
 from ttviz.app.handles import Camera
 from ttviz.app.jobs import Jobs
 from ttviz.app.state import AppState, Execute, RedrawTiming, Replay, Request, Selection
@@ -51,7 +51,7 @@ class App:
         self.data: AppData = load_data(library=config.library, tasks=config.tasks, run=config.run)
         self.library = self.data.library
         self.tasks = self.data.tasks
-        self.state = AppState(load_errors="\n".join(self.data.errors))
+        self.state = AppState(load_errors="\n".join(self.data.notes))
         self.server = viser.ViserServer(host=config.host, port=config.port, verbose=False)
         self.server.scene.set_up_direction("+z")
         # Shadow maps are a second render pass per frame: with software WebGL they halve the playback rate.
@@ -67,8 +67,7 @@ class App:
         self._timed: tuple[int, str] = (-1, "")
         self._stop = threading.Event()
         self.loop_thread = threading.Thread(target=self._loop, name="ttviz-redraw", daemon=True)
-        first = self.library.originals()[0].id if self.library is not None else None
-        self.state.select("start", entry_id=first, scene_key=("task", 0) if self.tasks is not None else ("seed", 0))
+        self.state.select("start", entry_id=self.library.originals()[0].id, scene_key=("task", 0))
         self.state.set_status("ready", error=self.state.load_errors)
 
     # ---- lifecycle
@@ -105,13 +104,17 @@ class App:
     def _loop(self) -> None:
         period = 1.0 / LOOP_HZ
         shown_status = None
+        legend_for = "registration"
         while not self._stop.is_set():
             tick = time.perf_counter()
             try:
                 sel, version = self.state.snapshot()
                 if self.gui.view.value != sel.view:  # the app switched views itself (a rollout finished)
                     self.gui.view.value = sel.view
-                if self.library is not None and sel.entry_id is not None:
+                if legend_for != sel.view:
+                    self.gui.legend.content = legend_html(sel.view)
+                    legend_for = sel.view
+                if sel.entry_id is not None:
                     self._handle_requests(sel, self.library)
                     if sel.view == "registration":
                         self._draw_registration(sel, version, self.library)

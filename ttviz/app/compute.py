@@ -351,6 +351,18 @@ class Rollout:
     knot: bool
     crossings: int
     wall_s: float
+    diagram: np.ndarray | None = None  # (H, W, 3) uint8: the final rope's crossing diagram
+    beside: Rollout | None = None  # played beside this one (the demonstration's own execution of a step)
+
+
+def verdict_of(final_nodes: np.ndarray) -> tuple[bool, int, np.ndarray]:
+    """(overhand knot?, number of crossings, crossing diagram) of a settled final rope (V, 3)."""
+    from ttviz.app.figure import crossing_diagram
+    from ttviz.knots import crossings, is_overhand
+
+    knot, n = bool(is_overhand(final_nodes)), len(crossings(final_nodes))
+    title = "overhand knot" if knot else f"no knot ({n} crossings)"
+    return knot, n, crossing_diagram(final_nodes, title=title)
 
 
 def rollout_from_frames(
@@ -361,8 +373,7 @@ def rollout_from_frames(
     final_nodes: np.ndarray,
     wall_s: float,
 ) -> Rollout:
-    from ttviz.knots import crossings, is_overhand
-
+    knot, n_crossings, diagram = verdict_of(final_nodes)
     return Rollout(
         label=label,
         times=np.asarray(frames.times),
@@ -371,9 +382,10 @@ def rollout_from_frames(
         opening={g: np.asarray(frames.opening[g]) for g in GRIPPERS},
         events=tuple(events),
         status=status,
-        knot=bool(is_overhand(final_nodes)),
-        crossings=len(crossings(final_nodes)),
+        knot=knot,
+        crossings=n_crossings,
         wall_s=wall_s,
+        diagram=diagram,
     )
 
 

@@ -1,10 +1,13 @@
 """What the app shows: the library, the task set and, with `--run`, the run's failed attempts (loaded once).
 
-A file that cannot be read is not fatal: the app starts without it and shows why (`AppData.errors`).
+A library, task set or run that cannot be read stops the app before it serves (`TtvizError`, one line: the command
+line prints it and exits 2). Inside a run, a malformed record is skipped and counted in the page (`AppData.notes`).
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -20,10 +23,10 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class AppData:
-    library: Library | None
-    tasks: TaskSet | None
+    library: Library
+    tasks: TaskSet
     run: RunContext | None
-    errors: tuple[str, ...]
+    notes: tuple[str, ...]  # shown in the page: what was skipped while loading
 
     @property
     def failures(self) -> tuple[FailedAttempt, ...]:
@@ -31,32 +34,39 @@ class AppData:
 
 
 def load_data(*, library: Path | None, tasks: Path | None, run: Path | None) -> AppData:
-    """Load the inputs of `ttviz view` (defaults: the shipped library and evaluation tasks)."""
+    """Load the inputs of `ttviz view` (defaults: the shipped library and evaluation tasks); TtvizError naming the
+    option and the file when one cannot be read."""
     from ttviz.library import load_library
     from ttviz.tasks import load_tasks
 
-    errors: list[str] = []
-    lib = task_set = run_context = None
-    lib_path = tasks_path = None
-    try:
-        lib_path = Path(library) if library is not None else assets.default_library()
+    lib_path = Path(library) if library is not None else assets.default_library()
+    tasks_path = Path(tasks) if tasks is not None else assets.default_eval_tasks()
+    with _option("--library"):
         lib = load_library(lib_path)
         if not lib.entries:
             raise FileFormatError(f"{lib_path}: the library has no entries")
-    except (TtvizError, OSError) as exc:
-        lib = None
-        errors.append(f"library: {exc}")
-    try:
-        tasks_path = Path(tasks) if tasks is not None else assets.default_eval_tasks()
+    with _option("--tasks"):
         task_set = load_tasks(tasks_path)
-    except (TtvizError, OSError) as exc:
-        errors.append(f"tasks: {exc}")
-    if run is not None and lib_path is not None and tasks_path is not None:
-        try:
-            from ttviz.app import failures
+    run_context, notes = None, ()
+    if run is not None:
+        from ttviz.app import failures
 
+        with _option("--run"):
+            if not Path(run).is_dir():
+                raise FileFormatError(f"{run}: not a run directory")
             # Replays need the run's base inputs: this library, and task sets beside the --tasks file.
             run_context = failures.load_run(Path(run), library_path=lib_path, tasks_dir=tasks_path.parent)
-        except (TtvizError, OSError) as exc:
-            errors.append(f"run: {exc}")
-    return AppData(lib, task_set, run_context, tuple(errors))
+        if run_context.skipped:
+            notes = (f"run: skipped {len(run_context.skipped)} malformed record(s); first: {run_context.skipped[0]}",)
+    return AppData(lib, task_set, run_context, notes)
+
+
+@contextlib.contextmanager
+def _option(name: str) -> Iterator[None]:
+    """Prefix an input's error with the option that named the file (one line)."""
+    try:
+        yield
+    except OSError as exc:
+        raise FileFormatError(f"{name}: {exc.filename or ''}: cannot read ({exc.strerror or exc})") from exc
+    except TtvizError as exc:
+        raise type(exc)(f"{name}: " + " ".join(str(exc).split())) from exc

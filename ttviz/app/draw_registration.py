@@ -41,14 +41,25 @@ class RegistrationDrawing:
         named: list[tuple[str, Panel]] = [("demo", None)] if sel.side_by_side else []
         named += list(zip(methods(sel), panels, strict=True))
         offsets = scene.side_by_side_offsets(len(named), spacing=spacing) if sel.side_by_side else np.zeros((1, 3))
+        shown: list[np.ndarray] = []  # what the camera frames
+        if not sel.side_by_side:
+            new["/reg/table"] = _add_table(sc, "/reg/table", scene.TABLE_SIZE, (0.0, 0.0))
         for (name, view), offset in zip(named, offsets, strict=True):
             root = f"/reg/{name}"
             cloud = entry.cloud if name == "demo" else test.cloud
             centre = (cloud.min(0) + cloud.max(0)) / 2 if sel.side_by_side else np.zeros(3)
             shift = offset - [centre[0], centre[1], 0.0]
             pos = tuple(shift)
+            if sel.side_by_side:  # each panel on its own piece of table
+                tile = (spacing[0] - 0.05, spacing[1] - 0.05)
+                new[root + "/table"] = _add_table(sc, root + "/table", tile, (offset[0], offset[1]))
+                half = np.array([tile[0] / 2, tile[1] / 2, 0.0])
+                shown += [offset - half, offset + half + (0.0, 0.05, 0.0)]  # the title above the tile
+            else:
+                shown += [entry.cloud, test.cloud]
+            subtitle = ""
             if name == "demo":
-                title = f"(a) demonstration state {entry.id}"
+                title, subtitle = "(a) demonstration", f"state {entry.id}"
                 new[root + "/cloud"] = sc.add_point_cloud(
                     root + "/cloud", entry.cloud, scene.DEMO_RGB, point_size=0.008, position=pos
                 )
@@ -64,11 +75,13 @@ class RegistrationDrawing:
                     root + "/test", test.cloud, scene.TEST_RGB, point_size=0.008, position=pos
                 )
                 if isinstance(view, str):
-                    title += f": {view}"
+                    subtitle = view
                 elif view is not None:
-                    title += " (" + " → ".join(view.chain) + " → test)"
+                    subtitle = " → ".join(view.chain) + " → test"
                     if view.chain[-1].endswith("+halfway"):
-                        title += " (made in sim)"
+                        subtitle += " (derived state made in simulation)"
+                    if not sel.side_by_side:
+                        shown.append(view.warped_cloud)
                     new[root + "/warped"] = sc.add_point_cloud(
                         root + "/warped", view.warped_cloud, scene.WARPED_RGB, point_size=0.007, position=pos
                     )
@@ -91,13 +104,28 @@ class RegistrationDrawing:
                             new[root + "/corr"] = sc.add_line_segments(
                                 root + "/corr", lines.segments, scene.CORR_RGB, thickness=0.001, position=pos
                             )
-            corner = (shift[0] + cloud[:, 0].min(), shift[1] + cloud[:, 1].max() + 0.06, 0.0)
-            new[root + "/label"] = sc.add_label(root + "/label", title, position=corner, anchor="bottom-left")
+            if sel.side_by_side:
+                # Titles inside their tile, on the side away from the neighbour, so none runs under the controls.
+                right = offset[0] > 0
+                x = offset[0] + (tile[0] / 2 - 0.01) * (1 if right else -1)
+                side = "right" if right else "left"
+                new[root + "/label"] = sc.add_label(
+                    root + "/label", title, position=(x, offset[1] + tile[1] / 2 - 0.01, 0.01), anchor=f"top-{side}"
+                )
+                new[root + "/chain"] = sc.add_label(
+                    root + "/chain",
+                    subtitle,
+                    position=(x, offset[1] - tile[1] / 2 + 0.01, 0.01),
+                    anchor=f"bottom-{side}",
+                    font_screen_scale=0.85,
+                )
+            else:
+                corner = (shift[0] + cloud[:, 0].min(), shift[1] + cloud[:, 1].max() + 0.06, 0.0)
+                text = f"{title} ({subtitle})" if subtitle else title
+                new[root + "/label"] = sc.add_label(root + "/label", text, position=corner, anchor="bottom-left")
         self.handles.replace(new)
-        if sel.side_by_side:
-            self.camera.frame("side by side", 1.3)
-        else:
-            self.camera.frame("single", 0.7)
+        box = np.concatenate([np.atleast_2d(p) for p in shown])
+        self.camera.frame(box.min(0), box.max(0), sel.camera)
 
     def _add_trajectory(
         self, new: dict[str, viser.SceneNodeHandle], root: str, traj: Trajectory, pos: tuple[float, ...]
@@ -123,6 +151,18 @@ class RegistrationDrawing:
                 new[name + "_events"] = sc.add_point_cloud(
                     name + "_events", marks, colors, point_size=0.02, point_shape="circle", position=pos
                 )
+
+
+def _add_table(sc: viser.SceneApi, name: str, size: tuple[float, float], xy: tuple[float, float]) -> viser.BoxHandle:
+    """The table top (z = 0) under a view or a panel: a thin slab just below the rope's resting height."""
+    return sc.add_box(
+        name,
+        scene.TABLE_RGB,
+        (size[0], size[1], 0.01),
+        position=(xy[0], xy[1], -0.005),
+        cast_shadow=False,
+        receive_shadow=False,
+    )
 
 
 def write_panel_text(

@@ -16,11 +16,12 @@ import viser
 from ttviz.app import scene
 from ttviz.app.gui import Gui
 from ttviz.app.handles import Camera, HandleSet
+from ttviz.app.scene import CameraPreset
 from ttviz.app.state import AppState
 from ttviz.trajectory import GRIPPERS
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Rollout
+    from ttviz.app.compute import Rollout, TimelineEvent
 
 
 class RolloutDrawing:
@@ -36,19 +37,24 @@ class RolloutDrawing:
         self._playback: list[tuple[float, int]] = []  # (wall time, frame) of every frame drawn while playing
         self._play_clock: float | None = None
         self._view_version = -1
-        self._gripper_shown: dict[str, str] = {}  # gripper -> which mesh ("open"/"closed") is visible
-        self._rope_scales = np.zeros((0, 3))
-        self._mesh_length = 0.0
-        self._rope: viser.BatchedGlbHandle | None = None
+        self._actors: list[_Actors] = []
+        self._box: tuple[np.ndarray, np.ndarray] | None = None
+        self._event_label: viser.LabelHandle | None = None
+        self._current_event: tuple[int, bool] = (-2, False)
+        self._speed = 1.0
 
     def set_visible(self, visible: bool) -> None:
         self.handles.set_visible(visible)
-        self._gripper_shown = {}  # both gripper meshes are visible now: the next frame picks one
+        for actor in self._actors:
+            actor.shown = {}  # both gripper meshes are visible now: the next frame picks one
+        if visible and self._event_label is not None:
+            self._current_event = (-2, False)  # re-decide the label's visibility
 
     def update(self, st: AppState, version: int, hide_registration: HandleSet) -> None:
         """Advance playback and draw the current frame (the loop calls this every tick in the rollout view)."""
         with st.lock:
-            rollout, rv, frame, playing = st.rollout, st.rollout_version, st.frame, st.playing
+            rollout, rv, frame, playing, speed = st.rollout, st.rollout_version, st.frame, st.playing, st.speed
+        camera = st.selection.camera
         if rollout is None:
             if version != self._view_version:
                 with self.server.atomic():
@@ -58,10 +64,12 @@ class RolloutDrawing:
                 self._view_version = version
             return
         now = time.perf_counter()
+        if speed != self._speed:  # re-anchor the clock at the current frame
+            self._play_clock, self._speed = None, speed
         if playing:
             if self._play_clock is None:
-                self._play_clock = now - float(rollout.times[frame] - rollout.times[0]) / st.speed
-            new_frame = scene.frame_at_time(rollout.times, rollout.times[0] + (now - self._play_clock) * st.speed)
+                self._play_clock = now - float(rollout.times[frame] - rollout.times[0]) / speed
+            new_frame = scene.frame_at_time(rollout.times, rollout.times[0] + (now - self._play_clock) * speed)
             with st.lock:
                 st.frame = new_frame
                 if new_frame >= len(rollout.times) - 1:
@@ -75,10 +83,12 @@ class RolloutDrawing:
         built = rv != self.drawn[0]
         with self.server.atomic():
             if built:
-                self._build(rollout)
+                self._build(rollout, camera)
             if built or version != self._view_version:
                 hide_registration.set_visible(False)
                 self.set_visible(True)
+                if self._box is not None:
+                    self.camera.frame(*self._box, camera)
             self._show_frame(rollout, frame)
         t1 = time.perf_counter()
         if not built:
@@ -96,18 +106,111 @@ class RolloutDrawing:
             return 0.0
         return (len(pts) - 1) / (pts[-1][0] - pts[0][0])
 
-    def _build(self, rollout: Rollout) -> None:
+    def _build(self, rollout: Rollout, camera: CameraPreset) -> None:
         sc = self.server.scene
         new: dict[str, viser.SceneNodeHandle] = {}
-        self.camera.frame("rollout", 0.7)
+        self._actors = [_Actors(sc, new, "/rollout/main", rollout, np.zeros(3))]
+        lo, hi = _extent(rollout)
+        if rollout.beside is not None:  # the demonstration's execution, to the right of the attempt's
+            b_lo, b_hi = _extent(rollout.beside)
+            shift = np.array([hi[0] - b_lo[0] + 0.25, (lo[1] + hi[1] - b_lo[1] - b_hi[1]) / 2, 0.0])
+            self._actors.append(_Actors(sc, new, "/rollout/beside", rollout.beside, shift))
+            lo, hi = np.minimum(lo, b_lo + shift), np.maximum(hi, b_hi + shift)
+        self._box = (lo, hi)
+        self.camera.frame(lo, hi, camera)
+        for i, ev in enumerate(rollout.events):  # small marks; only the current event is labelled
+            f = scene.frame_at_time(rollout.times, float(ev.time))
+            p = rollout.T_world_tool[ev.gripper][f, :3, 3] if ev.gripper in GRIPPERS else rollout.rope_nodes[f].mean(0)
+            name = f"/rollout/event_{i}"
+            new[name] = sc.add_point_cloud(
+                name, p[None], scene.EVENT_RGB.get(ev.kind, (0, 0, 0)), point_size=0.012, point_shape="circle"
+            )
+        self._event_label = new["/rollout/event_label"] = sc.add_label(
+            "/rollout/event_label", "", position=(0.0, 0.0, 0.0), visible=False
+        )
+        new["/rollout/table"] = sc.add_line_segments(
+            "/rollout/table", scene.table_grid_segments(), (200, 200, 200), thickness=1.0, thickness_units="screen"
+        )
+        self.handles.replace(new)
+        n = len(rollout.times)
+        self.gui.frame.max = max(n - 1, 1)
+        self._current_event = -2
+        t0 = float(rollout.times[0])
+        labels = tuple(_event_label(i, e, t0) for i, e in enumerate(rollout.events)) or (NO_EVENTS,)
+        self.gui.jump.options = labels
+        self.gui.jump.value = labels[0]
+        self.gui.diagram.image = rollout.diagram if rollout.diagram is not None else np.full((8, 8, 3), 255, np.uint8)
+        self.gui.diagram.visible = False
+        self.gui.verdict.content = (
+            f"{rollout.label}  \n{n} frames, {rollout.times[-1] - rollout.times[0]:.1f} s simulated "
+            f"in {rollout.wall_s:.1f} s{'; right: the demonstration' if rollout.beside is not None else ''}"
+        )
+
+    def _show_frame(self, rollout: Rollout, frame: int) -> None:
+        t = float(rollout.times[frame] - rollout.times[0])
+        for actor in self._actors:
+            actor.show(t)
+        if self.gui.frame.value != frame:
+            self.gui.frame.value = frame
+        current = scene.current_event(rollout.times, [e.time for e in rollout.events], frame)
+        last = frame >= len(rollout.times) - 1
+        if (current, last) != self._current_event:
+            self._current_event = (current, last)
+            self._write_timeline(rollout, current, last)
+
+    def _write_timeline(self, rollout: Rollout, current: int, last: bool) -> None:
+        """The events list with the current one marked, its label in the scene; the verdict at the end."""
+        t0 = float(rollout.times[0])
+        lines = [
+            f"- {'**▶ ' if i == current else ''}{_event_label(i, e, t0)}{'**' if i == current else ''}"
+            for i, e in enumerate(rollout.events)
+        ]
+        self.gui.events.content = "\n".join(lines) or "no events"
+        label = self._event_label
+        if current >= 0:
+            ev = rollout.events[current]
+            f = scene.frame_at_time(rollout.times, float(ev.time))
+            p = rollout.T_world_tool[ev.gripper][f, :3, 3] if ev.gripper in GRIPPERS else rollout.rope_nodes[f].mean(0)
+            label.text = f"{ev.kind} ({ev.gripper}) t={ev.time - t0:.1f} s"
+            label.position = (float(p[0]), float(p[1]), float(p[2]) + 0.03)
+        label.visible = current >= 0
+        if last:
+            verdict = "**knot** (overhand)" if rollout.knot else "**no knot**"
+            self.gui.outcome.content = f"verdict: {verdict}, {rollout.crossings} crossings, status {rollout.status}"
+        else:
+            self.gui.outcome.content = "verdict: at the last frame"
+        self.gui.diagram.visible = last and rollout.diagram is not None
+
+
+NO_EVENTS = "(no events)"
+
+
+def _event_label(i: int, ev: TimelineEvent, t0: float) -> str:
+    return f"{i + 1}. {ev.time - t0:.2f} s · {ev.kind} · {ev.gripper}"
+
+
+def _extent(rollout: Rollout) -> tuple[np.ndarray, np.ndarray]:
+    """Box of the rope over the whole rollout (what the camera frames; the grippers come and go above it)."""
+    nodes = rollout.rope_nodes.reshape(-1, 3)
+    return nodes.min(0), nodes.max(0) + np.array([0.0, 0.0, 0.05])
+
+
+class _Actors:
+    """One rollout's rope (capsules) and grippers (open and closed meshes), shifted by `shift`; `show(t)` moves
+    them to the frame at `t` s after the rollout's start, sending only what changed."""
+
+    def __init__(
+        self, sc: viser.SceneApi, new: dict[str, viser.SceneNodeHandle], root: str, rollout: Rollout, shift: np.ndarray
+    ) -> None:
+        self.rollout, self.shift = rollout, shift
         nodes = rollout.rope_nodes[0]
-        self._mesh_length = float(np.median(np.linalg.norm(np.diff(nodes, axis=0), axis=1)))
-        inst = scene.capsule_instances(nodes, mesh_length=self._mesh_length)
-        self._rope_scales = inst.scales
+        self.mesh_length = float(np.median(np.linalg.norm(np.diff(nodes, axis=0), axis=1)))
+        inst = scene.capsule_instances(nodes + shift, mesh_length=self.mesh_length)
+        self.scales = inst.scales
         # No shadows: with software WebGL they cost most of a frame.
-        self._rope = new["/rollout/rope"] = sc.add_batched_meshes_trimesh(
-            "/rollout/rope",
-            scene.capsule_mesh(radius=0.008, length=self._mesh_length),
+        self.rope = new[root + "/rope"] = sc.add_batched_meshes_trimesh(
+            root + "/rope",
+            scene.capsule_mesh(radius=0.008, length=self.mesh_length),
             inst.wxyzs,
             inst.positions,
             batched_scales=inst.scales,
@@ -115,67 +218,40 @@ class RolloutDrawing:
             cast_shadow=False,
             receive_shadow=False,
         )
-        new["/rollout/start"] = sc.add_line_segments(
-            "/rollout/start", scene.polyline_segments(nodes), (180, 180, 180), thickness=0.002
+        new[root + "/start"] = sc.add_line_segments(
+            root + "/start", scene.polyline_segments(nodes + shift), (180, 180, 180), thickness=0.002
         )
+        self.meshes: dict[tuple[str, str], viser.MeshHandle] = {}
         for g in GRIPPERS:
             for kind, opening in (("open", 1.0), ("closed", 0.0)):
-                name = f"/rollout/{g}_{kind}"
-                new[name] = sc.add_mesh_trimesh(
+                name = f"{root}/{g}_{kind}"
+                self.meshes[g, kind] = new[name] = sc.add_mesh_trimesh(
                     name,
                     scene.gripper_mesh(rgb=scene.GRIPPER_RGB[g], opening=opening),
                     cast_shadow=False,
                     receive_shadow=False,
                 )
-            path = rollout.T_world_tool[g][:, :3, 3]
-            new[f"/rollout/{g}_path"] = sc.add_line_segments(
-                f"/rollout/{g}_path", scene.polyline_segments(path), scene.GRIPPER_RGB[g], thickness=0.0015
+            path = rollout.T_world_tool[g][:, :3, 3] + shift
+            new[f"{root}/{g}_path"] = sc.add_line_segments(
+                f"{root}/{g}_path", scene.polyline_segments(path), scene.GRIPPER_RGB[g], thickness=0.0015
             )
-        for i, ev in enumerate(rollout.events):
-            f = scene.frame_at_time(rollout.times, float(ev.time))
-            p = rollout.T_world_tool[ev.gripper][f, :3, 3]
-            name = f"/rollout/event_{i}"
-            new[name] = sc.add_point_cloud(
-                name, p[None], scene.EVENT_RGB.get(ev.kind, (0, 0, 0)), point_size=0.015, point_shape="circle"
-            )
-            new[name + "_label"] = sc.add_label(
-                name + "_label",
-                f"{ev.kind} ({ev.gripper}) t={ev.time:.1f}s",
-                position=(float(p[0]), float(p[1]), float(p[2]) + 0.03),
-            )
-        new["/rollout/table"] = sc.add_line_segments(
-            "/rollout/table", scene.table_grid_segments(), (200, 200, 200), thickness=1.0, thickness_units="screen"
-        )
-        self.handles.replace(new)
-        n = len(rollout.times)
-        self.gui.frame.max = max(n - 1, 1)
-        verdict = "**knot** (overhand)" if rollout.knot else "**no knot**"
-        ev = ", ".join(f"{e.kind} {e.gripper} {e.time:.1f} s" for e in rollout.events) or "none"
-        self.gui.verdict.content = (
-            f"{rollout.label}  \nverdict: {verdict}, {rollout.crossings} crossings, status {rollout.status}  \n"
-            f"events: {ev}  \n{n} frames, {rollout.times[-1] - rollout.times[0]:.1f} s simulated "
-            f"in {rollout.wall_s:.1f} s"
-        )
+        self.shown: dict[str, str] = {}  # gripper -> which mesh ("open"/"closed") is visible
 
-    def _show_frame(self, rollout: Rollout, frame: int) -> None:
-        h = self.handles
-        inst = scene.capsule_instances(rollout.rope_nodes[frame], mesh_length=self._mesh_length)
-        rope = self._rope
-        if rope is None:
-            return
-        rope.batched_positions = inst.positions
-        rope.batched_wxyzs = inst.wxyzs
-        if np.abs(inst.scales - self._rope_scales).max() > 1e-3:
-            rope.batched_scales = inst.scales
-            self._rope_scales = inst.scales
+    def show(self, t: float) -> None:
+        r = self.rollout
+        frame = scene.frame_at_time(r.times, float(r.times[0]) + t)
+        inst = scene.capsule_instances(r.rope_nodes[frame] + self.shift, mesh_length=self.mesh_length)
+        self.rope.batched_positions = inst.positions
+        self.rope.batched_wxyzs = inst.wxyzs
+        if np.abs(inst.scales - self.scales).max() > 1e-3:
+            self.rope.batched_scales = inst.scales
+            self.scales = inst.scales
         for g in GRIPPERS:
-            wxyz, pos = scene.pose_wxyz_position(rollout.T_world_tool[g][frame])
-            shown = "closed" if rollout.opening[g][frame] < 0.5 else "open"
-            m = h[f"/rollout/{g}_{shown}"]
-            m.wxyz, m.position = wxyz, pos
-            if self._gripper_shown.get(g) != shown:
+            wxyz, pos = scene.pose_wxyz_position(r.T_world_tool[g][frame])
+            shown = "closed" if r.opening[g][frame] < 0.5 else "open"
+            m = self.meshes[g, shown]
+            m.wxyz, m.position = wxyz, pos + self.shift
+            if self.shown.get(g) != shown:
                 m.visible = True
-                h[f"/rollout/{g}_{'open' if shown == 'closed' else 'closed'}"].visible = False
-                self._gripper_shown[g] = shown
-        if self.gui.frame.value != frame:
-            self.gui.frame.value = frame
+                self.meshes[g, "open" if shown == "closed" else "closed"].visible = False
+                self.shown[g] = shown

@@ -23,20 +23,48 @@ import numpy as np
 
 from ttviz.errors import FileFormatError, InvalidInputError
 
-FailureKind = Literal["no knot", "misgrasp", "sim_error"]
+Cause = Literal["no_knot", "sim_fault", "invalid_transfer"]
 
 
 @dataclass(frozen=True)
 class FailedAttempt:
-    """A failed attempt: its record (`ttviz.engine.records.AttemptRecord`) and why it failed."""
+    """A failed attempt: its record (`ttviz.engine.records.AttemptRecord`) and why it failed.
+
+    detail: the fault's kind for sim_fault / invalid_transfer, and the misgrasp count ("" when none)."""
 
     key: str
-    kind: FailureKind
+    cause: Cause
+    detail: str
     record: Any
+
+    @property
+    def kind(self) -> str:
+        """The cause with its detail, as shown in the app."""
+        return f"{self.cause} ({self.detail})" if self.detail else self.cause
 
     @property
     def label(self) -> str:
         return f"{self.key} · {self.kind} · {len(self.record.steps)} steps"
+
+    @property
+    def set_label(self) -> str:
+        """The work unit: "baseline", or the training/evaluation set ("set00")."""
+        return "baseline" if self.record.set_index is None else f"set{self.record.set_index:02d}"
+
+    @property
+    def snapshot_label(self) -> str:
+        """The snapshot an evaluation ran on ("after0010"), "training" or "base library"."""
+        if self.record.phase == "train":
+            return "training"
+        return "base library" if self.record.snapshot is None else f"after{self.record.snapshot:04d}"
+
+
+@dataclass(frozen=True)
+class RecordsRead:
+    """A results.jsonl read leniently: the records by key, and one message per line skipped (line numbered)."""
+
+    records: dict[str, Any]
+    skipped: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -47,6 +75,7 @@ class RunContext:
     config: dict[str, Any]
     records: dict[str, Any]
     failures: tuple[FailedAttempt, ...]
+    skipped: tuple[str, ...]  # malformed lines of results.jsonl, one message each (line numbered)
     library_path: Path
     tasks_dir: Path
     inputs: dict[str, Any]  # inputs.json: the paths the run was started with (named in errors, never opened)
@@ -61,19 +90,22 @@ class Event:
     kind: str
 
 
-def failure_kind(record: Any) -> FailureKind:
-    """sim_error if any step faulted, else misgrasp if any close held nothing, else "no knot"."""
-    if any(s.status != "ok" for s in record.steps):
-        return "sim_error"
-    if any(s.misgrasp for s in record.steps):
-        return "misgrasp"
-    return "no knot"
+def failure_cause(record: Any) -> tuple[Cause, str]:
+    """(cause, detail) of a failed attempt, from its steps: the first step that did not run cleanly decides
+    (invalid_transfer: the warped trajectory could not be executed; sim_fault: the simulator faulted), else
+    no_knot; detail names the fault and counts misgrasps."""
+    misgrasps = sum(s.misgrasp for s in record.steps)
+    extra = [f"{misgrasps} misgrasp{'s' if misgrasps > 1 else ''}"] if misgrasps else []
+    for s in record.steps:
+        if s.status != "ok":
+            cause: Cause = "invalid_transfer" if s.status == "invalid_transfer" else "sim_fault"
+            kind = (s.sim_error or s.status).split(":")[0].strip()
+            return cause, ", ".join([kind[:40], *extra])
+    return "no_knot", ", ".join(extra)
 
 
-def read_records(path: Path) -> dict[str, Any]:
-    """Records of a results.jsonl by key, without modifying the file."""
-    from ttviz.engine.records import AttemptRecord
-
+def read_records(path: Path) -> RecordsRead:
+    """Records of a results.jsonl by key, without modifying the file; a malformed line is skipped (and named)."""
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -84,15 +116,31 @@ def read_records(path: Path) -> dict[str, Any]:
     elif lines:
         lines.pop()  # an interrupted append: the run resumes from before it
     out: dict[str, Any] = {}
+    skipped: list[str] = []
     for n, line in enumerate(lines, start=1):
-        where = f"{path}: line {n}"
         try:
-            obj = json.loads(line)
-        except ValueError as exc:
-            raise FileFormatError(f"{where}: not valid JSON ({exc})") from exc
-        record = AttemptRecord.from_json(obj, where)
+            record = parse_record(line, f"{path}: line {n}")
+        except FileFormatError as exc:
+            skipped.append(str(exc))
+            continue
         out[record.key] = record
-    return out
+    return RecordsRead(out, tuple(skipped))
+
+
+def parse_record(line: str, where: str) -> Any:
+    """One results.jsonl line as an `AttemptRecord`; FileFormatError naming `where` if it is not one."""
+    from ttviz.engine.records import AttemptRecord
+
+    try:
+        obj = json.loads(line)
+    except ValueError as exc:
+        raise FileFormatError(f"{where}: not valid JSON ({exc})") from exc
+    try:
+        return AttemptRecord.from_json(obj, where)
+    except FileFormatError:
+        raise
+    except (IndexError, KeyError, TypeError, ValueError, AttributeError) as exc:  # a field of the wrong shape
+        raise FileFormatError(f"{where}: malformed attempt record ({type(exc).__name__}: {exc})") from exc
 
 
 def load_run(run_dir: Path, *, library_path: Path, tasks_dir: Path) -> RunContext:
@@ -107,13 +155,17 @@ def load_run(run_dir: Path, *, library_path: Path, tasks_dir: Path) -> RunContex
         raise FileFormatError(f"{config_path}: not valid JSON ({exc})") from exc
     if not isinstance(config, dict):
         raise FileFormatError(f"{config_path}: expected a JSON object")
-    records = read_records(root / "results.jsonl")
-    failures = tuple(FailedAttempt(key, failure_kind(r), r) for key, r in sorted(records.items()) if not r.success)
+    read = read_records(root / "results.jsonl")
+    failures = tuple(
+        FailedAttempt(key, *failure_cause(r), r) for key, r in sorted(read.records.items()) if not r.success
+    )
     try:
         inputs = json.loads((root / "inputs.json").read_text())
     except (OSError, ValueError):
         inputs = {}
-    return RunContext(root, config, records, failures, Path(library_path), Path(tasks_dir), dict(inputs))
+    return RunContext(
+        root, config, read.records, failures, read.skipped, Path(library_path), Path(tasks_dir), dict(inputs)
+    )
 
 
 def _inside(ctx: RunContext, path: Path) -> Path:
@@ -177,9 +229,8 @@ def attempt_inputs(ctx: RunContext, record: Any) -> tuple[Any, np.ndarray, Any]:
 
 def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Any:
     """Re-run a failed attempt exactly and return its steps as one `ttviz.app.compute.Rollout`."""
-    from ttviz.app.compute import Rollout
+    from ttviz.app.compute import Rollout, verdict_of
     from ttviz.engine.attempt import replay_attempt
-    from ttviz.knots import crossings, is_overhand
     from ttviz.sim import RopeWorld
     from ttviz.trajectory import GRIPPERS
 
@@ -200,7 +251,7 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Any
         times.append(t + offset)
         last = times[-1][-1]
         events += [Event(g[0], float(g[2]) + offset, g[3]) for g in step.grasps]
-    final = np.asarray(parts[-1].rope_nodes[-1])
+    knot, n_crossings, diagram = verdict_of(np.asarray(parts[-1].rope_nodes[-1]))
     steps = ", ".join(
         f"step {s.step}: {s.chosen} ({s.status}{', misgrasp' if s.misgrasp else ''})" for s in fresh.steps
     )
@@ -212,7 +263,8 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Any
         opening={g: np.concatenate([f.opening[g] for f in parts]) for g in GRIPPERS},
         events=tuple(events),
         status=attempt.kind,
-        knot=bool(is_overhand(final)),
-        crossings=len(crossings(final)),
+        knot=knot,
+        crossings=n_crossings,
         wall_s=time.perf_counter() - t0,
+        diagram=diagram,
     )

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numpy as np
 import viser
 
 from ttviz.app import compute, scene
@@ -31,11 +32,16 @@ class Gui:
     status: viser.GuiMarkdownHandle
     error: viser.GuiMarkdownHandle
     view: viser.GuiDropdownHandle[str]
+    legend: viser.GuiHtmlHandle
     chain: viser.GuiMarkdownHandle
     derived: viser.GuiDropdownHandle[str]
     cost: viser.GuiMarkdownHandle
     frame: viser.GuiSliderHandle[int]
     verdict: viser.GuiMarkdownHandle
+    jump: viser.GuiDropdownHandle[str]
+    events: viser.GuiMarkdownHandle
+    outcome: viser.GuiMarkdownHandle
+    diagram: viser.GuiImageHandle
 
 
 def entry_label(library: Library, entry: LibraryEntry) -> str:
@@ -47,6 +53,29 @@ def entry_label(library: Library, entry: LibraryEntry) -> str:
     return f"{entry.id} · step {entry.step} · {kind}"
 
 
+def legend_html(view: ViewName) -> str:
+    """What each colour of `view` means, as swatches."""
+    if view == "registration":
+        items = [
+            (scene.DEMO_RGB, "demonstration cloud"),
+            (scene.TEST_RGB, "test cloud"),
+            (scene.WARPED_RGB, "warped demonstration"),
+            (scene.CORR_RGB, "correspondences"),
+        ]
+        grid = "warped grid: grey where rigid, red where the warp stretches or bends"
+    else:
+        items = [(scene.ROPE_RGB, "rope")]
+        grid = "marks: the current event"
+    items += [(scene.GRIPPER_RGB[g], f"{g} gripper") for g in ("left", "right")]
+    items += [(scene.EVENT_RGB[k], k) for k in ("grasp", "release", "misgrasp", "slip")]
+    swatches = "".join(
+        f'<span style="white-space:nowrap;margin-right:8px"><span style="display:inline-block;width:10px;'
+        f'height:10px;background:rgb{rgb};margin-right:3px"></span>{text}</span> '
+        for rgb, text in items
+    )
+    return f'<div style="font-size:0.8em;line-height:1.5;padding:0 0.5em">{swatches}<br>{grid}</div>'
+
+
 def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
     """Add every control to `server`'s panel; callbacks write to `st` only."""
     g = server.gui
@@ -54,6 +83,9 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
     error = g.add_markdown("")
     view = g.add_dropdown("View", tuple(VIEWS), initial_value="registration")
     view.on_update(lambda _: st.select("view", view=VIEWS[view.value]))
+    camera = g.add_dropdown("Camera", scene.CAMERA_PRESETS, initial_value="top")
+    camera.on_update(lambda _: st.select("camera", camera=scene.CAMERA_PRESETS[camera.options.index(camera.value)]))
+    legend = g.add_html(legend_html("registration"))
 
     with g.add_folder("Scene"):
         library = data.library
@@ -113,7 +145,31 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
                     st.playing = False
                     st.set_frame(int(frame.value))
 
+        speed = g.add_slider("Speed", 0.1, 4.0, 0.1, 1.0, hint="playback speed, × simulated time")
+
+        @speed.on_update
+        def _(_: object) -> None:
+            with st.lock:
+                st.speed = float(speed.value)
+
         verdict = g.add_markdown("no rollout yet")
+        jump = g.add_dropdown("Jump to event", ("(no events)",), hint="grasp, release, slip, misgrasp, fault")
+
+        @jump.on_update
+        def _(event: viser.GuiEvent[viser.GuiDropdownHandle[str]]) -> None:
+            if event.client is None:
+                return
+            with st.lock:
+                rollout = st.rollout
+                if rollout is None or jump.value not in jump.options or not rollout.events:
+                    return
+                ev = rollout.events[list(jump.options).index(jump.value)]
+                st.playing = False
+                st.set_frame(scene.frame_at_time(rollout.times, float(ev.time)))
+
+        events = g.add_markdown("")
+        outcome = g.add_markdown("")
+        diagram = g.add_image(np.full((8, 8, 3), 255, np.uint8), label="crossing diagram", visible=False)
 
     with g.add_folder("Failed transfers", visible=data.run is not None):
         failure_ids = {f"#{i} · {a.label}": i for i, a in enumerate(data.failures)}
@@ -127,4 +183,4 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
             if index is not None:
                 st.request(Replay(index))
 
-    return Gui(status, error, view, chain, derived, cost, frame, verdict)
+    return Gui(status, error, view, legend, chain, derived, cost, frame, verdict, jump, events, outcome, diagram)

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 
 import numpy as np
 import viser
+
+from ttviz.app import scene
+from ttviz.app.scene import CameraPreset
 
 
 class HandleSet:
@@ -36,21 +40,52 @@ class HandleSet:
 
 
 class Camera:
-    """Aims every client's camera when the layout changes (single view, side by side, rollout)."""
+    """Frames every client's camera on what a view shows, from a preset (top, side; free leaves it alone).
+
+    A view calls `frame` on every draw with the box it shows; the camera moves only when the box or the preset
+    changed, so a user's own orbiting is kept while nothing new is shown. A client that connects later is framed
+    on the current box once its camera (image size) is known.
+    """
+
+    PANEL_PX = 340  # the control panel's width: it covers the right of the canvas
 
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
-        self.layout = ""
+        self.shown: tuple[object, ...] = ()
+        self._box: tuple[np.ndarray, np.ndarray, CameraPreset] | None = None
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+        server.on_client_connect(self._on_connect)
 
-    def frame(self, layout: str, distance: float, *, look_at: np.ndarray | None = None) -> None:
-        """Point new clients' and every connected client's camera at the scene from the front, above."""
-        if layout == self.layout:
+    def frame(self, lo: np.ndarray, hi: np.ndarray, preset: CameraPreset) -> None:
+        key = (tuple(np.round(lo, 2)), tuple(np.round(hi, 2)), preset)
+        if preset == "free" or key == self.shown:
             return
-        self.layout = layout
-        target = np.zeros(3) if look_at is None else look_at
-        position = target + distance * np.array([0.0, -1.0, 1.1])
-        self.server.initial_camera.position = tuple(position)
-        self.server.initial_camera.look_at = tuple(target)
+        self.shown = key
+        self._box = (np.asarray(lo), np.asarray(hi), preset)
+        default = scene.camera_framing(lo, hi, preset, fov=np.deg2rad(50), aspect=1400 / 900, covered=0.24)
+        self.server.initial_camera.position = tuple(default.position)
+        self.server.initial_camera.look_at = tuple(default.look_at)
         for client in self.server.get_clients().values():
-            client.camera.position = tuple(position)
-            client.camera.look_at = tuple(target)
+            self._aim(client)
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        for _ in range(100):  # the client reports its camera (and image size) shortly after connecting
+            if client.camera.update_timestamp != 0.0:
+                self._aim(client)
+                return
+            time.sleep(0.05)
+
+    def _aim(self, client: viser.ClientHandle) -> None:
+        if self._box is None or client.camera.update_timestamp == 0.0:
+            return
+        lo, hi, preset = self._box
+        if preset == "free":
+            return
+        cam = client.camera
+        width = int(cam.image_width or 0)
+        covered = min(self.PANEL_PX / width, 0.5) if width else 0.24
+        pose = scene.camera_framing(lo, hi, preset, fov=float(cam.fov), aspect=float(cam.aspect), covered=covered)
+        with client.atomic():
+            cam.up_direction = (0.0, 0.0, 1.0)
+            cam.position = tuple(pose.position)  # moves look_at along; then look_at turns the camera
+            cam.look_at = tuple(pose.look_at)

@@ -32,7 +32,15 @@ CORR_RGB: RGB = (120, 120, 120)
 GRID_RGB: RGB = (90, 90, 90)
 ROPE_RGB: RGB = (200, 60, 50)
 GRIPPER_RGB: dict[str, RGB] = {"left": (40, 160, 70), "right": (200, 150, 20)}
-EVENT_RGB: dict[str, RGB] = {"grasp": (20, 170, 60), "release": (40, 90, 220), "misgrasp": (220, 30, 30)}
+EVENT_RGB: dict[str, RGB] = {
+    "grasp": (20, 170, 60),
+    "release": (40, 90, 220),
+    "misgrasp": (220, 30, 30),
+    "slip": (240, 140, 0),
+    "fault": (120, 0, 120),
+}
+TABLE_RGB: RGB = (228, 224, 214)
+TABLE_SIZE = (1.6, 1.2)  # x by y, centred on the world origin (the simulator's table top is z = 0)
 
 
 class Warp(Protocol):
@@ -316,3 +324,57 @@ def side_by_side_offsets(n: int, *, spacing: tuple[float, float], columns: int =
     x = (col - (min(n, columns) - 1) / 2) * spacing[0]
     y = ((n_rows - 1) / 2 - row) * spacing[1]
     return np.stack([x, y, np.zeros(n)], axis=1)
+
+
+CameraPreset = Literal["top", "side", "free"]
+CAMERA_PRESETS: tuple[CameraPreset, ...] = ("top", "side", "free")
+SIDE_ELEVATION = np.deg2rad(30.0)
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """Where a camera sits and what it looks at (world frame); up is +z."""
+
+    position: np.ndarray
+    look_at: np.ndarray
+
+
+def camera_framing(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    preset: Literal["top", "side"],
+    *,
+    fov: float,
+    aspect: float,
+    covered: float = 0.0,
+    margin: float = 1.15,
+) -> CameraPose:
+    """A camera that shows the box [lo, hi] whole in the part of the image not `covered` (the fraction of the
+    width hidden on the right by the control panel), centred in it.
+
+    top: straight down (screen up = +y, the paper's figures); side: from -y at 30° elevation. fov: vertical
+    field of view (rad); aspect: image width / height.
+    """
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    centre, size = (lo + hi) / 2, np.maximum(hi - lo, 1e-3)
+    tan = np.tan(fov / 2)
+    free = max(1.0 - covered, 0.2)
+    if preset == "top":
+        across, up = size[0], size[1]
+        view = np.array([0.0, -1e-3, 1.0])  # a hair off vertical, so that +y is up on screen
+    else:
+        across, up = size[0], size[1] * np.sin(SIDE_ELEVATION) + size[2] * np.cos(SIDE_ELEVATION)
+        view = np.array([0.0, -np.cos(SIDE_ELEVATION), np.sin(SIDE_ELEVATION)])
+    # Distance to the box's near face, plus half the box's depth along the view.
+    depth = float(np.abs(view) @ size) / 2
+    distance = margin * max(up / 2 / tan, across / 2 / (free * tan * aspect)) + depth
+    # Look right of the centre by the covered part's share, so the box sits in the middle of the free part.
+    shift = covered * distance * tan * aspect
+    look_at = centre + np.array([shift, 0.0, 0.0])
+    return CameraPose(look_at + distance * view / np.linalg.norm(view), look_at)
+
+
+def current_event(times: np.ndarray, event_times: list[float] | np.ndarray, frame: int) -> int:
+    """Index of the last event at or before frame `frame`'s time (events in time order), -1 before the first."""
+    t = float(np.asarray(times)[frame])
+    return int(np.searchsorted(np.asarray(event_times, dtype=np.float64), t + 1e-9, side="right")) - 1

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal
 
 from ttviz.app.compute import Quality, SceneKey
-from ttviz.app.scene import WarpMethod
+from ttviz.app.scene import CameraPreset, WarpMethod
 
 if TYPE_CHECKING:
     from ttviz.app.compute import Rollout, TestScene, WarpView
@@ -113,6 +113,7 @@ class Selection:
     show_corr: bool = True
     corr_threshold: float = 0.2
     view: ViewName = "registration"
+    camera: CameraPreset = "top"
 
 
 @dataclass(frozen=True)
