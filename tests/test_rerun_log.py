@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import shutil
 import subprocess
 import sys
@@ -46,6 +47,12 @@ def _record(index: int, *, success: bool) -> AttemptRecord:
     )  # fmt: skip
 
 
+def _verify(*paths: Path) -> None:
+    proc = subprocess.run([str(RERUN), "rrd", "verify", *map(str, paths)], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_attempt_recordings_verify_and_hold_the_expected_entities(tmp_path):
     from rerun.chunk import RrdReader
 
@@ -58,20 +65,49 @@ def test_attempt_recordings_verify_and_hold_the_expected_entities(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a0.rrd", "a1.rrd"]  # no temporary files left
     if not RERUN.exists():
         pytest.skip("rerun CLI not installed beside the interpreter")
-    proc = subprocess.run([str(RERUN), "rrd", "verify", *map(str, paths)], capture_output=True, text=True,
-                          timeout=120)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
+    _verify(*paths)
     reader = RrdReader(str(paths[0]))
     (entry,) = reader.recordings()
     assert entry.recording_id == "run/train/iterated/set00" and entry.application_id == "ttviz"
     chunks = reader.stream().to_chunks()
     entities = {c.entity_path for c in chunks}
-    expected = {"/a0000/step0/observed", "/a0000/step0/chosen_cloud", "/a0000/step0/warped/left",
-                "/a0000/step0/warped/right", "/a0000/rope", "/a0000/grippers/left", "/a0000/grippers/right",
-                "/a0000/events", "/a0000/verdict", "/stats/success", "/stats/running_success_rate"}  # fmt: skip
+    expected = {"/world/table", "/world/observed", "/world/chosen_cloud", "/world/warped/left",
+                "/world/warped/right", "/world/rope", "/world/grippers/left", "/world/grippers/right", "/events",
+                "/steps/registration_cost", "/steps/knot", "/stats/success", "/stats/running_success_rate"}  # fmt: skip
     assert expected <= entities, expected - entities
     timelines = set().union(*(set(c.timeline_names) for c in chunks if not c.is_static))
-    assert {"attempt", "step", "sim_time"} <= timelines
+    assert {"attempt", "step", "sim_time", "set_time"} <= timelines
+    # The recorded frames arrive as columns: one chunk holds all 7 rope frames, on the simulated-time timeline.
+    (rope,) = [c for c in chunks if c.entity_path == "/world/rope" and not c.is_static]
+    assert rope.num_rows == 7
+    # The layout travels with the file: a blueprint store beside the recording.
+    proc = subprocess.run([str(RERUN), "rrd", "print", str(paths[0])], capture_output=True, text=True, timeout=120)
+    assert "Blueprint" in proc.stdout
+
+
+def test_a_unit_recording_holds_its_attempts_one_after_another(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from ttviz.rerun_log import AttemptRecorder, unit_recording_path
+
+    if not RERUN.exists():
+        pytest.skip("rerun CLI not installed beside the interpreter")
+    recorder = AttemptRecorder()
+    paths = [tmp_path / "rrd" / "train" / "iterated" / "set00" / f"a{i:04d}.rrd" for i in range(3)]
+    for i, path in enumerate(paths):
+        recorder.write(path, "unit", _record(i, success=i == 2), entry_cloud=lambda eid: None,
+                       running_success_rate=0.0)  # fmt: skip
+    unit = unit_recording_path(paths[0])
+    assert unit == tmp_path / "rrd" / "train" / "iterated" / "set00.rrd" and unit.exists()
+    # Readable while the run goes on (flushed after every attempt), and complete once closed.
+    assert {c.entity_path for c in RrdReader(str(unit)).stream().to_chunks()} >= {"/world/rope"}
+    recorder.close()
+    _verify(unit, *paths)
+    chunks = RrdReader(str(unit)).stream().to_chunks()
+    ropes = [c.to_record_batch() for c in chunks if c.entity_path == "/world/rope" and not c.is_static]
+    # set_time in nanoseconds; attempts' frames in arrival order, each 2 s step after the one before.
+    starts = sorted(int(b.column("set_time")[0].value) / 1e9 for b in ropes)
+    assert len(starts) == 3 and all(b - a >= 2.0 for a, b in itertools.pairwise(starts)), starts
 
 
 def test_recordings_of_one_unit_merge(tmp_path):
@@ -89,4 +125,4 @@ def test_recordings_of_one_unit_merge(tmp_path):
     reader = RrdReader(str(merged))
     assert [r.recording_id for r in reader.recordings()] == ["unit"]
     entities = {c.entity_path for c in reader.stream().to_chunks()}
-    assert {"/a0000/rope", "/a0001/rope"} <= entities
+    assert "/world/rope" in entities

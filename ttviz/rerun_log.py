@@ -1,14 +1,20 @@
 """Rerun recordings of attempts: consumes `AttemptRecord`s (with their in-memory payload), never computes.
 
-One `.rrd` file per attempt, written atomically, all attempts of a work unit (a training set, the baseline, or
-one snapshot's evaluation) sharing one recording id, so opening several files together (or `rerun rrd merge`)
-shows them as one recording. Timelines: "attempt" (sequence: attempt index), "step" (sequence: step within the
-attempt) and "sim_time" (duration: simulated seconds since the attempt started, across its steps).
+Two kinds of file, both opening in a laid-out viewer (`blueprint`: the table from above, the events log, the
+per-step scalars, the time panel on simulated time):
+- one `.rrd` per attempt, written atomically (`rrd/<unit>/<attempt>.rrd`);
+- one `.rrd` per work unit (a training set, the baseline, or one snapshot's evaluation: `rrd/<unit>.rrd`) in
+  which the unit's attempts follow each other on the "set_time" timeline, so a whole set is scrubbed through in
+  one file. It grows as attempts finish (flushed after each); a resumed run starts it afresh with the attempts
+  recorded from then on (the per-attempt files keep every attempt).
 
-Entities, under `a<index>/`: `step<k>/observed` (observed cloud), `step<k>/chosen_cloud` (the chosen entry's
-cloud), `step<k>/warped/<gripper>` (warped tool path), `rope` (rope nodes over sim time), `grippers/<gripper>`
-(tool poses over sim time), `events` (grasp/release/misgrasp text log), `verdict` (knot verdict, per step and
-final); and for the unit: `stats/success`, `stats/running_success_rate` (scalars on the attempt timeline).
+Every file of a unit shares one recording id. Timelines: "attempt" (sequence), "step" (sequence within the
+attempt), "sim_time" (simulated seconds since the attempt started), "set_time" (simulated seconds since the
+unit's first attempt in this file). Entities: `world/table`; `world/observed`, `world/chosen_cloud`,
+`world/warped/<gripper>` (per step); `world/rope`, `world/grippers/<gripper>` (recorded frames, sent as
+columns); `events` (grasp/release/misgrasp/slip and verdicts, one text log); `steps/<scalar>` (registration
+cost, knot, misgrasp per step); `stats/success`, `stats/running_success_rate` (per attempt). World entities are
+shared by the attempts, so scrubbing a unit shows one attempt at a time.
 """
 
 from __future__ import annotations
@@ -20,17 +26,54 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
+import rerun.blueprint as rrb
 
 from ttviz.engine.records import AttemptRecord
 from ttviz.trajectory import GRIPPERS
 
 APP_ID = "ttviz"
-_GRIPPER_COLOURS = {"left": (230, 80, 60), "right": (60, 170, 90)}
+_GRIPPER_COLOURS = {"left": (40, 160, 70), "right": (200, 150, 20)}
+_TABLE = (1.6, 1.2)  # the simulator's default table top (x by y, centred, z = 0)
 
 
 def new_recording(recording_id: str, *, app_id: str = APP_ID) -> rr.RecordingStream:
     """An explicit (never global) recording stream."""
     return rr.RecordingStream(app_id, recording_id=recording_id)
+
+
+def blueprint(*, timeline: str) -> rrb.Blueprint:
+    """The layout: the 3-D view framed on the table from above, beside the events log over the per-step and
+    per-attempt plots; the time panel on `timeline`."""
+    top = rrb.EyeControls3D(
+        kind=rrb.Eye3DKind.Orbital, position=(0.0, -0.35, 1.6), look_target=(0.0, 0.0, 0.0), eye_up=(0.0, 0.0, 1.0)
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/world", name="table (from above)", eye_controls=top),
+            rrb.Vertical(
+                rrb.TextLogView(origin="/events", name="events"),
+                rrb.TimeSeriesView(origin="/steps", name="per step"),
+                rrb.TimeSeriesView(origin="/stats", name="per attempt"),
+                row_shares=[2, 1, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline=timeline, expanded=True),
+        collapse_panels=True,
+    )
+
+
+def unit_recording_path(attempt_path: str | os.PathLike[str]) -> Path:
+    """Where the unit recording of an attempt's `.rrd` is: `rrd/<unit>/<attempt>.rrd` -> `rrd/<unit>.rrd`."""
+    return Path(attempt_path).parent.with_suffix(".rrd")
+
+
+def _log_table(rec: rr.RecordingStream) -> None:
+    hx, hy = _TABLE[0] / 2, _TABLE[1] / 2
+    xs, ys = np.arange(-hx, hx + 1e-9, 0.1), np.arange(-hy, hy + 1e-9, 0.1)
+    lines = [[(x, -hy, 0.0), (x, hy, 0.0)] for x in xs] + [[(-hx, y, 0.0), (hx, y, 0.0)] for y in ys]
+    rec.log("world/table", rr.LineStrips3D(lines, radii=0.001, colors=(190, 190, 190)), static=True)
+    rec.log("world/rope", rr.LineStrips3D.from_fields(radii=0.008, colors=(200, 60, 50)), static=True)
 
 
 def log_attempt(
@@ -39,60 +82,86 @@ def log_attempt(
     *,
     entry_cloud: Callable[[str], np.ndarray | None],
     running_success_rate: float,
-) -> None:
-    """Log one attempt. entry_cloud(entry id) -> (N, 3) cloud of a library entry, or None if unknown."""
-    a = f"a{record.index:04d}"
+    set_offset: float = 0.0,
+) -> float:
+    """Log one attempt, starting at `set_offset` s on the "set_time" timeline; returns its simulated duration.
+
+    entry_cloud(entry id) -> (N, 3) cloud of a library entry, or None if unknown.
+    """
     payload = record.payload or ()
+    name = record.key.rsplit("/", 1)[-1]
+
+    def at(t: float) -> None:
+        rec.set_time("sim_time", duration=t)
+        rec.set_time("set_time", duration=set_offset + t)
+
     rec.set_time("attempt", sequence=record.index)
+    at(0.0)
     rec.log("stats/success", rr.Scalars(float(record.success)))
     rec.log("stats/running_success_rate", rr.Scalars(running_success_rate))
+    rec.log("events", rr.TextLog(f"{name}: attempt {record.index} starts ({record.key})", level="INFO"))
     offset = 0.0
     for k, step in enumerate(record.steps):
         extra = payload[k] if k < len(payload) else None
         rec.set_time("step", sequence=k)
-        rec.set_time("sim_time", duration=offset)
+        at(offset)
         if extra is not None:
-            rec.log(f"{a}/step{k}/observed", rr.Points3D(extra.cloud, radii=0.004, colors=(40, 120, 230)))
+            rec.log("world/observed", rr.Points3D(extra.cloud, radii=0.004, colors=(30, 110, 230)))
         cloud = entry_cloud(step.chosen)
-        if cloud is not None:
-            rec.log(f"{a}/step{k}/chosen_cloud", rr.Points3D(cloud, radii=0.004, colors=(240, 160, 30)))
+        rec.log("world/chosen_cloud", rr.Points3D(cloud if cloud is not None else np.zeros((0, 3)), radii=0.004,
+                                                  colors=(235, 120, 20)))  # fmt: skip
         for g in GRIPPERS:
             path = step.trajectory.gripper(g).positions
-            rec.log(f"{a}/step{k}/warped/{g}", rr.LineStrips3D([path], radii=0.002, colors=_GRIPPER_COLOURS[g]))
+            rec.log(f"world/warped/{g}", rr.LineStrips3D([path], radii=0.002, colors=_GRIPPER_COLOURS[g]))
+        top = ", ".join(f"{i} {c:.3g}" for i, c in step.top[:3])
+        rec.log("events", rr.TextLog(f"{name} step {k}: chose {step.chosen} (top: {top})", level="INFO"))
         frames = extra.frames if extra is not None else None
-        if frames is not None and len(frames.times):
-            t0 = float(frames.times[0])
-            for f in range(len(frames.times)):
-                rec.set_time("sim_time", duration=offset + float(frames.times[f]) - t0)
-                rec.log(f"{a}/rope", rr.LineStrips3D([frames.rope_nodes[f]], radii=0.008, colors=(40, 90, 220)))
-                for g in GRIPPERS:
-                    T = frames.T_world_tool[g][f]
-                    rec.log(f"{a}/grippers/{g}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        for g, waypoint, t, kind, vertex in step.grasps:
-            base = float(frames.times[0]) if frames is not None and len(frames.times) else t
-            rec.set_time("sim_time", duration=offset + max(t - base, 0.0))
-            level = "WARN" if kind == "misgrasp" else "INFO"
-            rec.log(
-                f"{a}/events", rr.TextLog(f"step {k}: {g} {kind} at waypoint {waypoint} (vertex {vertex})", level=level)
+        t0 = float(frames.times[0]) if frames is not None and len(frames.times) else None
+        if frames is not None and t0 is not None:
+            t = offset + np.asarray(frames.times, dtype=np.float64) - t0
+            index = [rr.TimeColumn("sim_time", duration=t), rr.TimeColumn("set_time", duration=set_offset + t)]
+            nodes = np.asarray(frames.rope_nodes, dtype=np.float32)
+            rec.send_columns(
+                "world/rope",
+                indexes=index,
+                columns=rr.LineStrips3D.columns(strips=list(nodes)).partition(np.ones(len(nodes), dtype=np.int32)),
             )
+            for g in GRIPPERS:
+                T = np.asarray(frames.T_world_tool[g])
+                rec.send_columns(
+                    f"world/grippers/{g}",
+                    indexes=index,
+                    columns=rr.Transform3D.columns(translation=T[:, :3, 3], mat3x3=T[:, :3, :3]),
+                )
+        for g, waypoint, t, kind, vertex in step.grasps:
+            at(offset + max(t - (t0 if t0 is not None else t), 0.0))
+            level = "WARN" if kind in ("misgrasp", "slip") else "INFO"
+            rec.log("events", rr.TextLog(f"{name} step {k}: {g} {kind} at waypoint {waypoint} (vertex {vertex})",
+                                         level=level))  # fmt: skip
         offset += step.sim_time
-        rec.set_time("sim_time", duration=offset)
+        at(offset)
+        rec.log("steps/registration_cost", rr.Scalars(step.reg_cost))
+        rec.log("steps/knot", rr.Scalars(float(step.knot)))
+        rec.log("steps/misgrasp", rr.Scalars(float(step.misgrasp)))
         verdict = "knot" if step.knot else ("sim error: " + str(step.sim_error) if step.status != "ok" else "no knot")
-        rec.log(f"{a}/verdict", rr.TextLog(f"step {k} ({step.chosen}): {verdict}", level="INFO"))
+        rec.log("events", rr.TextLog(f"{name} step {k} ({step.chosen}): {verdict}", level="INFO"))
     final = f"{record.key}: {'SUCCESS' if record.success else 'failure'} after {len(record.steps)} step(s)"
-    rec.log(f"{a}/verdict", rr.TextLog(final, level="INFO" if record.success else "WARN"))
+    rec.log("events", rr.TextLog(final, level="INFO" if record.success else "WARN"))
+    return offset
 
 
 class AttemptRecorder:
-    """Writes attempts' `.rrd` files, one recording stream per recording id, reused for every file of that id.
+    """Writes attempts' `.rrd` files and their units' recordings.
 
-    rerun-sdk 0.41 never releases a dropped stream's batcher and sink threads and their buffers (≈ 1.3 MB per
-    stream, measured), so a stream per attempt made a long run's driver grow without bound; a stream per work
-    unit bounds it by the number of units. Each `save` starts a new, self-contained file.
+    One stream per recording id for the attempt files, reused for every attempt of the unit (rerun-sdk 0.41
+    never releases a dropped stream's batcher and sink threads and their buffers, ≈ 1.3 MB per stream,
+    measured), and one stream per unit writing the unit recording: the memory is bounded by the number of units.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, *, units: bool = True) -> None:
+        self.units = units
         self._streams: dict[str, rr.RecordingStream] = {}
+        self._units: dict[Path, tuple[rr.RecordingStream, list[float]]] = {}
 
     def write(
         self,
@@ -103,7 +172,8 @@ class AttemptRecorder:
         entry_cloud: Callable[[str], np.ndarray | None],
         running_success_rate: float,
     ) -> None:
-        """Write one attempt's recording to `path` atomically (temporary file, then rename)."""
+        """Write one attempt's recording to `path` atomically (temporary file, then rename), and append it to its
+        unit's recording (`unit_recording_path(path)`)."""
         target = Path(path)
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}.rrd"
@@ -111,8 +181,9 @@ class AttemptRecorder:
         if rec is None:
             rec = self._streams[recording_id] = new_recording(recording_id)
         try:
-            rec.save(tmp)
+            rec.save(tmp, default_blueprint=blueprint(timeline="sim_time"))
             rec.reset_time()  # a reused stream still holds the previous attempt's times
+            _log_table(rec)
             log_attempt(rec, record, entry_cloud=entry_cloud, running_success_rate=running_success_rate)
             rec.flush()
             rec.disconnect()
@@ -120,6 +191,41 @@ class AttemptRecorder:
         finally:
             if tmp.exists():
                 tmp.unlink()
+        if self.units:
+            self._append_to_unit(unit_recording_path(target), recording_id, record, entry_cloud, running_success_rate)
+
+    def _append_to_unit(
+        self,
+        unit_path: Path,
+        recording_id: str,
+        record: AttemptRecord,
+        entry_cloud: Callable[[str], np.ndarray | None],
+        running_success_rate: float,
+    ) -> None:
+        unit = self._units.get(unit_path)
+        if unit is None:
+            unit_rec = new_recording(recording_id)
+            unit_rec.save(unit_path, default_blueprint=blueprint(timeline="set_time"))
+            _log_table(unit_rec)
+            unit = self._units[unit_path] = (unit_rec, [0.0])
+        unit_rec, unit_time = unit
+        unit_rec.reset_time()
+        unit_time[0] += log_attempt(
+            unit_rec,
+            record,
+            entry_cloud=entry_cloud,
+            running_success_rate=running_success_rate,
+            set_offset=unit_time[0],
+        )
+        unit_time[0] += 1.0  # a gap between attempts
+        unit_rec.flush()
+
+    def close(self) -> None:
+        """Finish the unit recordings (their footers); the recorder is unusable afterwards."""
+        for unit_rec, _ in self._units.values():
+            unit_rec.flush()
+            unit_rec.disconnect()
+        self._units.clear()
 
 
 def write_attempt_rrd(
@@ -131,6 +237,6 @@ def write_attempt_rrd(
     running_success_rate: float,
 ) -> None:
     """Write one attempt's recording to `path` atomically (a one-off; keep an `AttemptRecorder` for many)."""
-    AttemptRecorder().write(
-        path, recording_id, record, entry_cloud=entry_cloud, running_success_rate=running_success_rate
-    )
+    recorder = AttemptRecorder(units=False)
+    recorder.write(path, recording_id, record, entry_cloud=entry_cloud, running_success_rate=running_success_rate)
+    recorder.close()

@@ -28,12 +28,26 @@ import viser
 from ttviz.app import compute, plan
 from ttviz.app.config import ViewConfig
 from ttviz.app.data import AppData, load_data
+from ttviz.app.draw_failures import FailureList, open_recording, step_text
 from ttviz.app.draw_registration import RegistrationDrawing, write_panel_text
 from ttviz.app.draw_rollout import RolloutDrawing
-from ttviz.app.gui import build_gui, legend_html
+from ttviz.app.gui import VIEW_LABELS, build_gui, legend_html
 from ttviz.app.handles import Camera
 from ttviz.app.jobs import Jobs
-from ttviz.app.state import AppState, Execute, RedrawTiming, Replay, Request, Selection
+from ttviz.app.state import (
+    AppState,
+    DemoJob,
+    Execute,
+    OpenRecording,
+    PlayStep,
+    RedrawTiming,
+    Replay,
+    ReplayJob,
+    Request,
+    Selection,
+    StepViewJob,
+)
+from ttviz.errors import TtvizError
 
 if TYPE_CHECKING:
     from ttviz.app.plan import Panel
@@ -61,6 +75,7 @@ class App:
         self.registration_view = RegistrationDrawing(self.server, camera)
         self.rollout_view = RolloutDrawing(self.server, camera, self.gui)
         self.jobs = Jobs(self.state, self.library, self.tasks, self.data.run)
+        self.failure_list = FailureList(self.gui, self.state, self.data.run)
         self.drawn_version = -1  # last selection version drawn with execution-quality fits
         self.drawn_preview = -1  # last selection version drawn at all
         self._drawn_signature: tuple[object, ...] = ()
@@ -109,15 +124,18 @@ class App:
             tick = time.perf_counter()
             try:
                 sel, version = self.state.snapshot()
-                if self.gui.view.value != sel.view:  # the app switched views itself (a rollout finished)
-                    self.gui.view.value = sel.view
+                if self.gui.view.value != VIEW_LABELS[sel.view]:  # the app switched views itself (a rollout)
+                    self.gui.view.value = VIEW_LABELS[sel.view]
                 if legend_for != sel.view:
                     self.gui.legend.content = legend_html(sel.view)
                     legend_for = sel.view
+                self.failure_list.update(sel)
                 if sel.entry_id is not None:
                     self._handle_requests(sel, self.library)
                     if sel.view == "registration":
                         self._draw_registration(sel, version, self.library)
+                    elif sel.view == "step":
+                        self._draw_step(sel, version)
                     else:
                         self.rollout_view.update(self.state, version, self.registration_view.handles)
                 with self.state.lock:
@@ -178,20 +196,97 @@ class App:
         self.drawn_version = version if quality == "execution" else self.drawn_version
         self.drawn_preview = version
 
-    # ---- requests (execute, replay)
+    def _draw_step(self, sel: Selection, version: int) -> None:
+        """A failed attempt's step as the attempt saw it (replayed first, then its registration fitted)."""
+        from ttviz.app import failures
+
+        if sel.attempt is None:
+            self.state.set_status("ready", error="failure step: pick an attempt under Failed transfers")
+            return
+        st = self.state
+        rep = st.replays.get(sel.attempt)
+        if rep is None:
+            self.jobs.replay(sel.attempt)
+            return
+        step = min(sel.step, rep.n_steps - 1)
+        key = StepViewJob(sel.attempt, step)
+        view = st.step_views.get(key) or st.failed.get(key)
+        if view is None:
+            self.jobs.step_view(key, rep)
+            return
+        signature = ("step", version, id(view))
+        if signature == self._drawn_signature:
+            return
+        test = failures.step_scene(rep, step)
+        entry = rep.library.get(rep.record.steps[step].chosen)
+        t0 = time.perf_counter()
+        with self.server.atomic():
+            self.rollout_view.set_visible(False)
+            self.registration_view.handles.set_visible(True)
+            self.registration_view.draw(replace(sel, side_by_side=False, method="tps_rpm"), entry, test, (view,))
+            self.gui.step_info.content = step_text(rep.attempt.record, step, replayed=True)
+        self._record_timing(version, (view,) if not isinstance(view, str) else (), t0, time.perf_counter())
+        self._drawn_signature = signature
+
+    # ---- requests (execute, replay, play a step, open a recording)
 
     def _handle_requests(self, sel: Selection, library: Library) -> None:
         with self.state.lock:
             requests, self.state.requests = self.state.requests, []
         waiting: list[Request] = []
         for req in requests:
-            if isinstance(req, Execute) and not self._execute(sel, library):
-                waiting.append(req)
+            if isinstance(req, Execute):
+                done = self._execute(sel, library)
             elif isinstance(req, Replay):
-                self.jobs.replay(req.index)
+                done = self._replay(req)
+            elif isinstance(req, PlayStep):
+                done = self._play_step(req)
+            else:
+                done = self._open(req)
+            if not done:
+                waiting.append(req)
         if waiting:
             with self.state.lock:
                 self.state.requests[:0] = waiting[-1:]
+
+    def _replay(self, req: Replay) -> bool:
+        rep = self.state.replays.get(req.index)
+        if rep is None:
+            self.jobs.replay(req.index)
+            return ReplayJob(req.index) in self.state.failed  # a failed replay stops waiting (its error is shown)
+        self.state.set_rollout(rep.rollout)
+        self.state.select("replay ready", view="rollout")
+        return True
+
+    def _play_step(self, req: PlayStep) -> bool:
+        from ttviz.app import failures
+
+        st = self.state
+        rep = st.replays.get(req.index)
+        if rep is None:
+            self.jobs.replay(req.index)
+            return ReplayJob(req.index) in st.failed
+        step = min(req.step, rep.n_steps - 1)
+        key = DemoJob(req.index, step)
+        demo = st.demos.get(key)
+        if demo is None:
+            self.jobs.demonstration(key, rep)
+            return key in st.failed
+        try:
+            rollout = failures.step_rollout(rep, step, beside=demo)
+        except TtvizError as exc:
+            st.set_status("ready", error=f"play step: {exc}")
+            return True
+        st.set_rollout(rollout)
+        st.select("step rollout ready", view="rollout")
+        return True
+
+    def _open(self, req: OpenRecording) -> bool:
+        if self.data.run is None:  # the button is shown only with a run
+            return True
+        message = open_recording(self.data.run, self.data.run.failures[req.index])
+        self.gui.recording.content = message
+        return True
 
     def _execute(self, sel: Selection, library: Library) -> bool:
         """Start executing the selected method's warp; False while its execution fit is still being computed."""

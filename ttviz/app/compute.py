@@ -26,8 +26,9 @@ if TYPE_CHECKING:
 
 
 Quality = Literal["preview", "execution"]
-SceneKind = Literal["task", "seed"]
-SceneKey = tuple[SceneKind, int]  # ("task", index in the task set) | ("seed", seed of a fresh state)
+SceneKind = Literal["task", "seed", "attempt"]
+# ("task", index in the task set) | ("seed", seed of a fresh state) | ("attempt", step of a replayed attempt)
+SceneKey = tuple[SceneKind, int]
 
 
 def settings_for(quality: Quality) -> RegistrationSettings:
@@ -391,14 +392,37 @@ def rollout_from_frames(
 
 def execute_view(world: RopeWorld, test: TestScene, view: WarpView, *, record_fps: float = 30.0) -> Rollout:
     """Execute the view's warped trajectory from the test state in MuJoCo, recording frames."""
+    label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
+    return _execute(world, test.nodes, view.trajectory, label, record_fps=record_fps)
+
+
+def demonstration_rollout(world: RopeWorld, entry: LibraryEntry, *, record_fps: float = 30.0) -> Rollout:
+    """The entry's own trajectory executed from its own rope state: what the demonstration did."""
+    return _execute(world, entry.nodes, entry.trajectory, f"demonstration {entry.id}", record_fps=record_fps)
+
+
+def attempt_step_view(entry: LibraryEntry, test: TestScene, trajectory: Trajectory, reg_cost: float) -> WarpView:
+    """The registration of an attempt's step: execution TPS-RPM from the chosen entry's cloud to the cloud the
+    attempt observed (deterministic in the two clouds, so the attempt's own fit), drawn with the trajectory the
+    attempt executed (from its record) and the record's registration cost."""
+    from ttviz.registration import EXECUTION, tps_rpm_bij
+
     t0 = time.perf_counter()
-    world.reset(test.nodes)
+    reg = tps_rpm_bij(entry.cloud, test.cloud, settings=EXECUTION)
+    chain = (entry.id,)
+    return _grid_and_view(
+        "tps_rpm", chain, reg.f, entry.cloud, reg.corr, test.cloud, trajectory, reg_cost, t0, "execution"
+    )
+
+
+def _execute(world: RopeWorld, nodes: np.ndarray, trajectory: Trajectory, label: str, *, record_fps: float) -> Rollout:
+    t0 = time.perf_counter()
+    world.reset(nodes)
     world.move_grippers_away()
-    result = world.execute(view.trajectory, record_fps=record_fps)
+    result = world.execute(trajectory, record_fps=record_fps)
     world.settle()
     if result.frames is None:
         raise InvalidInputError("rollout: the simulator recorded no frames")
-    label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
     status = result.status if result.status != "ok" else ("misgrasp" if result.misgrasp else "ok")
     if result.sim_error:
         status = f"sim_error: {result.sim_error}"

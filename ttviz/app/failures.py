@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -102,6 +102,25 @@ def failure_cause(record: Any) -> tuple[Cause, str]:
             kind = (s.sim_error or s.status).split(":")[0].strip()
             return cause, ", ".join([kind[:40], *extra])
     return "no_knot", ", ".join(extra)
+
+
+def filter_failures(
+    failures: tuple[FailedAttempt, ...],
+    *,
+    cause: str | None = None,
+    variant: str | None = None,
+    snapshot: str | None = None,
+    set: str | None = None,
+) -> tuple[int, ...]:
+    """Indices of the failures matching every given field (None: any)."""
+    return tuple(
+        i
+        for i, f in enumerate(failures)
+        if (cause is None or f.cause == cause)
+        and (variant is None or f.record.variant == variant)
+        and (snapshot is None or f.snapshot_label == snapshot)
+        and (set is None or f.set_label == set)
+    )
 
 
 def read_records(path: Path) -> RecordsRead:
@@ -227,8 +246,23 @@ def attempt_inputs(ctx: RunContext, record: Any) -> tuple[Any, np.ndarray, Any]:
     return library, nodes, stats
 
 
-def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Any:
-    """Re-run a failed attempt exactly and return its steps as one `ttviz.app.compute.Rollout`."""
+@dataclass(frozen=True)
+class AttemptReplay:
+    """A failed attempt re-run exactly: the library it ran with, the fresh record (its payload holds each step's
+    observed cloud, true nodes and recorded frames) and the whole attempt as one rollout."""
+
+    attempt: FailedAttempt
+    library: Any
+    record: Any
+    rollout: Any
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.record.steps)
+
+
+def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> AttemptReplay:
+    """Re-run a failed attempt exactly; its steps laid end to end as one `ttviz.app.compute.Rollout`."""
     from ttviz.app.compute import Rollout, verdict_of
     from ttviz.engine.attempt import replay_attempt
     from ttviz.sim import RopeWorld
@@ -255,7 +289,7 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Any
     steps = ", ".join(
         f"step {s.step}: {s.chosen} ({s.status}{', misgrasp' if s.misgrasp else ''})" for s in fresh.steps
     )
-    return Rollout(
+    rollout = Rollout(
         label=f"replay of {attempt.key} ({attempt.kind}); {steps}",
         times=np.concatenate(times),
         rope_nodes=np.concatenate([f.rope_nodes for f in parts]),
@@ -268,3 +302,34 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Any
         wall_s=time.perf_counter() - t0,
         diagram=diagram,
     )
+    return AttemptReplay(attempt, library, fresh, rollout)
+
+
+def step_scene(rep: AttemptReplay, k: int) -> Any:
+    """Step `k`'s scene exactly as the attempt saw it: the true rope and the cloud observed with the attempt's
+    own noise (from the replay's payload), as a `ttviz.app.compute.TestScene`."""
+    from ttviz.app.compute import TestScene
+
+    payload = _payload(rep, k)
+    label = f"{rep.attempt.key} step {k}"
+    return TestScene(label, "attempt", ("attempt", k), np.asarray(payload.nodes), np.asarray(payload.cloud), -1)
+
+
+def step_rollout(rep: AttemptReplay, k: int, *, beside: Any = None) -> Any:
+    """Step `k`'s recorded execution as a rollout (verdict on its last frame); `beside`: played next to it."""
+    from ttviz.app.compute import rollout_from_frames
+
+    step, frames = rep.record.steps[k], _payload(rep, k).frames
+    if frames is None or not len(frames.times):
+        raise InvalidInputError(f"replay: step {k} of {rep.attempt.key} recorded no frames")
+    events = tuple(Event(g[0], float(g[2]), g[3]) for g in step.grasps)
+    label = f"{rep.attempt.key} step {k}: {step.chosen} ({step.status}{', misgrasp' if step.misgrasp else ''})"
+    rollout = rollout_from_frames(label, frames, events, step.status, np.asarray(frames.rope_nodes[-1]), 0.0)
+    return replace(rollout, beside=beside)
+
+
+def _payload(rep: AttemptReplay, k: int) -> Any:
+    payload = rep.record.payload or ()
+    if not 0 <= k < len(payload):
+        raise InvalidInputError(f"step: expected 0..{len(payload) - 1} for {rep.attempt.key}, got {k}")
+    return payload[k]

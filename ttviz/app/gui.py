@@ -13,16 +13,19 @@ import viser
 
 from ttviz.app import compute, scene
 from ttviz.app.data import AppData
-from ttviz.app.state import AppState, Execute, Replay, SceneKey, ViewName
+from ttviz.app.state import AppState, Execute, OpenRecording, PlayStep, Replay, SceneKey, ViewName
 
 if TYPE_CHECKING:
+    from ttviz.app.failures import FailedAttempt
     from ttviz.library import Library, LibraryEntry
 
 METHOD_BY_LABEL = {label: method for method, label in scene.WARP_LABELS.items()}
 NEAREST = "nearest derived entry"
 NONE_LEFT = "(none)"
 SCENE_TASK, SCENE_SEED = "task set", "fresh state (seed)"
-VIEWS: dict[str, ViewName] = {"registration": "registration", "rollout": "rollout"}  # label -> view
+VIEWS: dict[str, ViewName] = {"registration": "registration", "rollout": "rollout", "failure step": "step"}
+VIEW_LABELS = {view: label for label, view in VIEWS.items()}
+ANY = "(any)"
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,20 @@ class Gui:
     events: viser.GuiMarkdownHandle
     outcome: viser.GuiMarkdownHandle
     diagram: viser.GuiImageHandle
+    failures_count: viser.GuiMarkdownHandle
+    attempt: viser.GuiDropdownHandle[str]
+    step: viser.GuiSliderHandle[int]
+    step_info: viser.GuiMarkdownHandle
+    recording: viser.GuiMarkdownHandle
+
+
+def attempt_label(index: int, attempt: FailedAttempt) -> str:
+    return f"#{index} · {attempt.label}"
+
+
+def attempt_index(label: str) -> int | None:
+    """The failure index of an `attempt_label`, None for the placeholder."""
+    return int(label[1:].split(" ", 1)[0]) if label.startswith("#") else None
 
 
 def entry_label(library: Library, entry: LibraryEntry) -> str:
@@ -172,15 +189,80 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
         diagram = g.add_image(np.full((8, 8, 3), 255, np.uint8), label="crossing diagram", visible=False)
 
     with g.add_folder("Failed transfers", visible=data.run is not None):
-        failure_ids = {f"#{i} · {a.label}": i for i, a in enumerate(data.failures)}
-        labels_f = tuple(failure_ids) or (NONE_LEFT,)
-        failures = g.add_dropdown("Attempt", labels_f, initial_value=labels_f[0])
-        replay = g.add_button("Replay attempt", disabled=not failure_ids)
+        found = data.failures
+        failures_count = g.add_markdown("")
+        filters = {
+            "cause": ("Cause", sorted({f.cause for f in found})),
+            "variant": ("Variant", sorted({f.record.variant for f in found})),
+            "snapshot": ("Snapshot", sorted({f.snapshot_label for f in found})),
+            "set": ("Set", sorted({f.set_label for f in found})),
+        }
+        for field_name, (label, values) in filters.items():
+            dropdown = g.add_dropdown(label, (ANY, *values), initial_value=ANY)
+
+            def on_filter(_: object, name: str = field_name, d: viser.GuiDropdownHandle[str] = dropdown) -> None:
+                st.set_filter(**{name: None if d.value == ANY else d.value})
+
+            dropdown.on_update(on_filter)
+        attempt = g.add_dropdown("Attempt", (NONE_LEFT,), initial_value=NONE_LEFT)
+
+        @attempt.on_update
+        def _(_: object) -> None:
+            index = attempt_index(attempt.value)
+            if index is not None:
+                st.select("attempt", attempt=index, step=0)
+
+        replay = g.add_button("Replay attempt", disabled=not found, hint="re-run it exactly and play it whole")
 
         @replay.on_click
         def _(_: object) -> None:
-            index = failure_ids.get(failures.value)
-            if index is not None:
-                st.request(Replay(index))
+            if st.selection.attempt is not None:
+                st.request(Replay(st.selection.attempt))
 
-    return Gui(status, error, view, legend, chain, derived, cost, frame, verdict, jump, events, outcome, diagram)
+        step = g.add_slider("Step", 0, 1, 1, 0, disabled=True)
+
+        @step.on_update
+        def _(event: viser.GuiEvent[viser.GuiSliderHandle[int]]) -> None:
+            if event.client is not None:
+                st.select("step", step=int(step.value))
+
+        show_step = g.add_button("Show step registration", disabled=not found, hint="the step as the attempt saw it")
+        show_step.on_click(lambda _: st.select("show step", view="step"))
+        play_step = g.add_button("Play step beside demonstration", disabled=not found)
+
+        @play_step.on_click
+        def _(_: object) -> None:
+            sel = st.selection
+            if sel.attempt is not None:
+                st.request(PlayStep(sel.attempt, sel.step))
+
+        step_info = g.add_markdown("")
+        open_rrd = g.add_button("Open in Rerun", disabled=not found, hint="the attempt's .rrd in the Rerun viewer")
+
+        @open_rrd.on_click
+        def _(_: object) -> None:
+            if st.selection.attempt is not None:
+                st.request(OpenRecording(st.selection.attempt))
+
+        recording = g.add_markdown("")
+
+    return Gui(
+        status,
+        error,
+        view,
+        legend,
+        chain,
+        derived,
+        cost,
+        frame,
+        verdict,
+        jump,
+        events,
+        outcome,
+        diagram,
+        failures_count,
+        attempt,
+        step,
+        step_info,
+        recording,
+    )

@@ -20,19 +20,21 @@ from ttviz.app import compute, plan, scene
 from ttviz.app.state import (
     AppState,
     CostsJob,
+    DemoJob,
     ExecuteJob,
     HalfwayJob,
     JobKey,
     MadeState,
     ReplayJob,
     SceneJob,
+    StepViewJob,
     ViewJob,
 )
 from ttviz.errors import TtvizError
 
 if TYPE_CHECKING:
     from ttviz.app.compute import Rollout, TestScene, WarpView
-    from ttviz.app.failures import RunContext
+    from ttviz.app.failures import AttemptReplay, RunContext
     from ttviz.library import Library
     from ttviz.sim import RopeWorld
     from ttviz.tasks import TaskSet
@@ -48,6 +50,8 @@ def pool_for(key: JobKey) -> Pool:
         return "score"
     if isinstance(key, ViewJob):
         return "fit" if key.quality == "execution" and key.method != "known" else "fast"
+    if isinstance(key, StepViewJob):
+        return "fit"
     return "sim"
 
 
@@ -152,17 +156,41 @@ class Jobs:
         )
 
     def replay(self, index: int) -> None:
-        """Replay failed attempt `index` of the run exactly."""
+        """Replay failed attempt `index` of the run exactly (cached in `state.replays`)."""
         from ttviz.app import failures
 
         if self.run is None:
             raise TtvizError("replay: no run directory is open")
         run, attempt = self.run, self.run.failures[index]
         self._submit(
-            ReplayJob(index, time.monotonic()),
+            ReplayJob(index),
             f"replaying failed attempt #{index}",
             lambda: failures.replay(run, attempt, record_fps=RECORD_FPS),
-            lambda rollout: self._show(rollout, "replay ready"),
+            lambda rep: self.state.replays.__setitem__(index, rep),
+        )
+
+    def step_view(self, key: StepViewJob, rep: AttemptReplay) -> None:
+        """The registration of a replayed attempt's step (cached in `state.step_views`)."""
+        from ttviz.app import failures
+
+        step = rep.record.steps[key.step]
+        self._submit(
+            key,
+            f"fitting step {key.step} of failed attempt #{key.index}",
+            lambda: compute.attempt_step_view(
+                rep.library.get(step.chosen), failures.step_scene(rep, key.step), step.trajectory, step.reg_cost
+            ),
+            lambda view: self.state.step_views.__setitem__(key, view),
+        )
+
+    def demonstration(self, key: DemoJob, rep: AttemptReplay) -> None:
+        """The demonstration's own execution of the step's chosen entry (cached in `state.demos`)."""
+        entry = rep.library.get(rep.record.steps[key.step].chosen)
+        self._submit(
+            key,
+            f"executing demonstration {entry.id}",
+            lambda: compute.demonstration_rollout(self.world(), entry, record_fps=RECORD_FPS),
+            lambda rollout: self.state.demos.__setitem__(key, rollout),
         )
 
     def _show(self, rollout: Rollout, what: str) -> None:

@@ -16,9 +16,10 @@ from ttviz.app.scene import CameraPreset, WarpMethod
 
 if TYPE_CHECKING:
     from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.app.failures import AttemptReplay
     from ttviz.library import Library, LibraryEntry
 
-ViewName = Literal["registration", "rollout"]
+ViewName = Literal["registration", "rollout", "step"]  # step: a failed attempt's step as the attempt saw it
 
 
 # ------------------------------------------------------------------------------------------- cache / job keys
@@ -67,13 +68,28 @@ class ExecuteJob:
 
 @dataclass(frozen=True)
 class ReplayJob:
-    """Replay failed attempt `index` of the run exactly."""
+    """Replay failed attempt `index` of the run exactly (once: the replay is cached)."""
 
     index: int
-    started: float
 
 
-JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob
+@dataclass(frozen=True)
+class StepViewJob:
+    """The registration of step `step` of replayed failed attempt `index`, as the attempt saw it."""
+
+    index: int
+    step: int
+
+
+@dataclass(frozen=True)
+class DemoJob:
+    """The demonstration's own execution of the entry chosen at step `step` of failed attempt `index`."""
+
+    index: int
+    step: int
+
+
+JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob | StepViewJob | DemoJob
 
 
 @dataclass(frozen=True)
@@ -92,12 +108,37 @@ class Execute:
 
 @dataclass(frozen=True)
 class Replay:
-    """Replay failed attempt `index` of the run."""
+    """Replay failed attempt `index` of the run and play it whole."""
 
     index: int
 
 
-Request = Execute | Replay
+@dataclass(frozen=True)
+class PlayStep:
+    """Play step `step` of failed attempt `index` beside the demonstration's own execution of its chosen entry."""
+
+    index: int
+    step: int
+
+
+@dataclass(frozen=True)
+class OpenRecording:
+    """Open the Rerun recording of failed attempt `index` in the Rerun viewer."""
+
+    index: int
+
+
+Request = Execute | Replay | PlayStep | OpenRecording
+
+
+@dataclass(frozen=True)
+class FailureFilter:
+    """Which failed attempts are listed; None: any."""
+
+    cause: str | None = None
+    variant: str | None = None
+    snapshot: str | None = None
+    set: str | None = None
 
 
 # ------------------------------------------------------------------------------------------- the state
@@ -114,6 +155,8 @@ class Selection:
     corr_threshold: float = 0.2
     view: ViewName = "registration"
     camera: CameraPreset = "top"
+    attempt: int | None = None  # the failed attempt picked (index into the run's failures)
+    step: int = 0  # its step shown by the step view
 
 
 @dataclass(frozen=True)
@@ -144,6 +187,11 @@ class AppState:
     pending: set[JobKey] = field(default_factory=set)
     failed: dict[JobKey, str] = field(default_factory=dict)
     requests: list[Request] = field(default_factory=list)
+    # Failed attempts: the list's filter, and what their replays computed.
+    failure_filter: FailureFilter = field(default_factory=FailureFilter)
+    replays: dict[int, AttemptReplay] = field(default_factory=dict)
+    step_views: dict[StepViewJob, WarpView] = field(default_factory=dict)
+    demos: dict[DemoJob, Rollout] = field(default_factory=dict)
     # Rollout playback.
     rollout: Rollout | None = None
     rollout_version: int = 0
@@ -168,6 +216,10 @@ class AppState:
             self.version += 1
             self.changed_at = time.perf_counter()
             self.changed_what = what
+
+    def set_filter(self, **changes: str | None) -> None:
+        with self.lock:
+            self.failure_filter = replace(self.failure_filter, **changes)  # type: ignore[arg-type]
 
     def snapshot(self) -> tuple[Selection, int]:
         with self.lock:
