@@ -140,11 +140,20 @@ def test_failed_attempts_are_listed_and_replayed_exactly(data: dict[str, Path], 
     assert (run_dir / "results.jsonl").read_bytes() == before  # read-only: the torn line is skipped, not cut
     assert [f.key for f in ctx.failures] == ["eval/baseline/e0000"]
     failed = ctx.failures[0]
-    assert failed.kind in ("no knot", "misgrasp") and failed.kind == failures.failure_kind(failed.record)
-    rollout = failures.replay(ctx, failed, record_fps=20.0)
-    assert not rollout.knot and rollout.status == failed.kind
+    assert (failed.cause, failed.detail) == failures.failure_cause(failed.record)
+    assert failed.cause == "no_knot" and failed.set_label == "baseline" and failed.snapshot_label == "base library"
+    assert ctx.skipped == ()  # the torn last line is an interrupted append, not a malformed record
+    rep = failures.replay(ctx, failed, record_fps=20.0)
+    rollout = rep.rollout
+    assert not rollout.knot and rollout.status == failed.kind and rollout.diagram is not None
     assert len(rollout.times) == len(rollout.rope_nodes) > 5 and np.all(np.diff(rollout.times) > 0)
     assert [e.kind for e in rollout.events] == [g[3] for g in failed.record.steps[0].grasps]
+    # The step as the attempt saw it: its own observation noise, not the task set's.
+    scene = failures.step_scene(rep, 0)
+    assert scene.cloud.shape == (failed.record.steps[0].n_cloud, 3)
+    np.testing.assert_array_equal(scene.cloud, rep.record.payload[0].cloud)
+    step = failures.step_rollout(rep, 0)
+    assert len(step.times) == len(rep.record.payload[0].frames.times) and step.beside is None
     # Inputs other than the run's are refused (the replay could not be exact).
     other = failures.load_run(run_dir, library_path=data["bad_library"], tasks_dir=data["tasks"].parent)
     with pytest.raises(FileFormatError, match="digest"):
@@ -218,15 +227,41 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     assert [e.id for e in compute.derived_entries(lib, "d0-s0")] == ["d0-s0+a0"]
 
 
-def test_bad_library_is_reported_and_the_app_keeps_serving(data: dict[str, Path]) -> None:
-    app = _start(library=data["bad_library"], tasks=data["tasks"])
+@pytest.mark.parametrize("option", ["--library", "--tasks", "--run"])
+def test_bad_inputs_stop_the_app_before_it_serves(
+    option: str, data: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from ttviz.cli import main as cli_main
+
+    port = _free_port()
+    bad = {"--library": data["bad_library"], "--tasks": tmp_path / "missing.npz", "--run": tmp_path}[option]
+    args = ["--library", str(data["library"]), "--tasks", str(data["tasks"])]
+    args = [*args, option, str(bad)] if option != "--library" else ["--library", str(bad)]
+    assert cli_main(["view", *args, "--port", str(port)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and err.startswith(f"ttviz: error: {option}: ") and str(bad) in err, err
+    with socket.socket() as s:  # nothing was served
+        s.bind(("127.0.0.1", port))
+
+
+def test_malformed_records_are_skipped_and_counted(data: dict[str, Path], run_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from ttviz.app import failures
+
+    broken = tmp_path / "run"
+    shutil.copytree(run_dir, broken)
+    good = (run_dir / "results.jsonl").read_text().splitlines()[0]
+    record = json.loads(good)
+    record["steps"][0]["grasps"] = [["left"]]  # too short: the record parser's IndexError
+    (broken / "results.jsonl").write_text(f"{good}\n{json.dumps(record)}\nnot json\n")
+    ctx = failures.load_run(broken, library_path=data["library"], tasks_dir=data["tasks"].parent)
+    assert len(ctx.failures) == 1 and len(ctx.skipped) == 2
+    assert "line 2: malformed attempt record (IndexError" in ctx.skipped[0] and "line 3: not valid JSON" in ctx.skipped[1]
+    app = _start(library=data["library"], tasks=data["tasks"], run=broken)
     try:
-        assert app.server.get_host() == "127.0.0.1" and app.url.startswith("http://127.0.0.1:")  # safe default
-        assert app.library is None
-        assert "library" in app.state.error and "manifest" in app.state.error
-        time.sleep(0.2)
-        assert app.loop_thread.is_alive()
-        assert "library" in app.gui.error.content
+        _wait(lambda: "2 malformed record(s) skipped" in app.gui.failures_count.content, 30, "the skipped count")
+        _wait(lambda: "line 2: malformed" in app.gui.error.content, 30, "the first skipped line named in the page")
     finally:
         app.stop()
 

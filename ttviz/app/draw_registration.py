@@ -81,7 +81,7 @@ class RegistrationDrawing:
                     if view.chain[-1].endswith("+halfway"):
                         subtitle += " (derived state made in simulation)"
                     if not sel.side_by_side:
-                        shown.append(view.warped_cloud)
+                        shown += [view.warped_cloud, view.grid_segments.reshape(-1, 3)]
                     new[root + "/warped"] = sc.add_point_cloud(
                         root + "/warped", view.warped_cloud, scene.WARPED_RGB, point_size=0.007, position=pos
                     )

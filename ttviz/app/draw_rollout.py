@@ -115,6 +115,9 @@ class RolloutDrawing:
             b_lo, b_hi = _extent(rollout.beside)
             shift = np.array([hi[0] - b_lo[0] + 0.25, (lo[1] + hi[1] - b_lo[1] - b_hi[1]) / 2, 0.0])
             self._actors.append(_Actors(sc, new, "/rollout/beside", rollout.beside, shift))
+            for name, text, corner in (("main", "the attempt", lo), ("beside", "the demonstration", b_lo + shift)):
+                top = (float(corner[0]), float(max(hi[1], b_hi[1] + shift[1]) + 0.05), 0.0)
+                new[f"/rollout/{name}/title"] = sc.add_label(f"/rollout/{name}/title", text, position=top)
             lo, hi = np.minimum(lo, b_lo + shift), np.maximum(hi, b_hi + shift)
         self._box = (lo, hi)
         self.camera.frame(lo, hi, camera)
