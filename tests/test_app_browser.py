@@ -140,20 +140,21 @@ def test_failed_attempts_are_listed_and_replayed_exactly(data: dict[str, Path], 
     assert (run_dir / "results.jsonl").read_bytes() == before  # read-only: the torn line is skipped, not cut
     assert [f.key for f in ctx.failures] == ["eval/baseline/e0000"]
     failed = ctx.failures[0]
-    assert (failed.cause, failed.detail) == failures.failure_cause(failed.record)
+    assert failed.kind.startswith("no_knot") and failed.kind == failures.failure_kind(failed.record)
     assert failed.cause == "no_knot" and failed.set_label == "baseline" and failed.snapshot_label == "base library"
     assert ctx.skipped == ()  # the torn last line is an interrupted append, not a malformed record
     rep = failures.replay(ctx, failed, record_fps=20.0)
     rollout = rep.rollout
     assert not rollout.knot and rollout.status == failed.kind and rollout.diagram is not None
     assert len(rollout.times) == len(rollout.rope_nodes) > 5 and np.all(np.diff(rollout.times) > 0)
-    assert [e.kind for e in rollout.events] == [g[3] for g in failed.record.steps[0].grasps]
+    step = failed.record.steps[0]
+    assert sorted(e.kind for e in rollout.events) == sorted(e.kind for e in step.grasps + step.slips)
     # The step as the attempt saw it: its own observation noise, not the task set's.
     scene = failures.step_scene(rep, 0)
     assert scene.cloud.shape == (failed.record.steps[0].n_cloud, 3)
     np.testing.assert_array_equal(scene.cloud, rep.record.payload[0].cloud)
-    step = failures.step_rollout(rep, 0)
-    assert len(step.times) == len(rep.record.payload[0].frames.times) and step.beside is None
+    played = failures.step_rollout(rep, 0)
+    assert len(played.times) == len(rep.record.payload[0].frames.times) and played.beside is None
     # Inputs other than the run's are refused (the replay could not be exact).
     other = failures.load_run(run_dir, library_path=data["bad_library"], tasks_dir=data["tasks"].parent)
     with pytest.raises(FileFormatError, match="digest"):
@@ -253,11 +254,11 @@ def test_malformed_records_are_skipped_and_counted(data: dict[str, Path], run_di
     shutil.copytree(run_dir, broken)
     good = (run_dir / "results.jsonl").read_text().splitlines()[0]
     record = json.loads(good)
-    record["steps"][0]["grasps"] = [["left"]]  # too short: the record parser's IndexError
+    record["steps"][0]["grasps"] = [["left"]]  # not an event object
     (broken / "results.jsonl").write_text(f"{good}\n{json.dumps(record)}\nnot json\n")
     ctx = failures.load_run(broken, library_path=data["library"], tasks_dir=data["tasks"].parent)
     assert len(ctx.failures) == 1 and len(ctx.skipped) == 2
-    assert "line 2: malformed attempt record (IndexError" in ctx.skipped[0] and "line 3: not valid JSON" in ctx.skipped[1]
+    assert "line 2: " in ctx.skipped[0] and "grasps" in ctx.skipped[0] and "line 3: not valid JSON" in ctx.skipped[1]
     app = _start(library=data["library"], tasks=data["tasks"], run=broken)
     try:
         _wait(lambda: "2 malformed record(s) skipped" in app.gui.failures_count.content, 30, "the skipped count")

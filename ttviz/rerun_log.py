@@ -13,7 +13,7 @@ attempt), "sim_time" (simulated seconds since the attempt started), "set_time" (
 unit's first attempt in this file). Entities: `world/table`; `world/observed`, `world/chosen_cloud`,
 `world/warped/<gripper>` (per step); `world/rope`, `world/grippers/<gripper>` (recorded frames, sent as
 columns); `events` (grasp/release/misgrasp/slip and verdicts, one text log); `steps/<scalar>` (registration
-cost, knot, misgrasp per step); `stats/success`, `stats/running_success_rate` (per attempt). World entities are
+cost, knot, misgrasps, slips per step); `stats/success`, `stats/running_success_rate` (per attempt). World entities are
 shared by the attempts, so scrubbing a unit shows one attempt at a time.
 """
 
@@ -133,19 +133,29 @@ def log_attempt(
                     indexes=index,
                     columns=rr.Transform3D.columns(translation=T[:, :3, 3], mat3x3=T[:, :3, :3]),
                 )
-        for g, waypoint, t, kind, vertex in step.grasps:
+        texts = [
+            (e.time, f"{e.gripper} {e.kind} at waypoint {e.waypoint} (vertex {e.vertex})", e.kind == "misgrasp")
+            for e in step.grasps
+        ] + [
+            (e.time, f"{e.gripper} slip of {e.vertices} vertices moving to waypoint {e.waypoint} at {e.force:.1f} N "
+             + (f"(now vertex {e.vertex})" if e.vertex is not None else "(slid off the end)"), True)
+            for e in step.slips
+        ]  # fmt: skip
+        for t, text, warn in sorted(texts, key=lambda x: x[0]):
             at(offset + max(t - (t0 if t0 is not None else t), 0.0))
-            level = "WARN" if kind in ("misgrasp", "slip") else "INFO"
-            rec.log("events", rr.TextLog(f"{name} step {k}: {g} {kind} at waypoint {waypoint} (vertex {vertex})",
-                                         level=level))  # fmt: skip
+            rec.log("events", rr.TextLog(f"{name} step {k}: {text}", level="WARN" if warn else "INFO"))
         offset += step.sim_time
         at(offset)
         rec.log("steps/registration_cost", rr.Scalars(step.reg_cost))
         rec.log("steps/knot", rr.Scalars(float(step.knot)))
-        rec.log("steps/misgrasp", rr.Scalars(float(step.misgrasp)))
-        verdict = "knot" if step.knot else ("sim error: " + str(step.sim_error) if step.status != "ok" else "no knot")
+        rec.log("steps/misgrasps", rr.Scalars(float(step.misgrasps)))
+        rec.log("steps/slips", rr.Scalars(float(len(step.slips))))
+        verdict = "knot" if step.knot else (f"{step.status}: {step.detail}" if step.status != "ok" else "no knot")
         rec.log("events", rr.TextLog(f"{name} step {k} ({step.chosen}): {verdict}", level="INFO"))
-    final = f"{record.key}: {'SUCCESS' if record.success else 'failure'} after {len(record.steps)} step(s)"
+    final = (
+        f"{record.key}: {'SUCCESS' if record.success else 'failure'} ({record.outcome}) after {len(record.steps)} "
+        f"step(s), {record.misgrasps} misgrasp(s), {record.slips} slip(s)"
+    )
     rec.log("events", rr.TextLog(final, level="INFO" if record.success else "WARN"))
     return offset
 

@@ -37,6 +37,7 @@ from ttviz.app.jobs import Jobs
 from ttviz.app.state import (
     AppState,
     DemoJob,
+    Download,
     Execute,
     OpenRecording,
     PlayStep,
@@ -62,7 +63,9 @@ class App:
     def __init__(self, config: ViewConfig) -> None:
         self.config = config
         compute.single_thread_blas()
-        self.data: AppData = load_data(library=config.library, tasks=config.tasks, run=config.run)
+        self.data: AppData = load_data(
+            library=config.library, tasks=config.tasks, run=config.run, cloud=config.cloud, units=config.units
+        )
         self.library = self.data.library
         self.tasks = self.data.tasks
         self.state = AppState(load_errors="\n".join(self.data.notes))
@@ -82,7 +85,8 @@ class App:
         self._timed: tuple[int, str] = (-1, "")
         self._stop = threading.Event()
         self.loop_thread = threading.Thread(target=self._loop, name="ttviz-redraw", daemon=True)
-        self.state.select("start", entry_id=self.library.originals()[0].id, scene_key=("task", 0))
+        start = ("scan", 0) if self.data.scan is not None else ("task", 0)
+        self.state.select("start", entry_id=self.library.originals()[0].id, scene_key=start)
         self.state.set_status("ready", error=self.state.load_errors)
 
     # ---- lifecycle
@@ -241,6 +245,11 @@ class App:
                 done = self._replay(req)
             elif isinstance(req, PlayStep):
                 done = self._play_step(req)
+            elif isinstance(req, Download):
+                test = self.state.scenes.get(sel.scene_key)
+                if test is not None:  # else the scene is still being made
+                    self.jobs.download(test, req.send)
+                done = test is not None
             else:
                 done = self._open(req)
             if not done:

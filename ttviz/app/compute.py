@@ -26,8 +26,8 @@ if TYPE_CHECKING:
 
 
 Quality = Literal["preview", "execution"]
-SceneKind = Literal["task", "seed", "attempt"]
-# ("task", index in the task set) | ("seed", seed of a fresh state) | ("attempt", step of a replayed attempt)
+SceneKind = Literal["task", "seed", "scan", "attempt"]
+# ("task", index in the task set) | ("seed", seed of a fresh state) | ("scan", n) | ("attempt", step of a replay)
 SceneKey = tuple[SceneKind, int]
 
 
@@ -53,14 +53,22 @@ def single_thread_blas() -> None:
 
 @dataclass(frozen=True)
 class TestScene:
-    """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation."""
+    """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation. A scan's nodes
+    are the rope fitted to its cloud, None when none fits (rope_error says why; the views needing a rope fail)."""
 
     label: str
     source: SceneKind
     key: SceneKey
-    nodes: np.ndarray
+    nodes: np.ndarray | None
     cloud: np.ndarray
     seed: int
+    rope_error: str | None = None
+
+    def rope(self) -> np.ndarray:
+        """(V, 3) the rope, or the one-line reason there is none."""
+        if self.nodes is None:
+            raise InvalidInputError(f"{self.label}: no rope fitted to the scan: {self.rope_error}")
+        return self.nodes
 
 
 @dataclass(frozen=True)
@@ -198,7 +206,7 @@ def known_view(entry: LibraryEntry, test: TestScene) -> WarpView:
     from ttviz.registration import EXECUTION, fit_from_correspondence
 
     t0 = time.perf_counter()
-    targets = scene.known_targets(entry.cloud, entry.nodes, test.nodes)
+    targets = scene.known_targets(entry.cloud, entry.nodes, test.rope())
     corr = np.eye(len(targets))
     # One-to-one correspondences through the unit-box fit, so λ and ρ mean what they mean in TPS-RPM.
     f = fit_from_correspondence(entry.cloud, targets, corr, bend_coef=EXECUTION.bend_final, rot_coef=EXECUTION.rot_coef)
@@ -291,8 +299,8 @@ def intermediate_entry(
     from ttviz.library import LibraryEntry
     from ttviz.registration import tps_rpm_bij
 
-    n = max(len(root.nodes), len(test.nodes))
-    blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.nodes, n)
+    n = max(len(root.nodes), len(test.rope()))
+    blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.rope(), n)
     nodes, cloud = observe_scene(world, blend, test.seed + 1)
     reg = tps_rpm_bij(root.cloud, cloud, settings=settings_for(quality))
     return LibraryEntry(
@@ -393,7 +401,7 @@ def rollout_from_frames(
 def execute_view(world: RopeWorld, test: TestScene, view: WarpView, *, record_fps: float = 30.0) -> Rollout:
     """Execute the view's warped trajectory from the test state in MuJoCo, recording frames."""
     label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
-    return _execute(world, test.nodes, view.trajectory, label, record_fps=record_fps)
+    return _execute(world, test.rope(), view.trajectory, label, record_fps=record_fps)
 
 
 def demonstration_rollout(world: RopeWorld, entry: LibraryEntry, *, record_fps: float = 30.0) -> Rollout:
@@ -423,9 +431,10 @@ def _execute(world: RopeWorld, nodes: np.ndarray, trajectory: Trajectory, label:
     world.settle()
     if result.frames is None:
         raise InvalidInputError("rollout: the simulator recorded no frames")
-    status = result.status if result.status != "ok" else ("misgrasp" if result.misgrasp else "ok")
-    if result.sim_error:
-        status = f"sim_error: {result.sim_error}"
-    return rollout_from_frames(
-        label, result.frames, result.grasps, status, world.rope_nodes(), time.perf_counter() - t0
-    )
+    status = "misgrasp" if result.misgrasp else "ok"
+    if result.fault is not None:
+        status = f"sim_fault ({result.fault.kind}): {result.fault.message}"
+    if result.slips:
+        status += f", {len(result.slips)} slip(s)"
+    events = tuple(sorted(result.grasps + result.slips, key=lambda e: e.time))
+    return rollout_from_frames(label, result.frames, events, status, world.rope_nodes(), time.perf_counter() - t0)

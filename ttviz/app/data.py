@@ -13,11 +13,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ttviz import assets
+from ttviz.app.state import ScanFile
 from ttviz.errors import FileFormatError, TtvizError
 
 if TYPE_CHECKING:
     from ttviz.app.failures import FailedAttempt, RunContext
     from ttviz.library import Library
+    from ttviz.scan.clouds import Units
     from ttviz.tasks import TaskSet
 
 
@@ -27,13 +29,16 @@ class AppData:
     tasks: TaskSet
     run: RunContext | None
     notes: tuple[str, ...]  # shown in the page: what was skipped while loading
+    scan: ScanFile | None = None  # `--cloud`: shown as the first test scene
 
     @property
     def failures(self) -> tuple[FailedAttempt, ...]:
         return self.run.failures if self.run is not None else ()
 
 
-def load_data(*, library: Path | None, tasks: Path | None, run: Path | None) -> AppData:
+def load_data(
+    *, library: Path | None, tasks: Path | None, run: Path | None, cloud: Path | None = None, units: Units = "m"
+) -> AppData:
     """Load the inputs of `ttviz view` (defaults: the shipped library and evaluation tasks); TtvizError naming the
     option and the file when one cannot be read."""
     from ttviz.library import load_library
@@ -58,7 +63,11 @@ def load_data(*, library: Path | None, tasks: Path | None, run: Path | None) -> 
             run_context = failures.load_run(Path(run), library_path=lib_path, tasks_dir=tasks_path.parent)
         if run_context.skipped:
             notes = (f"run: skipped {len(run_context.skipped)} malformed record(s); first: {run_context.skipped[0]}",)
-    return AppData(lib, task_set, run_context, notes)
+    scan = None
+    if cloud is not None:
+        with _option("--cloud"):
+            scan = ScanFile(Path(cloud).name, Path(cloud).read_bytes(), units)
+    return AppData(lib, task_set, run_context, notes, scan)
 
 
 @contextlib.contextmanager

@@ -42,7 +42,7 @@ class FailureList:
             self.gui.attempt.options = labels
             skipped = f"; {len(run.skipped)} malformed record(s) skipped" if run.skipped else ""
             self.gui.failures_count.content = (
-                f"{len(shown)} of {len(run.failures)} failed attempts ({len(run.records)} records{skipped})"
+                f"{len(shown)} of {len(run.failures)} failed attempts ({len(run.reader.results)} records{skipped})"
             )
             if shown and sel.attempt not in shown:
                 self.state.select("attempt", attempt=shown[0], step=0)
@@ -76,20 +76,18 @@ def step_text(record: Any, k: int, *, replayed: bool) -> str:
         + (" (witness)" if i == s.witness and i != s.chosen else "")
         for n, (i, c) in enumerate(s.top, start=1)
     )
-    outcome = "knot" if s.knot else (s.sim_error or s.status if s.status != "ok" else "no knot")
-    events = ", ".join(f"{g[3]} {g[0]} {g[2]:.1f} s" for g in s.grasps) or "none"
+    outcome = "knot" if s.knot else (f"{s.status}: {s.detail}" if s.status != "ok" else "no knot")
+    events = ", ".join(f"{e.kind} {e.gripper} {e.time:.1f} s" for e in sorted(s.grasps + s.slips, key=lambda e: e.time))
     seen = "" if replayed else "  \n(*Show step registration* replays the attempt first)"
     return (
         f"**step {k} of {len(record.steps)}**: chose **{s.chosen}** of {s.n_candidates} ({s.transfer}), "
         f"registration cost {s.reg_cost:.4g}; outcome: {outcome}{', misgrasp' if s.misgrasp else ''}  \n"
-        f"events: {events}  \ntop {len(s.top)} by selection cost:\n\n{top}{seen}"
+        f"events: {events or 'none'}  \ntop {len(s.top)} by selection cost:\n\n{top}{seen}"
     )
 
 
 def recording_path(run: RunContext, attempt: FailedAttempt) -> Path:
-    from ttviz.engine.rundir import RunDir
-
-    return RunDir(run.root).rrd(attempt.key)
+    return run.reader.run.rrd(attempt.key)
 
 
 def rerun_command(path: Path) -> list[str]:
@@ -104,9 +102,8 @@ def recording_text(run: RunContext, attempt: FailedAttempt) -> str:
 
     path = recording_path(run, attempt)
     if not path.exists():
-        return (
-            f"no recording of {attempt.key} (the run's preset records {run.config.get('preset', {}).get('rrd', '?')})"
-        )
+        mode = run.reader.config.get("preset", {}).get("rrd")
+        return f"no recording of {attempt.key} (the run's preset records {mode!r} attempts)"
     unit = unit_recording_path(path)
     whole = f"  \nits set, attempts one after another: `rerun {unit}`" if unit.exists() else ""
     return f"recording: `rerun {path}`{whole}"
