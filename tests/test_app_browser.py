@@ -80,11 +80,11 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     n0, c0 = observe(_rope("straight"), 0)
     n1, c1 = observe(_rope("wave"), 1)
     nb, cb = observe(_rope("bent"), 2)
-    t0 = _grab_and_drag(n0, 40, (-0.1, 0.15, 0.0))
+    t0 = _grab_and_drag(n0, len(n0) * 4 // 5, (-0.1, 0.15, 0.0))
     reg = tps_rpm_bij(c0, cb, settings=SELECTION)
     entries = (
         LibraryEntry("d0-s0", 0, None, "d0-s0", c0, n0, t0),
-        LibraryEntry("d1-s0", 0, None, "d1-s0", c1, n1, _grab_and_drag(n1, 10, (0.1, -0.1, 0.0))),
+        LibraryEntry("d1-s0", 0, None, "d1-s0", c1, n1, _grab_and_drag(n1, len(n1) // 5, (0.1, -0.1, 0.0))),
         LibraryEntry("d0-s0+a0", 0, "d0-s0", "d0-s0", cb, nb, warp_trajectory(reg.f, t0), normalise_rows(reg.corr)),
     )
     demos = (
@@ -258,11 +258,12 @@ def test_malformed_records_are_skipped_and_counted(data: dict[str, Path], run_di
     (broken / "results.jsonl").write_text(f"{good}\n{json.dumps(record)}\nnot json\n")
     ctx = failures.load_run(broken, library_path=data["library"], tasks_dir=data["tasks"].parent)
     assert len(ctx.failures) == 1 and len(ctx.skipped) == 2
-    assert "line 2: " in ctx.skipped[0] and "grasps" in ctx.skipped[0] and "line 3: not valid JSON" in ctx.skipped[1]
+    assert "line 2.steps[0].grasps[0]: expected a JSON object" in ctx.skipped[0]
+    assert "line 3: not valid JSON" in ctx.skipped[1]
     app = _start(library=data["library"], tasks=data["tasks"], run=broken)
     try:
         _wait(lambda: "2 malformed record(s) skipped" in app.gui.failures_count.content, 30, "the skipped count")
-        _wait(lambda: "line 2: malformed" in app.gui.error.content, 30, "the first skipped line named in the page")
+        _wait(lambda: "line 2.steps[0]" in app.gui.error.content, 30, "the first skipped line named in the page")
     finally:
         app.stop()
 

@@ -151,13 +151,11 @@ def parse_record(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
         obj = json.loads(line)
     except ValueError as exc:
         raise FileFormatError(f"{where}: not valid JSON ({exc})") from exc
+    record = AttemptRecord.from_json(obj, where)
     try:
-        record = AttemptRecord.from_json(obj, where)
         check_record_key(record)
-    except FileFormatError:
-        raise
-    except (IndexError, KeyError, TypeError, ValueError, AttributeError) as exc:  # a field of the wrong shape
-        raise FileFormatError(f"{where}: malformed attempt record ({type(exc).__name__}: {exc})") from exc
+    except InvalidInputError as exc:
+        raise FileFormatError(f"{where}: {exc}") from exc
     return record, obj
 
 
