@@ -89,8 +89,9 @@ def test_a_root_without_derived_entries_gets_a_state_made_halfway() -> None:
     sel = Selection("b", SCENE, side_by_side=True)
     halfway = HalfwayJob("b", SCENE)
     planned = plan_registration(sel, LIB, _caches(costs={SCENE: {}}))
-    assert len(planned.panels) == 3 and halfway in planned.jobs
-    assert {k.method for k in planned.wanted} == {"tps_rpm", "known"}
+    assert len(planned.panels) == 4 and halfway in planned.jobs  # (b)-(d) of Fig. 4 and (e) the rope-aware warp
+    assert {k.method for k in planned.wanted} == {"tps_rpm", "known", "rope"}
+    assert {k.quality for k in planned.wanted if k.method == "rope"} == {"execution"}  # one fit: no preview
     made = _entry("b+halfway", "b", "b")
     planned = plan_registration(
         sel, LIB, _caches(costs={SCENE: {}}, made={halfway: MadeState(made, LIB.with_entries([made]))})

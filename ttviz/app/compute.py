@@ -214,6 +214,21 @@ def known_view(entry: LibraryEntry, test: TestScene) -> WarpView:
     return _grid_and_view("known", (entry.id,), f, entry.cloud, corr, targets, traj, None, t0, "execution")
 
 
+def rope_view(entry: LibraryEntry, test: TestScene) -> WarpView:
+    """Rope-aware registration (`ttviz.registration.rope_registration`): correspondences by arc-length fraction
+    along each cloud read as one curve, at the execution settings; the entry's cloud ordered by its own nodes."""
+    from ttviz.registration import EXECUTION, rope_registration
+    from ttviz.registration.rope import order_from_nodes
+
+    t0 = time.perf_counter()
+    reg = rope_registration(
+        entry.cloud, test.cloud, settings=EXECUTION, x_order=order_from_nodes(entry.cloud, entry.nodes)
+    )
+    traj = warp_trajectory(reg.f, entry.trajectory)
+    cost = float(reg.cost)
+    return _grid_and_view("rope", (entry.id,), reg.f, entry.cloud, reg.corr, test.cloud, traj, cost, t0, "execution")
+
+
 def bootstrapped_view(
     library: Library, derived: LibraryEntry, test: TestScene, *, quality: Quality = "execution"
 ) -> WarpView:
@@ -329,6 +344,8 @@ def warp_view(
         return tps_rpm_view(entry, test, quality=quality)
     if method == "known":
         return known_view(entry, test)
+    if method == "rope":
+        return rope_view(entry, test)
     if derived is None:
         raise InvalidInputError(f"bootstrapped: the library has no derived entry with root {entry.root!r}")
     return bootstrapped_view(library, derived, test, quality=quality)

@@ -1,7 +1,8 @@
 """Drawing the registration view: clouds, warped grids, correspondences, trajectories and the panel texts.
 
 Alone, one warp is drawn in world coordinates with the demonstration cloud beside the test cloud; side by side,
-the four panels of Fig. 4 ((a) the demonstration, (b)-(d) the three warps), each centred on its own cloud.
+the four panels of Fig. 4 ((a) the demonstration, (b)-(d) the three warps) and (e) the rope-aware warp, three to
+a row, each centred on its own cloud on its own piece of table and titled inside it.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ if TYPE_CHECKING:
     from ttviz.library import Library, LibraryEntry
     from ttviz.trajectory import Trajectory
 
-LETTERS = {"tps_rpm": "(b)", "known": "(c)", "bootstrapped": "(d)"}
+LETTERS = {"tps_rpm": "(b)", "known": "(c)", "bootstrapped": "(d)", "rope": "(e)"}
 
 
 class RegistrationDrawing:
@@ -40,7 +41,9 @@ class RegistrationDrawing:
         spacing = (float(extent[0]) + 0.3, float(extent[1]) + 0.3)
         named: list[tuple[str, Panel]] = [("demo", None)] if sel.side_by_side else []
         named += list(zip(methods(sel), panels, strict=True))
-        offsets = scene.side_by_side_offsets(len(named), spacing=spacing) if sel.side_by_side else np.zeros((1, 3))
+        offsets = (
+            scene.side_by_side_offsets(len(named), spacing=spacing, columns=3) if sel.side_by_side else np.zeros((1, 3))
+        )
         shown: list[np.ndarray] = []  # what the camera frames
         if not sel.side_by_side:
             new["/reg/table"] = _add_table(sc, "/reg/table", scene.TABLE_SIZE, (0.0, 0.0))
@@ -106,9 +109,8 @@ class RegistrationDrawing:
                             )
             if sel.side_by_side:
                 # Titles inside their tile, on the side away from the neighbour, so none runs under the controls.
-                right = offset[0] > 0
-                x = offset[0] + (tile[0] / 2 - 0.01) * (1 if right else -1)
-                side = "right" if right else "left"
+                side = "right" if offset[0] > 1e-6 else "left" if offset[0] < -1e-6 else "center"
+                x = offset[0] + (tile[0] / 2 - 0.01) * {"right": 1, "left": -1, "center": 0}[side]
                 new[root + "/label"] = sc.add_label(
                     root + "/label", title, position=(x, offset[1] + tile[1] / 2 - 0.01, 0.01), anchor=f"top-{side}"
                 )

@@ -50,7 +50,7 @@ def pool_for(key: JobKey) -> Pool:
     if isinstance(key, CostsJob | DownloadJob):
         return "score"
     if isinstance(key, ViewJob):
-        return "fit" if key.quality == "execution" and key.method != "known" else "fast"
+        return "fit" if key.quality == "execution" and key.method not in ("known", "rope") else "fast"
     if isinstance(key, StepViewJob):
         return "fit"
     return "sim"

@@ -48,8 +48,8 @@ class RegistrationPlan:
 
 
 def methods(sel: Selection) -> tuple[WarpMethod, ...]:
-    """The warp methods drawn: all three side by side (Fig. 4), else the selected one."""
-    return scene.WARP_METHODS if sel.side_by_side else (sel.method,)
+    """The warp methods drawn: Fig. 4's three and the rope-aware one side by side, else the selected one."""
+    return scene.SIDE_BY_SIDE if sel.side_by_side else (sel.method,)
 
 
 def selected_entry(sel: Selection, library: Library) -> LibraryEntry:
@@ -102,7 +102,9 @@ def plan_registration(sel: Selection, library: Library, caches: Caches) -> Regis
                 continue
             derived_id = derived.id
         best: Panel = None
-        qualities: tuple[Quality, ...] = ("execution",) if method == "known" else ("execution", "preview")
+        # The known-correspondence and rope-aware warps are one fit each: no preview of them.
+        one_fit = method in ("known", "rope")
+        qualities: tuple[Quality, ...] = ("execution",) if one_fit else ("execution", "preview")
         for quality in qualities:
             vkey = ViewJob(entry.id, key, method, derived_id, quality)
             wanted.add(vkey)

@@ -16,12 +16,14 @@ from scipy.spatial.transform import Rotation
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import arc_fractions, check_points, point_at_fraction
 
-WarpMethod = Literal["tps_rpm", "known", "bootstrapped"]
-WARP_METHODS: tuple[WarpMethod, ...] = ("tps_rpm", "known", "bootstrapped")
+WarpMethod = Literal["tps_rpm", "known", "bootstrapped", "rope"]
+WARP_METHODS: tuple[WarpMethod, ...] = ("tps_rpm", "known", "bootstrapped")  # Fig. 4's three
+SIDE_BY_SIDE: tuple[WarpMethod, ...] = (*WARP_METHODS, "rope")  # the app's side-by-side panels (b)-(e)
 WARP_LABELS: dict[WarpMethod, str] = {
     "tps_rpm": "TPS-RPM",
     "known": "Known correspondences",
     "bootstrapped": "Bootstrapped",
+    "rope": "Rope-aware (arc length)",
 }
 
 RGB = tuple[int, int, int]
