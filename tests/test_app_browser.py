@@ -112,22 +112,28 @@ def run_dir(data: dict[str, Path]) -> Path:
     from ttviz.engine.attempt import AttemptIdentity, run_attempt
     from ttviz.engine.presets import BASELINE
     from ttviz.engine.records import eval_key
-    from ttviz.engine.rundir import file_digest
+    from ttviz.engine.rundir import RunDir, file_digest
     from ttviz.library import load_library
+    from ttviz.rerun_log import AttemptRecorder
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
     lib, tasks = load_library(data["library"]), load_tasks(data["tasks"])
     identity = AttemptIdentity(eval_key("baseline", None, None, 0), "eval", "baseline", None, None, 0, "tasks", 0)
     record = run_attempt(
-        RopeWorld(), lib, tasks.initial_nodes[0], BASELINE, (0, 1, 0, 0), identity=identity, max_steps=1
-    )
+        RopeWorld(), lib, tasks.initial_nodes[0], BASELINE, (0, 1, 0, 0), identity=identity, max_steps=1,
+        record_fps=10.0,
+    )  # fmt: skip
     assert not record.success
     run = data["library"].parent / "run"
     run.mkdir()
     config = {"library_digest": file_digest(data["library"]), "tasks": {"tasks.zip": file_digest(data["tasks"])}}
     (run / "config.json").write_text(json.dumps(config))
     (run / "results.jsonl").write_text(record.to_line() + "\n" + '{"key": "interrupted app')  # a torn last line
+    recorder = AttemptRecorder()  # its recording and its unit's, as the runner writes them
+    recorder.write(RunDir(run).rrd(record.key), "run/eval/baseline", record,
+                   entry_cloud=lambda i: lib.get(i).cloud, running_success_rate=0.0)  # fmt: skip
+    recorder.close()
     return run
 
 
@@ -298,19 +304,52 @@ def _colour_counts(png: bytes) -> tuple[float, int, int]:
     return float(img.std()), blue, orange
 
 
+def _pick(page, label: str, option: str) -> None:
+    """Choose `option` in the dropdown labelled `label`, as a user does."""
+    _row(page, label).get_by_role("combobox").click()
+    page.get_by_role("option", name=option, exact=False).first.click()
+
+
+def _set_slider(page, label: str, value: float, reached) -> None:
+    box = _row(page, label).locator("input").last
+    for _ in range(3):  # a keystroke can be lost while the page is busy redrawing on a loaded machine
+        box.fill(str(value))
+        box.press("Enter")
+        with contextlib.suppress(AssertionError):
+            _wait(reached, 15, f"the {label} slider")
+            return
+    _wait(reached, 15, f"the {label} slider")
+
+
+def _view_direction(app) -> np.ndarray:
+    """Unit vector from what the (one) browser's camera looks at to the camera, as the browser reports it."""
+    (client,) = app.server.get_clients().values()
+    d = np.asarray(client.camera.position) - np.asarray(client.camera.look_at)
+    return d / np.linalg.norm(d)
+
+
+def _launch(pw):
+    return pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+
+
 @pytest.mark.browser
 def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: Path) -> None:
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
     from playwright.sync_api import sync_playwright
 
+    from ttviz.app import compute, scene
+    from ttviz.sim import RopeWorld
+    from ttviz.tasks import load_tasks
+
     app = _start(library=data["library"], tasks=data["tasks"], run=run_dir)
     st = app.state
     try:
         assert app.wait_drawn(preview=True, timeout=60), st.error
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            browser = _launch(pw)
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.set_default_timeout(120_000)
             page.goto(app.url)
             canvas = page.locator("canvas").first
             canvas.wait_for(timeout=30_000)
@@ -322,42 +361,59 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
                 std, blue, orange = _colour_counts(shot)
                 if blue > 50 and orange > 50:
                     break
-            (tmp_path / "app.png").write_bytes(shot)
+            page.screenshot(path=tmp_path / "registration.png")
             std, blue, orange = _colour_counts(shot)
             blue_registration = blue
             assert std > 5.0, "the 3-D canvas is blank"
             assert blue > 50 and orange > 50, f"clouds not rendered: {blue} blue, {orange} orange pixels"
+            # Registrations open from above (the paper's view), on the table, with a legend.
+            _wait(lambda: _view_direction(app)[2] > 0.99, 30, "the top view")
+            assert "/reg/table" in app.registration_view.handles
+            for what in ("demonstration cloud", "test cloud", "warped demonstration"):
+                assert page.get_by_text(what).first.is_visible()
+            _pick(page, "Camera", "side")
+            _wait(lambda: abs(_view_direction(app)[2] - np.sin(scene.SIDE_ELEVATION)) < 0.05, 30, "the side view")
+            _pick(page, "Camera", "top")
+            _wait(lambda: _view_direction(app)[2] > 0.99, 30, "the top view again")
 
             # Library entry: pick the second original through the dropdown.
-            _row(page, "Library entry").get_by_role("combobox").click()
-            page.get_by_role("option", name="d1-s0", exact=False).first.click()
+            _pick(page, "Library entry", "d1-s0")
             _wait(lambda: st.selection.entry_id == "d1-s0", 30, "entry change on the server")
-            version = st.version
-            assert app.wait_drawn(version, preview=True, timeout=60), st.error
-            # Warp method: known correspondences.
-            _row(page, "Warp method").get_by_role("combobox").click()
-            page.get_by_role("option", name="Known correspondences").click()
+            assert app.wait_drawn(st.version, preview=True, timeout=60), st.error
+            _pick(page, "Warp method", "Known correspondences")
             _wait(lambda: st.selection.method == "known", 30, "method change on the server")
             assert app.wait_drawn(timeout=60), st.error
             assert st.timings[-1].what == "method"
-            # Side by side: the four Fig. 4 panels.
+            # Side by side: Fig. 4's four panels and the rope-aware warp, each titled in full inside its tile.
             _row(page, "Side by side").locator("input[type=checkbox]").check()
             _wait(lambda: st.selection.side_by_side, 30, "side-by-side on the server")
-            assert app.wait_drawn(preview=True, timeout=60), st.error
-            assert {"/reg/demo/label", "/reg/tps_rpm/label", "/reg/known/label", "/reg/bootstrapped/grid"} <= set(
-                app.registration_view.handles
-            )  # d1-s0 has no derived entry: (d) warps from a state made in simulation halfway to the test
-            assert "d1-s0+halfway" in app.registration_view.handles["/reg/bootstrapped/label"].text
+            assert app.wait_drawn(timeout=120), st.error
+            h = app.registration_view.handles
+            titles = {n: h[f"/reg/{n}/label"].text for n in ("demo", "tps_rpm", "known", "bootstrapped", "rope")}
+            assert titles == {
+                "demo": "(a) demonstration",
+                "tps_rpm": "(b) TPS-RPM",
+                "known": "(c) Known correspondences",
+                "bootstrapped": "(d) Bootstrapped",
+                "rope": "(e) Rope-aware (arc length)",
+            }
+            # d1-s0 has no derived entry: (d) warps from a state made in simulation halfway to the test.
+            assert "d1-s0+halfway" in h["/reg/bootstrapped/chain"].text
+            assert {"/reg/rope/warped", "/reg/rope/table", "/reg/bootstrapped/grid"} <= set(h)
+            time.sleep(2)
+            page.screenshot(path=tmp_path / "side_by_side.png")
             _row(page, "Side by side").locator("input[type=checkbox]").uncheck()
+
             # Rollout: execute the known-correspondence transfer, then step through it.
             page.get_by_role("button", name="Execute transfer").click()
             _wait(lambda: st.rollout is not None and app.rollout_view.drawn[0] == st.rollout_version, 90, "the rollout")
             assert st.selection.view == "rollout"
-            assert len(st.rollout.times) > 10 and "d1-s0" in st.rollout.label
-            markers = [
-                k for k in app.rollout_view.handles if k.startswith("/rollout/event_") and not k.endswith("_label")
-            ]
-            assert len(markers) == len(st.rollout.events) >= 2  # the grasp and the release are marked
+            rollout = st.rollout
+            assert len(rollout.times) > 10 and "d1-s0" in rollout.label
+            h = app.rollout_view.handles
+            markers = [k for k in h if k.startswith("/rollout/event_") and k != "/rollout/event_label"]
+            assert len(markers) == len(rollout.events) >= 2  # the grasp and the release are marked
+            assert not any(k.endswith("_label") and k != "/rollout/event_label" for k in h)  # one label only
             red = 0
             for _ in range(40):  # the rope's capsules (ROPE_RGB, red) replace the blue test cloud on the canvas
                 time.sleep(0.25)
@@ -367,30 +423,73 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
                 _, blue, _ = _colour_counts(shot)
                 if red > 50 and blue < blue_registration / 5:
                     break
-            (tmp_path / "rollout.png").write_bytes(shot)
+            page.screenshot(path=tmp_path / "rollout.png")
             assert red > 50 and blue < blue_registration / 5, f"rollout not shown: {red} rope, {blue} cloud pixels"
             page.get_by_role("button", name="Step forward").click()
             page.get_by_role("button", name="Step forward").click()
             _wait(lambda: st.frame == 2, 30, "two steps forward")
             _wait(lambda: app.rollout_view.drawn[1] == 2, 30, "frame 2 drawn")
-            slider_box = _row(page, "Frame").locator("input").last
-            for _ in range(3):  # a keystroke can be lost while the page is busy redrawing on a loaded machine
-                slider_box.fill("20")
-                slider_box.press("Enter")
-                with contextlib.suppress(AssertionError):
-                    _wait(lambda: st.frame == 20, 15, "the frame slider")
-                    break
-            _wait(lambda: st.frame == 20, 15, "the frame slider")
+            assert not h["/rollout/event_label"].visible  # before the first event: no label
+            # The events timeline: jump to the second event; its label is the one shown.
+            second = rollout.events[1]
+            _pick(page, "Jump to event", f"2. {second.time - rollout.times[0]:.2f} s")
+            _wait(lambda: st.frame == scene.frame_at_time(rollout.times, second.time), 30, "the jump to event 2")
+            _wait(lambda: h["/rollout/event_label"].visible and second.kind in h["/rollout/event_label"].text, 30,
+                  "the current event's label")  # fmt: skip
+            assert "**▶ 2." in app.gui.events.content
+            _set_slider(page, "Speed", 2.0, lambda: st.speed == 2.0)
+            _set_slider(page, "Frame", 20, lambda: st.frame == 20)
             page.get_by_role("button", name="Play / pause").click()
             _wait(lambda: st.frame > 20, 30, "playback")
-            rope = app.rollout_view.handles["/rollout/rope"]
+            rope = h["/rollout/main/rope"]
             np.testing.assert_allclose(
                 np.asarray(rope.batched_positions)[0],
-                st.rollout.rope_nodes[app.rollout_view.drawn[1], :2].mean(0),
+                rollout.rope_nodes[app.rollout_view.drawn[1], :2].mean(0),
                 atol=1e-6,
             )
-            # Failed transfers: replay the run's failed attempt from its stored seed and state.
+            # At the end: the verdict and the crossing diagram.
+            last = len(rollout.times) - 1
+            page.get_by_role("button", name="Play / pause").click()  # pause (or restart, then the slider stops it)
+            _set_slider(page, "Frame", last, lambda: st.frame == last)
+            _wait(lambda: app.gui.diagram.visible and "verdict: **" in app.gui.outcome.content, 30, "the verdict")
+            page.get_by_text("crossing diagram").first.wait_for(timeout=30_000)
+            page.screenshot(path=tmp_path / "rollout_end.png")
+
+            # Failed transfers: filter by cause, pick the attempt, see its step as it saw it.
+            _pick(page, "Cause", "no_knot")
+            _wait(lambda: st.failure_filter.cause == "no_knot", 30, "the cause filter")
+            _wait(lambda: app.gui.failures_count.content.startswith("1 of 1 failed"), 30, "the filtered count")
             assert "eval/baseline/e0000" in _row(page, "Attempt").get_by_role("combobox").input_value()
+            assert "`rerun " in app.gui.recording.content and "e0000.rrd" in app.gui.recording.content
+            assert "set, attempts one after another" in app.gui.recording.content
+            page.get_by_role("button", name="Show step registration").click()
+            _wait(lambda: st.selection.view == "step" and app._drawn_signature[:1] == ("step",), 180, "the step view")
+            rep = st.replays[0]
+            seen = rep.record.payload[0].cloud  # the cloud the attempt observed, with its own noise
+            drawn = np.asarray(app.registration_view.handles["/reg/tps_rpm/test"].points)
+            np.testing.assert_allclose(drawn, seen, atol=1e-3)
+            task_cloud = compute.task_scene(RopeWorld(), load_tasks(data["tasks"]), 0).cloud
+            assert task_cloud.shape != seen.shape or np.abs(task_cloud - seen).max() > 1e-4  # not the task seed's
+            chosen = rep.record.steps[0].chosen
+            assert f"**{chosen}**" in app.gui.step_info.content and "top " in app.gui.step_info.content
+            assert chosen in app.registration_view.handles["/reg/tps_rpm/label"].text
+            time.sleep(2)
+            page.screenshot(path=tmp_path / "failure_step.png")
+            page.get_by_role("button", name="Play step beside demonstration").click()
+            _wait(
+                lambda: (
+                    st.rollout is not None
+                    and st.rollout.beside is not None
+                    and app.rollout_view.drawn[0] == st.rollout_version
+                ),
+                180,
+                "the step beside its demonstration",
+            )
+            assert {"/rollout/main/rope", "/rollout/beside/rope", "/rollout/beside/title"} <= set(
+                app.rollout_view.handles
+            )
+            time.sleep(2)
+            page.screenshot(path=tmp_path / "failure_step_beside.png")
             page.get_by_role("button", name="Replay attempt").click()
             _wait(
                 lambda: (
@@ -405,6 +504,73 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             browser.close()
     finally:
         app.stop()
+
+
+@pytest.mark.browser
+def test_rerun_web_viewer_shows_a_unit_recording_offline(run_dir: Path, tmp_path: Path) -> None:
+    """The set recording opens in Rerun's own web viewer, served locally with every outside request refused."""
+    import subprocess
+    import sys
+
+    from PIL import Image
+
+    from ttviz.rerun_log import unit_recording_path
+
+    rerun = Path(sys.executable).with_name("rerun")
+    if not CHROMIUM.exists() or not rerun.exists():
+        pytest.skip("needs Chromium and the rerun CLI")
+    from playwright.sync_api import sync_playwright
+
+    unit = unit_recording_path(run_dir / "rrd" / "eval" / "baseline" / "e0000.rrd")
+    web, grpc = _free_port(), _free_port()
+    quiet = subprocess.DEVNULL
+    viewer = subprocess.Popen(
+        [str(rerun), str(unit), "--web-viewer", "--web-viewer-port", str(web), "--port", str(grpc), "--bind",
+         "127.0.0.1"], stdout=quiet, stderr=quiet, env={"BROWSER": "true", "PATH": "/usr/bin:/bin"},
+    )  # fmt: skip
+    refused: set[str] = set()
+    try:
+        with sync_playwright() as pw:
+            browser = _launch(pw)
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.set_default_timeout(120_000)
+
+            def local_only(route) -> None:
+                host = route.request.url.split("/")[2].split(":")[0]
+                if host in ("127.0.0.1", "localhost"):
+                    route.continue_()
+                else:
+                    refused.add(host)
+                    route.abort()
+
+            page.route("**/*", local_only)
+            url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy&renderer=webgl"
+            _wait(lambda: _serves(web), 60, "the Rerun web viewer's server")
+            page.goto(url)
+            canvas = page.locator("canvas").first
+            canvas.wait_for(timeout=120_000)
+            std = 0.0
+            for _ in range(60):  # the viewer (wasm) starts, then streams the recording in
+                time.sleep(1.0)
+                img = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).astype(int)
+                std = float(img.std())
+                if std > 20:
+                    break
+            time.sleep(3)
+            page.screenshot(path=tmp_path / "rerun_web_viewer.png")
+            crashed = page.get_by_text("Rerun has crashed").count()
+            browser.close()
+    finally:
+        viewer.terminate()
+        viewer.wait(timeout=30)
+    # The viewer draws its panels (egui, on the canvas); text is not in the DOM, so only its look is checked.
+    assert not crashed and std > 20, f"the Rerun web viewer shows nothing (pixel std {std:.1f})"
+    assert refused <= {"app.rerun.io", "tel.rerun.io", "api.github.com", "fonts.googleapis.com"}, refused
+
+
+def _serves(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def test_fig4_renders_four_panels_and_derives_a_state_when_needed(data: dict[str, Path], tmp_path: Path) -> None:
