@@ -1,48 +1,75 @@
-"""Failed transfers of an experiment run directory (`ttviz view --run DIR`): list them, replay one exactly.
+"""Failed transfers of an experiment run directory (`ttviz view --run DIR`): list them, filter them by cause,
+variant, snapshot and set, replay one exactly and step through it.
 
-Read-only, through `ttviz.engine.context`: the run directory is never changed, and only files inside it are
-opened besides the base library and task sets the app was started with, whose digests must match the run's
-config.json (else the replay could not be exact). What each attempt ran with comes from
-`ttviz.engine.context.attempt_context`, as for every replay; `ttviz.engine.attempt.replay_attempt` then re-runs
-it from the stored seed and initial state and checks that every step chose the same entry with the same outcome.
+Read-only: results.jsonl is parsed leniently here (a malformed line is skipped and named, a trailing unterminated
+line, an interrupted append, is ignored; nothing is truncated), and only files inside the run directory are opened
+besides the base library and task sets the app was started with. What each attempt ran with comes from
+`ttviz.engine.context.attempt_context`, as for every replay (the base inputs must match config.json's digests);
+`ttviz.engine.attempt.replay_attempt` then re-runs it from the stored seed and initial state and checks that
+every step chose the same entry with the same outcome.
 """
 
 from __future__ import annotations
 
+import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ttviz.errors import InvalidInputError
+from ttviz.errors import FileFormatError, InvalidInputError
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Rollout
+    from ttviz.app.compute import Rollout, TestScene
     from ttviz.engine.context import RunReader
     from ttviz.engine.records import AttemptRecord
+    from ttviz.library import Library
 
 
 @dataclass(frozen=True)
 class FailedAttempt:
-    """A failed attempt: its record (`ttviz.engine.records.AttemptRecord`) and why it failed."""
+    """A failed attempt: its record (`ttviz.engine.records.AttemptRecord`) and why it failed (`failure_kind`)."""
 
     key: str
     kind: str
     record: AttemptRecord
 
     @property
+    def cause(self) -> str:
+        """The outcome by cause: no_knot, sim_fault or invalid_transfer."""
+        return self.record.outcome
+
+    @property
     def label(self) -> str:
         return f"{self.key} · {self.kind} · {len(self.record.steps)} steps"
+
+    @property
+    def set_label(self) -> str:
+        """The work unit: "baseline", or the training/evaluation set ("set00")."""
+        return "baseline" if self.record.set_index is None else f"set{self.record.set_index:02d}"
+
+    @property
+    def snapshot_label(self) -> str:
+        """The snapshot an evaluation ran on ("after0010"), "training" or "base library"."""
+        if self.record.phase == "train":
+            return "training"
+        return "base library" if self.record.snapshot is None else f"after{self.record.snapshot:04d}"
 
 
 @dataclass(frozen=True)
 class RunContext:
-    """A run directory opened for replay, and its failed attempts in key order."""
+    """A run directory opened for replay, its failed attempts in key order, and the malformed lines skipped (one
+    message each, naming the line)."""
 
     reader: RunReader
     failures: tuple[FailedAttempt, ...]
+    skipped: tuple[str, ...] = ()
+
+    @property
+    def root(self) -> Path:
+        return self.reader.run.root
 
 
 @dataclass(frozen=True)
@@ -64,22 +91,121 @@ def failure_kind(record: AttemptRecord) -> str:
     return kind
 
 
+def filter_failures(
+    failures: tuple[FailedAttempt, ...],
+    *,
+    cause: str | None = None,
+    variant: str | None = None,
+    snapshot: str | None = None,
+    set: str | None = None,
+) -> tuple[int, ...]:
+    """Indices of the failures matching every given field (None: any)."""
+    return tuple(
+        i
+        for i, f in enumerate(failures)
+        if (cause is None or f.cause == cause)
+        and (variant is None or f.record.variant == variant)
+        and (snapshot is None or f.snapshot_label == snapshot)
+        and (set is None or f.set_label == set)
+    )
+
+
+@dataclass(frozen=True)
+class RecordsRead:
+    """A results.jsonl read leniently: (record, JSON) by key, and one message per line skipped (line numbered)."""
+
+    records: dict[str, tuple[AttemptRecord, dict[str, Any]]]
+    skipped: tuple[str, ...]
+
+
+def read_records(path: Path) -> RecordsRead:
+    """Records of a results.jsonl by key, without modifying the file; a malformed line is skipped (and named)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return RecordsRead({}, ())
+    except OSError as exc:
+        raise FileFormatError(f"{path}: cannot read results ({exc.strerror or exc})") from exc
+    lines = data.decode("utf-8", errors="replace").split("\n")
+    lines.pop()  # "" after the last newline, or an interrupted append: the run resumes from before it
+    out: dict[str, tuple[AttemptRecord, dict[str, Any]]] = {}
+    skipped: list[str] = []
+    for n, line in enumerate(lines, start=1):
+        where = f"{path}: line {n}"
+        try:
+            record, obj = parse_record(line, where)
+            if record.key in out:
+                raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
+        except FileFormatError as exc:
+            skipped.append(str(exc))
+            continue
+        out[record.key] = (record, obj)
+    return RecordsRead(out, tuple(skipped))
+
+
+def parse_record(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
+    """One results.jsonl line as an `AttemptRecord` and its JSON; FileFormatError naming `where` if it is not."""
+    from ttviz.engine.records import AttemptRecord, check_record_key
+
+    try:
+        obj = json.loads(line)
+    except ValueError as exc:
+        raise FileFormatError(f"{where}: not valid JSON ({exc})") from exc
+    record = AttemptRecord.from_json(obj, where)
+    try:
+        check_record_key(record)
+    except InvalidInputError as exc:
+        raise FileFormatError(f"{where}: {exc}") from exc
+    return record, obj
+
+
 def load_run(run_dir: Path, *, library_path: Path, tasks_dir: Path) -> RunContext:
     """Open a run directory; `library_path` and `tasks_dir` are the base inputs the run was started with."""
-    from ttviz.engine.context import open_run
-    from ttviz.engine.rundir import iter_records
+    from ttviz.engine.context import RunReader
+    from ttviz.engine.rundir import INPUTS, RunDir, slim
 
-    reader = open_run(run_dir, library_path=library_path, tasks_dir=tasks_dir)
-    failed = sorted((r for r, _ in iter_records(reader.run) if not r.success), key=lambda r: r.key)
-    return RunContext(reader, tuple(FailedAttempt(r.key, failure_kind(r), r) for r in failed))
+    run = RunDir(Path(run_dir).resolve())
+    config = _json_object(run.config, "config")
+    inputs = _json_object(run.root / INPUTS, "inputs") if (run.root / INPUTS).exists() else {}
+    read = read_records(run.results)
+    results = {key: slim(obj) for key, (_, obj) in read.records.items()}
+    reader = RunReader(run, config, inputs, results, Path(library_path), Path(tasks_dir))
+    failed = sorted((r for r, _ in read.records.values() if not r.success), key=lambda r: r.key)
+    return RunContext(reader, tuple(FailedAttempt(r.key, failure_kind(r), r) for r in failed), read.skipped)
 
 
-def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Rollout:
-    """Re-run a failed attempt exactly and return its steps as one `ttviz.app.compute.Rollout`."""
-    from ttviz.app.compute import Rollout
+def _json_object(path: Path, what: str) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise FileFormatError(f"{path}: cannot read the run's {what} ({exc.strerror or exc})") from exc
+    except ValueError as exc:
+        raise FileFormatError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise FileFormatError(f"{path}: expected a JSON object")
+    return data
+
+
+@dataclass(frozen=True)
+class AttemptReplay:
+    """A failed attempt re-run exactly: the library it ran with, the fresh record (its payload holds each step's
+    observed cloud, true nodes and recorded frames) and the whole attempt as one rollout."""
+
+    attempt: FailedAttempt
+    library: Library
+    record: AttemptRecord
+    rollout: Rollout
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.record.steps)
+
+
+def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> AttemptReplay:
+    """Re-run a failed attempt exactly; its steps laid end to end as one `ttviz.app.compute.Rollout`."""
+    from ttviz.app.compute import Rollout, verdict_of
     from ttviz.engine.attempt import replay_attempt
     from ttviz.engine.context import attempt_context
-    from ttviz.knots import crossings, is_overhand
     from ttviz.sim import RopeWorld
     from ttviz.trajectory import GRIPPERS
 
@@ -101,13 +227,13 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Rol
             offset = last - t[0] + 1.0 / record_fps
         times.append(t + offset)
         last = times[-1][-1]
-        events += [Event(e.gripper, e.time + offset, e.kind) for e in step.grasps + step.slips]
-    final = np.asarray(parts[-1].rope_nodes[-1])
+        events += sorted((Event(e.gripper, e.time + offset, e.kind) for e in step.grasps + step.slips), key=_time)
+    knot, n_crossings, diagram = verdict_of(np.asarray(parts[-1].rope_nodes[-1]))
     steps = ", ".join(
         f"step {s.step}: {s.chosen} ({s.status}{', misgrasp' if s.misgrasp else ''}{', slip' if s.slips else ''})"
         for s in fresh.steps
     )
-    return Rollout(
+    rollout = Rollout(
         label=f"replay of {attempt.key} ({attempt.kind}); {steps}",
         times=np.concatenate(times),
         rope_nodes=np.concatenate([f.rope_nodes for f in parts]),
@@ -115,7 +241,43 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Rol
         opening={g: np.concatenate([f.opening[g] for f in parts]) for g in GRIPPERS},
         events=tuple(events),
         status=attempt.kind,
-        knot=bool(is_overhand(final)),
-        crossings=len(crossings(final)),
+        knot=knot,
+        crossings=n_crossings,
         wall_s=time.perf_counter() - t0,
+        diagram=diagram,
     )
+    return AttemptReplay(attempt, run.library, fresh, rollout)
+
+
+def _time(e: Event) -> float:
+    return e.time
+
+
+def step_scene(rep: AttemptReplay, k: int) -> TestScene:
+    """Step `k`'s scene exactly as the attempt saw it: the true rope and the cloud observed with the attempt's
+    own noise (from the replay's payload), as a `ttviz.app.compute.TestScene`."""
+    from ttviz.app.compute import TestScene
+
+    payload = _payload(rep, k)
+    label = f"{rep.attempt.key} step {k}"
+    return TestScene(label, "attempt", ("attempt", k), np.asarray(payload.nodes), np.asarray(payload.cloud), -1)
+
+
+def step_rollout(rep: AttemptReplay, k: int, *, beside: Rollout | None = None) -> Rollout:
+    """Step `k`'s recorded execution as a rollout (verdict on its last frame); `beside`: played next to it."""
+    from ttviz.app.compute import rollout_from_frames
+
+    step, frames = rep.record.steps[k], _payload(rep, k).frames
+    if frames is None or not len(frames.times):
+        raise InvalidInputError(f"replay: step {k} of {rep.attempt.key} recorded no frames")
+    events = tuple(sorted((Event(e.gripper, e.time, e.kind) for e in step.grasps + step.slips), key=_time))
+    label = f"{rep.attempt.key} step {k}: {step.chosen} ({step.status}{', misgrasp' if step.misgrasp else ''})"
+    rollout = rollout_from_frames(label, frames, events, step.status, np.asarray(frames.rope_nodes[-1]), 0.0)
+    return replace(rollout, beside=beside)
+
+
+def _payload(rep: AttemptReplay, k: int) -> Any:
+    payload = rep.record.payload or ()
+    if not 0 <= k < len(payload):
+        raise InvalidInputError(f"step: expected 0..{len(payload) - 1} for {rep.attempt.key}, got {k}")
+    return payload[k]
