@@ -238,6 +238,12 @@ def _selection(library, tests):
     return out
 
 
+def _inputs(config: BenchCorrespondenceConfig) -> tuple[Path, Path]:
+    """(library, task-set file): the configured ones or the shipped defaults."""
+    library = config.library if config.library is not None else assets.default_library()
+    return library, config.tasks if config.tasks is not None else assets.default_eval_tasks()
+
+
 def build_pairs(config: BenchCorrespondenceConfig):
     """(pairs, library): the benchmark's pairs (module docstring) and the library they were drawn from."""
     import numpy as np
@@ -248,8 +254,7 @@ def build_pairs(config: BenchCorrespondenceConfig):
     from ttviz.sim.config import RopeConfig
     from ttviz.tasks import load_tasks
 
-    library_path = config.library if config.library is not None else assets.default_library()
-    tasks_path = config.tasks if config.tasks is not None else assets.default_eval_tasks()
+    library_path, tasks_path = _inputs(config)
     library = load_library(library_path)
     tasks = load_tasks(tasks_path)
     if not 1 <= config.n_tasks <= len(tasks):
@@ -314,6 +319,7 @@ def main(config: BenchCorrespondenceConfig) -> int:
         for group in ("step0", "step1", "step2"):
             tests = [p for p in pairs if p.group == group][: config.selection_tests]
             selection[group] = _selection(library, tests)
+    library_path, tasks_path = _inputs(config)
     result = {
         "benchmark": "correspondence",
         "library": str(library_path),
