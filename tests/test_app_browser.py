@@ -149,6 +149,9 @@ def test_failed_attempts_are_listed_and_replayed_exactly(data: dict[str, Path], 
     assert failed.kind.startswith("no_knot") and failed.kind == failures.failure_kind(failed.record)
     assert failed.cause == "no_knot" and failed.set_label == "baseline" and failed.snapshot_label == "base library"
     assert ctx.skipped == ()  # the torn last line is an interrupted append, not a malformed record
+    assert failures.filter_failures(ctx.failures, cause="no_knot", set="baseline", snapshot="base library") == (0,)
+    assert failures.filter_failures(ctx.failures, cause="sim_fault") == ()
+    assert failures.filter_failures(ctx.failures, variant="iterated") == ()
     rep = failures.replay(ctx, failed, record_fps=20.0)
     rollout = rep.rollout
     assert not rollout.knot and rollout.status == failed.kind and rollout.diagram is not None
@@ -213,6 +216,10 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     np.testing.assert_allclose(
         boot.grid_segments[:, 0], boot.warp.transform(boot.grid.polylines[:, :-1].reshape(-1, 3)), atol=1e-12
     )
+    # Rope-aware: correspondences by arc length, so the warped demo cloud lands on the test rope too.
+    rope = compute.rope_view(entry, test)
+    on_rope = point_at_fraction(test.nodes, arc_fractions(rope.warped_cloud, test.nodes))
+    assert rope.method == "rope" and np.median(np.linalg.norm(rope.warped_cloud - on_rope, axis=1)) < 0.01
     with pytest.raises(InvalidInputError, match="'d0-s0' is an original entry"):
         compute.bootstrapped_view(lib, entry, test)
     # An entry grown by iterated transfer stores no correspondence: the root -> derived link is the execution
@@ -433,7 +440,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             # The events timeline: jump to the second event; its label is the one shown.
             second = rollout.events[1]
             _pick(page, "Jump to event", f"2. {second.time - rollout.times[0]:.2f} s")
-            _wait(lambda: st.frame == scene.frame_at_time(rollout.times, second.time), 30, "the jump to event 2")
+            _wait(lambda: st.frame == scene.frame_of_event(rollout.times, second.time), 30, "the jump to event 2")
             _wait(lambda: h["/rollout/event_label"].visible and second.kind in h["/rollout/event_label"].text, 30,
                   "the current event's label")  # fmt: skip
             assert "**▶ 2." in app.gui.events.content

@@ -203,3 +203,49 @@ def test_state_setters() -> None:
     assert not st.playing and st.frame == 2
     st.step(-9)
     assert st.frame == 0
+
+
+def _project(pose: scene.CameraPose, points: np.ndarray, fov: float, aspect: float) -> np.ndarray:
+    """(N, 2) normalised image coordinates (x right, y up, ±1 at the edges) of a pinhole camera with up +z."""
+    forward = pose.look_at - pose.position
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rel = points - pose.position
+    depth = rel @ forward
+    tan = np.tan(fov / 2)
+    return np.stack([(rel @ right) / depth / (tan * aspect), (rel @ up) / depth / tan], axis=1)
+
+
+@pytest.mark.parametrize("preset", ["top", "side"])
+def test_the_camera_frames_the_box_beside_the_controls(preset: str) -> None:
+    lo, hi = np.array([-0.4, -0.1, 0.0]), np.array([0.5, 0.3, 0.05])
+    fov, aspect, covered = np.deg2rad(60.0), 1.5, 0.25
+    pose = scene.camera_framing(lo, hi, preset, fov=fov, aspect=aspect, covered=covered)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    uv = _project(pose, corners, fov, aspect)
+    free_right = 1.0 - 2.0 * covered  # the controls cover the image right of this
+    assert uv[:, 0].min() > -1.0 and uv[:, 0].max() < free_right and np.abs(uv[:, 1]).max() < 1.0
+    centre = _project(pose, ((lo + hi) / 2)[None], fov, aspect)[0]
+    assert abs(centre[0] - (free_right - 1.0) / 2) < 0.05  # centred in the free part
+    fill = max((uv[:, 0].max() - uv[:, 0].min()) / (free_right + 1.0), (uv[:, 1].max() - uv[:, 1].min()) / 2.0)
+    assert fill > 0.6  # framed, not lost in the distance
+    view = (pose.position - pose.look_at) / np.linalg.norm(pose.position - pose.look_at)
+    expected_z = 1.0 if preset == "top" else np.sin(scene.SIDE_ELEVATION)
+    assert abs(view[2] - expected_z) < 1e-3
+
+
+def test_current_event_is_the_last_one_reached() -> None:
+    times = np.arange(10) * 0.5
+    events = [1.0, 1.0, 3.2]
+    assert [scene.current_event(times, events, f) for f in (0, 1, 2, 6, 7, 9)] == [-1, -1, 1, 1, 2, 2]
+    assert scene.current_event(times, [], 5) == -1
+    # Jumping to an event lands on the first frame where it has happened: it is then the current one.
+    assert [scene.current_event(times, events, scene.frame_of_event(times, t)) for t in (1.0, 3.2)] == [1, 2]
+
+
+def test_table_matches_the_simulator() -> None:
+    from ttviz.sim.config import RopeConfig
+
+    assert scene.TABLE_SIZE == RopeConfig().table_size and RopeConfig().table_height == 0.0

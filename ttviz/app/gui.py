@@ -189,7 +189,7 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
                     return
                 ev = rollout.events[list(jump.options).index(jump.value)]
                 st.playing = False
-                st.set_frame(scene.frame_at_time(rollout.times, float(ev.time)))
+                st.set_frame(scene.frame_of_event(rollout.times, float(ev.time)))
 
         events = g.add_markdown("")
         outcome = g.add_markdown("")

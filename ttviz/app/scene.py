@@ -42,7 +42,7 @@ EVENT_RGB: dict[str, RGB] = {
     "fault": (120, 0, 120),
 }
 TABLE_RGB: RGB = (228, 224, 214)
-TABLE_SIZE = (1.6, 1.2)  # x by y, centred on the world origin (the simulator's table top is z = 0)
+TABLE_SIZE = (1.6, 1.2)  # x by y, centred on the world origin, top at z = 0 (`ttviz.sim.config.RopeConfig`)
 
 
 class Warp(Protocol):
@@ -315,6 +315,12 @@ def frame_at_time(times: np.ndarray, t: float) -> int:
     """Index of the last recorded frame at or before time `t` (clamped to the recording)."""
     times = np.asarray(times, dtype=np.float64)
     return int(np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 1))
+
+
+def frame_of_event(times: np.ndarray, t: float) -> int:
+    """Index of the first recorded frame at or after time `t` (clamped): where the event at `t` has happened."""
+    times = np.asarray(times, dtype=np.float64)
+    return int(min(np.searchsorted(times, t - 1e-9, side="left"), len(times) - 1))
 
 
 def side_by_side_offsets(n: int, *, spacing: tuple[float, float], columns: int = 2) -> np.ndarray:
