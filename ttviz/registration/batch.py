@@ -15,7 +15,6 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import cached_property
 from types import ModuleType
 
 import numpy as np
@@ -131,6 +130,13 @@ def set_cache_bytes(*, clouds: int, libraries: int) -> None:
     _LIBRARY_CACHE.resize(libraries)
 
 
+def clear_caches() -> None:
+    """Forget every prepared cloud and library (for cold-start measurements)."""
+    for cache in (_CLOUD_CACHE, _LIBRARY_CACHE):
+        with cache.lock:
+            cache.data.clear()
+
+
 def _cloud_key(cloud: np.ndarray, rho: np.ndarray) -> tuple[object, ...]:
     return (cloud.shape, cloud.tobytes(), rho.tobytes())
 
@@ -170,28 +176,20 @@ class PreparedLibrary:
     def __len__(self) -> int:
         return len(self.sizes)
 
-    @cached_property
-    def u32(self) -> tuple[np.ndarray, np.ndarray]:
-        """(flat, offsets (L,)): entry i's u as a float32 (sizes[i], Zp) block at flat[offsets[i]:], row-major, its
-        Zp = zsizes[i] columns zero-padded to the compiled kernels' vector width (so every row loop vectorises)."""
-        dims = zip(self.sizes, self.zsizes, strict=True)
-        blocks = [_padded32(self.u[i, :n, :z]).ravel() for i, (n, z) in enumerate(dims)]
-        offsets = np.cumsum([0] + [len(b) for b in blocks[:-1]])
-        return np.concatenate(blocks), offsets
 
-
-def _padded32(u: np.ndarray) -> np.ndarray:
-    """float32 copy of (..., Z) u with the last axis zero-padded to a multiple of the kernels' `LANES`."""
+def _padded_columns(u: np.ndarray) -> np.ndarray:
+    """(..., Z) u with its last axis zero-padded to a multiple of the compiled kernels' `LANES`."""
     z = u.shape[-1]
-    out = np.zeros((*u.shape[:-1], -(-z // LANES) * LANES), dtype=np.float32)
+    out = np.zeros((*u.shape[:-1], -(-z // LANES) * LANES))
     out[..., :z] = u
     return out
 
 
 def prepare_library(
-    library_clouds: Sequence[np.ndarray], *, settings: RegistrationSettings = SELECTION
+    library_clouds: Sequence[np.ndarray], *, settings: RegistrationSettings = SELECTION, workers: int = 1
 ) -> PreparedLibrary:
-    """PreparedLibrary of library clouds (each (Nᵢ,3)); per-cloud operators are cached by content."""
+    """PreparedLibrary of library clouds (each (Nᵢ,3)); per-cloud operators are cached by content and prepared by
+    `workers` threads (LAPACK releases the GIL)."""
     _check_settings(settings)
     rho = settings.rot_coefs()
     clouds = _check_clouds(library_clouds)
@@ -199,9 +197,15 @@ def prepare_library(
     lib = _LIBRARY_CACHE.get(key)
     if lib is not None:
         return lib
-    preps = [_cached_cloud(c, rho, f"library_clouds[{i}]") for i, c in enumerate(clouds)]
+    _check_workers(workers)
+    jobs = [(c, f"library_clouds[{i}]") for i, c in enumerate(clouds)]
+    if workers == 1:
+        preps = [_cached_cloud(c, rho, name) for c, name in jobs]
+    else:
+        with ThreadPoolExecutor(workers) as pool:
+            preps = list(pool.map(lambda job: _cached_cloud(job[0], rho, job[1]), jobs))
     count, n_max = len(preps), max(len(p.points) for p in preps)
-    z_max = max(p.u.shape[1] for p in preps)
+    z_max = -(-max(p.u.shape[1] for p in preps) // LANES) * LANES  # whole vectors for the compiled kernels
     points = np.full((count, n_max, 3), _FAR)
     u = np.zeros((count, n_max, z_max))
     sigma = np.zeros((count, z_max))
@@ -242,6 +246,11 @@ def _check_settings(settings: object) -> None:
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
 
 
+def _check_workers(workers: object) -> None:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InvalidInputError(f"workers: expected an integer >= 1, got {workers!r}")
+
+
 def registration_costs(
     library_clouds: Sequence[np.ndarray] | PreparedLibrary,
     test_cloud: np.ndarray,
@@ -252,12 +261,12 @@ def registration_costs(
     """(L,) `tps_rpm_bij(library_clouds[i], test_cloud, settings=settings).cost` for every entry, batched.
 
     library_clouds: (Nᵢ,3) clouds or a `PreparedLibrary` (keep one to skip even the cache look-up). workers: threads
-    sharing the chunks (numpy releases the GIL; results do not depend on it). Settings with `weighted_fit=True` have
-    no fixed fit operator; they run `tps_rpm_bij` per entry.
+    sharing the entries (compiled kernels and numpy release the GIL; each entry is computed alone, so results do not
+    depend on it). `settings.precision` picks the compiled float32 path (default) or the float64 numpy one. Settings
+    with `weighted_fit=True` have no fixed fit operator; they run `tps_rpm_bij` per entry.
     """
     _check_settings(settings)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise InvalidInputError(f"workers: expected an integer >= 1, got {workers!r}")
+    _check_workers(workers)
     if settings.weighted_fit:
         if isinstance(library_clouds, PreparedLibrary):
             raise InvalidInputError("library_clouds: a PreparedLibrary needs settings with weighted_fit=False")
@@ -269,7 +278,7 @@ def registration_costs(
         if not np.array_equal(lib.rho, settings.rot_coefs()):
             raise InvalidInputError("library_clouds: PreparedLibrary was prepared with a different settings.rot_coef")
     else:
-        lib = prepare_library(library_clouds, settings=settings)
+        lib = prepare_library(library_clouds, settings=settings, workers=workers)
     test = check_points("test_cloud", test_cloud, min_points=2)
     prep = prepare_cloud(test, lib.rho, name="test_cloud")
     compiled = kernels() if settings.precision == "float32" else None
@@ -288,8 +297,8 @@ def _score_compiled(
     """`registration_costs` by the compiled float32 kernel, entries split between `workers` threads."""
     out = np.empty(len(lib))
     args = (
-        lib.points, lib.sizes, lib.zsizes, *lib.u32, lib.sigma, lib.h, lib.lin, lib.medians,
-        test.points, _padded32(test.u), test.sigma, test.h, test.lin, np.median(test.points, axis=0),
+        lib.points, lib.sizes, lib.zsizes, lib.u, lib.sigma, lib.h, lib.lin, lib.medians,
+        test.points, _padded_columns(test.u), test.sigma, test.h, test.lin, np.median(test.points, axis=0),
         lib.rho, settings.bend_schedule(), settings.radius_schedule(), settings.outlier_prior, settings.outlier_frac,
         settings.sinkhorn_iters, CORR_FLOOR, settings.cost == "objective", out,
     )  # fmt: skip
