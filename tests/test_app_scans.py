@@ -13,6 +13,7 @@ import pytest
 from ttviz.assets import default_library
 from ttviz.library import Library, load_library, save_library
 from ttviz.scan.clouds import save_cloud
+from ttviz.scan.pipeline import library_rope_config
 
 CHROMIUM = Path("/usr/bin/chromium")
 
@@ -64,7 +65,11 @@ def test_view_cloud_makes_the_scan_the_test_scene_and_downloads_its_trajectory(f
         assert st.selection.scene_key == ("scan", 0)
         assert app.wait_drawn(timeout=120), st.error
         test = st.scenes[("scan", 0)]
-        assert test.label == "scan loop1.pcd" and test.nodes is not None and test.nodes.shape == (51, 3)
+        assert (
+            test.label == "scan loop1.pcd"
+            and test.nodes is not None
+            and test.nodes.shape == (library_rope_config(load_library(files["library"])).n_vertices, 3)
+        )
         assert app.gui.chain.content.endswith(f"test: scan loop1.pcd, {len(test.cloud)} points")
         sent: list[tuple[str, bytes]] = []
         st.request(Download(lambda name, data: sent.append((name, data))))

@@ -199,7 +199,7 @@ def _document(rng: np.random.Generator, *, simulation: Simulation | None = None)
     )
 
 
-@pytest.mark.parametrize("simulation", [None, Simulation("ok", True, None, (("left", 2, "grasp", 17),))])
+@pytest.mark.parametrize("simulation", [None, Simulation("ok", True, None, (("left", 2, "grasp", 17),), 1)])
 def test_trajectory_file_round_trips_exactly(tmp_path, simulation):
     doc = _document(np.random.default_rng(4), simulation=simulation)
     save_trajectory_file(tmp_path / "t.json", doc)

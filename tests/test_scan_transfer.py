@@ -174,7 +174,11 @@ def test_app_download_is_the_file_the_command_writes(tmp_path, small_library, ca
     assert "chosen demo01.step1" in capsys.readouterr().out
     library = load_library(lib_dir)
     scene = scan_scene(str(scan), scan.read_bytes(), library)
-    assert scene.nodes is not None and scene.fit_error is None and scene.nodes.shape == (51, 3)
+    assert (
+        scene.nodes is not None
+        and scene.fit_error is None
+        and scene.nodes.shape == (library_rope_config(library).n_vertices, 3)
+    )
     info = json.loads(out.read_text())["library"]
     name, data = trajectory_download(library, scene.cloud, units="m", library_info=info)
     assert name == "loop.trajectory.json"

@@ -108,9 +108,8 @@ def execute_on_rope(
         result = world.execute(trajectory, record_fps=record_fps)
     except InvalidInputError as exc:
         return Simulation("invalid_transfer", False, str(exc)), None
-    status, sim_error = result.status, result.sim_error
-    if status == "ok":
-        settled = world.settle()
-        status, sim_error = settled.status, settled.sim_error
+    fault = result.fault if result.fault is not None else world.settle().fault
     grasps = tuple((g.gripper, g.waypoint, g.kind, g.vertex) for g in result.grasps)
-    return Simulation(status, bool(is_overhand(world.rope_nodes())), sim_error, grasps), result.frames
+    knot = bool(is_overhand(world.rope_nodes()))
+    status = "ok" if fault is None else "sim_fault"
+    return Simulation(status, knot, None if fault is None else fault.message, grasps, len(result.slips)), result.frames

@@ -17,7 +17,8 @@ the numbers round-trip exactly. Fields (lengths in metres, poses in the world fr
     cloud                    source (file name), n_read, points (M x 3, the prepared test cloud registered to)
     settings                 free-form: policy, selection and execution registration settings, cloud filters
     library                  free-form: where the library came from (path, size, generating command)
-    simulation               null, or {status, knot, sim_error, grasps: [{gripper, waypoint, kind, vertex}]}
+    simulation               null, or {status, knot, sim_error, grasps: [{gripper, waypoint, kind, vertex}],
+                             slips (grasps that slid; optional, 0 when absent)}
 
 A reader rejects another format or a newer version, and checks every field's type and shape.
 """
@@ -44,13 +45,14 @@ TRANSFER_MODES = ("iterated", "warp_root", "selection_only")
 
 @dataclass(frozen=True)
 class Simulation:
-    """The trajectory executed in the rope world: status ("ok" | "sim_error" | "invalid_transfer"), knot verdict,
-    the fault message, and the grasp events as (gripper, waypoint, kind, vertex or None)."""
+    """The trajectory executed in the rope world: status ("ok" | "sim_fault" | "invalid_transfer"), knot verdict,
+    the fault message, the grasp events as (gripper, waypoint, kind, vertex or None) and how many grasps slipped."""
 
     status: str
     knot: bool
     sim_error: str | None = None
     grasps: tuple[tuple[str, int, str, int | None], ...] = ()
+    slips: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,6 +113,7 @@ def document_json(doc: TrajectoryDocument) -> str:
             "knot": sim.knot,
             "sim_error": sim.sim_error,
             "grasps": [{"gripper": g, "waypoint": w, "kind": k, "vertex": v} for g, w, k, v in sim.grasps],
+            "slips": sim.slips,
         },
     }
     try:
@@ -236,11 +239,15 @@ def parse_trajectory_document(text: str, *, source: str) -> TrajectoryDocument:
         sim_error = sim_raw.get("sim_error")
         if sim_error is not None and not isinstance(sim_error, str):
             raise f.fail("simulation.sim_error", "a string or null")
+        slips = sim_raw.get("slips", 0)  # optional: absent in files written before grasps could slip
+        if not isinstance(slips, int) or isinstance(slips, bool) or slips < 0:
+            raise f.fail("simulation.slips", "a count >= 0")
         simulation = Simulation(
             f.get(sim_raw, "status", str, "simulation", "a status string"),
             f.get(sim_raw, "knot", bool, "simulation", "true or false"),
             sim_error,
             tuple(grasps),
+            slips,
         )
     return TrajectoryDocument(
         trajectory=trajectory,
