@@ -26,8 +26,9 @@ if TYPE_CHECKING:
 
 
 Quality = Literal["preview", "execution"]
-SceneKind = Literal["task", "seed", "scan"]
-SceneKey = tuple[SceneKind, int]  # ("task", index in the task set) | ("seed", seed of a fresh state) | ("scan", n)
+SceneKind = Literal["task", "seed", "scan", "attempt"]
+# ("task", index in the task set) | ("seed", seed of a fresh state) | ("scan", n) | ("attempt", step of a replay)
+SceneKey = tuple[SceneKind, int]
 
 
 def settings_for(quality: Quality) -> RegistrationSettings:
@@ -213,6 +214,21 @@ def known_view(entry: LibraryEntry, test: TestScene) -> WarpView:
     return _grid_and_view("known", (entry.id,), f, entry.cloud, corr, targets, traj, None, t0, "execution")
 
 
+def rope_view(entry: LibraryEntry, test: TestScene) -> WarpView:
+    """Rope-aware registration (`ttviz.registration.rope_registration`): correspondences by arc-length fraction
+    along each cloud read as one curve, at the execution settings; the entry's cloud ordered by its own nodes."""
+    from ttviz.registration import EXECUTION, rope_registration
+    from ttviz.registration.rope import order_from_nodes
+
+    t0 = time.perf_counter()
+    reg = rope_registration(
+        entry.cloud, test.cloud, settings=EXECUTION, x_order=order_from_nodes(entry.cloud, entry.nodes)
+    )
+    traj = warp_trajectory(reg.f, entry.trajectory)
+    cost = float(reg.cost)
+    return _grid_and_view("rope", (entry.id,), reg.f, entry.cloud, reg.corr, test.cloud, traj, cost, t0, "execution")
+
+
 def bootstrapped_view(
     library: Library, derived: LibraryEntry, test: TestScene, *, quality: Quality = "execution"
 ) -> WarpView:
@@ -328,6 +344,8 @@ def warp_view(
         return tps_rpm_view(entry, test, quality=quality)
     if method == "known":
         return known_view(entry, test)
+    if method == "rope":
+        return rope_view(entry, test)
     if derived is None:
         raise InvalidInputError(f"bootstrapped: the library has no derived entry with root {entry.root!r}")
     return bootstrapped_view(library, derived, test, quality=quality)
@@ -359,6 +377,18 @@ class Rollout:
     knot: bool
     crossings: int
     wall_s: float
+    diagram: np.ndarray | None = None  # (H, W, 3) uint8: the final rope's crossing diagram
+    beside: Rollout | None = None  # played beside this one (the demonstration's own execution of a step)
+
+
+def verdict_of(final_nodes: np.ndarray) -> tuple[bool, int, np.ndarray]:
+    """(overhand knot?, number of crossings, crossing diagram) of a settled final rope (V, 3)."""
+    from ttviz.app.figure import crossing_diagram
+    from ttviz.knots import crossings, is_overhand
+
+    knot, n = bool(is_overhand(final_nodes)), len(crossings(final_nodes))
+    title = "overhand knot" if knot else f"no knot ({n} crossings)"
+    return knot, n, crossing_diagram(final_nodes, title=title)
 
 
 def rollout_from_frames(
@@ -369,8 +399,7 @@ def rollout_from_frames(
     final_nodes: np.ndarray,
     wall_s: float,
 ) -> Rollout:
-    from ttviz.knots import crossings, is_overhand
-
+    knot, n_crossings, diagram = verdict_of(final_nodes)
     return Rollout(
         label=label,
         times=np.asarray(frames.times),
@@ -379,22 +408,46 @@ def rollout_from_frames(
         opening={g: np.asarray(frames.opening[g]) for g in GRIPPERS},
         events=tuple(events),
         status=status,
-        knot=bool(is_overhand(final_nodes)),
-        crossings=len(crossings(final_nodes)),
+        knot=knot,
+        crossings=n_crossings,
         wall_s=wall_s,
+        diagram=diagram,
     )
 
 
 def execute_view(world: RopeWorld, test: TestScene, view: WarpView, *, record_fps: float = 30.0) -> Rollout:
     """Execute the view's warped trajectory from the test state in MuJoCo, recording frames."""
+    label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
+    return _execute(world, test.rope(), view.trajectory, label, record_fps=record_fps)
+
+
+def demonstration_rollout(world: RopeWorld, entry: LibraryEntry, *, record_fps: float = 30.0) -> Rollout:
+    """The entry's own trajectory executed from its own rope state: what the demonstration did."""
+    return _execute(world, entry.nodes, entry.trajectory, f"demonstration {entry.id}", record_fps=record_fps)
+
+
+def attempt_step_view(entry: LibraryEntry, test: TestScene, trajectory: Trajectory, reg_cost: float) -> WarpView:
+    """The registration of an attempt's step: execution TPS-RPM from the chosen entry's cloud to the cloud the
+    attempt observed (deterministic in the two clouds, so the attempt's own fit), drawn with the trajectory the
+    attempt executed (from its record) and the record's registration cost."""
+    from ttviz.registration import EXECUTION, tps_rpm_bij
+
     t0 = time.perf_counter()
-    world.reset(test.rope())
+    reg = tps_rpm_bij(entry.cloud, test.cloud, settings=EXECUTION)
+    chain = (entry.id,)
+    return _grid_and_view(
+        "tps_rpm", chain, reg.f, entry.cloud, reg.corr, test.cloud, trajectory, reg_cost, t0, "execution"
+    )
+
+
+def _execute(world: RopeWorld, nodes: np.ndarray, trajectory: Trajectory, label: str, *, record_fps: float) -> Rollout:
+    t0 = time.perf_counter()
+    world.reset(nodes)
     world.move_grippers_away()
-    result = world.execute(view.trajectory, record_fps=record_fps)
+    result = world.execute(trajectory, record_fps=record_fps)
     world.settle()
     if result.frames is None:
         raise InvalidInputError("rollout: the simulator recorded no frames")
-    label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
     status = "misgrasp" if result.misgrasp else "ok"
     if result.fault is not None:
         status = f"sim_fault ({result.fault.kind}): {result.fault.message}"

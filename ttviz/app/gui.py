@@ -8,20 +8,24 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numpy as np
 import viser
 
 from ttviz.app import compute, scans, scene
 from ttviz.app.data import AppData
-from ttviz.app.state import AppState, Execute, Replay, SceneKey, ViewName
+from ttviz.app.state import AppState, Execute, OpenRecording, PlayStep, Replay, SceneKey, ViewName
 
 if TYPE_CHECKING:
+    from ttviz.app.failures import FailedAttempt
     from ttviz.library import Library, LibraryEntry
 
 METHOD_BY_LABEL = {label: method for method, label in scene.WARP_LABELS.items()}
 NEAREST = "nearest derived entry"
 NONE_LEFT = "(none)"
 SCENE_TASK, SCENE_SEED = "task set", "fresh state (seed)"
-VIEWS: dict[str, ViewName] = {"registration": "registration", "rollout": "rollout"}  # label -> view
+VIEWS: dict[str, ViewName] = {"registration": "registration", "rollout": "rollout", "failure step": "step"}
+VIEW_LABELS = {view: label for label, view in VIEWS.items()}
+ANY = "(any)"
 
 
 @dataclass(frozen=True)
@@ -31,11 +35,30 @@ class Gui:
     status: viser.GuiMarkdownHandle
     error: viser.GuiMarkdownHandle
     view: viser.GuiDropdownHandle[str]
+    legend: viser.GuiHtmlHandle
     chain: viser.GuiMarkdownHandle
     derived: viser.GuiDropdownHandle[str]
     cost: viser.GuiMarkdownHandle
     frame: viser.GuiSliderHandle[int]
     verdict: viser.GuiMarkdownHandle
+    jump: viser.GuiDropdownHandle[str]
+    events: viser.GuiMarkdownHandle
+    outcome: viser.GuiMarkdownHandle
+    diagram: viser.GuiImageHandle
+    failures_count: viser.GuiMarkdownHandle
+    attempt: viser.GuiDropdownHandle[str]
+    step: viser.GuiSliderHandle[int]
+    step_info: viser.GuiMarkdownHandle
+    recording: viser.GuiMarkdownHandle
+
+
+def attempt_label(index: int, attempt: FailedAttempt) -> str:
+    return f"#{index} · {attempt.label}"
+
+
+def attempt_index(label: str) -> int | None:
+    """The failure index of an `attempt_label`, None for the placeholder."""
+    return int(label[1:].split(" ", 1)[0]) if label.startswith("#") else None
 
 
 def entry_label(library: Library, entry: LibraryEntry) -> str:
@@ -47,6 +70,29 @@ def entry_label(library: Library, entry: LibraryEntry) -> str:
     return f"{entry.id} · step {entry.step} · {kind}"
 
 
+def legend_html(view: ViewName) -> str:
+    """What each colour of `view` means, as swatches."""
+    if view == "registration":
+        items = [
+            (scene.DEMO_RGB, "demonstration cloud"),
+            (scene.TEST_RGB, "test cloud"),
+            (scene.WARPED_RGB, "warped demonstration"),
+            (scene.CORR_RGB, "correspondences"),
+        ]
+        grid = "warped grid: grey where rigid, red where the warp stretches or bends"
+    else:
+        items = [(scene.ROPE_RGB, "rope")]
+        grid = "marks: the current event"
+    items += [(scene.GRIPPER_RGB[g], f"{g} gripper") for g in ("left", "right")]
+    items += [(scene.EVENT_RGB[k], k) for k in ("grasp", "release", "misgrasp", "slip")]
+    swatches = "".join(
+        f'<span style="white-space:nowrap;margin-right:8px"><span style="display:inline-block;width:10px;'
+        f'height:10px;background:rgb{rgb};margin-right:3px"></span>{text}</span> '
+        for rgb, text in items
+    )
+    return f'<div style="font-size:0.8em;line-height:1.5;padding:0 0.5em">{swatches}<br>{grid}</div>'
+
+
 def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
     """Add every control to `server`'s panel; callbacks write to `st` only."""
     g = server.gui
@@ -54,6 +100,9 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
     error = g.add_markdown("")
     view = g.add_dropdown("View", tuple(VIEWS), initial_value="registration")
     view.on_update(lambda _: st.select("view", view=VIEWS[view.value]))
+    camera = g.add_dropdown("Camera", scene.CAMERA_PRESETS, initial_value="top")
+    camera.on_update(lambda _: st.select("camera", camera=scene.CAMERA_PRESETS[camera.options.index(camera.value)]))
+    legend = g.add_html(legend_html("registration"))
 
     with g.add_folder("Scene"):
         library = data.library
@@ -120,18 +169,107 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
                     st.playing = False
                     st.set_frame(int(frame.value))
 
+        speed = g.add_slider("Speed", 0.1, 4.0, 0.1, 1.0, hint="playback speed, × simulated time")
+
+        @speed.on_update
+        def _(_: object) -> None:
+            with st.lock:
+                st.speed = float(speed.value)
+
         verdict = g.add_markdown("no rollout yet")
+        jump = g.add_dropdown("Jump to event", ("(no events)",), hint="grasp, release, slip, misgrasp, fault")
+
+        @jump.on_update
+        def _(event: viser.GuiEvent[viser.GuiDropdownHandle[str]]) -> None:
+            if event.client is None:
+                return
+            with st.lock:
+                rollout = st.rollout
+                if rollout is None or jump.value not in jump.options or not rollout.events:
+                    return
+                ev = rollout.events[list(jump.options).index(jump.value)]
+                st.playing = False
+                st.set_frame(scene.frame_at_time(rollout.times, float(ev.time)))
+
+        events = g.add_markdown("")
+        outcome = g.add_markdown("")
+        diagram = g.add_image(np.full((8, 8, 3), 255, np.uint8), label="crossing diagram", visible=False)
 
     with g.add_folder("Failed transfers", visible=data.run is not None):
-        failure_ids = {f"#{i} · {a.label}": i for i, a in enumerate(data.failures)}
-        labels_f = tuple(failure_ids) or (NONE_LEFT,)
-        failures = g.add_dropdown("Attempt", labels_f, initial_value=labels_f[0])
-        replay = g.add_button("Replay attempt", disabled=not failure_ids)
+        found = data.failures
+        failures_count = g.add_markdown("")
+        filters = {
+            "cause": ("Cause", sorted({f.cause for f in found})),
+            "variant": ("Variant", sorted({f.record.variant for f in found})),
+            "snapshot": ("Snapshot", sorted({f.snapshot_label for f in found})),
+            "set": ("Set", sorted({f.set_label for f in found})),
+        }
+        for field_name, (label, values) in filters.items():
+            dropdown = g.add_dropdown(label, (ANY, *values), initial_value=ANY)
+
+            def on_filter(_: object, name: str = field_name, d: viser.GuiDropdownHandle[str] = dropdown) -> None:
+                st.set_filter(**{name: None if d.value == ANY else d.value})
+
+            dropdown.on_update(on_filter)
+        attempt = g.add_dropdown("Attempt", (NONE_LEFT,), initial_value=NONE_LEFT)
+
+        @attempt.on_update
+        def _(_: object) -> None:
+            index = attempt_index(attempt.value)
+            if index is not None:
+                st.select("attempt", attempt=index, step=0)
+
+        replay = g.add_button("Replay attempt", disabled=not found, hint="re-run it exactly and play it whole")
 
         @replay.on_click
         def _(_: object) -> None:
-            index = failure_ids.get(failures.value)
-            if index is not None:
-                st.request(Replay(index))
+            if st.selection.attempt is not None:
+                st.request(Replay(st.selection.attempt))
 
-    return Gui(status, error, view, chain, derived, cost, frame, verdict)
+        step = g.add_slider("Step", 0, 1, 1, 0, disabled=True)
+
+        @step.on_update
+        def _(event: viser.GuiEvent[viser.GuiSliderHandle[int]]) -> None:
+            if event.client is not None:
+                st.select("step", step=int(step.value))
+
+        show_step = g.add_button("Show step registration", disabled=not found, hint="the step as the attempt saw it")
+        show_step.on_click(lambda _: st.select("show step", view="step"))
+        play_step = g.add_button("Play step beside demonstration", disabled=not found)
+
+        @play_step.on_click
+        def _(_: object) -> None:
+            sel = st.selection
+            if sel.attempt is not None:
+                st.request(PlayStep(sel.attempt, sel.step))
+
+        step_info = g.add_markdown("")
+        open_rrd = g.add_button("Open in Rerun", disabled=not found, hint="the attempt's .rrd in the Rerun viewer")
+
+        @open_rrd.on_click
+        def _(_: object) -> None:
+            if st.selection.attempt is not None:
+                st.request(OpenRecording(st.selection.attempt))
+
+        recording = g.add_markdown("")
+
+    return Gui(
+        status,
+        error,
+        view,
+        legend,
+        chain,
+        derived,
+        cost,
+        frame,
+        verdict,
+        jump,
+        events,
+        outcome,
+        diagram,
+        failures_count,
+        attempt,
+        step,
+        step_info,
+        recording,
+    )

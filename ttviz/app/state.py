@@ -13,13 +13,14 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal
 
 from ttviz.app.compute import Quality, SceneKey
-from ttviz.app.scene import WarpMethod
+from ttviz.app.scene import CameraPreset, WarpMethod
 
 if TYPE_CHECKING:
     from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.app.failures import AttemptReplay
     from ttviz.library import Library, LibraryEntry
 
-ViewName = Literal["registration", "rollout"]
+ViewName = Literal["registration", "rollout", "step"]  # step: a failed attempt's step as the attempt saw it
 
 
 # ------------------------------------------------------------------------------------------- cache / job keys
@@ -76,13 +77,28 @@ class DownloadJob:
 
 @dataclass(frozen=True)
 class ReplayJob:
-    """Replay failed attempt `index` of the run exactly."""
+    """Replay failed attempt `index` of the run exactly (once: the replay is cached)."""
 
     index: int
-    started: float
 
 
-JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob | DownloadJob
+@dataclass(frozen=True)
+class StepViewJob:
+    """The registration of step `step` of replayed failed attempt `index`, as the attempt saw it."""
+
+    index: int
+    step: int
+
+
+@dataclass(frozen=True)
+class DemoJob:
+    """The demonstration's own execution of the entry chosen at step `step` of failed attempt `index`."""
+
+    index: int
+    step: int
+
+
+JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob | StepViewJob | DemoJob | DownloadJob
 
 
 @dataclass(frozen=True)
@@ -101,7 +117,22 @@ class Execute:
 
 @dataclass(frozen=True)
 class Replay:
-    """Replay failed attempt `index` of the run."""
+    """Replay failed attempt `index` of the run and play it whole."""
+
+    index: int
+
+
+@dataclass(frozen=True)
+class PlayStep:
+    """Play step `step` of failed attempt `index` beside the demonstration's own execution of its chosen entry."""
+
+    index: int
+    step: int
+
+
+@dataclass(frozen=True)
+class OpenRecording:
+    """Open the Rerun recording of failed attempt `index` in the Rerun viewer."""
 
     index: int
 
@@ -113,7 +144,7 @@ class Download:
     send: Callable[[str, bytes], None]
 
 
-Request = Execute | Replay | Download
+Request = Execute | Replay | PlayStep | OpenRecording | Download
 
 
 @dataclass(frozen=True)
@@ -123,6 +154,16 @@ class ScanFile:
     name: str
     data: bytes
     units: Literal["m", "mm"] = "m"
+
+
+@dataclass(frozen=True)
+class FailureFilter:
+    """Which failed attempts are listed; None: any."""
+
+    cause: str | None = None
+    variant: str | None = None
+    snapshot: str | None = None
+    set: str | None = None
 
 
 # ------------------------------------------------------------------------------------------- the state
@@ -138,6 +179,9 @@ class Selection:
     show_corr: bool = True
     corr_threshold: float = 0.2
     view: ViewName = "registration"
+    camera: CameraPreset = "top"
+    attempt: int | None = None  # the failed attempt picked (index into the run's failures)
+    step: int = 0  # its step shown by the step view
 
 
 @dataclass(frozen=True)
@@ -169,6 +213,11 @@ class AppState:
     pending: set[JobKey] = field(default_factory=set)
     failed: dict[JobKey, str] = field(default_factory=dict)
     requests: list[Request] = field(default_factory=list)
+    # Failed attempts: the list's filter, and what their replays computed.
+    failure_filter: FailureFilter = field(default_factory=FailureFilter)
+    replays: dict[int, AttemptReplay] = field(default_factory=dict)
+    step_views: dict[StepViewJob, WarpView] = field(default_factory=dict)
+    demos: dict[DemoJob, Rollout] = field(default_factory=dict)
     # Rollout playback.
     rollout: Rollout | None = None
     rollout_version: int = 0
@@ -194,6 +243,10 @@ class AppState:
             self.changed_at = time.perf_counter()
             self.changed_what = what
 
+    def set_filter(self, **changes: str | None) -> None:
+        with self.lock:
+            self.failure_filter = replace(self.failure_filter, **changes)  # type: ignore[arg-type]
+
     def snapshot(self) -> tuple[Selection, int]:
         with self.lock:
             return self.selection, self.version
@@ -205,7 +258,7 @@ class AppState:
             return ("scan", len(self.scans) - 1)
 
     def request(self, request: Request) -> None:
-        """Ask the loop for work that is more than a selection change (execute, replay, download)."""
+        """Ask the loop for work that is more than a selection change (execute, replay, download, ...)."""
         with self.lock:
             self.requests.append(request)
 
