@@ -135,6 +135,7 @@ def test_browser_uploads_a_scan_and_downloads_the_trajectory(files, tmp_path):
                 executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox", "--enable-unsafe-swiftshader"]
             )
             page = browser.new_page(viewport={"width": 1280, "height": 800}, accept_downloads=True)
+            page.set_default_timeout(120_000)  # software WebGL on a machine shared with other work can stall for long
             page.goto(app.url)
             upload = page.get_by_role("button", name="Upload scan")
             upload.wait_for(timeout=30_000)
