@@ -102,7 +102,7 @@ def main(config: TransferConfig) -> int:
         extra = f" ({sim.sim_error})" if sim.sim_error else ""
         print(
             f"simulated on a rope fitted to the cloud ({len(outcome.fit.order)} of {len(cloud.points)} points "
-            f"ordered): {sim.status}, {verdict}{extra}"
+            f"ordered): {sim.status}, {verdict}, {sim.slips} grasp slip(s){extra}"
         )
     out = default_out(config.cloud) if config.out is None else config.out
     save_trajectory_file(out, doc)
