@@ -328,9 +328,16 @@ def test_recorder_reuses_one_stream_per_unit_and_files_stay_separate(tmp_path):
     for i in (0, 5):
         reader = RrdReader(str(tmp_path / f"a{i}.rrd"))
         assert [r.recording_id for r in reader.recordings()] == ["unit"]
-        entities = {c.entity_path for c in reader.stream().to_chunks()}
-        assert f"/a{i:04d}/verdict" in entities
-        assert not any(e.startswith("/a") and not e.startswith(f"/a{i:04d}") for e in entities)
+        texts = [
+            str(text)
+            for c in reader.stream().to_chunks()
+            if c.entity_path == "/events"
+            for name, column in zip(c.to_record_batch().schema.names, c.to_record_batch().columns, strict=True)
+            if name.endswith(":text")
+            for text in column.to_pylist()
+            if isinstance(text, list) and text and isinstance(text[0], str)
+        ]
+        assert texts and all(f"a{i:04d}" in t for t in texts), texts  # this attempt's events, none of another's
 
 
 def test_bench_memory_sizes_its_run_to_the_attempts_asked():

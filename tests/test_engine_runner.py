@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -84,7 +85,9 @@ def test_results_do_not_depend_on_worker_count_and_outputs_exist(reference_run, 
     added = sum(sum(s["status"] == "ok" for s in t["steps"]) for t in train if t["success"])
     assert len(snap) == len(load_library(LIBRARY)) + added
     rrds = sorted(map(str, (out / "rrd").rglob("*.rrd")))
-    assert len(rrds) == 4
+    attempt_rrds = [p for p in rrds if re.fullmatch(r"[ae]\d{4}", Path(p).stem)]
+    assert len(attempt_rrds) == 4  # one per attempt, and one per unit beside its attempts' directory
+    assert sorted(set(rrds) - set(attempt_rrds)) == sorted({str(Path(p).parent) + ".rrd" for p in attempt_rrds})
     rerun = Path(sys.executable).with_name("rerun")
     proc = subprocess.run([str(rerun), "rrd", "verify", *rrds], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr

@@ -63,6 +63,30 @@ def blueprint(*, timeline: str) -> rrb.Blueprint:
     )
 
 
+class _Blueprints:
+    """The layouts as fresh default-blueprint storage for each saved file, from one blueprint stream per timeline.
+
+    `RecordingStream.save(default_blueprint=...)` builds a new blueprint stream on every call, and rerun-sdk 0.41
+    never releases a dropped stream's threads (2 per save, measured); these streams are made once and reused.
+    """
+
+    def __init__(self) -> None:
+        self._streams: dict[str, rr.RecordingStream] = {}
+
+    def save(self, rec: rr.RecordingStream, path: Path, *, timeline: str) -> None:
+        """Start writing `rec` to `path` with the layout for `timeline` as its default blueprint."""
+        stream = self._streams.get(timeline)
+        if stream is None:
+            native = rr.bindings.new_blueprint(
+                application_id=APP_ID, make_default=False, make_thread_default=False, default_enabled=True
+            )
+            stream = self._streams[timeline] = rr.RecordingStream._from_native(native)
+        memory = stream.memory_recording()
+        stream.set_time("blueprint", sequence=0)
+        blueprint(timeline=timeline)._log_to_stream(stream)
+        rr.bindings.save(path=str(path), default_blueprint=memory.storage, recording=rec.to_native(), write_footer=True)
+
+
 def unit_recording_path(attempt_path: str | os.PathLike[str]) -> Path:
     """Where the unit recording of an attempt's `.rrd` is: `rrd/<unit>/<attempt>.rrd` -> `rrd/<unit>.rrd`."""
     return Path(attempt_path).parent.with_suffix(".rrd")
@@ -172,6 +196,7 @@ class AttemptRecorder:
         self.units = units
         self._streams: dict[str, rr.RecordingStream] = {}
         self._units: dict[Path, tuple[rr.RecordingStream, list[float]]] = {}
+        self._blueprints = _Blueprints()
 
     def write(
         self,
@@ -191,7 +216,7 @@ class AttemptRecorder:
         if rec is None:
             rec = self._streams[recording_id] = new_recording(recording_id)
         try:
-            rec.save(tmp, default_blueprint=blueprint(timeline="sim_time"))
+            self._blueprints.save(rec, tmp, timeline="sim_time")
             rec.reset_time()  # a reused stream still holds the previous attempt's times
             _log_table(rec)
             log_attempt(rec, record, entry_cloud=entry_cloud, running_success_rate=running_success_rate)
@@ -215,7 +240,7 @@ class AttemptRecorder:
         unit = self._units.get(unit_path)
         if unit is None:
             unit_rec = new_recording(recording_id)
-            unit_rec.save(unit_path, default_blueprint=blueprint(timeline="set_time"))
+            self._blueprints.save(unit_rec, unit_path, timeline="set_time")
             _log_table(unit_rec)
             unit = self._units[unit_path] = (unit_rec, [0.0])
         unit_rec, unit_time = unit

@@ -382,6 +382,7 @@ class _Driver:
                     raise RuntimeError(f"work unit {task_id} failed in a worker:\n{body}")
         finally:
             self.writer.close()
+            self.recorder.close()  # the unit recordings' footers
             self.bar.close()
 
     def finish(self) -> dict[str, Any]:
