@@ -12,7 +12,7 @@ between what the expert needs and what tears the rope. With the limit off, the e
 `ttviz demos generate --seed 0` pulled at most 2.6 to 9.0 N (peak per demonstration, while tightening; median
 pull about 0.1 N) and still tied; a slow two-handed pull apart of this rope reached 5.8 N at an edge stretch of 1.05
 and tore it (stretch 1.3) at about 12 N; a lifted rope pulls about 0.2 N. With 4 N the expert tied 36 of 36
-candidates of the shipped library, slips taking over the end of its tightening pull.
+candidates of the shipped library; of its first 8, 7 slipped (2 to 4 slip events each) and all tied.
 """
 
 from __future__ import annotations
