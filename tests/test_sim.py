@@ -276,6 +276,21 @@ def test_mujoco_reset_is_detected_as_fault(world: RopeWorld) -> None:
     assert np.array_equal(world.rope_nodes(), nodes)  # restored to the state settle() started from
 
 
+def test_open_gripper_waypoints_outside_the_workspace_are_clamped(world: RopeWorld) -> None:
+    """An open gripper holding nothing cannot touch the rope: a far waypoint it only passes is brought into reach;
+    one where it closes, or moves holding the rope, is an invalid trajectory."""
+    e = world.rope_nodes()[0]
+    far = [3.0, -2.0, 1.5]
+    hi = world.config.table_size[0] / 2 + world.config.workspace_margin
+    ok = world.execute(Trajectory(GripperTrajectory(poses([far, e]), np.ones(2)), parked(world, "right", 2)))
+    assert ok.status == "ok" and world.gripper_poses()["left"][:3, 3] == pytest.approx(e)
+    passing = world.execute(Trajectory(GripperTrajectory(poses([far]), np.ones(1)), parked(world, "right", 1)))
+    assert passing.status == "ok" and world.gripper_poses()["left"][0, 3] == pytest.approx(hi)
+    for opening in ([1.0, 0.0], [0.0, 0.0], [0.0, 1.0]):  # closes there; closed on the way there (twice)
+        with pytest.raises(InvalidInputError, match=r"left\.T_world_tool\[1\].*outside the workspace"):
+            world.execute(Trajectory(GripperTrajectory(poses([e, far]), np.array(opening)), parked(world, "right", 2)))
+
+
 def pull_apart(world: RopeWorld, *, apart: float = 0.1) -> Trajectory:
     """Grasp vertices 3 and V-4 from above, lift 2 cm, then move each gripper `apart` outwards along the rope's
     end-to-end axis at 0.2 m/s: the span between them would stretch ~1.7x, far past max_stretch."""
@@ -365,7 +380,7 @@ def test_bad_inputs_rejected(world: RopeWorld) -> None:
             world.reset(nodes)
     far = poses([[0.0, 0.0, 0.05], [3.0, 0.0, 0.05]])
     with pytest.raises(InvalidInputError, match=r"trajectory\.left\.T_world_tool\[1\].*workspace"):
-        world.execute(Trajectory(GripperTrajectory(far, np.ones(2)), parked(world, "right", 2)))
+        world.execute(Trajectory(GripperTrajectory(far, np.array([1.0, 0.0])), parked(world, "right", 2)))
     with pytest.raises(InvalidInputError, match="T_world_tool"):
         sheared = poses([[0.0, 0.0, 0.05]])
         sheared[0, 0, 1] = 0.3

@@ -41,6 +41,7 @@ _LOG = logging.getLogger(__name__)
 if mujoco.get_mju_user_warning() is None:
     mujoco.set_mju_user_warning(lambda msg: _LOG.debug("MuJoCo warning: %s", msg))
 
+_EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)  # an int: comparing an array with the enum is 200x slower
 _R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool +z pointing down, fingers opening along world x
 
 
@@ -322,13 +323,14 @@ class RopeWorld:
         `sliding`: gripper -> (index in slips, direction)).
         """
         m, d = self.model, self.data
-        equality = d.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+        equality = d.efc_type == _EQUALITY
         last = self.config.n_vertices - 2
         for g in GRIPPERS:
             i = self._held[g]
             if i < 0:
                 continue
-            rows = equality & np.isin(d.efc_id, self._eq[g])
+            e0, e1 = self._eq[g]
+            rows = equality & ((d.efc_id == e0) | (d.efc_id == e1))
             force = d.efc_force[rows].reshape(-1, 3).sum(axis=0)  # connect rows: x, y, z per equality
             pull = float(np.linalg.norm(force))
             if pull <= self.config.grip_force_limit:
@@ -385,20 +387,30 @@ class RopeWorld:
         return None
 
     # ---------------------------------------------------------------------------------------------- execution
-    def _check_trajectory(self, trajectory: Trajectory) -> None:
+    def _reachable_positions(self, trajectory: Trajectory) -> dict[str, np.ndarray]:
+        """(T, 3) tool positions per gripper, inside the workspace. A waypoint an open gripper moves to holding
+        nothing (open there and at the waypoint before) is clamped into it: such a move cannot touch the rope, so
+        only reach matters (a warp extrapolates far from the rope, e.g. the idle gripper's parking pose). Any other
+        waypoint outside the workspace raises InvalidInputError."""
         if not isinstance(trajectory, Trajectory):
             raise InvalidInputError(
                 f"trajectory: expected a ttviz.trajectory.Trajectory, got {type(trajectory).__name__}"
             )
+        out = {}
         for g in GRIPPERS:
-            p = trajectory.gripper(g).positions
-            bad = np.flatnonzero(np.any((p < self._ws_lo) | (p > self._ws_hi), axis=1))
+            p, opening = trajectory.gripper(g).positions, trajectory.gripper(g).opening
+            is_open = opening >= CLOSED_BELOW
+            open_before = np.concatenate([[self._held[g] < 0 and self._opening[g] >= CLOSED_BELOW], is_open[:-1]])
+            outside = np.any((p < self._ws_lo) | (p > self._ws_hi), axis=1)
+            bad = np.flatnonzero(outside & ~(is_open & open_before))
             if bad.size:
                 k = int(bad[0])
                 raise InvalidInputError(
                     f"trajectory.{g}.T_world_tool[{k}]: position {np.round(p[k], 3).tolist()} is outside the "
                     f"workspace {np.round(self._ws_lo, 3).tolist()} .. {np.round(self._ws_hi, 3).tolist()}"
                 )
+            out[g] = np.clip(p, self._ws_lo, self._ws_hi)
+        return out
 
     def execute(self, trajectory: Trajectory, *, record_fps: float | None = None) -> ExecutionResult:
         """Drive both grippers through the waypoints; close/open on arrival where the opening crosses 0.5.
@@ -406,12 +418,13 @@ class RopeWorld:
         The move into waypoint t lasts max(distance / v_t, rotation angle / w) for the farther-moving gripper,
         v_t = min(max_speed, trajectory.speed[t]) and w = max_angular_speed; the first move starts from the
         grippers' current poses. A move that starts with neither gripper holding the rope runs at free_speed and
-        free_angular_speed instead: the grippers have no contacts, so it cannot disturb the rope. Every
+        free_angular_speed instead: the grippers have no contacts, so it cannot disturb the rope. Waypoints outside
+        the workspace: see `_reachable_positions`. Every
         fault_check_steps physics steps of the world's clock the rope is checked for faults and over-pulled holds
         slide (`_slide`).
         record_fps: also return `Frames` sampled at that rate.
         """
-        self._check_trajectory(trajectory)
+        positions = self._reachable_positions(trajectory)
         if record_fps is not None and not (0 < record_fps < math.inf):
             raise InvalidInputError(f"record_fps: expected a positive frame rate or None, got {record_fps}")
         c, m, d = self.config, self.model, self.data
@@ -422,7 +435,7 @@ class RopeWorld:
         speed = np.full(n_way, c.max_speed) if trajectory.speed is None else np.minimum(trajectory.speed, c.max_speed)
         targets = {
             g: (
-                trajectory.gripper(g).positions,
+                positions[g],
                 trajectory.gripper(g).T_world_tool[:, :3, :3],
                 _mat_to_quat(trajectory.gripper(g).T_world_tool[:, :3, :3]),
                 trajectory.gripper(g).opening,
