@@ -33,7 +33,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-REPO_ASSETS = Path(__file__).resolve().parents[2] / "assets"
 # Candidate derived entries per perturbed pair (task states of the same rope).
 _SIBLINGS = 8
 
@@ -42,10 +41,10 @@ _SIBLINGS = 8
 class BenchCorrespondenceConfig:
     """Pairs, observation seed and the optional selection measurement of `ttviz bench correspondence`."""
 
-    library: Path = REPO_ASSETS / "demos" / "default"
-    """Demonstration library (entries carry their rope nodes)."""
-    tasks: Path = REPO_ASSETS / "tasks" / "eval.npz"
-    """Settled task states (perturbed from the library's demonstrations)."""
+    library: Path | None = None
+    """Demonstration library (entries carry their rope nodes; default: the shipped demos/default)."""
+    tasks: Path | None = None
+    """Settled task states (perturbed from the library's demonstrations; default: the shipped tasks/eval.*)."""
     n_tasks: int = 30
     """Task states used (the first n_tasks): the perturbed pairs and the step-0 pairs."""
     n_entries: int = 36
@@ -247,10 +246,11 @@ def build_pairs(config: BenchCorrespondenceConfig):
     from ttviz.sim.config import RopeConfig
     from ttviz.tasks import load_tasks
 
-    library = load_library(config.library)
-    tasks = load_tasks(config.tasks)
+    library_path, tasks_path = _inputs(config)
+    library = load_library(library_path)
+    tasks = load_tasks(tasks_path)
     if not 1 <= config.n_tasks <= len(tasks):
-        raise InvalidInputError(f"n_tasks: expected 1..{len(tasks)} (tasks in {config.tasks}), got {config.n_tasks}")
+        raise InvalidInputError(f"n_tasks: expected 1..{len(tasks)} (tasks in {tasks_path}), got {config.n_tasks}")
     rope = RopeConfig(**library.meta["rope_config"]) if "rope_config" in library.meta else RopeConfig()
     rngs = np.random.default_rng(config.seed).spawn(config.n_tasks)
     test_nodes = [tasks.initial_nodes[i] for i in range(config.n_tasks)]
@@ -289,6 +289,14 @@ def build_pairs(config: BenchCorrespondenceConfig):
     return pairs, library
 
 
+def _inputs(config: BenchCorrespondenceConfig) -> tuple[Path, Path]:
+    """(library directory, task-set file): the given ones, else the shipped ones."""
+    from ttviz import assets
+
+    library = config.library if config.library is not None else assets.default_library()
+    return library, config.tasks if config.tasks is not None else assets.default_eval_tasks()
+
+
 def main(config: BenchCorrespondenceConfig) -> int:
     import json
     import os
@@ -311,10 +319,11 @@ def main(config: BenchCorrespondenceConfig) -> int:
         for group in ("step0", "step1", "step2"):
             tests = [p for p in pairs if p.group == group][: config.selection_tests]
             selection[group] = _selection(library, tests)
+    library_path, tasks_path = _inputs(config)
     result = {
         "benchmark": "correspondence",
-        "library": str(config.library),
-        "tasks": str(config.tasks),
+        "library": str(library_path),
+        "tasks": str(tasks_path),
         "n_tasks": config.n_tasks,
         "n_entries": config.n_entries,
         "seed": config.seed,

@@ -8,6 +8,9 @@ counts. Wall-clock timings live under the one top-level "timing" field so that c
 exactly that field. Large arrays needed only in memory (observed clouds, node states, exact correspondences,
 recorded frames) travel in `payload`, which is never serialised.
 
+One module on purpose (≈ 430 lines): the record types and their JSON form, written and validated field by field,
+change together; splitting them would put every field in two places.
+
 Record version 2 (grasps that slip): version 1 files (from before slipping grasps changed the physics, with faults
 and invalid transfers both under "sim_error") are rejected with a message naming both versions.
 """
