@@ -11,7 +11,6 @@ every step chose the same entry with the same outcome.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
     from ttviz.app.compute import Rollout, TestScene
@@ -110,80 +109,16 @@ def filter_failures(
     )
 
 
-@dataclass(frozen=True)
-class RecordsRead:
-    """A results.jsonl read leniently: (record, JSON) by key, and one message per line skipped (line numbered)."""
-
-    records: dict[str, tuple[AttemptRecord, dict[str, Any]]]
-    skipped: tuple[str, ...]
-
-
-def read_records(path: Path) -> RecordsRead:
-    """Records of a results.jsonl by key, without modifying the file; a malformed line is skipped (and named)."""
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        return RecordsRead({}, ())
-    except OSError as exc:
-        raise FileFormatError(f"{path}: cannot read results ({exc.strerror or exc})") from exc
-    lines = data.decode("utf-8", errors="replace").split("\n")
-    lines.pop()  # "" after the last newline, or an interrupted append: the run resumes from before it
-    out: dict[str, tuple[AttemptRecord, dict[str, Any]]] = {}
-    skipped: list[str] = []
-    for n, line in enumerate(lines, start=1):
-        where = f"{path}: line {n}"
-        try:
-            record, obj = parse_record(line, where)
-            if record.key in out:
-                raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
-        except FileFormatError as exc:
-            skipped.append(str(exc))
-            continue
-        out[record.key] = (record, obj)
-    return RecordsRead(out, tuple(skipped))
-
-
-def parse_record(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
-    """One results.jsonl line as an `AttemptRecord` and its JSON; FileFormatError naming `where` if it is not."""
-    from ttviz.engine.records import AttemptRecord, check_record_key
-
-    try:
-        obj = json.loads(line)
-    except ValueError as exc:
-        raise FileFormatError(f"{where}: not valid JSON ({exc})") from exc
-    record = AttemptRecord.from_json(obj, where)
-    try:
-        check_record_key(record)
-    except InvalidInputError as exc:
-        raise FileFormatError(f"{where}: {exc}") from exc
-    return record, obj
-
-
 def load_run(run_dir: Path, *, library_path: Path, tasks_dir: Path) -> RunContext:
-    """Open a run directory; `library_path` and `tasks_dir` are the base inputs the run was started with."""
-    from ttviz.engine.context import RunReader
-    from ttviz.engine.rundir import INPUTS, RunDir, slim
+    """Open a run directory; `library_path` and `tasks_dir` are the base inputs the run was started with. A
+    malformed line is skipped and named (`RunContext.skipped`), never fatal: the app shows the rest."""
+    from ttviz.engine.context import open_run
+    from ttviz.engine.rundir import iter_records
 
-    run = RunDir(Path(run_dir).resolve())
-    config = _json_object(run.config, "config")
-    inputs = _json_object(run.root / INPUTS, "inputs") if (run.root / INPUTS).exists() else {}
-    read = read_records(run.results)
-    results = {key: slim(obj) for key, (_, obj) in read.records.items()}
-    reader = RunReader(run, config, inputs, results, Path(library_path), Path(tasks_dir))
-    failed = sorted((r for r, _ in read.records.values() if not r.success), key=lambda r: r.key)
-    return RunContext(reader, tuple(FailedAttempt(r.key, failure_kind(r), r) for r in failed), read.skipped)
-
-
-def _json_object(path: Path, what: str) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise FileFormatError(f"{path}: cannot read the run's {what} ({exc.strerror or exc})") from exc
-    except ValueError as exc:
-        raise FileFormatError(f"{path}: not valid JSON ({exc})") from exc
-    if not isinstance(data, dict):
-        raise FileFormatError(f"{path}: expected a JSON object")
-    return data
+    skipped: list[str] = []
+    reader = open_run(run_dir, library_path=library_path, tasks_dir=tasks_dir, skip=lambda e: skipped.append(str(e)))
+    failed = sorted((r for r, _ in iter_records(reader.run, skip=lambda e: None) if not r.success), key=lambda r: r.key)
+    return RunContext(reader, tuple(FailedAttempt(r.key, failure_kind(r), r) for r in failed), tuple(skipped))
 
 
 @dataclass(frozen=True)

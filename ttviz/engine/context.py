@@ -54,8 +54,15 @@ class RunReader:
         return resolved
 
 
-def open_run(run_dir: str | Path, *, library_path: Path | None = None, tasks_dir: Path | None = None) -> RunReader:
-    """Open `run_dir` read-only. library_path, tasks_dir: the base inputs (default: those in inputs.json)."""
+def open_run(
+    run_dir: str | Path,
+    *,
+    library_path: Path | None = None,
+    tasks_dir: Path | None = None,
+    skip: Callable[[FileFormatError], None] | None = None,
+) -> RunReader:
+    """Open `run_dir` read-only. library_path, tasks_dir: the base inputs (default: those in inputs.json). skip:
+    called for each malformed results line, which is then left out (default: an error)."""
     run = RunDir(Path(run_dir).resolve())
     config = read_json_object(run.config, "the run's config").obj
     inputs = read_json_object(run.root / INPUTS, "the run's inputs").obj if (run.root / INPUTS).exists() else {}
@@ -65,7 +72,7 @@ def open_run(run_dir: str | Path, *, library_path: Path | None = None, tasks_dir
         if given is None and not isinstance(recorded, str):
             raise FileFormatError(f"{run.root / INPUTS}: field {name!r}: missing; name the run's base inputs")
         base[name] = Path(given if given is not None else recorded)
-    results = {record.key: slim(obj) for record, obj in iter_records(run)}
+    results = {record.key: slim(obj) for record, obj in iter_records(run, skip=skip)}
     return RunReader(run, config, inputs, results, base["library"], base["tasks_dir"])
 
 

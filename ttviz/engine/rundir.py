@@ -19,7 +19,7 @@ import json
 import os
 import sys
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -175,9 +175,12 @@ def _parse_line(line: str, where: str) -> tuple[AttemptRecord, dict[str, Any]]:
     return record, obj
 
 
-def iter_records(run: RunDir) -> Iterator[tuple[AttemptRecord, dict[str, Any]]]:
+def iter_records(
+    run: RunDir, *, skip: Callable[[FileFormatError], None] | None = None
+) -> Iterator[tuple[AttemptRecord, dict[str, Any]]]:
     """Completed attempts (record and its JSON) in file order, streamed and read-only: every line validated, a
-    duplicate key is an error, a trailing unterminated line (an interrupted append) is skipped."""
+    duplicate key is an error, a trailing unterminated line (an interrupted append) is left out. skip: called with
+    the error of each malformed or duplicate line, which is then passed over (default: the error is raised)."""
     path = run.results
     if not path.exists():
         return
@@ -187,9 +190,15 @@ def iter_records(run: RunDir) -> Iterator[tuple[AttemptRecord, dict[str, Any]]]:
             if not line.endswith("\n"):  # only the last line can lack its newline
                 return
             where = f"{path}: line {n}"
-            record, obj = _parse_line(line, where)
-            if record.key in seen:
-                raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
+            try:
+                record, obj = _parse_line(line, where)
+                if record.key in seen:
+                    raise FileFormatError(f"{where}: duplicate attempt {record.key!r}")
+            except FileFormatError as exc:
+                if skip is None:
+                    raise
+                skip(exc)
+                continue
             seen.add(record.key)
             yield record, obj
 
