@@ -77,7 +77,7 @@ def test_wheel_installed_outside_the_repository_finds_its_assets(tmp_path: Path)
     def run(program: Path, *args: str) -> str:
         """stdout of `program args` run from outside the repository, with no path to the source."""
         proc = subprocess.run(
-            [str(program), *args], cwd=elsewhere, env=_clean_env(), capture_output=True, text=True, timeout=300
+            [str(program), *args], cwd=elsewhere, env=_clean_env(), capture_output=True, text=True, timeout=900
         )
         assert proc.returncode == 0, proc.stderr
         return proc.stdout
@@ -89,7 +89,8 @@ def test_wheel_installed_outside_the_repository_finds_its_assets(tmp_path: Path)
     report = json.loads(run(ttviz, "bench", "sim", "--drag-time", "0.05", "--repeats", "1", "--processes", "1"))
     assert report["bench"] == "sim" and report["parallel"]["processes"] == 1
     # The app loads the shipped library and tasks, serves, selects and plays a rollout, and exits.
-    assert json.loads(run(ttviz, "bench", "app", "--port", "18731"))["bench"] == "app"
+    # (first fits compile the registration kernels: generous waits for a loaded machine, not a speed check)
+    assert json.loads(run(ttviz, "bench", "app", "--port", "18731", "--timeout-s", "600"))["bench"] == "app"
 
 
 def test_environment_variable_overrides_the_lookup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
