@@ -161,6 +161,14 @@ def test_library_nodes_give_the_exact_order():
     assert np.median(_material_error(reg, nodes, y_nodes)) < 0.006
 
 
+def test_curve_fractions_interpolate_along_the_closest_segment():
+    from ttviz.registration.rope import curve_fractions
+
+    curve = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0]])
+    points = np.array([[0.25, 0.1, 0.0], [1.1, 0.5, 0.0], [-1.0, 0.0, 0.0], [2.0, 3.0, 0.0]])
+    np.testing.assert_allclose(curve_fractions(points, curve, np.array([0.0, 0.4, 1.0])), [0.1, 0.7, 0.0, 1.0])
+
+
 def test_result_has_the_registration_shape_and_is_deterministic():
     rng = np.random.default_rng(7)
     x, y = _cloud(_curved(), rng), _cloud(_rigid(_curved(), 0.2, (0.0, 0.1, 0.0)), rng)
@@ -169,6 +177,7 @@ def test_result_has_the_registration_shape_and_is_deterministic():
     np.testing.assert_array_equal(a.f.w, b.f.w)
     np.testing.assert_array_equal(a.g.w, b.g.w)
     assert a.cost == b.cost and a.cost >= 0
+    assert a.agreement > 0.95 and a.y_fraction.shape == (len(y),)
     # g maps y back onto x.
     assert np.median(np.linalg.norm(a.g.transform(a.f.transform(x)) - x, axis=1)) < 0.005
     from dataclasses import replace

@@ -69,7 +69,7 @@ _DETOUR = 0.6
 MAX_MISSED = 0.1
 MAX_LENGTH_RATIO = 1.35
 # Arc length (metres) by which y's own order may disagree with TPS-RPM's reading before the reading wins.
-TEMPLATE_TOL = 0.04
+TEMPLATE_TOL = 0.08
 
 OnFailure = Literal["tps_rpm", "raise"]
 
