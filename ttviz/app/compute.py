@@ -8,7 +8,7 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 
@@ -19,14 +19,19 @@ from ttviz.trajectory import GRIPPERS, Trajectory
 
 if TYPE_CHECKING:
     from ttviz.library import Library, LibraryEntry
-    from ttviz.registration import Warp
+    from ttviz.registration import RegistrationSettings, Warp
     from ttviz.sim import RopeWorld
+    from ttviz.sim.types import Frames
+    from ttviz.tasks import TaskSet
 
 
 Quality = Literal["preview", "execution"]
+SceneKind = Literal["task", "seed", "scan", "attempt"]
+# ("task", index in the task set) | ("seed", seed of a fresh state) | ("scan", n) | ("attempt", step of a replay)
+SceneKey = tuple[SceneKind, int]
 
 
-def settings_for(quality: Quality) -> Any:
+def settings_for(quality: Quality) -> RegistrationSettings:
     """TPS-RPM settings: "execution" (50 iterations, what a transfer applies) or "preview" (the 10-iteration
     selection schedule, ~50x faster, drawn first so a selection change shows up at once)."""
     from ttviz.registration import EXECUTION, SELECTION
@@ -48,14 +53,22 @@ def single_thread_blas() -> None:
 
 @dataclass(frozen=True)
 class TestScene:
-    """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation."""
+    """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation. A scan's nodes
+    are the rope fitted to its cloud, None when none fits (rope_error says why; the views needing a rope fail)."""
 
     label: str
-    source: Literal["task", "seed", "attempt"]
-    key: tuple[Any, ...]
-    nodes: np.ndarray
+    source: SceneKind
+    key: SceneKey
+    nodes: np.ndarray | None
     cloud: np.ndarray
     seed: int
+    rope_error: str | None = None
+
+    def rope(self) -> np.ndarray:
+        """(V, 3) the rope, or the one-line reason there is none."""
+        if self.nodes is None:
+            raise InvalidInputError(f"{self.label}: no rope fitted to the scan: {self.rope_error}")
+        return self.nodes
 
 
 @dataclass(frozen=True)
@@ -70,7 +83,7 @@ class WarpView:
 
     method: WarpMethod
     chain: tuple[str, ...]
-    warp: Any
+    warp: Warp
     source_cloud: np.ndarray
     warped_cloud: np.ndarray
     corr: np.ndarray
@@ -95,7 +108,7 @@ def observe_scene(world: RopeWorld, nodes: np.ndarray, seed: int) -> tuple[np.nd
     return world.rope_nodes(), cloud
 
 
-def task_scene(world: RopeWorld, tasks: Any, index: int) -> TestScene:
+def task_scene(world: RopeWorld, tasks: TaskSet, index: int) -> TestScene:
     """Test scene `index` of a `TaskSet`."""
     if not 0 <= index < len(tasks):
         raise InvalidInputError(f"task index: expected 0..{len(tasks) - 1}, got {index}")
@@ -131,7 +144,7 @@ def derived_entries(library: Library, root: str) -> tuple[LibraryEntry, ...]:
     return tuple(e for e in library.entries if not e.is_original and e.root == root)
 
 
-def selection_costs(library: Library, entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:
+def selection_costs(entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:
     """(L,) selection-setting registration cost of each entry's cloud to `cloud` (the cost NN selection ranks)."""
     from ttviz.registration import SELECTION, registration_costs
 
@@ -141,7 +154,7 @@ def selection_costs(library: Library, entries: tuple[LibraryEntry, ...], cloud: 
 def _grid_and_view(
     method: WarpMethod,
     chain: tuple[str, ...],
-    warp: Any,
+    warp: Warp,
     source_cloud: np.ndarray,
     corr: np.ndarray,
     corr_targets: np.ndarray,
@@ -170,7 +183,7 @@ def _grid_and_view(
     )
 
 
-def warp_trajectory(warp: Any, trajectory: Trajectory) -> Trajectory:
+def warp_trajectory(warp: Warp, trajectory: Trajectory) -> Trajectory:
     """The trajectory pushed through `warp` exactly as the engine does it (openings and speed caps kept)."""
     from ttviz.engine.transfer import warp_trajectory as engine_warp
 
@@ -193,12 +206,27 @@ def known_view(entry: LibraryEntry, test: TestScene) -> WarpView:
     from ttviz.registration import EXECUTION, fit_from_correspondence
 
     t0 = time.perf_counter()
-    targets = scene.known_targets(entry.cloud, entry.nodes, test.nodes)
+    targets = scene.known_targets(entry.cloud, entry.nodes, test.rope())
     corr = np.eye(len(targets))
     # One-to-one correspondences through the unit-box fit, so λ and ρ mean what they mean in TPS-RPM.
     f = fit_from_correspondence(entry.cloud, targets, corr, bend_coef=EXECUTION.bend_final, rot_coef=EXECUTION.rot_coef)
     traj = warp_trajectory(f, entry.trajectory)
     return _grid_and_view("known", (entry.id,), f, entry.cloud, corr, targets, traj, None, t0, "execution")
+
+
+def rope_view(entry: LibraryEntry, test: TestScene) -> WarpView:
+    """Rope-aware registration (`ttviz.registration.rope_registration`): correspondences by arc-length fraction
+    along each cloud read as one curve, at the execution settings; the entry's cloud ordered by its own nodes."""
+    from ttviz.registration import EXECUTION, rope_registration
+    from ttviz.registration.rope import order_from_nodes
+
+    t0 = time.perf_counter()
+    reg = rope_registration(
+        entry.cloud, test.cloud, settings=EXECUTION, x_order=order_from_nodes(entry.cloud, entry.nodes)
+    )
+    traj = warp_trajectory(reg.f, entry.trajectory)
+    cost = float(reg.cost)
+    return _grid_and_view("rope", (entry.id,), reg.f, entry.cloud, reg.corr, test.cloud, traj, cost, t0, "execution")
 
 
 def bootstrapped_view(
@@ -272,8 +300,8 @@ def _root_to_derived(library: Library, derived: LibraryEntry) -> tuple[Warp, np.
 
 
 def intermediate_entry(
-    world: Any, root: Any, test: TestScene, *, fraction: float = 0.5, quality: Quality = "execution"
-) -> Any:
+    world: RopeWorld, root: LibraryEntry, test: TestScene, *, fraction: float = 0.5, quality: Quality = "execution"
+) -> LibraryEntry:
     """A derived entry of `root` made in simulation at the rope state `fraction` of the way to the test state
     (Fig. 4 (d) for a library without bootstrapped entries; it is not a training success, and says so in its id).
 
@@ -286,8 +314,8 @@ def intermediate_entry(
     from ttviz.library import LibraryEntry
     from ttviz.registration import tps_rpm_bij
 
-    n = max(len(root.nodes), len(test.nodes))
-    blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.nodes, n)
+    n = max(len(root.nodes), len(test.rope()))
+    blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.rope(), n)
     nodes, cloud = observe_scene(world, blend, test.seed + 1)
     reg = tps_rpm_bij(root.cloud, cloud, settings=settings_for(quality))
     return LibraryEntry(
@@ -316,9 +344,22 @@ def warp_view(
         return tps_rpm_view(entry, test, quality=quality)
     if method == "known":
         return known_view(entry, test)
+    if method == "rope":
+        return rope_view(entry, test)
     if derived is None:
         raise InvalidInputError(f"bootstrapped: the library has no derived entry with root {entry.root!r}")
     return bootstrapped_view(library, derived, test, quality=quality)
+
+
+class TimelineEvent(Protocol):
+    """A grasp event on a rollout's timeline (a simulator `GraspEvent`, or a replay's steps laid end to end)."""
+
+    @property
+    def gripper(self) -> str: ...
+    @property
+    def time(self) -> float: ...
+    @property
+    def kind(self) -> str: ...
 
 
 @dataclass(frozen=True)
@@ -331,18 +372,34 @@ class Rollout:
     rope_nodes: np.ndarray
     T_world_tool: dict[str, np.ndarray]
     opening: dict[str, np.ndarray]
-    events: tuple[Any, ...]
+    events: tuple[TimelineEvent, ...]
     status: str
     knot: bool
     crossings: int
     wall_s: float
+    diagram: np.ndarray | None = None  # (H, W, 3) uint8: the final rope's crossing diagram
+    beside: Rollout | None = None  # played beside this one (the demonstration's own execution of a step)
+
+
+def verdict_of(final_nodes: np.ndarray) -> tuple[bool, int, np.ndarray]:
+    """(overhand knot?, number of crossings, crossing diagram) of a settled final rope (V, 3)."""
+    from ttviz.app.figure import crossing_diagram
+    from ttviz.knots import crossings, is_overhand
+
+    knot, n = bool(is_overhand(final_nodes)), len(crossings(final_nodes))
+    title = "overhand knot" if knot else f"no knot ({n} crossings)"
+    return knot, n, crossing_diagram(final_nodes, title=title)
 
 
 def rollout_from_frames(
-    label: str, frames: Any, events: tuple[Any, ...], status: str, final_nodes: np.ndarray, wall_s: float
+    label: str,
+    frames: Frames,
+    events: tuple[TimelineEvent, ...],
+    status: str,
+    final_nodes: np.ndarray,
+    wall_s: float,
 ) -> Rollout:
-    from ttviz.knots import crossings, is_overhand
-
+    knot, n_crossings, diagram = verdict_of(final_nodes)
     return Rollout(
         label=label,
         times=np.asarray(frames.times),
@@ -351,25 +408,50 @@ def rollout_from_frames(
         opening={g: np.asarray(frames.opening[g]) for g in GRIPPERS},
         events=tuple(events),
         status=status,
-        knot=bool(is_overhand(final_nodes)),
-        crossings=len(crossings(final_nodes)),
+        knot=knot,
+        crossings=n_crossings,
         wall_s=wall_s,
+        diagram=diagram,
     )
 
 
 def execute_view(world: RopeWorld, test: TestScene, view: WarpView, *, record_fps: float = 30.0) -> Rollout:
     """Execute the view's warped trajectory from the test state in MuJoCo, recording frames."""
+    label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
+    return _execute(world, test.rope(), view.trajectory, label, record_fps=record_fps)
+
+
+def demonstration_rollout(world: RopeWorld, entry: LibraryEntry, *, record_fps: float = 30.0) -> Rollout:
+    """The entry's own trajectory executed from its own rope state: what the demonstration did."""
+    return _execute(world, entry.nodes, entry.trajectory, f"demonstration {entry.id}", record_fps=record_fps)
+
+
+def attempt_step_view(entry: LibraryEntry, test: TestScene, trajectory: Trajectory, reg_cost: float) -> WarpView:
+    """The registration of an attempt's step: execution TPS-RPM from the chosen entry's cloud to the cloud the
+    attempt observed (deterministic in the two clouds, so the attempt's own fit), drawn with the trajectory the
+    attempt executed (from its record) and the record's registration cost."""
+    from ttviz.registration import EXECUTION, tps_rpm_bij
+
     t0 = time.perf_counter()
-    world.reset(test.nodes)
+    reg = tps_rpm_bij(entry.cloud, test.cloud, settings=EXECUTION)
+    chain = (entry.id,)
+    return _grid_and_view(
+        "tps_rpm", chain, reg.f, entry.cloud, reg.corr, test.cloud, trajectory, reg_cost, t0, "execution"
+    )
+
+
+def _execute(world: RopeWorld, nodes: np.ndarray, trajectory: Trajectory, label: str, *, record_fps: float) -> Rollout:
+    t0 = time.perf_counter()
+    world.reset(nodes)
     world.move_grippers_away()
-    result = world.execute(view.trajectory, record_fps=record_fps)
+    result = world.execute(trajectory, record_fps=record_fps)
     world.settle()
     if result.frames is None:
         raise InvalidInputError("rollout: the simulator recorded no frames")
-    label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
-    status = result.status if result.status != "ok" else ("misgrasp" if result.misgrasp else "ok")
-    if result.sim_error:
-        status = f"sim_error: {result.sim_error}"
-    return rollout_from_frames(
-        label, result.frames, result.grasps, status, world.rope_nodes(), time.perf_counter() - t0
-    )
+    status = "misgrasp" if result.misgrasp else "ok"
+    if result.fault is not None:
+        status = f"sim_fault ({result.fault.kind}): {result.fault.message}"
+    if result.slips:
+        status += f", {len(result.slips)} slip(s)"
+    events = tuple(sorted(result.grasps + result.slips, key=lambda e: e.time))
+    return rollout_from_frames(label, result.frames, events, status, world.rope_nodes(), time.perf_counter() - t0)

@@ -4,18 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-
-# The bundled data, relative to the repository root (the package is installed editable from it).
-ASSETS = Path(__file__).resolve().parents[2] / "assets"
-DEFAULT_LIBRARY = ASSETS / "demos" / "default"
-DEFAULT_TASKS_DIR = ASSETS / "tasks"
-
-
-def default_tasks() -> Path:
-    """The bundled evaluation task set (`assets/tasks/eval.*`; the bare name when it is missing, so the error
-    names the expected file)."""
-    found = sorted(p for p in DEFAULT_TASKS_DIR.glob("eval.*") if not p.name.startswith("."))
-    return found[0] if len(found) == 1 else DEFAULT_TASKS_DIR / "eval"
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -27,17 +16,19 @@ class ViewConfig:
     """
 
     library: Path | None = None
-    """library directory (default: the bundled assets/demos/default)"""
+    """library directory (default: the shipped demos/default)"""
     tasks: Path | None = None
-    """task-set file (default: the bundled assets/tasks/eval.*)"""
+    """task-set file (default: the shipped tasks/eval.*)"""
     run: Path | None = None
     """experiment run directory: lists its failed attempts for replay"""
+    cloud: Path | None = None
+    """a scanned rope cloud (.ply .pcd .npy .npz .xyz .txt) shown as the test scene; more can be uploaded"""
+    units: Literal["m", "mm"] = "m"
+    """units of --cloud's coordinates"""
     host: str = "127.0.0.1"
     """interface to bind (0.0.0.0 exposes the app to the network)"""
     port: int = 8080
     """port to try first"""
-    measure: bool = False
-    """no browser: change the selection and play a rollout programmatically, print timings as JSON, exit"""
 
 
 @dataclass(frozen=True)
@@ -47,9 +38,9 @@ class FigureFig4Config:
     out: Path
     """PNG file to write"""
     library: Path | None = None
-    """library directory (default: the bundled assets/demos/default)"""
+    """library directory (default: the shipped demos/default)"""
     tasks: Path | None = None
-    """task-set file (default: the bundled assets/tasks/eval.*)"""
+    """task-set file (default: the shipped tasks/eval.*)"""
     index: int = 0
     """task index of the test state"""
     entry: str | None = None

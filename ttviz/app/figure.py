@@ -11,14 +11,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from ttviz import assets
 from ttviz.app import compute, scene
-from ttviz.app.config import DEFAULT_LIBRARY, FigureFig4Config, default_tasks
+from ttviz.app.config import FigureFig4Config
 from ttviz.errors import InvalidInputError
-from ttviz.trajectory import GRIPPERS
+from ttviz.trajectory import GRIPPERS, Trajectory
+
+if TYPE_CHECKING:
+    from mpl_toolkits.mplot3d import Axes3D
+
+    from ttviz.library import Library, LibraryEntry
+    from ttviz.sim import RopeWorld
 
 
 @dataclass(frozen=True)
@@ -26,20 +33,25 @@ class Fig4Panels:
     """What the four panels show: the entry warped from, the test scene, the three warp views, and how (d)'s
     derived entry was obtained ("library" or "made in simulation")."""
 
-    entry: Any
+    entry: LibraryEntry
     test: compute.TestScene
     views: tuple[compute.WarpView, compute.WarpView, compute.WarpView]
-    derived_source: str
+    derived_source: Literal["library", "made in simulation"]
 
 
-def nearest_original(library: Any, cloud: np.ndarray) -> Any:
+def nearest_original(library: Library, cloud: np.ndarray) -> LibraryEntry:
     """The original entry with the lowest selection cost to `cloud` (what the NN baseline would pick)."""
     originals = library.originals()
-    return originals[int(np.argmin(compute.selection_costs(library, originals, cloud)))]
+    return originals[int(np.argmin(compute.selection_costs(originals, cloud)))]
 
 
 def fig4_panels(
-    world: Any, library: Any, test: compute.TestScene, *, entry_id: str | None = None, quality: compute.Quality
+    world: RopeWorld,
+    library: Library,
+    test: compute.TestScene,
+    *,
+    entry_id: str | None = None,
+    quality: compute.Quality,
 ) -> Fig4Panels:
     """Compute the three warps of Fig. 4 for `test` (entry: `entry_id` or the nearest original)."""
     entry = library.get(entry_id) if entry_id is not None else nearest_original(library, test.cloud)
@@ -50,7 +62,7 @@ def fig4_panels(
     if not entry.is_original:
         derived, source = entry, "library"
     elif candidates:
-        costs = compute.selection_costs(library, candidates, test.cloud)
+        costs = compute.selection_costs(candidates, test.cloud)
         derived, source = candidates[int(np.argmin(costs))], "library"
     else:
         derived = compute.intermediate_entry(world, root, test, quality=quality)
@@ -61,14 +73,14 @@ def fig4_panels(
 
 
 def _draw_panel(
-    ax: Any,
+    ax: Axes3D,
     title: str,
     *,
     cloud: np.ndarray,
     rgb: tuple[int, int, int],
     segments: np.ndarray,
     colors: np.ndarray | tuple[int, int, int],
-    trajectory: Any,
+    trajectory: Trajectory,
     extra: np.ndarray | None,
     lo: np.ndarray,
     hi: np.ndarray,
@@ -153,8 +165,8 @@ def main(config: FigureFig4Config) -> int:
     if out.suffix.lower() != ".png":
         raise InvalidInputError(f"--out: expected a .png path, got {out}")
     compute.single_thread_blas()
-    library = load_library(config.library if config.library is not None else DEFAULT_LIBRARY)
-    tasks = load_tasks(config.tasks if config.tasks is not None else default_tasks())
+    library = load_library(config.library if config.library is not None else assets.default_library())
+    tasks = load_tasks(config.tasks if config.tasks is not None else assets.default_eval_tasks())
     world = RopeWorld()
     test = compute.task_scene(world, tasks, config.index)
     panels = fig4_panels(
@@ -165,3 +177,45 @@ def main(config: FigureFig4Config) -> int:
         f"wrote {out} ({panels.entry.id} → {test.label}; (d) from {panels.views[2].chain[-1]}, {panels.derived_source})"
     )
     return 0
+
+
+def crossing_diagram(nodes: np.ndarray, *, title: str, size_px: tuple[int, int] = (320, 260)) -> np.ndarray:
+    """(H, W, 3) uint8 image of the rope (V, 3) seen from above with its crossings (`ttviz.knots.crossings`)
+    numbered in the order the rope reaches them; green: positive, red: negative; the under strand is broken."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ttviz.knots import crossings
+
+    found = crossings(nodes)
+    dpi = 100
+    fig, ax = plt.subplots(figsize=(size_px[0] / dpi, size_px[1] / dpi), dpi=dpi)
+    try:
+        xy = np.asarray(nodes)[:, :2]
+        ax.plot(xy[:, 0], xy[:, 1], color=np.asarray(scene.ROPE_RGB) / 255, lw=2.5, solid_capstyle="round")
+        ax.plot(*xy[0], "o", color="k", ms=4)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        arc /= max(arc[-1], 1e-12)
+        for n, c in enumerate(found, start=1):
+            # The under strand is drawn broken: a white gap around the crossing, then the over strand on top.
+            for frac, colour, lw in ((c.under_arc, "white", 6.0), (c.over_arc, np.asarray(scene.ROPE_RGB) / 255, 2.5)):
+                near = np.abs(arc - frac) < 0.025
+                ax.plot(xy[near, 0], xy[near, 1], color=colour, lw=lw, solid_capstyle="butt")
+            ax.annotate(
+                str(n),
+                c.position[:2],
+                color="green" if c.sign > 0 else "red",
+                fontsize=8,
+                xytext=(4, 4),
+                textcoords="offset points",
+            )
+        ax.set_title(title, fontsize=8)
+        ax.set_aspect("equal")
+        ax.axis("off")
+        fig.tight_layout(pad=0.2)
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    finally:
+        plt.close(fig)

@@ -15,12 +15,14 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 import scipy.linalg
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
+from ttviz.registration.fast import LANES, kernels
 from ttviz.registration.rpm import CORR_FLOOR, augment, pairwise_distance, tps_rpm_bij
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 from ttviz.registration.tps import TpsBasis, UnitBox
@@ -29,9 +31,10 @@ from ttviz.registration.tps import TpsBasis, UnitBox
 _FAR = 1e4
 # Entries per chunk: a chunk's (c, N+1, M+1) arrays stay (mostly) in the CPU cache through all iterations.
 _CHUNK = 8
-# Per-cloud operators kept (about N·(N+4)·8 bytes each: 180 kB at N = 150) and stacked libraries kept.
-_CLOUD_CACHE_SIZE = 1024
-_LIBRARY_CACHE_SIZE = 2
+# Byte budgets of the per-cloud operators (about N·(N+4)·8 bytes each: 180 kB at N = 150) and of the stacked
+# libraries (about L·N·(N+4)·8 bytes each) kept; `set_cache_bytes` changes them.
+_CLOUD_CACHE_BYTES = 128 * 2**20
+_LIBRARY_CACHE_BYTES = 128 * 2**20
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,31 +69,72 @@ def prepare_cloud(cloud: np.ndarray, rho: np.ndarray, *, name: str = "cloud") ->
     return prep
 
 
-class _LRU:
-    """A small least-recently-used map, safe to share between threads."""
+def _nbytes(obj: object) -> int:
+    """Bytes held by the arrays and byte strings in a cache key or value."""
+    if isinstance(obj, np.ndarray):
+        return obj.nbytes
+    if isinstance(obj, bytes):
+        return len(obj)
+    if isinstance(obj, tuple):
+        return sum(_nbytes(o) for o in obj)
+    return sum(_nbytes(v) for v in vars(obj).values()) if hasattr(obj, "__dict__") else 0
 
-    def __init__(self, size: int) -> None:
-        self.size = size
-        self.data: OrderedDict[object, object] = OrderedDict()
+
+class _LRU:
+    """A least-recently-used map holding at most `max_bytes` of keys and values (but always the newest item),
+    safe to share between threads."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self.data: OrderedDict[object, tuple[object, int]] = OrderedDict()
+        self.bytes = 0
         self.lock = threading.Lock()
 
     def get(self, key: object) -> object | None:
         with self.lock:
-            value = self.data.get(key)
-            if value is not None:
-                self.data.move_to_end(key)
-            return value
+            item = self.data.get(key)
+            if item is None:
+                return None
+            self.data.move_to_end(key)
+            return item[0]
 
     def put(self, key: object, value: object) -> None:
         with self.lock:
-            self.data[key] = value
-            self.data.move_to_end(key)
-            while len(self.data) > self.size:
-                self.data.popitem(last=False)
+            if key in self.data:
+                self.bytes -= self.data.pop(key)[1]
+            size = _nbytes(key) + _nbytes(value)
+            self.data[key] = (value, size)
+            self.bytes += size
+            self._evict()
+
+    def resize(self, max_bytes: int) -> None:
+        with self.lock:
+            self.max_bytes = max_bytes
+            self._evict()
+
+    def _evict(self) -> None:
+        while self.bytes > self.max_bytes and len(self.data) > 1:
+            self.bytes -= self.data.popitem(last=False)[1][1]
 
 
-_CLOUD_CACHE = _LRU(_CLOUD_CACHE_SIZE)
-_LIBRARY_CACHE = _LRU(_LIBRARY_CACHE_SIZE)
+_CLOUD_CACHE = _LRU(_CLOUD_CACHE_BYTES)
+_LIBRARY_CACHE = _LRU(_LIBRARY_CACHE_BYTES)
+
+
+def set_cache_bytes(*, clouds: int, libraries: int) -> None:
+    """Byte budgets of this process's caches of prepared cloud operators and stacked libraries (LRU eviction)."""
+    for name, value in (("clouds", clouds), ("libraries", libraries)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise InvalidInputError(f"{name}: expected a byte count >= 0, got {value!r}")
+    _CLOUD_CACHE.resize(clouds)
+    _LIBRARY_CACHE.resize(libraries)
+
+
+def clear_caches() -> None:
+    """Forget every prepared cloud and library (for cold-start measurements)."""
+    for cache in (_CLOUD_CACHE, _LIBRARY_CACHE):
+        with cache.lock:
+            cache.data.clear()
 
 
 def _cloud_key(cloud: np.ndarray, rho: np.ndarray) -> tuple[object, ...]:
@@ -111,7 +155,7 @@ class PreparedLibrary:
     """Padded per-entry fit operators of L library clouds (keep it and pass it to `registration_costs`).
 
     points (L,N,3) scaled (padded rows far away), u (L,N,Z), sigma (L,Z), h (L,Z,3), lin (L,3,Z), sizes (L,),
-    medians (L,3), sums (L,3) of the real scaled points.
+    zsizes (L,) basis columns, medians (L,3), sums (L,3) of the real scaled points.
     """
 
     rho: np.ndarray
@@ -121,6 +165,7 @@ class PreparedLibrary:
     h: np.ndarray
     lin: np.ndarray
     sizes: np.ndarray
+    zsizes: np.ndarray
     medians: np.ndarray
     sums: np.ndarray
 
@@ -132,10 +177,19 @@ class PreparedLibrary:
         return len(self.sizes)
 
 
+def _padded_columns(u: np.ndarray) -> np.ndarray:
+    """(..., Z) u with its last axis zero-padded to a multiple of the compiled kernels' `LANES`."""
+    z = u.shape[-1]
+    out = np.zeros((*u.shape[:-1], -(-z // LANES) * LANES))
+    out[..., :z] = u
+    return out
+
+
 def prepare_library(
-    library_clouds: Sequence[np.ndarray], *, settings: RegistrationSettings = SELECTION
+    library_clouds: Sequence[np.ndarray], *, settings: RegistrationSettings = SELECTION, workers: int = 1
 ) -> PreparedLibrary:
-    """PreparedLibrary of library clouds (each (Nᵢ,3)); per-cloud operators are cached by content."""
+    """PreparedLibrary of library clouds (each (Nᵢ,3)); per-cloud operators are cached by content and prepared by
+    `workers` threads (LAPACK releases the GIL)."""
     _check_settings(settings)
     rho = settings.rot_coefs()
     clouds = _check_clouds(library_clouds)
@@ -143,9 +197,15 @@ def prepare_library(
     lib = _LIBRARY_CACHE.get(key)
     if lib is not None:
         return lib
-    preps = [_cached_cloud(c, rho, f"library_clouds[{i}]") for i, c in enumerate(clouds)]
+    _check_workers(workers)
+    jobs = [(c, f"library_clouds[{i}]") for i, c in enumerate(clouds)]
+    if workers == 1:
+        preps = [_cached_cloud(c, rho, name) for c, name in jobs]
+    else:
+        with ThreadPoolExecutor(workers) as pool:
+            preps = list(pool.map(lambda job: _cached_cloud(job[0], rho, job[1]), jobs))
     count, n_max = len(preps), max(len(p.points) for p in preps)
-    z_max = max(p.u.shape[1] for p in preps)
+    z_max = -(-max(p.u.shape[1] for p in preps) // LANES) * LANES  # whole vectors for the compiled kernels
     points = np.full((count, n_max, 3), _FAR)
     u = np.zeros((count, n_max, z_max))
     sigma = np.zeros((count, z_max))
@@ -166,6 +226,7 @@ def prepare_library(
         h=h,
         lin=lin,
         sizes=np.array([len(p.points) for p in preps]),
+        zsizes=np.array([p.u.shape[1] for p in preps]),
         medians=np.array([np.median(p.points, axis=0) for p in preps]),
         sums=np.array([p.points.sum(axis=0) for p in preps]),
     )
@@ -185,6 +246,11 @@ def _check_settings(settings: object) -> None:
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
 
 
+def _check_workers(workers: object) -> None:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InvalidInputError(f"workers: expected an integer >= 1, got {workers!r}")
+
+
 def registration_costs(
     library_clouds: Sequence[np.ndarray] | PreparedLibrary,
     test_cloud: np.ndarray,
@@ -195,12 +261,12 @@ def registration_costs(
     """(L,) `tps_rpm_bij(library_clouds[i], test_cloud, settings=settings).cost` for every entry, batched.
 
     library_clouds: (Nᵢ,3) clouds or a `PreparedLibrary` (keep one to skip even the cache look-up). workers: threads
-    sharing the chunks (numpy releases the GIL; results do not depend on it). Settings with `weighted_fit=True` have
-    no fixed fit operator; they run `tps_rpm_bij` per entry.
+    sharing the entries (compiled kernels and numpy release the GIL; each entry is computed alone, so results do not
+    depend on it). `settings.precision` picks the compiled float32 path (default) or the float64 numpy one. Settings
+    with `weighted_fit=True` have no fixed fit operator; they run `tps_rpm_bij` per entry.
     """
     _check_settings(settings)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise InvalidInputError(f"workers: expected an integer >= 1, got {workers!r}")
+    _check_workers(workers)
     if settings.weighted_fit:
         if isinstance(library_clouds, PreparedLibrary):
             raise InvalidInputError("library_clouds: a PreparedLibrary needs settings with weighted_fit=False")
@@ -212,14 +278,37 @@ def registration_costs(
         if not np.array_equal(lib.rho, settings.rot_coefs()):
             raise InvalidInputError("library_clouds: PreparedLibrary was prepared with a different settings.rot_coef")
     else:
-        lib = prepare_library(library_clouds, settings=settings)
+        lib = prepare_library(library_clouds, settings=settings, workers=workers)
     test = check_points("test_cloud", test_cloud, min_points=2)
     prep = prepare_cloud(test, lib.rho, name="test_cloud")
+    compiled = kernels() if settings.precision == "float32" else None
+    if compiled is not None:
+        return _score_compiled(compiled, lib, prep, settings, workers)
     chunks = [slice(start, start + _CHUNK) for start in range(0, len(lib), _CHUNK)]
     if workers == 1 or len(chunks) == 1:
         return np.concatenate([_score_chunk(lib, sl, prep, settings) for sl in chunks])
     with ThreadPoolExecutor(min(workers, len(chunks))) as pool:
         return np.concatenate(list(pool.map(lambda sl: _score_chunk(lib, sl, prep, settings), chunks)))
+
+
+def _score_compiled(
+    compiled: ModuleType, lib: PreparedLibrary, test: PreparedCloud, settings: RegistrationSettings, workers: int
+) -> np.ndarray:
+    """`registration_costs` by the compiled float32 kernel, entries split between `workers` threads."""
+    out = np.empty(len(lib))
+    args = (
+        lib.points, lib.sizes, lib.zsizes, lib.u, lib.sigma, lib.h, lib.lin, lib.medians,
+        test.points, _padded_columns(test.u), test.sigma, test.h, test.lin, np.median(test.points, axis=0),
+        lib.rho, settings.bend_schedule(), settings.radius_schedule(), settings.outlier_prior, settings.outlier_frac,
+        settings.sinkhorn_iters, CORR_FLOOR, settings.cost == "objective", out,
+    )  # fmt: skip
+    parts = np.array_split(np.arange(len(lib)), min(workers, len(lib)))
+    if len(parts) == 1:
+        compiled.score_entries(parts[0], *args)
+    else:
+        with ThreadPoolExecutor(len(parts)) as pool:
+            list(pool.map(lambda part: compiled.score_entries(part, *args), parts))
+    return out
 
 
 def _score_chunk(lib: PreparedLibrary, sl: slice, test: PreparedCloud, settings: RegistrationSettings) -> np.ndarray:

@@ -5,14 +5,17 @@ This is the per-pair reference implementation; `registration_costs` computes the
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Literal
 
 import numpy as np
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
+from ttviz.registration.fast import kernels
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 from ttviz.registration.tps import ThinPlateSpline, TpsBasis, UnitBox, unscale_spline
 
@@ -118,26 +121,23 @@ def _direction_cost(
     return basis.objective(z, values, target, bend_coef=bend_coef, rho=rho, weights=weights)
 
 
-def tps_rpm_bij(
-    x: np.ndarray,
-    y: np.ndarray,
-    *,
-    settings: RegistrationSettings = SELECTION,
-    iter_callback: Callable[[IterationInfo], None] | None = None,
-) -> Registration:
-    """Register x (N,3) to y (M,3): f: x -> y, g: y -> x, soft correspondence (N,M), cost per `settings.cost`."""
-    if not isinstance(settings, RegistrationSettings):
-        raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
-    x, y = check_clouds(x, y)
-    box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
-    xs, ys = box_x.apply(x), box_y.apply(y)
-    basis_f, basis_g = TpsBasis(xs, name="x"), TpsBasis(ys, name="y")
-    rho = settings.rot_coefs()
-    shift = np.median(ys, axis=0) - np.median(xs, axis=0)
-    x_warped, y_warped = xs + shift, ys - shift
-    lams, rads = settings.bend_schedule(), settings.radius_schedule()
+# on_iteration(i, f(x) (N,3), g(y) (M,3), corr () -> (N,M)), unit-box coordinates.
+OnIteration = Callable[[int, np.ndarray, np.ndarray, Callable[[], np.ndarray]], None]
+
+
+def _run_numpy(
+    basis_f: TpsBasis,
+    basis_g: TpsBasis,
+    settings: RegistrationSettings,
+    x_warped: np.ndarray,
+    y_warped: np.ndarray,
+    costs: np.ndarray,
+    on_iteration: OnIteration | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The float64 reference iterations of `tps_rpm_bij`: writes costs (n_iter,), returns (z_f, z_g, corr (N,M))."""
+    xs, ys, rho = basis_f.x, basis_g.x, settings.rot_coefs()
     xs_left, ys_right = augment(xs, side="left"), augment(ys, side="right")
-    costs = np.empty(settings.n_iter)
+    lams, rads = settings.bend_schedule(), settings.radius_schedule()
     for i, (lam, rad) in enumerate(zip(lams, rads, strict=True)):
         dist = pairwise_distance(augment(x_warped, side="left"), ys_right)
         dist += pairwise_distance(xs_left, augment(y_warped, side="right"))
@@ -158,19 +158,98 @@ def tps_rpm_bij(
         costs[i] = _direction_cost(basis_f, z_f, x_warped, x_target, weights=w_f, **kw) + _direction_cost(
             basis_g, z_g, y_warped, y_target, weights=w_g, **kw
         )
-        if iter_callback is not None:
-            iter_callback(
-                IterationInfo(
-                    index=i,
-                    bend_coef=float(lam),
-                    radius=float(rad),
-                    cost=float(costs[i]),
-                    x_warped=x_warped / box_y.scale + np.asarray(box_y.center),
-                    y_warped=y_warped / box_x.scale + np.asarray(box_x.center),
-                    corr=corr,
-                )
+        if on_iteration is not None:
+            on_iteration(i, x_warped, y_warped, lambda corr=corr: corr)
+    return z_f, z_g, np.ascontiguousarray(corr)
+
+
+def _run_compiled(
+    compiled: ModuleType,
+    basis_f: TpsBasis,
+    basis_g: TpsBasis,
+    settings: RegistrationSettings,
+    x_warped: np.ndarray,
+    y_warped: np.ndarray,
+    costs: np.ndarray,
+    on_iteration: OnIteration | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_run_numpy` by the compiled kernel (float32 correspondences, float64 fits on the values; non-coplanar
+    clouds), all iterations in one call unless on_iteration wants each."""
+    xs, ys, rho = basis_f.x, basis_g.x, settings.rot_coefs()
+    n, m = len(xs), len(ys)
+    width = compiled.padded(m)
+    prob, c = np.empty((n, width), dtype=np.float32), np.empty(width, dtype=np.float32)
+    ops = []
+    for basis in (basis_f, basis_g):
+        g, a = basis.values_operators  # type: ignore[misc]
+        ops.append((g, *basis.rotation_terms(rho), np.ascontiguousarray(a[1:4])))
+    x_warped, y_warped = np.ascontiguousarray(x_warped), np.ascontiguousarray(y_warped)
+    direction_costs = np.empty((settings.n_iter, 2))
+    args = (
+        xs, compiled.split_soa(ys, width), x_warped, y_warped, settings.bend_schedule(), settings.radius_schedule(),
+        settings.outlier_prior, settings.outlier_frac, settings.sinkhorn_iters, CORR_FLOOR, settings.weighted_fit,
+        settings.cost == "objective", ops[0], ops[1], rho, prob, c, direction_costs,
+    )  # fmt: skip
+
+    def corr() -> np.ndarray:
+        out = r[:, None].astype(np.float64) * prob[:, :m]
+        out *= c[:m]
+        out += CORR_FLOOR
+        return out
+
+    steps = [(i, i + 1) for i in range(settings.n_iter)] if on_iteration else [(0, settings.n_iter)]
+    for start, stop in steps:
+        try:
+            r = compiled.rpm_iterations(start, stop, *args)
+        except np.linalg.LinAlgError:
+            direction_costs[start:stop] = np.nan
+        bad = ~np.isfinite(direction_costs[start:stop]).all(axis=0)
+        if bad.any():
+            raise InvalidInputError(f"{'x' if bad[0] else 'y'}: the TPS fit is singular (nearly duplicate points?)")
+        costs[start:stop] = direction_costs[start:stop].sum(axis=1)
+        if on_iteration is not None:
+            on_iteration(start, x_warped, y_warped, corr)
+    return basis_f.z_of_values(x_warped), basis_g.z_of_values(y_warped), corr()
+
+
+def tps_rpm_bij(
+    x: np.ndarray,
+    y: np.ndarray,
+    *,
+    settings: RegistrationSettings = SELECTION,
+    iter_callback: Callable[[IterationInfo], None] | None = None,
+) -> Registration:
+    """Register x (N,3) to y (M,3): f: x -> y, g: y -> x, soft correspondence (N,M), cost per `settings.cost`."""
+    if not isinstance(settings, RegistrationSettings):
+        raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
+    x, y = check_clouds(x, y)
+    box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
+    xs, ys = box_x.apply(x), box_y.apply(y)
+    basis_f, basis_g = TpsBasis(xs, name="x"), TpsBasis(ys, name="y")
+    shift = np.median(ys, axis=0) - np.median(xs, axis=0)
+    lams, rads = settings.bend_schedule(), settings.radius_schedule()
+    costs = np.empty(settings.n_iter)
+
+    def on_iteration(i: int, x_warped: np.ndarray, y_warped: np.ndarray, corr: Callable[[], np.ndarray]) -> None:
+        iter_callback(  # type: ignore[misc]
+            IterationInfo(
+                index=i,
+                bend_coef=float(lams[i]),
+                radius=float(rads[i]),
+                cost=float(costs[i]),
+                x_warped=x_warped / box_y.scale + np.asarray(box_y.center),
+                y_warped=y_warped / box_x.scale + np.asarray(box_x.center),
+                corr=corr(),
             )
-    corr = np.ascontiguousarray(corr)
+        )
+
+    compiled = kernels() if settings.precision == "float32" else None
+    if basis_f.values_operators is None or basis_g.values_operators is None:
+        compiled = None  # coplanar points: only the z-space fits of the float64 path handle them
+    run = _run_numpy if compiled is None else functools.partial(_run_compiled, compiled)
+    z_f, z_g, corr = run(
+        basis_f, basis_g, settings, xs + shift, ys - shift, costs, None if iter_callback is None else on_iteration
+    )
     for arr in (corr, lams, rads, costs):
         arr.flags.writeable = False
     return Registration(

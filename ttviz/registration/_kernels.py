@@ -1,0 +1,426 @@
+"""Compiled (numba) kernels of the float32 fast path; `ttviz.registration.fast` loads them, with a fallback.
+
+Correspondences (distances, exponentials, Sinkhorn, targets) run in float32, TPS fits in float64. One call of
+`correspond` is one TPS-RPM iteration's correspondence step; `score_entries` runs every iteration of every
+selection fit (unit weights) of a set of library entries against one test cloud. Per-entry work is sequential and
+entries are independent, so results do not depend on how entries are split between threads. Kernels compile
+lazily on first call and are cached on disk when a cache directory is writable.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
+
+from ttviz.registration.fast import LANES
+
+# reassoc lets LLVM vectorise the float32 reductions; no nnan / ninf: inputs may be far-away padding.
+_FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
+
+_F32 = np.float32
+_LOG2E = _F32(1.4426950408889634)
+_LN2_HI = _F32(0.693359375)
+_LN2_LO = _F32(-2.12194440e-4)
+# exp(x) for x below this is < 2^-126 (smallest normal float32): returned as 0 (no slow subnormal arithmetic).
+_EXP_LO = _F32(-87.33)
+_EXP_HI = _F32(88.7)
+_P0, _P1, _P2 = _F32(1.9875691500e-4), _F32(1.3981999507e-3), _F32(8.3334519073e-3)
+_P3, _P4, _P5 = _F32(4.1665795894e-2), _F32(1.6666665459e-1), _F32(5.0000001201e-1)
+_ONE, _HALF, _ZERO = _F32(1.0), _F32(0.5), _F32(0.0)
+# Coordinate of padded columns: their weights exp(-d / 2r) underflow to exactly 0.
+_FAR = _F32(1e4)
+
+
+def _jit(**options):
+    def wrap(fn):
+        try:
+            return nb.njit(cache=True, **options)(fn)
+        except RuntimeError:  # no writable cache directory (read-only install, no home): compile in each process
+            return nb.njit(cache=False, **options)(fn)
+
+    return wrap
+
+
+@intrinsic
+def _float32_from_bits(typingctx, bits):
+    """Reinterpret an int32's bits as a float32 (a vectorisable bitcast)."""
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return types.float32(types.int32), codegen
+
+
+@_jit(inline="always")
+def exp32(x):
+    """float32 exp: Cephes range reduction x = k ln2 + t and degree-6 polynomial (≈ 1 ulp); 0 below 2^-126."""
+    x = min(x, _EXP_HI)
+    k = np.floor(x * _LOG2E + _HALF)
+    t = x - k * _LN2_HI
+    t = t - k * _LN2_LO
+    p = ((((_P0 * t + _P1) * t + _P2) * t + _P3) * t + _P4) * t + _P5
+    p = p * (t * t) + t + _ONE
+    scale = _float32_from_bits((np.int32(max(k, _F32(-126.0))) + np.int32(127)) << np.int32(23))
+    return p * scale if x >= _EXP_LO else _ZERO
+
+
+@_jit(fastmath=_FASTMATH)
+def exp32_array(x):
+    """`exp32` of each element of a (n,) float32 array (tests pin it to np.exp)."""
+    out = np.empty_like(x)
+    for i in range(x.shape[0]):
+        out[i] = exp32(x[i])
+    return out
+
+
+@_jit(inline="always")
+def padded(count):
+    """count rounded up to a multiple of LANES."""
+    return -(-count // LANES) * LANES
+
+
+@_jit(fastmath=_FASTMATH)
+def split_soa(points, width):
+    """(hi, lo), each (3, width) float32, hi + lo = the (N, 3) float64 points to ≈ 1e-15; columns N.. sit far away.
+
+    Differences (a_hi − b_hi) + (a_lo − b_lo) are then accurate relative to the difference, not to the coordinates:
+    near pairs, whose weights exp(-d / 2r) matter, keep their distances to float32 precision.
+    """
+    hi = np.full((3, width), _FAR, dtype=np.float32)
+    lo = np.zeros((3, width), dtype=np.float32)
+    for i in range(points.shape[0]):
+        for d in range(3):
+            hi[d, i] = points[i, d]
+            lo[d, i] = points[i, d] - np.float64(hi[d, i])
+    return hi, lo
+
+
+@_jit(fastmath=_FASTMATH, inline="always")
+def _axpy(a, x, y):
+    """y += a x."""
+    for j in range(y.shape[0]):
+        y[j] += a * x[j]
+
+
+@_jit(fastmath=_FASTMATH, inline="always")
+def _dot(x, y):
+    """float32 x · y."""
+    s = _ZERO
+    for j in range(y.shape[0]):
+        s += x[j] * y[j]
+    return s
+
+
+@_jit(fastmath=_FASTMATH, inline="always")
+def _dot64(x, y):
+    """float64 x · y."""
+    s = 0.0
+    for j in range(y.shape[0]):
+        s += x[j] * y[j]
+    return s
+
+
+@_jit(fastmath=_FASTMATH)
+def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m):
+    """One TPS-RPM correspondence step: fills P = prob (n,W) and c (W,), returns r (n,) (float32 scalings).
+
+    xw (n,3) = f(x), xs (n,3) = x (float64), ys = y, yw = g(y) as `split_soa` pairs of width W = padded(m) (the m
+    real columns first), unit-box coordinates. Writes the fit targets and weights of corr = r_i P_ij c_j + floor:
+    x_target (n,3), y_target (m,3), w_n (n,), w_m (m,) (float64), as `balance` and `tps_rpm_bij` compute them
+    (Sinkhorn with an outlier row and column). Each Sinkhorn pass reads P once: the row pass accumulates the next
+    column sums.
+    """
+    n, width = xw.shape[0], ys[0].shape[1]
+    # Column sums run over rows one by one, so they accumulate in float64 (float32 would lose ≈ 1e-6).
+    col_sum = np.zeros(width)
+    new_col = np.empty(width)
+    # Rows by explicit index: unpacking a 2-D array would type them non-contiguous (no vector loads).
+    y0, y1, y2, l0, l1, l2 = ys[0][0], ys[0][1], ys[0][2], ys[1][0], ys[1][1], ys[1][2]
+    g0, g1, g2, k0, k1, k2 = yw[0][0], yw[0][1], yw[0][2], yw[1][0], yw[1][1], yw[1][2]
+    neg = -inv_2r
+    for i in range(n):
+        a0, a1, a2 = _F32(xw[i, 0]), _F32(xw[i, 1]), _F32(xw[i, 2])
+        b0, b1, b2 = _F32(xs[i, 0]), _F32(xs[i, 1]), _F32(xs[i, 2])
+        p0, p1, p2 = _F32(xw[i, 0] - a0), _F32(xw[i, 1] - a1), _F32(xw[i, 2] - a2)
+        q0, q1, q2 = _F32(xs[i, 0] - b0), _F32(xs[i, 1] - b1), _F32(xs[i, 2] - b2)
+        row = prob[i]
+        for j in range(width):
+            e0 = (a0 - y0[j]) + (p0 - l0[j])
+            e1 = (a1 - y1[j]) + (p1 - l1[j])
+            e2 = (a2 - y2[j]) + (p2 - l2[j])
+            f0 = (b0 - g0[j]) + (q0 - k0[j])
+            f1 = (b1 - g1[j]) + (q1 - k1[j])
+            f2 = (b2 - g2[j]) + (q2 - k2[j])
+            d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) + np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+            row[j] = exp32(d * neg)
+        _axpy(1.0, row, col_sum)  # a separate loop: one output per loop keeps both vectorised
+    corner = prior * np.sqrt(n * m)
+    a_out, b_out = m * frac, n * frac
+    # The first column pass sees scalings 1 (every row and the outlier row).
+    for j in range(m):
+        col_sum[j] += prior
+    col_out = prior * n + corner
+    c[m:] = _ZERO
+    for it in range(iters):
+        sum_c = 0.0
+        for j in range(m):
+            cj = 1.0 / col_sum[j]
+            c[j] = cj
+            sum_c += cj
+        c_out = b_out / col_out
+        if it == iters - 1:
+            break
+        sum_r = 0.0
+        new_col[:] = 0.0
+        for i in range(n):
+            ri = 1.0 / (_dot(prob[i], c) + prior * c_out)
+            sum_r += ri
+            _axpy(ri, prob[i], new_col)
+        r_out = a_out / (prior * sum_c + corner * c_out)
+        for j in range(m):
+            col_sum[j] = new_col[j] + prior * r_out
+        col_out = prior * sum_r + corner * r_out
+    return _last_pass(xs, ys, m, prior * c_out, floor, prob, c, x_target, y_target, w_n, w_m)
+
+
+@_jit(fastmath=_FASTMATH)
+def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m):
+    """The last Sinkhorn row pass, r_i = 1 / (Σ_j P_ij c_j + out_mass), fused with the targets and weights.
+
+    Their sums run in float64: targets are weighted means of points, needed to better than float32 coordinates.
+    """
+    n, width = prob.shape
+    hi, lo = ys
+    y64 = np.empty((3, width))
+    for d in range(3):
+        for j in range(width):
+            y64[d, j] = (np.float64(hi[d, j]) + lo[d, j]) * c[j]  # c = 0 on padding
+    c64 = c.astype(np.float64)
+    bwd = np.zeros((4, width))
+    r = np.empty(n, dtype=np.float32)
+    sum_y0, sum_y1, sum_y2 = 0.0, 0.0, 0.0
+    for j in range(m):
+        sum_y0 += np.float64(hi[0, j]) + lo[0, j]
+        sum_y1 += np.float64(hi[1, j]) + lo[1, j]
+        sum_y2 += np.float64(hi[2, j]) + lo[2, j]
+    sum_x0, sum_x1, sum_x2 = 0.0, 0.0, 0.0
+    row64 = np.empty(width)
+    for i in range(n):
+        row = prob[i]
+        for j in range(width):
+            row64[j] = row[j]
+        s = _dot64(row64, c64)
+        s0, s1, s2 = _dot64(row64, y64[0]), _dot64(row64, y64[1]), _dot64(row64, y64[2])
+        ri64 = 1.0 / (s + out_mass)
+        r[i] = ri64
+        sum_x0 += xs[i, 0]
+        sum_x1 += xs[i, 1]
+        sum_x2 += xs[i, 2]
+        # One output per loop, so that each vectorises.
+        _axpy(ri64, row64, bwd[3])
+        _axpy(ri64 * xs[i, 0], row64, bwd[0])
+        _axpy(ri64 * xs[i, 1], row64, bwd[1])
+        _axpy(ri64 * xs[i, 2], row64, bwd[2])
+        w = ri64 * s + floor * m
+        w_n[i] = w
+        x_target[i, 0] = (ri64 * s0 + floor * sum_y0) / w
+        x_target[i, 1] = (ri64 * s1 + floor * sum_y1) / w
+        x_target[i, 2] = (ri64 * s2 + floor * sum_y2) / w
+    for j in range(m):
+        cj = c64[j]
+        w = cj * bwd[3, j] + floor * n
+        w_m[j] = w
+        y_target[j, 0] = (cj * bwd[0, j] + floor * sum_x0) / w
+        y_target[j, 1] = (cj * bwd[1, j] + floor * sum_x1) / w
+        y_target[j, 2] = (cj * bwd[2, j] + floor * sum_x2) / w
+    return r
+
+
+@_jit(fastmath=_FASTMATH)
+def _fit_values(u, nrow, nz, scale, h, target, values):
+    """Unit-weight TPS fit in a cloud's eigenbasis (see `batch`): returns z (3,nz), writes values = U z (nrow,3).
+
+    u (≥ nrow, ≥ nz) (columns nz.. zero up to padded(nz)), scale (nz,) = 1 / (1 + λσ), h (nz,3), target (nrow,3):
+    z[d,k] = (Σ_i U_ik target_id + h_kd) scale_k. float64.
+    """
+    nzp = padded(nz)
+    z = np.zeros((3, nzp))
+    for d in range(3):
+        zd = z[d]
+        for i in range(nrow):
+            _axpy(target[i, d], u[i, :nzp], zd)
+        for k in range(nz):
+            zd[k] = (zd[k] + h[k, d]) * scale[k]
+    for i in range(nrow):
+        ui = u[i, :nzp]
+        values[i, 0] = _dot64(ui, z[0])
+        values[i, 1] = _dot64(ui, z[1])
+        values[i, 2] = _dot64(ui, z[2])
+    return z[:, :nz]
+
+
+@_jit(fastmath=_FASTMATH)
+def _fit_cost(z, values, target, sigma, lin, rho, lam, objective):
+    """tr(WᵀKW) = Σ_k σ_k ‖z_k‖² of a fit, plus its residual, λ and rotation terms when objective."""
+    bend = 0.0
+    for k in range(sigma.shape[0]):
+        bend += sigma[k] * (z[0, k] ** 2 + z[1, k] ** 2 + z[2, k] ** 2)
+    if not objective:
+        return bend
+    res = 0.0
+    for i in range(values.shape[0]):
+        for d in range(3):
+            res += (values[i, d] - target[i, d]) ** 2
+    rot = 0.0
+    for a in range(3):
+        for b in range(3):
+            lin_ab = 0.0
+            for k in range(lin.shape[1]):
+                lin_ab += lin[a, k] * z[b, k]
+            rot += rho[a] * (lin_ab - (1.0 if a == b else 0.0)) ** 2
+    return res + lam * bend + rot
+
+
+@_jit(fastmath=_FASTMATH, nogil=True)
+def score_entries(
+    entries, points, sizes, zsizes, u, sigma, h, lin, medians,
+    ys, test_u, test_sigma, test_h, test_lin, test_median,
+    rho, lams, rads, prior, frac, iters, floor, objective, out,
+):  # fmt: skip
+    """out[e] = selection cost (unit-weight fits) of library entry e against the test cloud, for each e in entries.
+
+    Library arrays as in `PreparedLibrary` (entry e uses sizes[e] rows and zsizes[e] basis columns, u zero-padded to
+    a multiple of LANES columns); test cloud ys (M,3) with its fit operator test_u (M,Zg'), test_sigma (Zg,),
+    test_h (Zg,3), test_lin (3,Zg).
+    """
+    m, n_max = ys.shape[0], points.shape[1]
+    zg = test_sigma.shape[0]
+    width = padded(m)
+    ys_split = split_soa(ys, width)
+    prob = np.empty((n_max, width), dtype=np.float32)
+    c = np.empty(width, dtype=np.float32)
+    x_target, y_target = np.empty((n_max, 3)), np.empty((m, 3))
+    w_n, w_m = np.empty(n_max), np.empty(m)
+    x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
+    for e in entries:
+        n, nz = sizes[e], zsizes[e]
+        xs, xw, xt = points[e, :n], x_warped[:n], x_target[:n]
+        for d in range(3):
+            shift = test_median[d] - medians[e, d]
+            for i in range(n):
+                xw[i, d] = xs[i, d] + shift
+            for j in range(m):
+                y_warped[j, d] = ys[j, d] - shift
+        for it in range(lams.shape[0]):
+            correspond(
+                xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters, floor,
+                prob[:n], c, xt, y_target, w_n[:n], w_m,
+            )  # fmt: skip
+            z_f = _fit_values(u[e], n, nz, 1.0 / (1.0 + lams[it] * sigma[e, :nz]), h[e], xt, xw)
+            z_g = _fit_values(test_u, m, zg, 1.0 / (1.0 + lams[it] * test_sigma), test_h, y_target, y_warped)
+        lam = lams[lams.shape[0] - 1]
+        out[e] = _fit_cost(z_f, xw, xt, sigma[e, :nz], lin[e, :, :nz], rho, lam, objective) + _fit_cost(
+            z_g, y_warped, y_target, test_sigma, test_lin, rho, lam, objective
+        )
+
+
+@_jit(fastmath=_FASTMATH)
+def value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values):
+    """Weighted TPS fit on the values (see `TpsBasis.values_operators`), float64: returns tr(WᵀKW) = Σ_d u_dᵀ G u_d.
+
+    Solves (diag(w) + λG + R) u = w ∘ target + h by Cholesky, with R = g_rot = rot_rowsᵀ diag(rho) rot_rows (N,N),
+    g (N,N), h, target (N,3); writes u to values (N,3). Raises np.linalg.LinAlgError when not positive definite.
+    """
+    n = g.shape[0]
+    lhs = np.empty((n, n))
+    for i in range(n):
+        gi, ri, li = g[i], g_rot[i], lhs[i]
+        for j in range(n):
+            li[j] = lam * gi[j] + ri[j]
+        li[i] += weights[i]
+    chol = np.linalg.cholesky(lhs)
+    u = np.empty((3, n))
+    u0, u1, u2 = u[0], u[1], u[2]
+    for i in range(n):
+        u0[i] = weights[i] * target[i, 0] + h[i, 0]
+        u1[i] = weights[i] * target[i, 1] + h[i, 1]
+        u2[i] = weights[i] * target[i, 2] + h[i, 2]
+    for i in range(n):  # L y = b, by rows (dot products)
+        row = chol[i]
+        s0, s1, s2 = 0.0, 0.0, 0.0
+        for k in range(i):
+            s0 += row[k] * u0[k]
+            s1 += row[k] * u1[k]
+            s2 += row[k] * u2[k]
+        inv = 1.0 / row[i]
+        u0[i] = (u0[i] - s0) * inv
+        u1[i] = (u1[i] - s1) * inv
+        u2[i] = (u2[i] - s2) * inv
+    for i in range(n - 1, -1, -1):  # Lᵀ u = y, by rows of L (axpy)
+        row = chol[i]
+        inv = 1.0 / row[i]
+        a0, a1, a2 = u0[i] * inv, u1[i] * inv, u2[i] * inv
+        u0[i], u1[i], u2[i] = a0, a1, a2
+        for k in range(i):
+            u0[k] -= row[k] * a0
+            u1[k] -= row[k] * a1
+            u2[k] -= row[k] * a2
+    # λ G u = w ∘ (target − u) + h − R u (the normal equations), so uᵀGu needs no (N,N) product; R is rank 3.
+    lin = rot_rows @ u.T  # (3,3)
+    rot_u = rot_rows.T @ (rho.reshape(3, 1) * lin)  # (N,3)
+    bend = 0.0
+    for i in range(n):
+        ui = (u0[i], u1[i], u2[i])
+        for d in range(3):
+            bend += ui[d] * (weights[i] * (target[i, d] - ui[d]) + h[i, d] - rot_u[i, d])
+        values[i, 0], values[i, 1], values[i, 2] = u0[i], u1[i], u2[i]
+    return bend / lam
+
+
+@_jit(fastmath=_FASTMATH)
+def _value_fit_cost(ops, rho, lam, weights, target, values, objective):
+    """`value_fit` with ops = (G, R, h, rows 1..3 of A); returns its bending energy, or its objective."""
+    g, g_rot, h, rot_rows = ops
+    bend = value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values)
+    if not objective:
+        return bend
+    res = 0.0
+    for i in range(values.shape[0]):
+        for d in range(3):
+            res += weights[i] * (values[i, d] - target[i, d]) ** 2
+    lin = rot_rows @ values  # (3,3): the linear part B
+    rot = 0.0
+    for a in range(3):
+        for b in range(3):
+            rot += rho[a] * (lin[a, b] - (1.0 if a == b else 0.0)) ** 2
+    return res + lam * bend + rot
+
+
+@_jit(fastmath=_FASTMATH, nogil=True)
+def rpm_iterations(
+    start, stop, xs, ys, x_warped, y_warped, lams, rads, prior, frac, iters, floor, weighted, objective,
+    ops_f, ops_g, rho, prob, c, costs,
+):  # fmt: skip
+    """Iterations start..stop-1 of `tps_rpm_bij` (non-coplanar clouds): updates x_warped (n,3), y_warped (m,3),
+    prob and c, writes costs[i] = (cost of f, cost of g); returns the row scalings r (n,) of the last one.
+
+    xs (n,3) float64, ys its `split_soa` (width W); ops_f, ops_g as `_value_fit_cost` takes them; unit weights
+    unless weighted.
+    """
+    n, m, width = xs.shape[0], y_warped.shape[0], prob.shape[1]
+    x_target, y_target = np.empty((n, 3)), np.empty((m, 3))
+    w_n, w_m = np.empty(n), np.empty(m)
+    ones_n, ones_m = np.ones(n), np.ones(m)
+    r = np.empty(n, dtype=np.float32)
+    for it in range(start, stop):
+        r = correspond(
+            x_warped, xs, ys, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters, floor,
+            prob, c, x_target, y_target, w_n, w_m,
+        )  # fmt: skip
+        lam = lams[it]
+        costs[it, 0] = _value_fit_cost(ops_f, rho, lam, w_n if weighted else ones_n, x_target, x_warped, objective)
+        costs[it, 1] = _value_fit_cost(ops_g, rho, lam, w_m if weighted else ones_m, y_target, y_warped, objective)
+    return r
