@@ -33,7 +33,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-REPO_ASSETS = Path(__file__).resolve().parents[2] / "assets"
 # Candidate derived entries per perturbed pair (task states of the same rope).
 _SIBLINGS = 8
 
@@ -42,10 +41,10 @@ _SIBLINGS = 8
 class BenchCorrespondenceConfig:
     """Pairs, observation seed and the optional selection measurement of `ttviz bench correspondence`."""
 
-    library: Path = REPO_ASSETS / "demos" / "default"
-    """Demonstration library (entries carry their rope nodes)."""
-    tasks: Path = REPO_ASSETS / "tasks" / "eval.npz"
-    """Settled task states (perturbed from the library's demonstrations)."""
+    library: Path | None = None
+    """Demonstration library (entries carry their rope nodes; default: the shipped demos/default)."""
+    tasks: Path | None = None
+    """Settled task states perturbed from the library's demonstrations (default: the shipped eval set)."""
     n_tasks: int = 30
     """Task states used (the first n_tasks): the perturbed pairs and the step-0 pairs."""
     n_entries: int = 36
@@ -241,17 +240,19 @@ def build_pairs(config: BenchCorrespondenceConfig):
     """(pairs, library): the benchmark's pairs (module docstring) and the library they were drawn from."""
     import numpy as np
 
+    from ttviz.assets import default_eval_tasks, default_library
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
     from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs, tps_rpm_bij
-    from ttviz.sim.config import RopeConfig
+    from ttviz.scan.pipeline import library_rope_config
     from ttviz.tasks import load_tasks
 
-    library = load_library(config.library)
-    tasks = load_tasks(config.tasks)
+    library = load_library(config.library or default_library())
+    tasks_path = config.tasks or default_eval_tasks()
+    tasks = load_tasks(tasks_path)
     if not 1 <= config.n_tasks <= len(tasks):
-        raise InvalidInputError(f"n_tasks: expected 1..{len(tasks)} (tasks in {config.tasks}), got {config.n_tasks}")
-    rope = RopeConfig(**library.meta["rope_config"]) if "rope_config" in library.meta else RopeConfig()
+        raise InvalidInputError(f"n_tasks: expected 1..{len(tasks)} (tasks in {tasks_path}), got {config.n_tasks}")
+    rope = library_rope_config(library)
     rngs = np.random.default_rng(config.seed).spawn(config.n_tasks)
     test_nodes = [tasks.initial_nodes[i] for i in range(config.n_tasks)]
     test_clouds = [_observe(n, rng, rope) for n, rng in zip(test_nodes, rngs, strict=True)]
@@ -313,8 +314,8 @@ def main(config: BenchCorrespondenceConfig) -> int:
             selection[group] = _selection(library, tests)
     result = {
         "benchmark": "correspondence",
-        "library": str(config.library),
-        "tasks": str(config.tasks),
+        "library": str(config.library or "shipped demos/default"),
+        "tasks": str(config.tasks or "shipped eval"),
         "n_tasks": config.n_tasks,
         "n_entries": config.n_entries,
         "seed": config.seed,
