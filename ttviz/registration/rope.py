@@ -118,7 +118,8 @@ def _beads(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     counts = np.bincount(label, minlength=len(seeds))
     sums = np.zeros((len(seeds), 3))
     np.add.at(sums, label, points)
-    centres = sums / counts[:, None]  # every seed owns at least itself
+    owned = counts > 0  # a seed duplicating another point may own nothing
+    centres = sums[owned] / counts[owned, None]
     return centres, cKDTree(centres).query(points)[1]
 
 
