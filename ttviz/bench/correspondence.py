@@ -33,8 +33,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ttviz import assets
-
 # Candidate derived entries per perturbed pair (task states of the same rope).
 _SIBLINGS = 8
 
@@ -44,9 +42,9 @@ class BenchCorrespondenceConfig:
     """Pairs, observation seed and the optional selection measurement of `ttviz bench correspondence`."""
 
     library: Path | None = None
-    """Demonstration library (entries carry their rope nodes; default: the shipped one)."""
+    """Demonstration library (entries carry their rope nodes; default: the shipped demos/default)."""
     tasks: Path | None = None
-    """Settled task states, perturbed from the library's demonstrations (default: the shipped eval set)."""
+    """Settled task states perturbed from the library's demonstrations (default: the shipped eval set)."""
     n_tasks: int = 30
     """Task states used (the first n_tasks): the perturbed pairs and the step-0 pairs."""
     n_entries: int = 36
@@ -238,28 +236,23 @@ def _selection(library, tests):
     return out
 
 
-def _inputs(config: BenchCorrespondenceConfig) -> tuple[Path, Path]:
-    """(library, task-set file): the configured ones or the shipped defaults."""
-    library = config.library if config.library is not None else assets.default_library()
-    return library, config.tasks if config.tasks is not None else assets.default_eval_tasks()
-
-
 def build_pairs(config: BenchCorrespondenceConfig):
     """(pairs, library): the benchmark's pairs (module docstring) and the library they were drawn from."""
     import numpy as np
 
+    from ttviz.assets import default_eval_tasks, default_library
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
     from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs, tps_rpm_bij
-    from ttviz.sim.config import RopeConfig
+    from ttviz.scan.pipeline import library_rope_config
     from ttviz.tasks import load_tasks
 
-    library_path, tasks_path = _inputs(config)
-    library = load_library(library_path)
+    library = load_library(config.library or default_library())
+    tasks_path = config.tasks or default_eval_tasks()
     tasks = load_tasks(tasks_path)
     if not 1 <= config.n_tasks <= len(tasks):
         raise InvalidInputError(f"n_tasks: expected 1..{len(tasks)} (tasks in {tasks_path}), got {config.n_tasks}")
-    rope = RopeConfig(**library.meta["rope_config"]) if "rope_config" in library.meta else RopeConfig()
+    rope = library_rope_config(library)
     rngs = np.random.default_rng(config.seed).spawn(config.n_tasks)
     test_nodes = [tasks.initial_nodes[i] for i in range(config.n_tasks)]
     test_clouds = [_observe(n, rng, rope) for n, rng in zip(test_nodes, rngs, strict=True)]
@@ -319,11 +312,10 @@ def main(config: BenchCorrespondenceConfig) -> int:
         for group in ("step0", "step1", "step2"):
             tests = [p for p in pairs if p.group == group][: config.selection_tests]
             selection[group] = _selection(library, tests)
-    library_path, tasks_path = _inputs(config)
     result = {
         "benchmark": "correspondence",
-        "library": str(library_path),
-        "tasks": str(tasks_path),
+        "library": str(config.library or "shipped demos/default"),
+        "tasks": str(config.tasks or "shipped eval"),
         "n_tasks": config.n_tasks,
         "n_entries": config.n_entries,
         "seed": config.seed,

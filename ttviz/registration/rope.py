@@ -69,7 +69,7 @@ _DETOUR = 0.6
 MAX_MISSED = 0.1
 MAX_LENGTH_RATIO = 1.35
 # Arc length (metres) by which y's own order may disagree with TPS-RPM's reading before the reading wins.
-TEMPLATE_TOL = 0.04
+TEMPLATE_TOL = 0.08
 
 OnFailure = Literal["tps_rpm", "raise"]
 
@@ -118,7 +118,8 @@ def _beads(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     counts = np.bincount(label, minlength=len(seeds))
     sums = np.zeros((len(seeds), 3))
     np.add.at(sums, label, points)
-    centres = sums / counts[:, None]  # every seed owns at least itself
+    owned = counts > 0  # a seed duplicating another point may own nothing
+    centres = sums[owned] / counts[owned, None]
     return centres, cKDTree(centres).query(points)[1]
 
 
