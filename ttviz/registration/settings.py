@@ -26,9 +26,10 @@ class RegistrationSettings:
     "objective" = the value of both final fit objectives (residual + λ·bending + rotation penalty, the paper's Eq. 1).
     `weighted_fit`: weight each point's fit term by its correspondence mass (the authors' CPU code); False fits with
     unit weights, which lets `registration_costs` precompute each cloud's fit operator (the authors' GPU code).
-    `precision`: "float32" computes correspondences (distances, exponentials, Sinkhorn) in float32 with compiled
-    kernels and the TPS fits in float64 (the default, ≈ 1e-6 relative to "float64"); "float64" is the exact numpy
-    reference path. Without a working numba, "float32" falls back to "float64" (with one warning).
+    `precision`: "float32" (default) runs compiled kernels: correspondences (distances, exponentials, Sinkhorn
+    weights) in float32, their sums and the TPS fits in float64; costs match "float64", the numpy reference path, to
+    ≈ 2e-6 relative typically, 3e-4 at worst on the shipped task clouds (the last annealing iterations amplify
+    rounding). Without a working numba, "float32" runs "float64" (with one warning).
     """
 
     n_iter: int
