@@ -2,20 +2,20 @@
 
 from __future__ import annotations
 
+import itertools
 import shutil
 import subprocess
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ttviz.engine.presets import Policy
-from ttviz.engine.records import AttemptRecord, StepPayload, StepRecord, train_key
+from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, train_key
 from ttviz.geometry import make_pose
 from ttviz.rerun_log import write_attempt_rrd
-from ttviz.sim.types import Frames
+from ttviz.sim.types import Frames, GraspEvent, SlipEvent
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
 RERUN = Path(sys.executable).with_name("rerun")
@@ -34,16 +34,22 @@ def _record(index: int, *, success: bool) -> AttemptRecord:
     )
     step = StepRecord(
         step=0, chosen="demo0/s0", witness="demo0/s0", probability=1.0, n_candidates=3, top=(("demo0/s0", 0.1),),
-        transfer="iterated", reg_cost=0.1, bending_f=0.01, bending_g=0.02, trajectory=traj, misgrasp=True,
-        status="ok", sim_error=None, grasps=(("left", 2, 10.4, "misgrasp", None), ("right", 3, 10.6, "grasp", 12)),
-        knot=success, sim_time=2.0, n_cloud=30,
+        transfer="iterated", reg_cost=0.1, bending_f=0.01, bending_g=0.02, trajectory=traj, status="ok", fault=None,
+        detail=None, grasps=(GraspEvent("left", 2, 10.4, "misgrasp", None), GraspEvent("right", 3, 10.6, "grasp", 12)),
+        slips=(SlipEvent("right", 4, 10.9, 2, 14, 4.6),), knot=success, sim_time=2.0, n_cloud=30,
     )  # fmt: skip
     return AttemptRecord(
-        key=train_key("iterated", 0, index), phase="train", variant="iterated", set_index=0, snapshot=None,
-        index=index, task="train_00", task_index=index, seed=(0, 0, 0, index), burn_in=True, library_size=3,
-        max_steps=5, policy=asdict(Policy()), success=success, steps=(step,),
+        identity=AttemptIdentity(train_key("iterated", 0, index), "train", "iterated", 0, None, index, "train_00",
+                                 index, burn_in=True),
+        seed=(0, 0, 0, index), library_size=3, max_steps=5, policy=Policy(), success=success, steps=(step,),
         payload=(StepPayload(rng.normal(size=(30, 3)), rng.normal(size=(51, 3)), None, frames),),
     )  # fmt: skip
+
+
+def _verify(*paths: Path) -> None:
+    proc = subprocess.run([str(RERUN), "rrd", "verify", *map(str, paths)], capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
 
 
 def test_attempt_recordings_verify_and_hold_the_expected_entities(tmp_path):
@@ -58,20 +64,49 @@ def test_attempt_recordings_verify_and_hold_the_expected_entities(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a0.rrd", "a1.rrd"]  # no temporary files left
     if not RERUN.exists():
         pytest.skip("rerun CLI not installed beside the interpreter")
-    proc = subprocess.run([str(RERUN), "rrd", "verify", *map(str, paths)], capture_output=True, text=True,
-                          timeout=120)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
+    _verify(*paths)
     reader = RrdReader(str(paths[0]))
     (entry,) = reader.recordings()
     assert entry.recording_id == "run/train/iterated/set00" and entry.application_id == "ttviz"
     chunks = reader.stream().to_chunks()
     entities = {c.entity_path for c in chunks}
-    expected = {"/a0000/step0/observed", "/a0000/step0/chosen_cloud", "/a0000/step0/warped/left",
-                "/a0000/step0/warped/right", "/a0000/rope", "/a0000/grippers/left", "/a0000/grippers/right",
-                "/a0000/events", "/a0000/verdict", "/stats/success", "/stats/running_success_rate"}  # fmt: skip
+    expected = {"/world/table", "/world/observed", "/world/chosen_cloud", "/world/warped/left",
+                "/world/warped/right", "/world/rope", "/world/grippers/left", "/world/grippers/right", "/events",
+                "/steps/registration_cost", "/steps/knot", "/stats/success", "/stats/running_success_rate"}  # fmt: skip
     assert expected <= entities, expected - entities
     timelines = set().union(*(set(c.timeline_names) for c in chunks if not c.is_static))
-    assert {"attempt", "step", "sim_time"} <= timelines
+    assert {"attempt", "step", "sim_time", "set_time"} <= timelines
+    # The recorded frames arrive as columns: one chunk holds all 7 rope frames, on the simulated-time timeline.
+    (rope,) = [c for c in chunks if c.entity_path == "/world/rope" and not c.is_static]
+    assert rope.num_rows == 7
+    # The layout travels with the file: a blueprint store beside the recording.
+    proc = subprocess.run([str(RERUN), "rrd", "print", str(paths[0])], capture_output=True, text=True, timeout=120)
+    assert "Blueprint" in proc.stdout
+
+
+def test_a_unit_recording_holds_its_attempts_one_after_another(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from ttviz.rerun_log import AttemptRecorder, unit_recording_path
+
+    if not RERUN.exists():
+        pytest.skip("rerun CLI not installed beside the interpreter")
+    recorder = AttemptRecorder()
+    paths = [tmp_path / "rrd" / "train" / "iterated" / "set00" / f"a{i:04d}.rrd" for i in range(3)]
+    for i, path in enumerate(paths):
+        recorder.write(path, "unit", _record(i, success=i == 2), entry_cloud=lambda eid: None,
+                       running_success_rate=0.0)  # fmt: skip
+    unit = unit_recording_path(paths[0])
+    assert unit == tmp_path / "rrd" / "train" / "iterated" / "set00.rrd" and unit.exists()
+    # Readable while the run goes on (flushed after every attempt), and complete once closed.
+    assert {c.entity_path for c in RrdReader(str(unit)).stream().to_chunks()} >= {"/world/rope"}
+    recorder.close()
+    _verify(unit, *paths)
+    chunks = RrdReader(str(unit)).stream().to_chunks()
+    ropes = [c.to_record_batch() for c in chunks if c.entity_path == "/world/rope" and not c.is_static]
+    # set_time in nanoseconds; attempts' frames in arrival order, each 2 s step after the one before.
+    starts = sorted(int(b.column("set_time")[0].value) / 1e9 for b in ropes)
+    assert len(starts) == 3 and all(b - a >= 2.0 for a, b in itertools.pairwise(starts)), starts
 
 
 def test_recordings_of_one_unit_merge(tmp_path):
@@ -89,4 +124,4 @@ def test_recordings_of_one_unit_merge(tmp_path):
     reader = RrdReader(str(merged))
     assert [r.recording_id for r in reader.recordings()] == ["unit"]
     entities = {c.entity_path for c in reader.stream().to_chunks()}
-    assert {"/a0000/rope", "/a0001/rope"} <= entities
+    assert "/world/rope" in entities

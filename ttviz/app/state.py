@@ -1,21 +1,172 @@
-"""The app's state: what is selected, what has been computed, what is playing, and the measured timings.
+"""The app's state: what is selected, what has been computed (typed cache keys), what is playing, and timings.
 
-GUI callbacks only call the setters here (cheap, under the lock); the redraw loop reads snapshots and the worker
-thread fills the caches. Nothing here touches viser.
+GUI callbacks only call the setters here (cheap, under the lock); the redraw loop reads snapshots and the
+background jobs (`ttviz.app.jobs`) fill the caches. Nothing here touches viser.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Literal
 
-from ttviz.app.scene import WarpMethod
+from ttviz.app.compute import Quality, SceneKey
+from ttviz.app.scene import CameraPreset, WarpMethod
 
-SceneKey = tuple[Any, ...]  # ("task", index) | ("seed", seed) | ("attempt", attempt index)
+if TYPE_CHECKING:
+    from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.app.failures import AttemptReplay
+    from ttviz.library import Library, LibraryEntry
+
+ViewName = Literal["registration", "rollout", "step"]  # step: a failed attempt's step as the attempt saw it
 
 
+# ------------------------------------------------------------------------------------------- cache / job keys
+@dataclass(frozen=True)
+class SceneJob:
+    """Simulate test scene `scene` (sim worker)."""
+
+    scene: SceneKey
+
+
+@dataclass(frozen=True)
+class CostsJob:
+    """Every library entry's selection cost to the scene's cloud (score worker)."""
+
+    scene: SceneKey
+
+
+@dataclass(frozen=True)
+class HalfwayJob:
+    """Make a derived state of `root` in simulation, halfway to the scene (sim worker)."""
+
+    root: str
+    scene: SceneKey
+
+
+@dataclass(frozen=True)
+class ViewJob:
+    """One warp of `entry_id` onto the scene at `quality`; derived_id: the bootstrapped method's derived entry."""
+
+    entry_id: str
+    scene: SceneKey
+    method: WarpMethod
+    derived_id: str | None
+    quality: Quality
+
+
+@dataclass(frozen=True)
+class ExecuteJob:
+    """Execute a view's warped trajectory in MuJoCo; `started` makes every request its own job."""
+
+    method: WarpMethod
+    chain: tuple[str, ...]
+    scene: SceneKey
+    started: float
+
+
+@dataclass(frozen=True)
+class DownloadJob:
+    """Transfer onto the scene's cloud and send the trajectory file to a browser; `started` as for ExecuteJob."""
+
+    scene: SceneKey
+    started: float
+
+
+@dataclass(frozen=True)
+class ReplayJob:
+    """Replay failed attempt `index` of the run exactly (once: the replay is cached)."""
+
+    index: int
+
+
+@dataclass(frozen=True)
+class StepViewJob:
+    """The registration of step `step` of replayed failed attempt `index`, as the attempt saw it."""
+
+    index: int
+    step: int
+
+
+@dataclass(frozen=True)
+class DemoJob:
+    """The demonstration's own execution of the entry chosen at step `step` of failed attempt `index`."""
+
+    index: int
+    step: int
+
+
+JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob | StepViewJob | DemoJob | DownloadJob
+
+
+@dataclass(frozen=True)
+class MadeState:
+    """A derived entry made in simulation halfway to a test scene, and the library extended with it."""
+
+    entry: LibraryEntry
+    library: Library
+
+
+# ------------------------------------------------------------------------------------------- requests
+@dataclass(frozen=True)
+class Execute:
+    """Execute the selected method's warp (waits for its execution-quality fit)."""
+
+
+@dataclass(frozen=True)
+class Replay:
+    """Replay failed attempt `index` of the run and play it whole."""
+
+    index: int
+
+
+@dataclass(frozen=True)
+class PlayStep:
+    """Play step `step` of failed attempt `index` beside the demonstration's own execution of its chosen entry."""
+
+    index: int
+    step: int
+
+
+@dataclass(frozen=True)
+class OpenRecording:
+    """Open the Rerun recording of failed attempt `index` in the Rerun viewer."""
+
+    index: int
+
+
+@dataclass(frozen=True)
+class Download:
+    """Send the selected scene's trajectory file through `send(file name, bytes)` (a browser's download)."""
+
+    send: Callable[[str, bytes], None]
+
+
+Request = Execute | Replay | PlayStep | OpenRecording | Download
+
+
+@dataclass(frozen=True)
+class ScanFile:
+    """An uploaded (or `--cloud`) cloud file: its name, bytes and the units of its coordinates."""
+
+    name: str
+    data: bytes
+    units: Literal["m", "mm"] = "m"
+
+
+@dataclass(frozen=True)
+class FailureFilter:
+    """Which failed attempts are listed; None: any."""
+
+    cause: str | None = None
+    variant: str | None = None
+    snapshot: str | None = None
+    set: str | None = None
+
+
+# ------------------------------------------------------------------------------------------- the state
 @dataclass(frozen=True)
 class Selection:
     """Everything the registration view depends on. derived_id None = the nearest derived entry."""
@@ -27,7 +178,10 @@ class Selection:
     derived_id: str | None = None
     show_corr: bool = True
     corr_threshold: float = 0.2
-    view: str = "registration"  # "registration" | "rollout"
+    view: ViewName = "registration"
+    camera: CameraPreset = "top"
+    attempt: int | None = None  # the failed attempt picked (index into the run's failures)
+    step: int = 0  # its step shown by the step view
 
 
 @dataclass(frozen=True)
@@ -38,7 +192,7 @@ class RedrawTiming:
     """
 
     what: str
-    quality: str  # "preview" (first draw, fast fits) or "execution" (the fits a transfer applies)
+    quality: Quality  # "preview" (first draw, fast fits) or "execution" (the fits a transfer applies)
     total_ms: float
     compute_ms: float
     draw_ms: float
@@ -50,29 +204,38 @@ class AppState:
     version: int = 0  # bumped by every selection change
     changed_at: float = field(default_factory=time.perf_counter)
     changed_what: str = "start"
-    # Caches filled by the worker (keys: scene key; (entry id, scene key, method, derived id)).
-    scenes: dict[SceneKey, Any] = field(default_factory=dict)
-    views: dict[tuple[Any, ...], Any] = field(default_factory=dict)
+    # Caches filled by the background jobs.
+    scenes: dict[SceneKey, TestScene] = field(default_factory=dict)
+    views: dict[ViewJob, WarpView] = field(default_factory=dict)
     costs: dict[SceneKey, dict[str, float]] = field(default_factory=dict)
-    pending: set[tuple[Any, ...]] = field(default_factory=set)
-    failed: dict[tuple[Any, ...], str] = field(default_factory=dict)
+    made: dict[HalfwayJob, MadeState] = field(default_factory=dict)
+    scans: list[ScanFile] = field(default_factory=list)  # ("scan", i) is scans[i]
+    pending: set[JobKey] = field(default_factory=set)
+    failed: dict[JobKey, str] = field(default_factory=dict)
+    requests: list[Request] = field(default_factory=list)
+    # Failed attempts: the list's filter, and what their replays computed.
+    failure_filter: FailureFilter = field(default_factory=FailureFilter)
+    replays: dict[int, AttemptReplay] = field(default_factory=dict)
+    step_views: dict[StepViewJob, WarpView] = field(default_factory=dict)
+    demos: dict[DemoJob, Rollout] = field(default_factory=dict)
     # Rollout playback.
-    rollout: Any = None
+    rollout: Rollout | None = None
     rollout_version: int = 0
     frame: int = 0
     playing: bool = False
     speed: float = 1.0
-    # Messages shown in the GUI.
+    # Messages shown in the GUI; load_errors stay shown while nothing else is wrong.
     status: str = "starting"
     error: str = ""
+    load_errors: str = ""
     timings: list[RedrawTiming] = field(default_factory=list)
     frames_drawn: int = 0
     lock: threading.RLock = field(default_factory=threading.RLock)
 
-    def select(self, what: str, **changes: Any) -> None:
+    def select(self, what: str, **changes: object) -> None:
         """Change the selection (from a GUI callback); the loop redraws."""
         with self.lock:
-            new = replace(self.selection, **changes)
+            new = replace(self.selection, **changes)  # type: ignore[arg-type]
             if new == self.selection:
                 return
             self.selection = new
@@ -80,9 +243,24 @@ class AppState:
             self.changed_at = time.perf_counter()
             self.changed_what = what
 
+    def set_filter(self, **changes: str | None) -> None:
+        with self.lock:
+            self.failure_filter = replace(self.failure_filter, **changes)  # type: ignore[arg-type]
+
     def snapshot(self) -> tuple[Selection, int]:
         with self.lock:
             return self.selection, self.version
+
+    def add_scan(self, scan: ScanFile) -> SceneKey:
+        """Keep an uploaded cloud file; its scene key (select it to show it)."""
+        with self.lock:
+            self.scans.append(scan)
+            return ("scan", len(self.scans) - 1)
+
+    def request(self, request: Request) -> None:
+        """Ask the loop for work that is more than a selection change (execute, replay, download, ...)."""
+        with self.lock:
+            self.requests.append(request)
 
     def set_frame(self, frame: int) -> None:
         with self.lock:
@@ -102,7 +280,7 @@ class AppState:
                 self.frame = 0
             self.playing = not self.playing
 
-    def set_rollout(self, rollout: Any) -> None:
+    def set_rollout(self, rollout: Rollout) -> None:
         with self.lock:
             self.rollout = rollout
             self.rollout_version += 1

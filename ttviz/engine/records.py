@@ -2,10 +2,14 @@
 
 A record's JSON holds everything needed to identify and replay the attempt (key, task set and index, seed
 entropy, policy, library size) and what happened (per step: chosen entry, top-k costs, registration summary,
-the warped trajectory stored compactly as float32 position + quaternion + opening, misgrasp, sim_error, knot
-verdict). Wall-clock timings live under the one top-level "timing" field so that comparisons between runs drop
+the warped trajectory stored compactly as float32 position + quaternion + opening, grasp and slip events, status
+with the fault kind, knot verdict), and the attempt's outcome by cause (`Outcome`) with its misgrasp and slip
+counts. Wall-clock timings live under the one top-level "timing" field so that comparisons between runs drop
 exactly that field. Large arrays needed only in memory (observed clouds, node states, exact correspondences,
 recorded frames) travel in `payload`, which is never serialised.
+
+Record version 2 (grasps that slip): version 1 files (from before slipping grasps changed the physics, with faults
+and invalid transfers both under "sim_error") are rejected with a message naming both versions.
 """
 
 from __future__ import annotations
@@ -14,17 +18,26 @@ import base64
 import json
 import math
 import zlib
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal, get_args, get_type_hints
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ttviz.engine.presets import Policy
 from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.jsonfields import Fields
+from ttviz.sim.types import FAULT_KINDS, FaultKind, GraspEvent, SlipEvent
 from ttviz.trajectory import GRIPPERS, GripperTrajectory, Trajectory
 
 Phase = Literal["train", "eval"]
-RECORD_VERSION = 1
+StepStatus = Literal["ok", "sim_fault", "invalid_transfer"]
+STEP_STATUSES: tuple[StepStatus, ...] = ("ok", "sim_fault", "invalid_transfer")
+# Every attempt ends in exactly one: knot; no_knot (ran out of steps); sim_fault (the simulator stopped a step:
+# overstretch, off_table, unstable); invalid_transfer (warped waypoints outside the workspace).
+Outcome = Literal["knot", "no_knot", "sim_fault", "invalid_transfer"]
+OUTCOMES: tuple[Outcome, ...] = ("knot", "no_knot", "sim_fault", "invalid_transfer")
+RECORD_VERSION = 2
 
 
 def train_key(variant: str, set_index: int, index: int) -> str:
@@ -94,8 +107,9 @@ class StepPayload:
 class StepRecord:
     """One step. chosen: entry whose trajectory was transferred; witness: entry whose cost won (eq2: a state of
     chosen's root). top: the top-k (entry id, cost) of the scoring. registration: cost and bending energies of
-    the execution registration (f: source -> test, g: test -> source). grasps: (gripper, waypoint, time, kind,
-    vertex) per event. knot: verdict after settling. sim_time: simulated seconds of execution + settling."""
+    the execution registration (f: source -> test, g: test -> source). status: "ok", "sim_fault" (fault: its
+    kind) or "invalid_transfer"; detail: the fault's or the rejected waypoint's message. grasps, slips: the
+    execution's events. knot: verdict after settling. sim_time: simulated seconds of execution + settling."""
 
     step: int
     chosen: str
@@ -108,13 +122,33 @@ class StepRecord:
     bending_f: float
     bending_g: float
     trajectory: Trajectory = field(compare=False)
-    misgrasp: bool
-    status: str
-    sim_error: str | None
-    grasps: tuple[tuple[str, int, float, str, int | None], ...]
+    status: StepStatus
+    fault: FaultKind | None
+    detail: str | None
+    grasps: tuple[GraspEvent, ...]
+    slips: tuple[SlipEvent, ...]
     knot: bool
     sim_time: float
     n_cloud: int
+
+    def __post_init__(self) -> None:
+        if self.status not in STEP_STATUSES:
+            raise InvalidInputError(f"status: expected one of {STEP_STATUSES}, got {self.status!r}")
+        if (self.fault is not None) != (self.status == "sim_fault") or (
+            self.fault is not None and self.fault not in FAULT_KINDS
+        ):
+            raise InvalidInputError(
+                f"fault: expected one of {FAULT_KINDS} exactly when status is 'sim_fault', got {self.fault!r} "
+                f"with status {self.status!r}"
+            )
+
+    @property
+    def misgrasps(self) -> int:
+        return sum(e.kind == "misgrasp" for e in self.grasps)
+
+    @property
+    def misgrasp(self) -> bool:
+        return self.misgrasps > 0
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -127,10 +161,11 @@ class StepRecord:
             "transfer": self.transfer,
             "registration": {"cost": self.reg_cost, "bending_f": self.bending_f, "bending_g": self.bending_g},
             "trajectory": encode_trajectory(self.trajectory),
-            "misgrasp": self.misgrasp,
             "status": self.status,
-            "sim_error": self.sim_error,
-            "grasps": [list(g) for g in self.grasps],
+            "fault": self.fault,
+            "detail": self.detail,
+            "grasps": [asdict(e) for e in self.grasps],
+            "slips": [{k: v for k, v in asdict(e).items() if k != "kind"} for e in self.slips],
             "knot": self.knot,
             "sim_time": self.sim_time,
             "n_cloud": self.n_cloud,
@@ -138,38 +173,72 @@ class StepRecord:
 
     @staticmethod
     def from_json(d: Any, where: str) -> StepRecord:
-        r = _Fields(d, where)
-        reg = _Fields(r.get("registration", dict), f"{where}.registration")
-        return StepRecord(
-            step=r.get("step", int),
-            chosen=r.get("chosen", str),
-            witness=r.get("witness", str),
-            probability=float(r.get("probability", (int, float))),
-            n_candidates=r.get("n_candidates", int),
-            top=tuple((str(i), math.inf if c is None else float(c)) for i, c in r.get("top", list)),
-            transfer=r.get("transfer", str),
-            reg_cost=float(reg.get("cost", (int, float))),
-            bending_f=float(reg.get("bending_f", (int, float))),
-            bending_g=float(reg.get("bending_g", (int, float))),
-            trajectory=decode_trajectory(r.get("trajectory", dict), f"{where}.trajectory"),
-            misgrasp=r.get("misgrasp", bool),
-            status=r.get("status", str),
-            sim_error=r.get("sim_error", (str, type(None))),
-            grasps=tuple((str(g[0]), int(g[1]), float(g[2]), str(g[3]), g[4]) for g in r.get("grasps", list)),
-            knot=r.get("knot", bool),
-            sim_time=float(r.get("sim_time", (int, float))),
-            n_cloud=r.get("n_cloud", int),
-        )
+        r = Fields(d, where)
+        reg = r.sub("registration")
+        try:
+            return StepRecord(
+                step=r.get("step", int),
+                chosen=r.get("chosen", str),
+                witness=r.get("witness", str),
+                probability=r.number("probability"),
+                n_candidates=r.get("n_candidates", int),
+                top=tuple(_top_item(item, f"{where}.top[{i}]") for i, item in enumerate(r.items("top"))),
+                transfer=r.get("transfer", str),
+                reg_cost=reg.number("cost"),
+                bending_f=reg.number("bending_f"),
+                bending_g=reg.number("bending_g"),
+                trajectory=decode_trajectory(r.get("trajectory", dict), f"{where}.trajectory"),
+                status=r.choice("status", STEP_STATUSES),  # type: ignore[arg-type]
+                fault=None if r.get("fault", (str, type(None))) is None else r.choice("fault", FAULT_KINDS),  # type: ignore[arg-type]
+                detail=r.get("detail", (str, type(None))),
+                grasps=tuple(_grasp(g, f"{where}.grasps[{i}]") for i, g in enumerate(r.items("grasps"))),
+                slips=tuple(_slip(g, f"{where}.slips[{i}]") for i, g in enumerate(r.items("slips"))),
+                knot=r.get("knot", bool),
+                sim_time=r.number("sim_time"),
+                n_cloud=r.get("n_cloud", int),
+            )
+        except InvalidInputError as exc:
+            raise FileFormatError(f"{where}: {exc}") from exc
+
+
+def _top_item(item: Any, where: str) -> tuple[str, float]:
+    """One [entry id, cost or null (infinite)] pair of a step's top-k list."""
+    ok = isinstance(item, list) and len(item) == 2 and isinstance(item[0], str)
+    cost = item[1] if ok else None
+    if not ok or (cost is not None and (isinstance(cost, bool) or not isinstance(cost, int | float))):
+        raise FileFormatError(f"{where}: expected [entry id, cost or null], got {item!r}")
+    return item[0], math.inf if cost is None else float(cost)
+
+
+def _grasp(d: Any, where: str) -> GraspEvent:
+    r = Fields(d, where)
+    return GraspEvent(
+        gripper=r.choice("gripper", GRIPPERS),  # type: ignore[arg-type]
+        waypoint=r.get("waypoint", int),
+        time=r.number("time"),
+        kind=r.choice("kind", ("grasp", "release", "misgrasp")),  # type: ignore[arg-type]
+        vertex=r.get("vertex", (int, type(None))),
+    )
+
+
+def _slip(d: Any, where: str) -> SlipEvent:
+    r = Fields(d, where)
+    return SlipEvent(
+        gripper=r.choice("gripper", GRIPPERS),  # type: ignore[arg-type]
+        waypoint=r.get("waypoint", int),
+        time=r.number("time"),
+        vertices=r.get("vertices", int),
+        vertex=r.get("vertex", (int, type(None))),
+        force=r.number("force"),
+    )
 
 
 @dataclass(frozen=True)
-class AttemptRecord:
-    """One attempt. key: unique, sortable id (see `train_key`, `eval_key`). variant: a variant name or
-    "baseline". set_index/snapshot: None for the baseline; snapshot None for training. index: attempt index in
+class AttemptIdentity:
+    """Where an attempt belongs. key: unique, sortable id (see `train_key`, `eval_key`). variant: a variant name
+    or "baseline". set_index/snapshot: None for the baseline; snapshot None for training. index: attempt index in
     the set (training) or evaluation state index. task/task_index: task set name and row of the initial state.
-    seed: SeedSequence entropy the attempt's generators derive from. library_size: entries at the attempt's
-    start. max_steps: the step limit. policy: the `Policy` fields used. timing: wall-clock seconds (total, per
-    step); not compared."""
+    burn_in: a training attempt of the burn-in (originals only)."""
 
     key: str
     phase: Phase
@@ -179,41 +248,136 @@ class AttemptRecord:
     index: int
     task: str
     task_index: int
+    burn_in: bool = False
+
+    @staticmethod
+    def from_fields(r: Fields) -> AttemptIdentity:
+        return AttemptIdentity(
+            key=r.get("key", str),
+            phase=r.choice("phase", get_args(Phase)),  # type: ignore[arg-type]
+            variant=r.get("variant", str),
+            set_index=r.get("set", (int, type(None))),
+            snapshot=r.get("snapshot", (int, type(None))),
+            index=r.get("index", int),
+            task=r.get("task", str),
+            task_index=r.get("task_index", int),
+            burn_in=r.get("burn_in", bool),
+        )
+
+
+def _policy(r: Fields) -> Policy:
+    """The `Policy` stored in field 'policy': its fields, each of its type (string choices among their values)."""
+    p = r.sub("policy")
+    values: dict[str, Any] = {}
+    for f, hint in get_type_hints(Policy).items():
+        choices = get_args(hint)
+        if choices and all(isinstance(c, str) for c in choices):
+            values[f] = p.choice(f, choices)
+        elif hint is bool:
+            values[f] = p.get(f, bool)
+        elif hint is int:
+            values[f] = p.get(f, int)
+        else:
+            values[f] = p.number(f)
+    extra = sorted(set(p.obj) - set(values))
+    if extra:
+        raise p.fail(f"unknown field(s) {', '.join(map(repr, extra))}")
+    try:
+        return Policy(**values)
+    except InvalidInputError as exc:
+        raise p.fail(str(exc)) from exc
+
+
+@dataclass(frozen=True)
+class AttemptRecord:
+    """One attempt: where it belongs (`identity`, whose fields read through as `record.key`, `record.phase`, ...),
+    seed: the SeedSequence entropy its generators derive from; library_size: entries at its start; max_steps: the
+    step limit; policy: the `Policy` it ran (burn-in attempts: the greedy originals-only one); timing: wall-clock
+    seconds (total, per step), never compared."""
+
+    identity: AttemptIdentity
     seed: tuple[int, ...]
-    burn_in: bool
     library_size: int
     max_steps: int
-    policy: dict[str, Any]
+    policy: Policy
     success: bool
     steps: tuple[StepRecord, ...]
     timing: dict[str, Any] = field(default_factory=dict, compare=False)
     payload: tuple[StepPayload, ...] | None = field(default=None, compare=False, repr=False)
 
+    # The identity's fields, read through (stored once, in `identity`).
     @property
-    def misgrasp(self) -> bool:
-        return any(s.misgrasp for s in self.steps)
+    def key(self) -> str:
+        return self.identity.key
 
     @property
-    def sim_error(self) -> bool:
-        return any(s.status != "ok" for s in self.steps)
+    def phase(self) -> Phase:
+        return self.identity.phase
+
+    @property
+    def variant(self) -> str:
+        return self.identity.variant
+
+    @property
+    def set_index(self) -> int | None:
+        return self.identity.set_index
+
+    @property
+    def snapshot(self) -> int | None:
+        return self.identity.snapshot
+
+    @property
+    def index(self) -> int:
+        return self.identity.index
+
+    @property
+    def task(self) -> str:
+        return self.identity.task
+
+    @property
+    def task_index(self) -> int:
+        return self.identity.task_index
+
+    @property
+    def burn_in(self) -> bool:
+        return self.identity.burn_in
+
+    @property
+    def outcome(self) -> Outcome:
+        """knot, or why not: the last step's fault or invalid transfer (either ends an attempt), else no_knot."""
+        if self.success:
+            return "knot"
+        last = self.steps[-1].status if self.steps else "ok"
+        return "no_knot" if last == "ok" else last
+
+    @property
+    def fault(self) -> FaultKind | None:
+        """The fault kind when the outcome is sim_fault."""
+        return self.steps[-1].fault if self.outcome == "sim_fault" else None
+
+    @property
+    def misgrasps(self) -> int:
+        return sum(s.misgrasps for s in self.steps)
+
+    @property
+    def slips(self) -> int:
+        return sum(len(s.slips) for s in self.steps)
 
     def to_json(self) -> dict[str, Any]:
+        identity = asdict(self.identity)
+        identity["set"] = identity.pop("set_index")
         return {
             "version": RECORD_VERSION,
-            "key": self.key,
-            "phase": self.phase,
-            "variant": self.variant,
-            "set": self.set_index,
-            "snapshot": self.snapshot,
-            "index": self.index,
-            "task": self.task,
-            "task_index": self.task_index,
+            **identity,
             "seed": list(self.seed),
-            "burn_in": self.burn_in,
             "library_size": self.library_size,
             "max_steps": self.max_steps,
-            "policy": self.policy,
+            "policy": asdict(self.policy),
             "success": self.success,
+            "outcome": self.outcome,
+            "fault": self.fault,
+            "misgrasps": self.misgrasps,
+            "slips": self.slips,
             "steps": [s.to_json() for s in self.steps],
             "timing": self.timing,
         }
@@ -223,49 +387,31 @@ class AttemptRecord:
 
     @staticmethod
     def from_json(d: Any, where: str) -> AttemptRecord:
-        r = _Fields(d, where)
+        """The record of one parsed results.jsonl line; `where` names the file and line in every error."""
+        r = Fields(d, where)
         version = r.get("version", int)
         if version != RECORD_VERSION:
-            raise FileFormatError(f"{where}: field 'version': this ttviz reads {RECORD_VERSION}, got {version}")
-        phase = r.get("phase", str)
-        if phase not in ("train", "eval"):
-            raise FileFormatError(f"{where}: field 'phase': expected 'train' or 'eval', got {phase!r}")
-        return AttemptRecord(
-            key=r.get("key", str),
-            phase=phase,
-            variant=r.get("variant", str),
-            set_index=r.get("set", (int, type(None))),
-            snapshot=r.get("snapshot", (int, type(None))),
-            index=r.get("index", int),
-            task=r.get("task", str),
-            task_index=r.get("task_index", int),
-            seed=tuple(int(s) for s in r.get("seed", list)),
-            burn_in=r.get("burn_in", bool),
-            library_size=r.get("library_size", int),
-            max_steps=r.get("max_steps", int),
-            policy=r.get("policy", dict),
+            raise FileFormatError(
+                f"{where}: record version {version}, this ttviz reads version {RECORD_VERSION} only"
+                + (" (version 1 predates slipping grasps and outcomes by cause: re-run it)" if version == 1 else "")
+            )
+        seed = r.items("seed")
+        if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in seed):
+            raise r.fail(f"field 'seed': expected a list of non-negative integers, got {seed!r}")
+        record = AttemptRecord(
+            identity=AttemptIdentity.from_fields(r),
+            seed=tuple(seed),
+            library_size=r.count("library_size"),
+            max_steps=r.count("max_steps"),
+            policy=_policy(r),
             success=r.get("success", bool),
-            steps=tuple(StepRecord.from_json(s, f"{where}.steps[{i}]") for i, s in enumerate(r.get("steps", list))),
+            steps=tuple(StepRecord.from_json(s, f"{where}.steps[{i}]") for i, s in enumerate(r.items("steps"))),
             timing=r.get("timing", dict),
         )
-
-
-class _Fields:
-    """Typed field access raising FileFormatError that names the location and the field."""
-
-    def __init__(self, d: Any, where: str) -> None:
-        if not isinstance(d, dict):
-            raise FileFormatError(f"{where}: expected a JSON object, got {type(d).__name__}")
-        self.d, self.where = d, where
-
-    def get(self, key: str, kind: type | tuple[type, ...]) -> Any:
-        if key not in self.d:
-            raise FileFormatError(f"{self.where}: missing field {key!r}")
-        v = self.d[key]
-        kinds = kind if isinstance(kind, tuple) else (kind,)
-        if (isinstance(v, bool) and bool not in kinds) or not isinstance(v, kinds):
-            raise FileFormatError(f"{self.where}: field {key!r}: expected {kind}, got {type(v).__name__}")
-        return v
+        for key in ("outcome", "fault", "misgrasps", "slips"):
+            if r.get(key, (str, int, type(None))) != getattr(record, key):
+                raise r.fail(f"field {key!r}: {r.obj[key]!r} disagrees with the steps ({getattr(record, key)!r})")
+        return record
 
 
 def comparable(line_json: dict[str, Any]) -> dict[str, Any]:
