@@ -137,14 +137,14 @@ def test_without_numba_float32_falls_back_to_float64_with_one_warning(monkeypatc
 def _task_clouds(per_set: int) -> list[np.ndarray]:
     """Observed clouds of the first `per_set` tasks of every shipped task set, as `RopeWorld.observe` samples a
     settled rope (surface points + noise, voxel-downsampled), from each task's own seed."""
-    from ttviz.engine.config import REPO_ASSETS
+    from ttviz.assets import default_tasks_dir
     from ttviz.sim.config import RopeConfig
     from ttviz.sim.observe import surface_points, voxel_downsample
     from ttviz.tasks import load_tasks
 
     c = RopeConfig()
     clouds = []
-    for path in sorted((REPO_ASSETS / "tasks").glob("*.npz")):
+    for path in sorted(default_tasks_dir().glob("*.npz")):
         tasks = load_tasks(path)
         for nodes, seed in zip(tasks.initial_nodes[:per_set], tasks.seeds[:per_set], strict=True):
             rng = np.random.default_rng(int(seed))
@@ -155,10 +155,10 @@ def _task_clouds(per_set: int) -> list[np.ndarray]:
 
 @pytest.mark.slow
 def test_fast_scoring_agrees_with_float64_on_task_clouds_against_the_shipped_library(compiled) -> None:
-    from ttviz.engine.config import REPO_ASSETS
+    from ttviz.assets import default_library
     from ttviz.library import load_library
 
-    library = prepare_library([e.cloud for e in load_library(REPO_ASSETS / "demos" / "default").entries])
+    library = prepare_library([e.cloud for e in load_library(default_library()).entries])
     queries = _task_clouds(per_set=20)
     assert len(queries) >= 200
     worst = []
