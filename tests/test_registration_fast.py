@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 
-from ttviz.bench.registration import rope_cloud
+from ttviz.bench.registration import rope_cloud, task_clouds
 from ttviz.errors import InvalidInputError
 from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs, tps_rpm_bij
 from ttviz.registration import fast as fast_module
@@ -134,32 +134,13 @@ def test_without_numba_float32_falls_back_to_float64_with_one_warning(monkeypatc
     assert reg.cost == tps_rpm_bij(lib[0], test, settings=F64_EXECUTION).cost
 
 
-def _task_clouds(per_set: int) -> list[np.ndarray]:
-    """Observed clouds of the first `per_set` tasks of every shipped task set, as `RopeWorld.observe` samples a
-    settled rope (surface points + noise, voxel-downsampled), from each task's own seed."""
-    from ttviz.assets import default_tasks_dir
-    from ttviz.sim.config import RopeConfig
-    from ttviz.sim.observe import surface_points, voxel_downsample
-    from ttviz.tasks import load_tasks
-
-    c = RopeConfig()
-    clouds = []
-    for path in sorted(default_tasks_dir().glob("*.npz")):
-        tasks = load_tasks(path)
-        for nodes, seed in zip(tasks.initial_nodes[:per_set], tasks.seeds[:per_set], strict=True):
-            rng = np.random.default_rng(int(seed))
-            points = surface_points(nodes, c.radius, rng, samples=c.surface_samples, noise=c.surface_noise)
-            clouds.append(voxel_downsample(points, c.voxel_size, c.max_points))
-    return clouds
-
-
 @pytest.mark.slow
 def test_fast_scoring_agrees_with_float64_on_task_clouds_against_the_shipped_library(compiled) -> None:
     from ttviz.assets import default_library
     from ttviz.library import load_library
 
     library = prepare_library([e.cloud for e in load_library(default_library()).entries])
-    queries = _task_clouds(per_set=20)
+    queries = task_clouds(per_set=20)
     assert len(queries) >= 200
     worst = []
     for i, cloud in enumerate(queries):

@@ -32,6 +32,9 @@ class BenchRegistrationConfig:
     """Entries timed in the plain per-pair loop (its fits/s do not depend on the library size)."""
     seed: int = 0
     """Seed of the rope-like cloud generator."""
+    task_queries: int = 0
+    """Also score this many observed task states per shipped task set against the shipped library, fast and
+    float64, and report their agreement (0: skip; 20 gives the tests' 220 queries, minutes of float64)."""
 
 
 def rope_cloud(rng, n_points: int):
@@ -50,6 +53,27 @@ def rope_cloud(rng, n_points: int):
     return np.stack([0.5 + cx - np.sin(hd) * side, cy + np.cos(hd) * side, z], axis=1)
 
 
+def task_clouds(per_set: int) -> list:
+    """Observed clouds of the first `per_set` tasks of every shipped task set, sampled as `RopeWorld.observe` samples
+    a settled rope (surface points + noise, voxel-downsampled), each from its task's own seed."""
+    import numpy as np
+
+    from ttviz.assets import default_tasks_dir
+    from ttviz.sim.config import RopeConfig
+    from ttviz.sim.observe import surface_points, voxel_downsample
+    from ttviz.tasks import load_tasks
+
+    c = RopeConfig()
+    clouds = []
+    for path in sorted(default_tasks_dir().glob("*.npz")):
+        tasks = load_tasks(path)
+        for nodes, seed in zip(tasks.initial_nodes[:per_set], tasks.seeds[:per_set], strict=True):
+            rng = np.random.default_rng(int(seed))
+            points = surface_points(nodes, c.radius, rng, samples=c.surface_samples, noise=c.surface_noise)
+            clouds.append(voxel_downsample(points, c.voxel_size, c.max_points))
+    return clouds
+
+
 def main(config: BenchRegistrationConfig) -> int:
     import dataclasses
     import json
@@ -61,6 +85,8 @@ def main(config: BenchRegistrationConfig) -> int:
     from ttviz.registration import EXECUTION, SELECTION, batch, prepare_library, registration_costs, tps_rpm_bij
     from ttviz.registration.fast import kernels
 
+    if config.task_queries < 0:
+        raise InvalidInputError(f"task_queries: expected >= 0, got {config.task_queries}")
     for name in ("entries", "big_entries", "repeats", "plain_entries"):
         if getattr(config, name) < 1:
             raise InvalidInputError(f"{name}: expected >= 1, got {getattr(config, name)}")
@@ -148,6 +174,22 @@ def main(config: BenchRegistrationConfig) -> int:
     result["plain_loop_fits_per_s_float64"] = round(len(subset) / wall, 1)
     result["plain_loop_fits_per_cpu_s_float64"] = round(len(subset) / cpu, 1)
     result["max_rel_diff_batched_vs_plain_float64"] = float(np.max(np.abs(batched - plain[0]) / np.abs(plain[0])))
+    if config.task_queries:
+        from ttviz.assets import default_library
+        from ttviz.library import load_library
+
+        shipped = prepare_library([e.cloud for e in load_library(default_library()).entries], workers=2)
+        rel, same = [], 0
+        for cloud in task_clouds(config.task_queries):
+            exact = registration_costs(shipped, cloud, precisions["float64"], workers=2)
+            fast = registration_costs(shipped, cloud, workers=2)
+            rel.append(float(np.max(np.abs(fast - exact) / np.abs(exact))))
+            same += int(np.argmin(fast) == np.argmin(exact))
+        result["task_queries"] = len(rel)
+        result["task_max_rel_diff"] = max(rel)
+        result["task_median_max_rel_diff"] = float(np.median(rel))
+        result["task_queries_within_1e-4"] = int(np.sum(np.array(rel) <= 1e-4))
+        result["task_same_argmin"] = same
     result["openblas_num_threads"] = os.environ.get("OPENBLAS_NUM_THREADS")
     result["cpu_count"] = os.cpu_count()
     result["load_average_1min"] = round(os.getloadavg()[0], 2)
