@@ -1,10 +1,12 @@
-"""Compiled (numba) kernels of the float32 fast path; `ttviz.registration.fast` loads them, with a fallback.
+"""Compiled (numba) kernels of precision="float32"; `ttviz.registration.fast` loads them, with a fallback.
 
-Correspondences (distances, exponentials, Sinkhorn, targets) run in float32, TPS fits in float64. One call of
-`correspond` is one TPS-RPM iteration's correspondence step; `score_entries` runs every iteration of every
-selection fit (unit weights) of a set of library entries against one test cloud. Per-entry work is sequential and
-entries are independent, so results do not depend on how entries are split between threads. Kernels compile
-lazily on first call and are cached on disk when a cache directory is writable.
+The correspondence weights exp(-d / 2r) and the Sinkhorn passes over them run in float32 (distances from hi/lo
+split coordinates, a vectorised exp of our own: numba has no SIMD exp here); sums that decide targets, the targets
+and the TPS fits run in float64. `correspond` is one TPS-RPM iteration's correspondence step; `score_entries`
+runs every iteration of the unit-weight (selection) fits of a set of library entries against one test cloud;
+`rpm_iterations` runs `tps_rpm_bij`'s iterations with Cholesky fits on the values (`value_fit`). Per-entry work is
+sequential and entries are independent, so results do not depend on how entries are split between threads.
+Kernels compile lazily on first call and are cached on disk when a cache directory is writable.
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ def _float32_from_bits(typingctx, bits):
 
 @_jit(inline="always")
 def exp32(x):
-    """float32 exp: Cephes range reduction x = k ln2 + t and degree-6 polynomial (≈ 1 ulp); 0 below 2^-126."""
+    """float32 exp: Cephes range reduction x = k ln2 + t and degree-6 polynomial (≤ 3 ulp); 0 below 2^-126."""
     x = min(x, _EXP_HI)
     k = np.floor(x * _LOG2E + _HALF)
     t = x - k * _LN2_HI
