@@ -10,6 +10,8 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import os
+import signal
 import socket
 import time
 from pathlib import Path
@@ -534,6 +536,7 @@ def test_rerun_web_viewer_shows_a_unit_recording_offline(run_dir: Path, tmp_path
     viewer = subprocess.Popen(
         [str(rerun), str(unit), "--web-viewer", "--web-viewer-port", str(web), "--port", str(grpc), "--bind",
          "127.0.0.1"], stdout=quiet, stderr=quiet, env={"BROWSER": "true", "PATH": "/usr/bin:/bin"},
+        start_new_session=True,
     )  # fmt: skip
     refused: set[str] = set()
     try:
@@ -568,7 +571,7 @@ def test_rerun_web_viewer_shows_a_unit_recording_offline(run_dir: Path, tmp_path
             crashed = page.get_by_text("Rerun has crashed").count()
             browser.close()
     finally:
-        viewer.terminate()
+        os.killpg(viewer.pid, signal.SIGTERM)  # the `rerun` script's viewer process too, not only the script
         viewer.wait(timeout=30)
     # The viewer draws its panels (egui, on the canvas); text is not in the DOM, so only its look is checked.
     assert not crashed and std > 20, f"the Rerun web viewer shows nothing (pixel std {std:.1f})"
