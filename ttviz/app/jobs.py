@@ -256,7 +256,7 @@ class Jobs:
                 store(result)
                 st.pending.discard(key)
                 busy = bool(st.pending)
-            st.set_status("working …" if busy else "ready", error=st.load_errors)
+            st.set_status("working …" if busy else "ready")
 
         self._pools[pool_for(key)].submit(job)
 

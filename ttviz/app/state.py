@@ -224,7 +224,8 @@ class AppState:
     frame: int = 0
     playing: bool = False
     speed: float = 1.0
-    # Messages shown in the GUI; load_errors stay shown while nothing else is wrong.
+    # Messages shown in the GUI. A failure's error stays shown until the selection changes (a later job that
+    # succeeds does not clear it); load_errors stay shown while nothing else is wrong.
     status: str = "starting"
     error: str = ""
     load_errors: str = ""
@@ -242,6 +243,7 @@ class AppState:
             self.version += 1
             self.changed_at = time.perf_counter()
             self.changed_what = what
+            self.error = self.load_errors
 
     def set_filter(self, **changes: str | None) -> None:
         with self.lock:
