@@ -254,7 +254,7 @@ def test_local_preset_is_sized_as_issue_15_asks():
     p = PRESETS["local"]
     assert p.n_sets >= 3 and p.n_burn_in == 50 and 120 in p.snapshots and p.n_boot == 120 and p.n_eval == 300
     assert "iterated" in p.variants and len(p.variants) == 2
-    assert p.n_attempts() == 2 * 3 * 170 + 300 * (1 + 2 * 3 * 2) == 4920
+    assert p.n_attempts() == 2 * 3 * 170 + 300 * (1 + 2 * 3 * 1) == 3120
 
 
 # ------------------------------------------------------------------------------------------------ caches

@@ -175,15 +175,17 @@ PRESETS: dict[PresetName, Preset] = {
         name="local",
         n_sets=3,
         n_burn_in=50,
-        snapshots=(60, 120),
+        snapshots=(120,),
         n_eval=300,
         variants=("iterated", "ucb"),
         record_fps=5.0,
         rrd="train",
         eval_chunk=10,
+        # One snapshot: each evaluated snapshot costs 1 800 attempts on the grown (~300-entry) libraries; a second
+        # (60) would take the run past 2 hours here (measured 2 528 attempts/h at 108 entries, 2 workers).
         description=(
-            "Fig. 3 sized for one 2-core machine: 3 sets x (50 burn-in + 120), snapshots 60/120, all 300 evaluation "
-            "states, iterated TPS and iterated + UCB (the quick run's best) (4 920 attempts)"
+            "Fig. 3 sized for one 2-core machine: 3 sets x (50 burn-in + 120), the snapshot at 120, all 300 "
+            "evaluation states, iterated TPS and iterated + UCB (the quick run's best) (3 120 attempts)"
         ),
     ),
     "paper": Preset(
