@@ -152,3 +152,12 @@ def test_bad_run_directories_are_rejected(reference_run, tmp_path):
     with pytest.raises(FileFormatError, match="manifest"):
         run_experiment(TINY, out=tmp_path / "x", workers=1, seed=3, library_path=tmp_path, tasks_dir=TASKS,
                        progress=False)  # fmt: skip
+
+
+def test_report_reads_a_real_run(reference_run, tmp_path, capsys):
+    from ttviz import cli
+
+    assert cli.main(["report", "--run", str(reference_run), "--out", str(tmp_path / "report.md")]) == 0
+    text = (tmp_path / "report.md").read_text()
+    assert text == capsys.readouterr().out
+    assert "of 1 states" in text and "| iterated | 0 | 1 |" in text

@@ -43,7 +43,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.sim import BenchSimConfig
     from ttviz.bench.transfer import BenchTransferConfig
     from ttviz.demos_cli import DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
-    from ttviz.engine.config import RunConfig
+    from ttviz.engine.config import ReportConfig, RunConfig
     from ttviz.scan.command import TransferConfig
 
     return {
@@ -56,6 +56,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
         "figure": {"fig4": Command(FigureFig4Config, "ttviz.app.figure:main", "the paper's Fig. 4, four warps (PNG)")},
         "transfer": Command(TransferConfig, "ttviz.scan.command:main", "scan file in, warped trajectory file out"),
         "run": Command(RunConfig, "ttviz.engine.runner:main", "the paper's experiment: bootstrap, evaluate, summarise"),
+        "report": Command(ReportConfig, "ttviz.engine.report:main", "a run paired with its baseline, derived entries"),
         "bench": {
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),
             "app": Command(BenchAppConfig, "ttviz.bench.app:main", "app redraw ms per selection change, playback fps"),

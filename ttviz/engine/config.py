@@ -53,3 +53,15 @@ class RunConfig:
     """Cache budget per worker in MiB (registration operators, snapshot libraries); lower saves memory, not results."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """A run's reading as Markdown: each bootstrapped library paired with the baseline on the same evaluation
+    states (McNemar's test), how steps on derived entries end, the entries each training set added. Reads the run
+    without changing it, so a run in progress can be read."""
+
+    run: Path
+    """run directory of `ttviz run`"""
+    out: Path | None = None
+    """also write the Markdown to this file (default: print only)"""

@@ -1,0 +1,236 @@
+"""A run's reading beyond its summary: does bootstrapping help on the same states, and where it does not, why.
+
+From the records of a run directory (read-only, so a run in progress can be read): for every evaluated variant,
+set and snapshot, the paired comparison with the baseline on the same evaluation states (both succeed, only the
+baseline, only the bootstrapped library, neither; McNemar's exact test), how often a step transferred a derived
+(bootstrapped) entry rather than an original and how those steps ended, and per training set the entries added.
+`ttviz report RUN` prints it as Markdown.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from scipy.stats import binomtest
+
+from ttviz.engine.records import OUTCOMES, STEP_STATUSES
+from ttviz.engine.rundir import RunDir, iter_records, slim
+from ttviz.engine.summary import wilson
+from ttviz.errors import InvalidInputError
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Evaluation states attempted by both the baseline and one bootstrapped library, by who tied the knot."""
+
+    both: int
+    only_baseline: int
+    only_variant: int
+    neither: int
+
+    @property
+    def n(self) -> int:
+        return self.both + self.only_baseline + self.only_variant + self.neither
+
+    @property
+    def difference(self) -> float:
+        """Variant success rate minus baseline success rate on these states."""
+        return (self.only_variant - self.only_baseline) / self.n if self.n else float("nan")
+
+    @property
+    def p_value(self) -> float:
+        """McNemar's exact two-sided test: are the discordant states split evenly?"""
+        discordant = self.only_baseline + self.only_variant
+        return float(binomtest(self.only_variant, discordant).pvalue) if discordant else 1.0
+
+
+@dataclass(frozen=True)
+class StepOrigins:
+    """Evaluation steps by the kind of entry transferred: original demonstrations or derived (bootstrapped) ones.
+    statuses: per origin, how the step ended ("ok", "sim_fault", "invalid_transfer"); knots: steps that tied it."""
+
+    steps: dict[str, int]
+    statuses: dict[str, dict[str, int]]
+    knots: dict[str, int]
+
+
+@dataclass(frozen=True)
+class GroupReading:
+    """One evaluated library: a variant's set at a snapshot."""
+
+    variant: str
+    set_index: int
+    snapshot: int
+    n: int
+    successes: int
+    outcomes: dict[str, int]
+    paired: Paired
+    origins: StepOrigins
+    first_step_derived: tuple[int, int]  # (attempts whose first step used a derived entry, of them successes)
+
+
+@dataclass(frozen=True)
+class TrainingReading:
+    variant: str
+    set_index: int
+    attempts: int
+    successes: int
+    entries_added: int
+
+
+@dataclass(frozen=True)
+class RunReading:
+    baseline_n: int
+    baseline_successes: int
+    baseline_outcomes: dict[str, int]
+    groups: tuple[GroupReading, ...]
+    training: tuple[TrainingReading, ...]
+
+
+def is_derived(entry_id: str) -> bool:
+    """Derived entries are named after the attempt that made them ("train/.../a0012/s1"); originals are not."""
+    return "/" in entry_id
+
+
+def _origins(records: list[dict[str, Any]]) -> StepOrigins:
+    steps: Counter[str] = Counter()
+    knots: Counter[str] = Counter()
+    statuses: dict[str, Counter[str]] = {"original": Counter(), "derived": Counter()}
+    for r in records:
+        for s in r["steps"]:
+            origin = "derived" if is_derived(s["chosen"]) else "original"
+            steps[origin] += 1
+            statuses[origin][s["status"]] += 1
+            knots[origin] += bool(s["knot"])
+    return StepOrigins(
+        {o: steps[o] for o in statuses},
+        {o: {st: c[st] for st in STEP_STATUSES} for o, c in statuses.items()},
+        {o: knots[o] for o in statuses},
+    )
+
+
+def _paired(baseline: dict[int, bool], variant: dict[int, bool]) -> Paired:
+    common = sorted(baseline.keys() & variant.keys())
+    pairs = Counter((baseline[i], variant[i]) for i in common)
+    return Paired(pairs[True, True], pairs[True, False], pairs[False, True], pairs[False, False])
+
+
+def read_run(records: list[dict[str, Any]]) -> RunReading:
+    """The reading of a run's records (slim JSON form, any order, complete or not)."""
+    baseline = [r for r in records if r["phase"] == "eval" and r["set"] is None]
+    base_success = {r["index"]: bool(r["success"]) for r in baseline}
+    groups: dict[tuple[str, int, int], list[dict[str, Any]]] = {}
+    training: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for r in records:
+        if r["phase"] == "eval" and r["set"] is not None:
+            groups.setdefault((r["variant"], r["set"], r["snapshot"]), []).append(r)
+        elif r["phase"] == "train":
+            training.setdefault((r["variant"], r["set"]), []).append(r)
+    readings = []
+    for (variant, set_index, snapshot), recs in sorted(groups.items()):
+        first_derived = [r for r in recs if r["steps"] and is_derived(r["steps"][0]["chosen"])]
+        readings.append(
+            GroupReading(
+                variant,
+                set_index,
+                snapshot,
+                len(recs),
+                sum(bool(r["success"]) for r in recs),
+                dict(Counter(r["outcome"] for r in recs)),
+                _paired(base_success, {r["index"]: bool(r["success"]) for r in recs}),
+                _origins(recs),
+                (len(first_derived), sum(bool(r["success"]) for r in first_derived)),
+            )
+        )
+    train = tuple(
+        TrainingReading(
+            variant,
+            set_index,
+            len(recs),
+            sum(bool(r["success"]) for r in recs),
+            # Alg. 1: each executed step of a successful attempt becomes an entry (faulted steps are not kept).
+            sum(sum(s["status"] == "ok" for s in r["steps"]) for r in recs if r["success"]),
+        )
+        for (variant, set_index), recs in sorted(training.items())
+    )
+    return RunReading(
+        len(baseline),
+        sum(base_success.values()),
+        dict(Counter(r["outcome"] for r in baseline)),
+        tuple(readings),
+        train,
+    )
+
+
+def load_reading(run_dir: str | Path) -> RunReading:
+    """Read `run_dir`'s results.jsonl without changing it (an interrupted last line is left out)."""
+    run = RunDir(Path(run_dir).resolve())
+    if not run.results.exists():
+        raise InvalidInputError(f"run: {run.results} not found (expected a run directory of `ttviz run`)")
+    return read_run([slim(obj) for _, obj in iter_records(run)])
+
+
+def _pct(k: int, n: int) -> str:
+    if n == 0:
+        return "n/a"
+    lo, hi = wilson(k, n)
+    return f"{100 * k / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _outcomes(counts: dict[str, int]) -> str:
+    return ", ".join(f"{o} {counts.get(o, 0)}" for o in OUTCOMES)
+
+
+def to_markdown(reading: RunReading) -> str:
+    """The reading as Markdown tables (rates with 95 % Wilson intervals)."""
+    lines = [
+        f"Baseline (original demonstrations only): {_pct(reading.baseline_successes, reading.baseline_n)} "
+        f"of {reading.baseline_n} states; {_outcomes(reading.baseline_outcomes)}.",
+        "",
+        "| variant | set | after | success [95 %] | paired with baseline: both / only baseline / only boot / "
+        "neither | difference | McNemar p | outcomes |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for g in reading.groups:
+        p = g.paired
+        lines.append(
+            f"| {g.variant} | {g.set_index} | {g.snapshot} | {_pct(g.successes, g.n)} | {p.both} / {p.only_baseline}"
+            f" / {p.only_variant} / {p.neither} | {100 * p.difference:+.1f} pts | {p.p_value:.3g} | "
+            f"{_outcomes(g.outcomes)} |"
+        )
+    lines += [
+        "",
+        "| variant | set | after | steps on derived entries | their ends: ok / sim_fault / invalid | knots tied "
+        "by derived / original steps | attempts starting on a derived entry: success |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for g in reading.groups:
+        o = g.origins
+        total = o.steps["derived"] + o.steps["original"]
+        d = o.statuses["derived"]
+        share = f"{o.steps['derived']} of {total} ({100 * o.steps['derived'] / total:.0f} %)" if total else "0"
+        lines.append(
+            f"| {g.variant} | {g.set_index} | {g.snapshot} | {share} | {d['ok']} / {d['sim_fault']} / "
+            f"{d['invalid_transfer']} | {o.knots['derived']} / {o.knots['original']} | "
+            f"{_pct(g.first_step_derived[1], g.first_step_derived[0])} of {g.first_step_derived[0]} |"
+        )
+    lines += ["", "| variant | set | training attempts | success [95 %] | entries added |", "|---|---|---|---|---|"]
+    for t in reading.training:
+        lines.append(
+            f"| {t.variant} | {t.set_index} | {t.attempts} | {_pct(t.successes, t.attempts)} | {t.entries_added} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(config: Any) -> int:
+    """`ttviz report` (config: `ttviz.engine.config.ReportConfig`)."""
+    from ttviz.engine.rundir import write_text_atomic
+
+    text = to_markdown(load_reading(config.run))
+    print(text, end="")
+    if config.out is not None:
+        write_text_atomic(Path(config.out), text)
+    return 0
