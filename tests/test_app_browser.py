@@ -114,9 +114,9 @@ def run_dir(data: dict[str, Path]) -> Path:
     from ttviz.engine.attempt import AttemptIdentity, run_attempt
     from ttviz.engine.presets import BASELINE
     from ttviz.engine.records import eval_key
+    from ttviz.engine.rerun_log import AttemptRecorder
     from ttviz.engine.rundir import RunDir, file_digest
     from ttviz.library import load_library
-    from ttviz.rerun_log import AttemptRecorder
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
@@ -523,7 +523,7 @@ def test_rerun_web_viewer_shows_a_unit_recording_offline(run_dir: Path, tmp_path
 
     from PIL import Image
 
-    from ttviz.rerun_log import unit_recording_path
+    from ttviz.engine.rerun_log import unit_recording_path
 
     rerun = Path(sys.executable).with_name("rerun")
     if not CHROMIUM.exists() or not rerun.exists():

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from ttviz import assets, cli
-from ttviz.engine import runner, work
+from ttviz.engine import command, runner, work
 from ttviz.engine.config import RunConfig
 from ttviz.engine.library_growth import derived_entries
 from ttviz.engine.presets import PRESETS, Policy, Preset
@@ -216,12 +216,12 @@ def test_results_are_sorted_streaming_and_an_interrupted_line_dropped(full_run, 
 def test_overrides_replace_the_preset_sizes():
     config = RunConfig(preset="quick", sets=3, burn_in=5, snapshots=(10, 20), eval_states=40, eval_first=100,
                        variants=("ucb",), max_steps=2)  # fmt: skip
-    p = runner.resolve_preset(config)
+    p = command.resolve_preset(config)
     assert (p.n_sets, p.n_burn_in, p.snapshots, p.n_eval, p.eval_first, p.variants, p.max_steps) == (
         3, 5, (10, 20), 40, 100, ("ucb",), 2
     )  # fmt: skip
     assert list(p.eval_indices) == list(range(100, 140))
-    assert runner.resolve_preset(RunConfig(preset="quick")) == PRESETS["quick"]
+    assert command.resolve_preset(RunConfig(preset="quick")) == PRESETS["quick"]
 
 
 @pytest.mark.parametrize(
@@ -240,7 +240,7 @@ def test_overrides_replace_the_preset_sizes():
 )
 def test_bad_overrides_are_one_line_errors(override, message):
     with pytest.raises(InvalidInputError) as err:
-        runner.resolve_preset(RunConfig(preset="quick", **override))
+        command.resolve_preset(RunConfig(preset="quick", **override))
     assert message in str(err.value) and "\n" not in str(err.value)
 
 
@@ -313,7 +313,7 @@ def test_recorder_reuses_one_stream_per_unit_and_files_stay_separate(tmp_path):
 
     from rerun.chunk import RrdReader
 
-    from ttviz.rerun_log import AttemptRecorder
+    from ttviz.engine.rerun_log import AttemptRecorder
 
     spec = work.RunSpec(seed=0, max_steps=1, record_fps=None, top_k_logged=1, n_burn_in=0)
     task = TrainTask("t", "iterated", 0, 0, 8, load_library(LIBRARY), {}, "train_00", spec)

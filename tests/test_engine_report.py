@@ -35,7 +35,7 @@ def _records():
         _rec("eval", "iterated", 0, 120, 4, False, [(ORIG, "invalid_transfer", False)], "invalid_transfer"),
     ]
     train = [
-        _rec("train", "iterated", 0, None, 0, True, [(ORIG, "ok", False), (ORIG, "sim_fault", False), (ORIG, "ok", True)]),
+        _rec("train", "iterated", 0, None, 0, True, [(ORIG, "ok", False), (ORIG, "sim_fault", False), (ORIG, "ok", 1)]),
         _rec("train", "iterated", 0, None, 1, False, [(ORIG, "ok", False)]),
         _rec("train", "iterated", 0, None, 2, True, [(DERIVED, "ok", True)]),
     ]
@@ -77,6 +77,6 @@ def test_derived_ids():
 
 
 def test_a_directory_without_results_is_refused(tmp_path):
-    with pytest.raises(InvalidInputError, match="results.jsonl not found"):
+    with pytest.raises(InvalidInputError, match=r"results\.jsonl not found"):
         load_reading(tmp_path)
     assert cli.main(["report", "--run", str(tmp_path)]) == 2

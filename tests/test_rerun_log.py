@@ -13,8 +13,8 @@ import pytest
 
 from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, train_key
+from ttviz.engine.rerun_log import write_attempt_rrd
 from ttviz.geometry import make_pose
-from ttviz.rerun_log import write_attempt_rrd
 from ttviz.sim.types import Frames, GraspEvent, SlipEvent
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
@@ -87,7 +87,7 @@ def test_attempt_recordings_verify_and_hold_the_expected_entities(tmp_path):
 def test_a_unit_recording_holds_its_attempts_one_after_another(tmp_path):
     from rerun.chunk import RrdReader
 
-    from ttviz.rerun_log import AttemptRecorder, unit_recording_path
+    from ttviz.engine.rerun_log import AttemptRecorder, unit_recording_path
 
     if not RERUN.exists():
         pytest.skip("rerun CLI not installed beside the interpreter")

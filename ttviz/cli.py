@@ -55,7 +55,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
         "view": Command(ViewConfig, "ttviz.app.app:main", "inspection app (viser): registrations, warps, rollouts"),
         "figure": {"fig4": Command(FigureFig4Config, "ttviz.app.figure:main", "the paper's Fig. 4, four warps (PNG)")},
         "transfer": Command(TransferConfig, "ttviz.scan.command:main", "scan file in, warped trajectory file out"),
-        "run": Command(RunConfig, "ttviz.engine.runner:main", "the paper's experiment: bootstrap, evaluate, summarise"),
+        "run": Command(RunConfig, "ttviz.engine.command:main", "bootstrap, evaluate, summarise (Fig. 3)"),
         "report": Command(ReportConfig, "ttviz.engine.report:main", "a run paired with its baseline, derived entries"),
         "bench": {
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),

@@ -98,7 +98,7 @@ def rerun_command(path: Path) -> list[str]:
 
 
 def recording_text(run: RunContext, attempt: FailedAttempt) -> str:
-    from ttviz.rerun_log import unit_recording_path
+    from ttviz.engine.rerun_log import unit_recording_path
 
     path = recording_path(run, attempt)
     if not path.exists():

@@ -15,6 +15,19 @@ from scipy.spatial.transform import Rotation
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import arc_fractions, check_points, point_at_fraction
+from ttviz.palette import (  # noqa: F401  (the app draws with scene.X_RGB)
+    CORR_RGB,
+    DEMO_RGB,
+    EVENT_RGB,
+    GRID_RGB,
+    GRIPPER_RGB,
+    RGB,
+    ROPE_RGB,
+    TABLE_RGB,
+    TABLE_SIZE,
+    TEST_RGB,
+    WARPED_RGB,
+)
 
 WarpMethod = Literal["tps_rpm", "known", "bootstrapped", "rope"]
 WARP_METHODS: tuple[WarpMethod, ...] = ("tps_rpm", "known", "bootstrapped")  # Fig. 4's three
@@ -25,24 +38,6 @@ WARP_LABELS: dict[WarpMethod, str] = {
     "bootstrapped": "Bootstrapped",
     "rope": "Rope-aware (arc length)",
 }
-
-RGB = tuple[int, int, int]
-DEMO_RGB: RGB = (235, 120, 20)  # source (demonstration) cloud: orange
-TEST_RGB: RGB = (30, 110, 230)  # target (test) cloud: blue
-WARPED_RGB: RGB = (150, 60, 200)  # demonstration cloud pushed through the warp: purple
-CORR_RGB: RGB = (120, 120, 120)
-GRID_RGB: RGB = (90, 90, 90)
-ROPE_RGB: RGB = (200, 60, 50)
-GRIPPER_RGB: dict[str, RGB] = {"left": (40, 160, 70), "right": (200, 150, 20)}
-EVENT_RGB: dict[str, RGB] = {
-    "grasp": (20, 170, 60),
-    "release": (40, 90, 220),
-    "misgrasp": (220, 30, 30),
-    "slip": (240, 140, 0),
-    "fault": (120, 0, 120),
-}
-TABLE_RGB: RGB = (228, 224, 214)
-TABLE_SIZE = (1.6, 1.2)  # x by y, centred on the world origin, top at z = 0 (`ttviz.sim.config.RopeConfig`)
 
 
 class Warp(Protocol):

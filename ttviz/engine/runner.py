@@ -24,10 +24,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from ttviz import assets
 from ttviz.assets import task_file
-from ttviz.engine.config import RunConfig
 from ttviz.engine.context import training_library
+from ttviz.engine.fig3 import plot_fig3
 from ttviz.engine.library_growth import (
     count_choices,
     derived_entries,
@@ -36,8 +35,9 @@ from ttviz.engine.library_growth import (
     snapshot_after,
     update_stats,
 )
-from ttviz.engine.presets import PRESETS, VARIANTS, Preset
+from ttviz.engine.presets import Preset
 from ttviz.engine.records import RECORD_VERSION, AttemptRecord, eval_key, train_key
+from ttviz.engine.rerun_log import AttemptRecorder
 from ttviz.engine.rundir import (
     INPUTS,
     ResultsWriter,
@@ -48,6 +48,7 @@ from ttviz.engine.rundir import (
     rewrite_sorted,
     write_text_atomic,
 )
+from ttviz.engine.summary import summarise
 from ttviz.engine.work import EvalTask, RunSpec, TrainTask
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.library import Library, LibraryEntry, load_library, save_library
@@ -354,8 +355,6 @@ class _Driver:
         return f"{rate.successes}/{rate.n}" if rate.n else "-"
 
     def execute(self) -> None:
-        from ttviz.rerun_log import AttemptRecorder
-
         self._restore()
         self._submit_all()
         self.recorder = AttemptRecorder()
@@ -386,9 +385,6 @@ class _Driver:
             self.bar.close()
 
     def finish(self) -> dict[str, Any]:
-        from ttviz.engine.fig3 import plot_fig3
-        from ttviz.engine.summary import summarise
-
         rewrite_sorted(self.run)
         summary = summarise(list(iter_results(self.run)), self.preset, seed=self.seed)
         write_text_atomic(self.run.root / "summary.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
@@ -452,74 +448,3 @@ def run_experiment(
 
 def _raise_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
-
-
-_MINIMA = {"sets": 1, "burn_in": 0, "eval_states": 1, "eval_first": 0, "max_steps": 1}
-_PRESET_FIELD = {
-    "sets": "n_sets",
-    "burn_in": "n_burn_in",
-    "snapshots": "snapshots",
-    "eval_states": "n_eval",
-    "eval_first": "eval_first",
-    "variants": "variants",
-    "max_steps": "max_steps",
-}
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def resolve_preset(config: RunConfig) -> Preset:
-    """The chosen preset with the command line's size overrides applied; a bad value is a one-line error."""
-    changes: dict[str, Any] = {}
-    for name, attr in _PRESET_FIELD.items():
-        value = getattr(config, name)
-        if value is None:
-            continue
-        if name in _MINIMA and (isinstance(value, bool) or not isinstance(value, int) or value < _MINIMA[name]):
-            raise InvalidInputError(f"{_flag(name)}: expected an integer >= {_MINIMA[name]}, got {value!r}")
-        changes[attr] = tuple(value) if isinstance(value, list | tuple) else value
-    snaps = changes.get("snapshots")
-    if snaps is not None and (not snaps or list(snaps) != sorted(set(snaps)) or snaps[0] < 1):
-        raise InvalidInputError(f"--snapshots: expected increasing positive attempt counts, got {list(snaps)}")
-    variants = changes.get("variants")
-    if variants is not None:
-        unknown = [v for v in variants if v not in VARIANTS]
-        if unknown:
-            raise InvalidInputError(f"--variants: unknown {unknown}; expected some of {', '.join(VARIANTS)}")
-        if not variants or len(set(variants)) != len(variants):
-            raise InvalidInputError(f"--variants: expected a non-empty list without repeats, got {list(variants)}")
-    return replace(PRESETS[config.preset], **changes)
-
-
-def _pct(x: float | None) -> str:
-    return "n/a" if x is None else f"{100 * x:.1f}%"
-
-
-def main(config: RunConfig) -> int:
-    preset = resolve_preset(config)
-    out = config.out if config.out is not None else Path("recordings") / preset.name
-    summary = run_experiment(
-        preset,
-        out=out,
-        workers=config.workers,
-        seed=config.seed,
-        library_path=config.library if config.library is not None else assets.default_library(),
-        tasks_dir=config.tasks if config.tasks is not None else assets.default_tasks_dir(),
-        backend=config.backend,
-        address=config.address,
-        progress=config.progress,
-        cache_mb=config.cache_mb,
-    )
-    base = summary["baseline"]
-    print(f"baseline: {_pct(base['rate'])} [{_pct(base['ci95'][0])}, {_pct(base['ci95'][1])}] (n={base['n']})")
-    for variant, v in summary["variants"].items():
-        for snap in preset.snapshots:
-            s = v["snapshots"][str(snap)]
-            print(
-                f"{variant} after {snap}: mean {_pct(s['mean'])} ± {_pct(s['std'])}, best {_pct(s['best'])}, "
-                f"pooled {_pct(s['pooled']['rate'])} [{_pct(s['pooled']['ci95'][0])}, {_pct(s['pooled']['ci95'][1])}]"
-            )
-    print(f"outputs: {out}/results.jsonl, summary.json, fig3.png")
-    return 0

@@ -18,9 +18,10 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from ttviz.app.scene import DEMO_RGB, GRIPPER_RGB, TEST_RGB, WARPED_RGB, grid_around, warped_grid_segments
+from ttviz.app.scene import grid_around, warped_grid_segments
+from ttviz.engine.rerun_log import new_recording
+from ttviz.palette import CORR_RGB, DEMO_RGB, GRIPPER_RGB, ROPE_RGB, TEST_RGB, WARPED_RGB
 from ttviz.registration.transfer import Warp
-from ttviz.rerun_log import new_recording
 from ttviz.scan.trajectory_file import TrajectoryDocument
 from ttviz.trajectory import GRIPPERS
 
@@ -54,12 +55,12 @@ def log_transfer(
         "scan/selection", rr.TextDocument(f"chosen {doc.chosen} ({doc.mode} from {doc.source})\n" + "\n".join(lines))
     )
     if fitted_rope is not None:
-        rec.log("scan/fitted_rope", rr.LineStrips3D([fitted_rope], radii=0.004, colors=(120, 120, 120)))
+        rec.log("scan/fitted_rope", rr.LineStrips3D([fitted_rope], radii=0.004, colors=CORR_RGB))
     if frames is not None and len(frames.times):
         t0 = float(frames.times[0])
         for f in range(len(frames.times)):
             rec.set_time("sim_time", duration=float(frames.times[f]) - t0)
-            rec.log("sim/rope", rr.LineStrips3D([frames.rope_nodes[f]], radii=0.008, colors=(40, 90, 220)))
+            rec.log("sim/rope", rr.LineStrips3D([frames.rope_nodes[f]], radii=0.008, colors=ROPE_RGB))
             for g in GRIPPERS:
                 T = frames.T_world_tool[g][f]
                 rec.log(f"sim/grippers/{g}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))

@@ -29,11 +29,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ttviz.engine.records import AttemptRecord
+from ttviz.palette import DEMO_RGB, GRIPPER_RGB, ROPE_RGB, TABLE_RGB, TABLE_SIZE, TEST_RGB
 from ttviz.trajectory import GRIPPERS
 
 APP_ID = "ttviz"
-_GRIPPER_COLOURS = {"left": (40, 160, 70), "right": (200, 150, 20)}
-_TABLE = (1.6, 1.2)  # the simulator's default table top (x by y, centred, z = 0)
 
 
 def new_recording(recording_id: str, *, app_id: str = APP_ID) -> rr.RecordingStream:
@@ -93,11 +92,11 @@ def unit_recording_path(attempt_path: str | os.PathLike[str]) -> Path:
 
 
 def _log_table(rec: rr.RecordingStream) -> None:
-    hx, hy = _TABLE[0] / 2, _TABLE[1] / 2
+    hx, hy = TABLE_SIZE[0] / 2, TABLE_SIZE[1] / 2
     xs, ys = np.arange(-hx, hx + 1e-9, 0.1), np.arange(-hy, hy + 1e-9, 0.1)
     lines = [[(x, -hy, 0.0), (x, hy, 0.0)] for x in xs] + [[(-hx, y, 0.0), (hx, y, 0.0)] for y in ys]
-    rec.log("world/table", rr.LineStrips3D(lines, radii=0.001, colors=(190, 190, 190)), static=True)
-    rec.log("world/rope", rr.LineStrips3D.from_fields(radii=0.008, colors=(200, 60, 50)), static=True)
+    rec.log("world/table", rr.LineStrips3D(lines, radii=0.001, colors=TABLE_RGB), static=True)
+    rec.log("world/rope", rr.LineStrips3D.from_fields(radii=0.008, colors=ROPE_RGB), static=True)
 
 
 def log_attempt(
@@ -130,13 +129,13 @@ def log_attempt(
         rec.set_time("step", sequence=k)
         at(offset)
         if extra is not None:
-            rec.log("world/observed", rr.Points3D(extra.cloud, radii=0.004, colors=(30, 110, 230)))
+            rec.log("world/observed", rr.Points3D(extra.cloud, radii=0.004, colors=TEST_RGB))
         cloud = entry_cloud(step.chosen)
         rec.log("world/chosen_cloud", rr.Points3D(cloud if cloud is not None else np.zeros((0, 3)), radii=0.004,
-                                                  colors=(235, 120, 20)))  # fmt: skip
+                                                  colors=DEMO_RGB))  # fmt: skip
         for g in GRIPPERS:
             path = step.trajectory.gripper(g).positions
-            rec.log(f"world/warped/{g}", rr.LineStrips3D([path], radii=0.002, colors=_GRIPPER_COLOURS[g]))
+            rec.log(f"world/warped/{g}", rr.LineStrips3D([path], radii=0.002, colors=GRIPPER_RGB[g]))
         top = ", ".join(f"{i} {c:.3g}" for i, c in step.top[:3])
         rec.log("events", rr.TextLog(f"{name} step {k}: chose {step.chosen} (top: {top})", level="INFO"))
         frames = extra.frames if extra is not None else None
