@@ -220,10 +220,10 @@ def test_trajectory_file_round_trips_exactly(tmp_path, simulation):
     [
         (lambda d: d.update(format="something-else"), "field 'format'"),
         (lambda d: d.update(version=2), "field 'version': expected 1..1"),
-        (lambda d: d["grippers"]["left"].update(opening=[0.5]), r"field 'grippers.left': expected a 7 array"),
+        (lambda d: d["grippers"]["left"].update(opening=[0.5]), r"field 'grippers.left.opening': expected a 7 array"),
         (lambda d: d["grippers"]["right"]["opening"].__setitem__(0, 3.0), r"'grippers.right': opening: expected"),
         (lambda d: d["grippers"]["left"]["T_world_tool"][0][0].__setitem__(0, 5.0), "rigid transforms"),
-        (lambda d: d["selection"].pop("chosen"), r"field 'selection.chosen': expected an entry id \(missing\)"),
+        (lambda d: d["selection"].pop("chosen"), r"missing field 'selection.chosen'"),
         (lambda d: d["transfer"].update(mode="magic"), "field 'transfer.mode'"),
         (lambda d: d["cloud"].update(points=[[1, 2]]), r"field 'cloud.points': expected a N x 3 array"),
         (lambda d: d.update(simulation={"status": "ok", "knot": "yes", "grasps": []}), "'simulation.knot'"),

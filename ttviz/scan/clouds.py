@@ -25,6 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ttviz.atomic import write_bytes_atomic
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.geometry import voxel_downsample
 
@@ -310,18 +311,7 @@ def save_cloud(
         data = body
     else:
         raise InvalidInputError(f"path: unknown cloud file type {suffix!r}; expected one of {_SUFFIX_LIST}")
-    write_bytes_atomically(path, data)
-
-
-def write_bytes_atomically(path: Path, data: bytes) -> None:
-    """Write a temporary sibling, then rename it over `path`: readers see the old file or the new one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_bytes_atomic(path, data)
 
 
 # ---------------------------------------------------------------------------------------------------------------

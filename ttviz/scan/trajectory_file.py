@@ -34,8 +34,9 @@ from typing import Any
 
 import numpy as np
 
+from ttviz.atomic import write_bytes_atomic
 from ttviz.errors import FileFormatError, InvalidInputError
-from ttviz.scan.clouds import write_bytes_atomically
+from ttviz.jsonfields import Fields
 from ttviz.trajectory import GRIPPERS, GripperTrajectory, Trajectory
 
 FORMAT_NAME = "ttviz-trajectory"
@@ -129,141 +130,70 @@ def _num(value: float) -> float | None:
 
 def save_trajectory_file(path: str | os.PathLike[str], doc: TrajectoryDocument) -> None:
     """Write `doc` to `path` atomically."""
-    write_bytes_atomically(Path(path), document_json(doc).encode())
-
-
-class _Fields:
-    """Typed access to a parsed document whose errors name the file and the field."""
-
-    def __init__(self, path: str) -> None:
-        self.path = path
-
-    def fail(self, where: str, expected: str) -> FileFormatError:
-        return FileFormatError(f"{self.path}: field {where!r}: expected {expected}")
-
-    def get(self, obj: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str, expected: str) -> Any:
-        name = f"{where}.{key}" if where else key
-        if not isinstance(obj, dict) or key not in obj:
-            raise self.fail(name, f"{expected} (missing)")
-        value = obj[key]
-        if not isinstance(value, kind) or (isinstance(value, bool) and bool not in _tuple(kind)):
-            raise self.fail(name, f"{expected}, got {type(value).__name__}")
-        return value
-
-    def array(self, value: Any, shape: tuple[int | None, ...], where: str) -> np.ndarray:
-        dims = " x ".join("N" if d is None else str(d) for d in shape)
-        try:
-            arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise self.fail(where, f"a {dims} array of numbers") from None
-        if arr.ndim != len(shape) or any(d is not None and d != s for d, s in zip(shape, arr.shape, strict=True)):
-            raise self.fail(where, f"a {dims} array of numbers, got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise self.fail(where, "finite numbers")
-        return arr
-
-
-def _tuple(kind: type | tuple[type, ...]) -> tuple[type, ...]:
-    return kind if isinstance(kind, tuple) else (kind,)
+    write_bytes_atomic(path, document_json(doc).encode())
 
 
 def parse_trajectory_document(text: str, *, source: str) -> TrajectoryDocument:
     """Validate the JSON text of a trajectory file; `source` names it in errors."""
-    f = _Fields(source)
     try:
-        body = json.loads(text)
+        f = Fields(json.loads(text), source)
     except ValueError as exc:
         raise FileFormatError(f"{source}: not a JSON document ({exc})") from exc
-    if not isinstance(body, dict) or body.get("format") != FORMAT_NAME:
-        raise f.fail("format", f"{FORMAT_NAME!r} (is this a ttviz trajectory file?)")
-    version = f.get(body, "version", int, "", "an integer version")
+    if f.obj.get("format") != FORMAT_NAME:
+        raise f.field_error("format", f"{FORMAT_NAME!r} (is this a ttviz trajectory file?)")
+    version = f.get("version", int)
     if version > FORMAT_VERSION or version < 1:
-        raise f.fail("version", f"1..{FORMAT_VERSION} (written by a newer ttviz?), got {version}")
-    n = f.get(body, "n_waypoints", int, "", "an integer >= 1")
-    grippers = f.get(body, "grippers", dict, "", "an object with left and right")
+        raise f.field_error("version", f"1..{FORMAT_VERSION} (written by a newer ttviz?), got {version}")
+    n = f.get("n_waypoints", int)
+    grippers = f.sub("grippers")
     parts = []
     for g in GRIPPERS:
-        raw = f.get(grippers, g, dict, "grippers", "an object with T_world_tool and opening")
-        T = f.array(f.get(raw, "T_world_tool", list, f"grippers.{g}", "a list of poses"), (n, 4, 4), f"grippers.{g}")
-        opening = f.array(f.get(raw, "opening", list, f"grippers.{g}", "a list of numbers"), (n,), f"grippers.{g}")
+        raw = grippers.sub(g)
         try:
-            parts.append(GripperTrajectory(T, opening))
+            parts.append(GripperTrajectory(raw.array("T_world_tool", (n, 4, 4)), raw.array("opening", (n,))))
         except InvalidInputError as exc:
-            raise FileFormatError(f"{source}: field 'grippers.{g}': {exc}") from exc
-    speed_raw = body.get("speed")
-    speed = None if speed_raw is None else f.array(speed_raw, (n,), "speed")
+            raise FileFormatError(f"{source}: field {raw.path!r}: {exc}") from exc
+    speed = None if f.obj.get("speed") is None else f.array("speed", (n,))
     try:
         trajectory = Trajectory(parts[0], parts[1], speed)
     except InvalidInputError as exc:
         raise FileFormatError(f"{source}: field 'speed': {exc}") from exc
 
-    sel = f.get(body, "selection", dict, "", "an object")
-    chosen = f.get(sel, "chosen", str, "selection", "an entry id")
+    sel = f.sub("selection")
     top = []
-    for i, item in enumerate(f.get(sel, "top", list, "selection", "a list")):
-        entry = f.get(item, "entry", str, f"selection.top[{i}]", "an entry id")
-        cost = item.get("cost") if isinstance(item, dict) else None
-        if cost is not None and (not isinstance(cost, int | float) or isinstance(cost, bool)):
-            raise f.fail(f"selection.top[{i}].cost", "a number or null")
-        top.append((entry, math.inf if cost is None else float(cost)))
-    n_entries = f.get(sel, "n_entries", int, "selection", "an integer")
-
-    tr = f.get(body, "transfer", dict, "", "an object")
-    mode = f.get(tr, "mode", str, "transfer", f"one of {', '.join(TRANSFER_MODES)}")
-    if mode not in TRANSFER_MODES:
-        raise f.fail("transfer.mode", f"one of {', '.join(TRANSFER_MODES)}, got {mode!r}")
-    numbers = {}
-    for key in ("reg_cost", "bending_f", "bending_g"):
-        value = f.get(tr, key, (int, float, type(None)), "transfer", "a number or null")
-        numbers[key] = math.inf if value is None else float(value)
-
-    cloud = f.get(body, "cloud", dict, "", "an object")
-    points = f.array(f.get(cloud, "points", list, "cloud", "a list of points"), (None, 3), "cloud.points")
-    sim_raw = body.get("simulation")
+    for item in sel.subs("top"):
+        cost = item.optional("cost", (int, float))
+        top.append((item.get("entry", str), math.inf if cost is None else float(cost)))
+    tr = f.sub("transfer")
+    numbers = {key: tr.optional(key, (int, float), math.inf) for key in ("reg_cost", "bending_f", "bending_g")}
+    cloud = f.sub("cloud")
     simulation = None
-    if sim_raw is not None:
-        grasps = []
-        for i, g in enumerate(f.get(sim_raw, "grasps", list, "simulation", "a list")):
-            where = f"simulation.grasps[{i}]"
-            vertex = g.get("vertex") if isinstance(g, dict) else None
-            if vertex is not None and not isinstance(vertex, int):
-                raise f.fail(f"{where}.vertex", "an integer or null")
-            grasps.append(
-                (
-                    f.get(g, "gripper", str, where, "left or right"),
-                    f.get(g, "waypoint", int, where, "an integer"),
-                    f.get(g, "kind", str, where, "grasp, misgrasp or release"),
-                    vertex,
-                )
-            )
-        sim_error = sim_raw.get("sim_error")
-        if sim_error is not None and not isinstance(sim_error, str):
-            raise f.fail("simulation.sim_error", "a string or null")
-        slips = sim_raw.get("slips", 0)  # optional: absent in files written before grasps could slip
-        if not isinstance(slips, int) or isinstance(slips, bool) or slips < 0:
-            raise f.fail("simulation.slips", "a count >= 0")
+    if f.obj.get("simulation") is not None:
+        sim = f.sub("simulation")
+        grasps = tuple(
+            (g.get("gripper", str), g.get("waypoint", int), g.get("kind", str), g.optional("vertex", int))
+            for g in sim.subs("grasps")
+        )
+        # slips: absent in files written before grasps could slip
+        slips = sim.count("slips") if "slips" in sim.obj else 0
         simulation = Simulation(
-            f.get(sim_raw, "status", str, "simulation", "a status string"),
-            f.get(sim_raw, "knot", bool, "simulation", "true or false"),
-            sim_error,
-            tuple(grasps),
-            slips,
+            sim.get("status", str), sim.get("knot", bool), sim.optional("sim_error", str), grasps, slips
         )
     return TrajectoryDocument(
         trajectory=trajectory,
-        chosen=chosen,
+        chosen=sel.get("chosen", str),
         top=tuple(top),
-        n_entries=n_entries,
-        mode=mode,
-        source=f.get(tr, "source", str, "transfer", "an entry id"),
-        reg_cost=numbers["reg_cost"],
-        bending_f=numbers["bending_f"],
-        bending_g=numbers["bending_g"],
-        cloud=points,
-        cloud_source=f.get(cloud, "source", str, "cloud", "a file name"),
-        n_read=f.get(cloud, "n_read", int, "cloud", "an integer"),
-        settings=f.get(body, "settings", dict, "", "an object"),
-        library=f.get(body, "library", dict, "", "an object"),
+        n_entries=sel.get("n_entries", int),
+        mode=tr.choice("mode", TRANSFER_MODES),
+        source=tr.get("source", str),
+        reg_cost=float(numbers["reg_cost"]),
+        bending_f=float(numbers["bending_f"]),
+        bending_g=float(numbers["bending_g"]),
+        cloud=cloud.array("points", (None, 3)),
+        cloud_source=cloud.get("source", str),
+        n_read=cloud.get("n_read", int),
+        settings=f.get("settings", dict),
+        library=f.get("library", dict),
         simulation=simulation,
     )
 
