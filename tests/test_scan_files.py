@@ -10,15 +10,8 @@ import pytest
 
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.geometry import make_pose, rot_z, voxel_downsample
-from ttviz.scan.clouds import (
-    CropBox,
-    ObservationDensity,
-    _lzf_decompress,
-    load_test_cloud,
-    prepare_cloud,
-    read_cloud,
-    save_cloud,
-)
+from ttviz.scan.clouds import _lzf_decompress, read_cloud, save_cloud
+from ttviz.scan.prepare import CropBox, ObservationDensity, load_test_cloud, prepare_cloud
 from ttviz.scan.trajectory_file import (
     Simulation,
     TrajectoryDocument,

@@ -19,7 +19,7 @@ from ttviz.errors import FileFormatError, TtvizError
 if TYPE_CHECKING:
     from ttviz.app.failures import FailedAttempt, RunContext
     from ttviz.library import Library
-    from ttviz.scan.clouds import Units
+    from ttviz.scan.prepare import Units
     from ttviz.tasks import TaskSet
 
 

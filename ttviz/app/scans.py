@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     import viser
 
     from ttviz.library import Library
-    from ttviz.scan.clouds import Units
+    from ttviz.scan.prepare import Units
 
 SCAN_SUFFIXES = ".ply .pcd .npy .npz .xyz .txt"
 
@@ -40,7 +40,7 @@ def scan_test_scene(library: Library, index: int, scan: ScanFile) -> TestScene:
 def trajectory_file(library: Library, test: TestScene, scan: ScanFile | None) -> tuple[str, bytes]:
     """(file name, bytes) of the trajectory file for `test`: a scan's exactly as `ttviz transfer` writes it for
     the same file; a simulated scene's for its observed cloud."""
-    from ttviz.scan.clouds import PreparedCloud
+    from ttviz.scan.prepare import PreparedCloud
     from ttviz.scan.upload import scan_cloud, trajectory_download
 
     info = {"path": None, "command": library.meta.get("command")}

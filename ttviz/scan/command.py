@@ -54,8 +54,8 @@ def main(config: TransferConfig) -> int:
     from ttviz.engine.presets import Policy
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
-    from ttviz.scan.clouds import CropBox, ObservationDensity, load_test_cloud
     from ttviz.scan.pipeline import library_rope_config
+    from ttviz.scan.prepare import CropBox, ObservationDensity, load_test_cloud
     from ttviz.scan.session import run_scan_transfer
     from ttviz.scan.trajectory_file import save_trajectory_file
 

@@ -14,7 +14,6 @@ from ttviz.engine.presets import Policy
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
-from ttviz.scan.clouds import PreparedCloud
 from ttviz.scan.pipeline import (
     CloudTransfer,
     display_warp,
@@ -23,6 +22,7 @@ from ttviz.scan.pipeline import (
     library_rope_config,
     transfer_to_cloud,
 )
+from ttviz.scan.prepare import PreparedCloud
 from ttviz.scan.rope_fit import RopeFit
 from ttviz.scan.trajectory_file import TrajectoryDocument
 

@@ -19,8 +19,9 @@ from ttviz.engine.presets import Policy
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION
-from ttviz.scan.clouds import ObservationDensity, PreparedCloud, Units, parse_cloud, prepare_cloud
+from ttviz.scan.clouds import parse_cloud
 from ttviz.scan.pipeline import fit_rope_to_cloud, library_rope_config, transfer_to_cloud
+from ttviz.scan.prepare import ObservationDensity, PreparedCloud, Units, prepare_cloud
 from ttviz.scan.session import make_document
 from ttviz.scan.trajectory_file import document_json
 
