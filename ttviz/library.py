@@ -17,6 +17,9 @@ handful of concatenated arrays keeps a library of thousands of entries to 10 fil
 manifest's per-file sha256 catches corruption that still parses. A save writes a sibling temporary directory,
 fsyncs it, and swaps it in with one `renameat2(RENAME_EXCHANGE)` (two renames where the kernel lacks it), so a
 reader sees the old complete library or the new one, never a mix.
+
+One module on purpose (≈ 410 lines): the entry types, the writer and the validating reader of this format change
+together.
 """
 
 from __future__ import annotations

@@ -1,6 +1,10 @@
 """The heavy work behind the app's views and Fig. 4: test scenes, the three warps, rollouts (no viser).
 
 Run these off the event loop (the app's worker thread owns one `RopeWorld`; MuJoCo data is not shared).
+
+One module on purpose (≈ 460 lines): it is the app's only door to the engine (scenes, the warp views, the
+derived halfway state, rollouts and their verdicts), so the app's other modules import no registration or
+simulator code; each function is small and pure apart from the world it is given.
 """
 
 from __future__ import annotations

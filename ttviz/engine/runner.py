@@ -7,6 +7,9 @@ their evaluation. On start it reads what is already done and submits only the re
 command after a kill resumes. When everything is done it sorts results.jsonl by key (identical content for equal
 seeds whatever --workers is; wall-clock timings live in each line's "timing" field) and writes summary.json and
 fig3.png.
+
+One module on purpose (≈ 450 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
+one state machine over one run directory; the command line around it is `ttviz.engine.command`.
 """
 
 from __future__ import annotations

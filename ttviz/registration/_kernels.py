@@ -7,6 +7,10 @@ runs every iteration of the unit-weight (selection) fits of a set of library ent
 `rpm_iterations` runs `tps_rpm_bij`'s iterations with Cholesky fits on the values (`value_fit`). Per-entry work is
 sequential and entries are independent, so results do not depend on how entries are split between threads.
 Kernels compile lazily on first call and are cached on disk when a cache directory is writable.
+
+One module on purpose (≈ 430 lines): numba compiles a module's kernels together and they call one another's inlined
+helpers (the float32 exp, the distance and Sinkhorn passes); splitting them would duplicate those helpers or add
+cross-module compilation for no reader's benefit.
 """
 
 from __future__ import annotations

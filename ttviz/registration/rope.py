@@ -31,6 +31,9 @@ returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
 
 Limits: an order misread inside a tight knot (after the tuck) misplaces that stretch; a missing rope end compresses
 the fractions of the rest (a missing stretch inside the rope is bridged and costs only its chord).
+
+One module on purpose (≈ 420 lines): reading a cloud as a curve, the cross-check and the fit are one method whose
+thresholds are tuned together; the docstring above is its only description.
 """
 
 from __future__ import annotations
