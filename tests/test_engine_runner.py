@@ -161,3 +161,16 @@ def test_report_reads_a_real_run(reference_run, tmp_path, capsys):
     text = (tmp_path / "report.md").read_text()
     assert text == capsys.readouterr().out
     assert "of 1 states" in text and "| iterated | 0 | 1 |" in text
+
+
+def test_bench_transfer_runs_the_rope_registration_on_the_same_states():
+    from ttviz.bench.rollout import baseline_records
+
+    eval_file = task_file(TASKS, "eval")
+    runs = {
+        v: list(baseline_records(LIBRARY, eval_file, [3], workers=1, seed=0, max_steps=1, variant=v))
+        for v in ("baseline", "rope")
+    }
+    (base,), (rope,) = runs["baseline"], runs["rope"]
+    assert (base.policy.registration, rope.policy.registration) == ("tps_rpm", "rope")
+    assert base.seed == rope.seed and base.steps[0].chosen == rope.steps[0].chosen  # same noise, same selection

@@ -67,10 +67,19 @@ def grown_library(library: Any, size: int, rng: np.random.Generator, *, jitter: 
 
 
 def baseline_records(
-    library: Path, eval_file: Path, indices: list[int], *, workers: int, seed: int, max_steps: int, chunk: int = 1
+    library: Path,
+    eval_file: Path,
+    indices: list[int],
+    *,
+    workers: int,
+    seed: int,
+    max_steps: int,
+    chunk: int = 1,
+    variant: str = "baseline",
 ) -> Iterator[Any]:
     """Yield the baseline's `AttemptRecord` of every evaluation state in `indices` (in finishing order), run in a
-    local pool of `workers` processes exactly as `ttviz run` evaluates the baseline, `chunk` states per task."""
+    local pool of `workers` processes exactly as `ttviz run` evaluates the baseline, `chunk` states per task.
+    variant: the policy (`ttviz.engine.work.eval_policy`) run on the original library instead of the baseline's."""
     from ttviz.engine.backend import LocalBackend
     from ttviz.engine.work import EvalTask, RunSpec
 
@@ -79,7 +88,7 @@ def baseline_records(
     try:
         tasks = [indices[i : i + chunk] for i in range(0, len(indices), chunk)]
         for k, part in enumerate(tasks):
-            backend.submit(EvalTask(f"t{k}", "baseline", None, None, tuple(part), str(library), str(eval_file), spec))
+            backend.submit(EvalTask(f"t{k}", variant, None, None, tuple(part), str(library), str(eval_file), spec))
         done = 0
         while done < len(tasks):
             msg = backend.next_message(timeout=1.0)

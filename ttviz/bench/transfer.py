@@ -1,7 +1,9 @@
 """`ttviz bench transfer`: baseline attempts on a range of evaluation states, outcomes by cause.
 
 Runs the originals-only nearest-neighbour baseline on evaluation states start .. start + n - 1 exactly as `ttviz
-run` evaluates it (same seeds, so the same records), in a local pool, and prints one JSON object: outcomes by cause
+run` evaluates it (same seeds, so the same records), in a local pool; `--registration rope` runs the same policy
+with the rope-aware execution registration (on the same states and noise, so the two pair state by state). Prints
+one JSON object: outcomes by cause
 (knot, no_knot, sim_fault by kind, invalid_transfer), misgrasp and slip counts, the success rate with its 95 %
 Wilson interval, the fault and invalid-transfer rates, and attempts per hour.
 """
@@ -13,6 +15,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from ttviz import assets
 
@@ -29,6 +32,8 @@ class BenchTransferConfig:
     """Worker processes."""
     max_steps: int = 5
     """Step limit per attempt (the paper's)."""
+    registration: Literal["tps_rpm", "rope"] = "tps_rpm"
+    """Execution registration of the transfer: the paper's TPS-RPM (the baseline) or the rope-aware one."""
     seed: int = 0
     """Run seed (the observation noise of `ttviz run --seed`)."""
     library: Path | None = None
@@ -63,7 +68,7 @@ def main(config: BenchTransferConfig) -> int:
     with tqdm(total=config.n, desc="baseline attempts", unit="attempt") as bar:
         for record in baseline_records(
             Path(library), eval_file, indices, workers=config.workers, seed=config.seed,
-            max_steps=config.max_steps, chunk=5,
+            max_steps=config.max_steps, chunk=5, variant="baseline" if config.registration == "tps_rpm" else "rope",
         ):  # fmt: skip
             records.append(record)
             bar.update()
@@ -75,6 +80,7 @@ def main(config: BenchTransferConfig) -> int:
         "n": config.n,
         "workers": config.workers,
         "max_steps": config.max_steps,
+        "registration": config.registration,
         "seed": config.seed,
         "library_size": library_size,
         "cpu_count": os.cpu_count(),
