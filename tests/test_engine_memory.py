@@ -349,3 +349,24 @@ def test_bench_memory_sizes_its_run_to_the_attempts_asked():
     assert bench_preset(300, **sizes).n_attempts() == 301
     with pytest.raises(InvalidInputError, match="do not fit"):
         bench_preset(10**6, **sizes)
+
+
+def test_each_unit_recording_is_finished_when_its_last_attempt_arrives(tmp_path, monkeypatch):
+    from ttviz.engine.rerun_log import AttemptRecorder
+
+    finished: list[tuple[str, int]] = []
+    driver = _driver(tmp_path / "run", FakeBackend(), replace(PRESET, rrd="all"))
+    real = AttemptRecorder.finish_unit
+
+    def spy(self, unit_path):
+        finished.append((unit_path.relative_to(tmp_path / "run" / "rrd").as_posix(), len(driver.done)))
+        real(self, unit_path)
+
+    monkeypatch.setattr(AttemptRecorder, "finish_unit", spy)
+    driver.execute()
+    done_at = dict(finished)
+    units = {f"train/{v}/set{s:02d}.rrd" for v in PRESET.variants for s in range(PRESET.n_sets)}
+    units |= {f"eval/{v}/set{s:02d}/after{n:04d}.rrd" for v in PRESET.variants for s in range(2) for n in (2, 4)}
+    assert set(done_at) == units | {"eval/baseline.rrd"} and len(finished) == len(done_at)
+    # Training units end long before the run does: their files are finished (footer written) right then.
+    assert all(done_at[u] < PRESET.n_attempts() for u in units if u.startswith("train/"))

@@ -98,10 +98,14 @@ def test_a_unit_recording_holds_its_attempts_one_after_another(tmp_path):
                        running_success_rate=0.0)  # fmt: skip
     unit = unit_recording_path(paths[0])
     assert unit == tmp_path / "rrd" / "train" / "iterated" / "set00.rrd" and unit.exists()
-    # Readable while the run goes on (flushed after every attempt), and complete once closed.
-    assert {c.entity_path for c in RrdReader(str(unit)).stream().to_chunks()} >= {"/world/rope"}
-    recorder.close()
+    # Readable while the run goes on (flushed after every attempt, read whole: no footer yet, see `add_footer`),
+    # and complete, with its footer and its layout, once the unit is finished.
+    with pytest.warns(Warning, match="no footer"):
+        assert {c.entity_path for c in RrdReader(str(unit)).stream().to_chunks()} >= {"/world/rope"}
+    recorder.finish_unit(unit)
+    assert recorder._units == {}
     _verify(unit, *paths)
+    assert [b.kind for b in RrdReader(str(unit)).blueprints()] == ["blueprint"]
     chunks = RrdReader(str(unit)).stream().to_chunks()
     ropes = [c.to_record_batch() for c in chunks if c.entity_path == "/world/rope" and not c.is_static]
     # set_time in nanoseconds; attempts' frames in arrival order, each 2 s step after the one before.

@@ -6,7 +6,10 @@ per-step scalars, the time panel on simulated time):
 - one `.rrd` per work unit (a training set, the baseline, or one snapshot's evaluation: `rrd/<unit>.rrd`) in
   which the unit's attempts follow each other on the "set_time" timeline, so a whole set is scrubbed through in
   one file. It grows as attempts finish (flushed after each); a resumed run starts it afresh with the attempts
-  recorded from then on (the per-attempt files keep every attempt).
+  recorded from then on (the per-attempt files keep every attempt). It gets its footer (the index for random
+  access) only when the unit is finished (`add_footer`): rerun-sdk 0.41's file sink keeps a footer's index in
+  memory until the file is closed, ≈ 0.1 MB per attempt recorded, and does not give it back even then (measured),
+  so a long run's driver would grow by that much per attempt. Until then viewers read the file whole.
 
 Every file of a unit shares one recording id. Timelines: "attempt" (sequence), "step" (sequence within the
 attempt), "sim_time" (simulated seconds since the attempt started), "set_time" (simulated seconds since the
@@ -20,11 +23,18 @@ shared by the attempts, so scrubbing a unit shows one attempt at a time.
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
 import uuid
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+
+# The unit recordings' file sinks warn once each that they write no footer (see above): that is by design here.
+os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=error")
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -72,8 +82,9 @@ class _Blueprints:
     def __init__(self) -> None:
         self._streams: dict[str, rr.RecordingStream] = {}
 
-    def save(self, rec: rr.RecordingStream, path: Path, *, timeline: str) -> None:
-        """Start writing `rec` to `path` with the layout for `timeline` as its default blueprint."""
+    def save(self, rec: rr.RecordingStream, path: Path, *, timeline: str, footer: bool = True) -> None:
+        """Start writing `rec` to `path` with the layout for `timeline` as its default blueprint; footer: end the
+        file with the index for random access when it is closed."""
         stream = self._streams.get(timeline)
         if stream is None:
             native = rr.bindings.new_blueprint(
@@ -83,7 +94,27 @@ class _Blueprints:
         memory = stream.memory_recording()
         stream.set_time("blueprint", sequence=0)
         blueprint(timeline=timeline)._log_to_stream(stream)
-        rr.bindings.save(path=str(path), default_blueprint=memory.storage, recording=rec.to_native(), write_footer=True)
+        rr.bindings.save(
+            path=str(path), default_blueprint=memory.storage, recording=rec.to_native(), write_footer=footer
+        )
+
+
+def add_footer(path: Path) -> None:
+    """Rewrite the recording at `path` with its footer (`rerun rrd merge`, in its own process: the memory the
+    footer's index takes is given back when that process ends). Without the `rerun` command the file stays as it
+    is, readable whole."""
+    command = shutil.which("rerun", path=os.path.dirname(sys.executable)) or shutil.which("rerun")
+    if command is None:
+        return
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}.rrd")
+    try:
+        proc = subprocess.run([command, "rrd", "merge", str(path), "-o", str(tmp)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            warnings.warn(f"{path}: left without its footer ({proc.stderr.strip().splitlines()[-1:]})", stacklevel=2)
+            return
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def unit_recording_path(attempt_path: str | os.PathLike[str]) -> Path:
@@ -239,7 +270,7 @@ class AttemptRecorder:
         unit = self._units.get(unit_path)
         if unit is None:
             unit_rec = new_recording(recording_id)
-            self._blueprints.save(unit_rec, unit_path, timeline="set_time")
+            self._blueprints.save(unit_rec, unit_path, timeline="set_time", footer=False)
             _log_table(unit_rec)
             unit = self._units[unit_path] = (unit_rec, [0.0])
         unit_rec, unit_time = unit
@@ -254,12 +285,19 @@ class AttemptRecorder:
         unit_time[0] += 1.0  # a gap between attempts
         unit_rec.flush()
 
+    def finish_unit(self, unit_path: Path) -> None:
+        """Close a unit's recording (no more attempts will come) and give the file its footer."""
+        unit = self._units.pop(unit_path, None)
+        if unit is None:
+            return
+        unit[0].flush()
+        unit[0].disconnect()
+        add_footer(unit_path)
+
     def close(self) -> None:
-        """Finish the unit recordings (their footers); the recorder is unusable afterwards."""
-        for unit_rec, _ in self._units.values():
-            unit_rec.flush()
-            unit_rec.disconnect()
-        self._units.clear()
+        """Finish every open unit recording; the recorder is unusable afterwards."""
+        for unit_path in list(self._units):
+            self.finish_unit(unit_path)
 
 
 def write_attempt_rrd(

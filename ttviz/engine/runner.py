@@ -18,6 +18,7 @@ import json
 import re
 import signal
 import sys
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
@@ -40,7 +41,7 @@ from ttviz.engine.library_growth import (
 )
 from ttviz.engine.presets import Preset
 from ttviz.engine.records import RECORD_VERSION, AttemptRecord, eval_key, train_key
-from ttviz.engine.rerun_log import AttemptRecorder
+from ttviz.engine.rerun_log import AttemptRecorder, unit_recording_path
 from ttviz.engine.rundir import (
     INPUTS,
     ResultsWriter,
@@ -180,6 +181,7 @@ class _Driver:
         )
         self.eval_spec = replace(self.spec, record_fps=self.spec.record_fps if preset.rrd == "all" else None)
         self.done: set[str] = set()
+        self.unit_done: Counter[str] = Counter()  # attempts done per unit id (`_unit_id`)
         self.units: dict[tuple[str, int], _Unit] = {}
         self.rates: dict[str, _Rate] = {}
         self.outstanding: set[str] = set()
@@ -210,6 +212,7 @@ class _Driver:
         trained: dict[tuple[str, int], set[int]] = {key: set() for key in self.units}
         for obj in iter_results(self.run):
             self.done.add(obj["key"])
+            self.unit_done[_unit_id(obj["key"])] += 1
             self._rate(obj["key"]).add(bool(obj["success"]))
             (self.rate_train if obj["phase"] == "train" else self.rate_eval).add(bool(obj["success"]))
             unit = self.units.get((obj["variant"], obj["set"])) if obj["phase"] == "train" else None
@@ -336,14 +339,19 @@ class _Driver:
         self.done.add(record.key)
         running = self._rate(record.key).add(record.success)
         (self.rate_train if record.phase == "train" else self.rate_eval).add(record.success)
+        unit_id = _unit_id(record.key)
+        self.unit_done[unit_id] += 1
         if self.preset.rrd == "all" or (self.preset.rrd == "train" and record.phase == "train"):
+            path = self.run.rrd(record.key)
             self.recorder.write(
-                self.run.rrd(record.key),
-                f"{self.run.root.name}/seed{self.seed}/{_unit_id(record.key)}",
+                path,
+                f"{self.run.root.name}/seed{self.seed}/{unit_id}",
                 record,
                 entry_cloud=self._entry_cloud,
                 running_success_rate=running,
             )
+            if self.unit_done[unit_id] == (self.preset.n_train if record.phase == "train" else self.preset.n_eval):
+                self.recorder.finish_unit(unit_recording_path(path))
         if snap is not None:
             self._submit_eval(
                 record.variant, record.set_index, snap, self.run.snapshot(record.variant, record.set_index, snap)
