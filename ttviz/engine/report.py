@@ -17,7 +17,8 @@ from typing import Any
 from scipy.stats import binomtest
 
 from ttviz.engine.records import OUTCOMES, STEP_STATUSES
-from ttviz.engine.rundir import RunDir, iter_records, slim
+from ttviz.engine.config import ReportConfig
+from ttviz.engine.rundir import RunDir, iter_records, slim, write_text_atomic
 from ttviz.engine.summary import wilson
 from ttviz.errors import InvalidInputError
 
@@ -225,10 +226,8 @@ def to_markdown(reading: RunReading) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(config: Any) -> int:
-    """`ttviz report` (config: `ttviz.engine.config.ReportConfig`)."""
-    from ttviz.engine.rundir import write_text_atomic
-
+def main(config: ReportConfig) -> int:
+    """`ttviz report`: print the reading of `config.run`, and write it to `config.out` if given."""
     text = to_markdown(load_reading(config.run))
     print(text, end="")
     if config.out is not None:
