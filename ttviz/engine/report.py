@@ -16,8 +16,8 @@ from typing import Any
 
 from scipy.stats import binomtest
 
-from ttviz.engine.records import OUTCOMES, STEP_STATUSES
 from ttviz.engine.config import ReportConfig
+from ttviz.engine.records import OUTCOMES, STEP_STATUSES
 from ttviz.engine.rundir import RunDir, iter_records, slim, write_text_atomic
 from ttviz.engine.summary import wilson
 from ttviz.errors import InvalidInputError
