@@ -3,9 +3,8 @@
 Runs the originals-only nearest-neighbour baseline on evaluation states start .. start + n - 1 exactly as `ttviz
 run` evaluates it (same seeds, so the same records), in a local pool; `--registration rope` runs the same policy
 with the rope-aware execution registration (on the same states and noise, so the two pair state by state). Prints
-one JSON object: outcomes by cause
-(knot, no_knot, sim_fault by kind, invalid_transfer), misgrasp and slip counts, the success rate with its 95 %
-Wilson interval, the fault and invalid-transfer rates, and attempts per hour.
+one JSON object: outcomes by cause (knot, no_knot, sim_fault by kind, invalid_transfer), misgrasp and slip counts,
+the success rate with its 95 % Wilson interval, the fault and invalid-transfer rates, and attempts per hour.
 """
 
 from __future__ import annotations
