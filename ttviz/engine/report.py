@@ -19,7 +19,7 @@ from scipy.stats import binomtest
 from ttviz.engine.config import ReportConfig
 from ttviz.engine.records import OUTCOMES, STEP_STATUSES
 from ttviz.engine.rundir import RunDir, iter_records, slim, write_text_atomic
-from ttviz.engine.summary import wilson
+from ttviz.engine.summary import entries_added, wilson
 from ttviz.errors import InvalidInputError
 
 
@@ -152,8 +152,7 @@ def read_run(records: list[dict[str, Any]]) -> RunReading:
             set_index,
             len(recs),
             sum(bool(r["success"]) for r in recs),
-            # Alg. 1: each executed step of a successful attempt becomes an entry (faulted steps are not kept).
-            sum(sum(s["status"] == "ok" for s in r["steps"]) for r in recs if r["success"]),
+            sum(entries_added(r) for r in recs),
         )
         for (variant, set_index), recs in sorted(training.items())
     )

@@ -40,6 +40,12 @@ def wilson(successes: int, n: int, *, z: float = Z95) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def entries_added(record: dict[str, Any]) -> int:
+    """Library entries a training record (JSON form) adds (Alg. 1): each executed step of a successful attempt;
+    faulted steps are not kept (`ttviz.engine.library_growth.derived_entries`)."""
+    return sum(st["status"] == "ok" for st in record["steps"]) if record["success"] else 0
+
+
 def outcome_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Success rate with its 95 % Wilson interval, outcomes by cause, sim faults by kind, misgrasp and slip counts
     (events, and attempts with at least one) of records in JSON form."""
@@ -103,9 +109,7 @@ def summarise(records: list[dict[str, Any]], preset: Preset, *, seed: int) -> di
             for r in recs:
                 done = r["index"] + 1 - preset.n_burn_in
                 if str(done) in sizes:
-                    sizes[str(done)] = r["library_size"] + (
-                        sum(1 for st in r["steps"] if st["status"] == "ok") if r["success"] else 0
-                    )
+                    sizes[str(done)] = r["library_size"] + entries_added(r)
             sets.append({"burn_in": outcome_stats(burn), "bootstrap": outcome_stats(boot), "library_size": sizes})
         out["variants"][v] = {"snapshots": snaps, "train": sets}
     return _finite(out)
