@@ -36,6 +36,8 @@ _EXP_HI = _F32(88.7)
 _P0, _P1, _P2 = _F32(1.9875691500e-4), _F32(1.3981999507e-3), _F32(8.3334519073e-3)
 _P3, _P4, _P5 = _F32(4.1665795894e-2), _F32(1.6666665459e-1), _F32(5.0000001201e-1)
 _ONE, _HALF, _ZERO = _F32(1.0), _F32(0.5), _F32(0.0)
+# Rows whose share of a column sum is summed in float32 before it joins the float64 sum (a multiple of 4).
+_FLUSH = 16
 # Coordinate of padded columns: their weights exp(-d / 2r) underflow to exactly 0.
 _FAR = _F32(1e4)
 
@@ -121,12 +123,57 @@ def _dot(x, y):
 
 
 @_jit(fastmath=_FASTMATH, inline="always")
-def _dot64(x, y):
-    """float64 x · y."""
-    s = 0.0
-    for j in range(y.shape[0]):
-        s += x[j] * y[j]
-    return s
+def _dot4(p0, p1, p2, p3, c):
+    """float32 (p0 · c, p1 · c, p2 · c, p3 · c): four rows share each load of c, four sums hide FMA latency."""
+    s0, s1, s2, s3 = _ZERO, _ZERO, _ZERO, _ZERO
+    for j in range(c.shape[0]):
+        cj = c[j]
+        s0 += p0[j] * cj
+        s1 += p1[j] * cj
+        s2 += p2[j] * cj
+        s3 += p3[j] * cj
+    return s0, s1, s2, s3
+
+
+@_jit(fastmath=_FASTMATH, inline="always")
+def _add4(a0, p0, a1, p1, a2, p2, a3, p3, acc):
+    """acc += a0 p0 + a1 p1 + a2 p2 + a3 p3: one load and store of acc per four rows."""
+    for j in range(acc.shape[0]):
+        acc[j] += a0 * p0[j] + a1 * p1[j] + a2 * p2[j] + a3 * p3[j]
+
+
+@_jit(fastmath=_FASTMATH, inline="always")
+def _widen_dot64x4(x, x64, a, b, c, d):
+    """x64 = x widened to float64, and (x · a, x · b, x · c, x · d) in float64, in one pass over x."""
+    sa, sb, sc, sd = 0.0, 0.0, 0.0, 0.0
+    for j in range(x.shape[0]):
+        xj = np.float64(x[j])
+        x64[j] = xj
+        sa += xj * a[j]
+        sb += xj * b[j]
+        sc += xj * c[j]
+        sd += xj * d[j]
+    return sa, sb, sc, sd
+
+
+@_jit(fastmath=_FASTMATH, inline="always")
+def _flush(part, total):
+    """total (float64) += part (float32); part = 0."""
+    for j in range(total.shape[0]):
+        total[j] += part[j]
+        part[j] = _ZERO
+
+
+@_jit(fastmath=_FASTMATH, inline="always")
+def _dot64x3(x, a, b, c):
+    """float64 (x · a, x · b, x · c) in one pass over x."""
+    sa, sb, sc = 0.0, 0.0, 0.0
+    for j in range(x.shape[0]):
+        xj = x[j]
+        sa += xj * a[j]
+        sb += xj * b[j]
+        sc += xj * c[j]
+    return sa, sb, sc
 
 
 @_jit(fastmath=_FASTMATH)
@@ -140,9 +187,11 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
     column sums.
     """
     n, width = xw.shape[0], ys[0].shape[1]
-    # Column sums run over rows one by one, so they accumulate in float64 (float32 would lose ≈ 1e-6).
+    # Column sums accumulate in float64 (float32 over all rows would lose ≈ 1e-6), each `_FLUSH` rows' share summed
+    # in float32 first (block_sum): four rows per pass over it, and no float64 widening per row.
     col_sum = np.zeros(width)
     new_col = np.empty(width)
+    block_sum = np.zeros(width, dtype=np.float32)
     # Rows by explicit index: unpacking a 2-D array would type them non-contiguous (no vector loads).
     y0, y1, y2, l0, l1, l2 = ys[0][0], ys[0][1], ys[0][2], ys[1][0], ys[1][1], ys[1][2]
     g0, g1, g2, k0, k1, k2 = yw[0][0], yw[0][1], yw[0][2], yw[1][0], yw[1][1], yw[1][2]
@@ -153,16 +202,28 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
         p0, p1, p2 = _F32(xw[i, 0] - a0), _F32(xw[i, 1] - a1), _F32(xw[i, 2] - a2)
         q0, q1, q2 = _F32(xs[i, 0] - b0), _F32(xs[i, 1] - b1), _F32(xs[i, 2] - b2)
         row = prob[i]
+        # Two passes over the row, each with few live values: one pass holding all twelve row values and the exp
+        # constants spills registers in every iteration.
         for j in range(width):
             e0 = (a0 - y0[j]) + (p0 - l0[j])
             e1 = (a1 - y1[j]) + (p1 - l1[j])
             e2 = (a2 - y2[j]) + (p2 - l2[j])
+            row[j] = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        for j in range(width):
             f0 = (b0 - g0[j]) + (q0 - k0[j])
             f1 = (b1 - g1[j]) + (q1 - k1[j])
             f2 = (b2 - g2[j]) + (q2 - k2[j])
-            d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) + np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-            row[j] = exp32(d * neg)
-        _axpy(1.0, row, col_sum)  # a separate loop: one output per loop keeps both vectorised
+            row[j] = (row[j] + np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)) * neg
+        for j in range(width):
+            row[j] = exp32(row[j])
+        # Column sums by blocks of four rows (a separate loop: one output per loop keeps both vectorised).
+        if i % 4 == 3:
+            _add4(_ONE, prob[i - 3], _ONE, prob[i - 2], _ONE, prob[i - 1], _ONE, row, block_sum)
+        if i % _FLUSH == _FLUSH - 1:
+            _flush(block_sum, col_sum)
+    for i in range(n - n % 4, n):
+        _axpy(1.0, prob[i], col_sum)
+    _flush(block_sum, col_sum)
     corner = prior * np.sqrt(n * m)
     a_out, b_out = m * frac, n * frac
     # The first column pass sees scalings 1 (every row and the outlier row).
@@ -181,10 +242,20 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
             break
         sum_r = 0.0
         new_col[:] = 0.0
-        for i in range(n):
-            ri = 1.0 / (_dot(prob[i], c) + prior * c_out)
+        out_mass = prior * c_out
+        for i in range(0, n - 3, 4):
+            p0, p1, p2, p3 = prob[i], prob[i + 1], prob[i + 2], prob[i + 3]
+            s0, s1, s2, s3 = _dot4(p0, p1, p2, p3, c)
+            r0, r1, r2, r3 = 1.0 / (s0 + out_mass), 1.0 / (s1 + out_mass), 1.0 / (s2 + out_mass), 1.0 / (s3 + out_mass)
+            sum_r += (r0 + r1) + (r2 + r3)
+            _add4(_F32(r0), p0, _F32(r1), p1, _F32(r2), p2, _F32(r3), p3, block_sum)
+            if i % _FLUSH == _FLUSH - 4:
+                _flush(block_sum, new_col)
+        for i in range(n - n % 4, n):
+            ri = 1.0 / (_dot(prob[i], c) + out_mass)
             sum_r += ri
             _axpy(ri, prob[i], new_col)
+        _flush(block_sum, new_col)
         r_out = a_out / (prior * sum_c + corner * c_out)
         for j in range(m):
             col_sum[j] = new_col[j] + prior * r_out
@@ -197,6 +268,8 @@ def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m
     """The last Sinkhorn row pass, r_i = 1 / (Σ_j P_ij c_j + out_mass), fused with the targets and weights.
 
     Their sums run in float64: targets are weighted means of points, needed to better than float32 coordinates.
+    Rows go by blocks of four: each block's rows are widened to float64 once, and its contribution to the column
+    sums is added in one pass.
     """
     n, width = prob.shape
     hi, lo = ys
@@ -213,28 +286,32 @@ def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m
         sum_y1 += np.float64(hi[1, j]) + lo[1, j]
         sum_y2 += np.float64(hi[2, j]) + lo[2, j]
     sum_x0, sum_x1, sum_x2 = 0.0, 0.0, 0.0
-    row64 = np.empty(width)
-    for i in range(n):
-        row = prob[i]
-        for j in range(width):
-            row64[j] = row[j]
-        s = _dot64(row64, c64)
-        s0, s1, s2 = _dot64(row64, y64[0]), _dot64(row64, y64[1]), _dot64(row64, y64[2])
-        ri64 = 1.0 / (s + out_mass)
-        r[i] = ri64
-        sum_x0 += xs[i, 0]
-        sum_x1 += xs[i, 1]
-        sum_x2 += xs[i, 2]
-        # One output per loop, so that each vectorises.
-        _axpy(ri64, row64, bwd[3])
-        _axpy(ri64 * xs[i, 0], row64, bwd[0])
-        _axpy(ri64 * xs[i, 1], row64, bwd[1])
-        _axpy(ri64 * xs[i, 2], row64, bwd[2])
-        w = ri64 * s + floor * m
-        w_n[i] = w
-        x_target[i, 0] = (ri64 * s0 + floor * sum_y0) / w
-        x_target[i, 1] = (ri64 * s1 + floor * sum_y1) / w
-        x_target[i, 2] = (ri64 * s2 + floor * sum_y2) / w
+    rows64 = np.zeros((4, width))
+    weights = np.zeros((4, 4))  # weights[d, k]: row k's coefficient in bwd[d]
+    for block in range(0, n, 4):
+        count = min(4, n - block)
+        for k in range(count):
+            i = block + k
+            s, s0, s1, s2 = _widen_dot64x4(prob[i], rows64[k], c64, y64[0], y64[1], y64[2])
+            ri64 = 1.0 / (s + out_mass)
+            r[i] = ri64
+            sum_x0 += xs[i, 0]
+            sum_x1 += xs[i, 1]
+            sum_x2 += xs[i, 2]
+            weights[0, k], weights[1, k], weights[2, k] = ri64 * xs[i, 0], ri64 * xs[i, 1], ri64 * xs[i, 2]
+            weights[3, k] = ri64
+            w = ri64 * s + floor * m
+            w_n[i] = w
+            x_target[i, 0] = (ri64 * s0 + floor * sum_y0) / w
+            x_target[i, 1] = (ri64 * s1 + floor * sum_y1) / w
+            x_target[i, 2] = (ri64 * s2 + floor * sum_y2) / w
+        for k in range(count, 4):  # a last, short block adds zeros
+            weights[:, k] = 0.0
+        for d in range(4):  # one output per loop, so that each vectorises
+            _add4(
+                weights[d, 0], rows64[0], weights[d, 1], rows64[1], weights[d, 2], rows64[2], weights[d, 3],
+                rows64[3], bwd[d],
+            )  # fmt: skip
     for j in range(m):
         cj = c64[j]
         w = cj * bwd[3, j] + floor * n
@@ -250,21 +327,23 @@ def _fit_values(u, nrow, nz, scale, h, target, values):
     """Unit-weight TPS fit in a cloud's eigenbasis (see `batch`): returns z (3,nz), writes values = U z (nrow,3).
 
     u (≥ nrow, ≥ nz) (columns nz.. zero up to padded(nz)), scale (nz,) = 1 / (1 + λσ), h (nz,3), target (nrow,3):
-    z[d,k] = (Σ_i U_ik target_id + h_kd) scale_k. float64.
+    z[d,k] = (Σ_i U_ik target_id + h_kd) scale_k. float64; Uᵀ target by blocks of four rows of U.
     """
     nzp = padded(nz)
     z = np.zeros((3, nzp))
+    for i in range(0, nrow - 3, 4):
+        u0, u1, u2, u3 = u[i, :nzp], u[i + 1, :nzp], u[i + 2, :nzp], u[i + 3, :nzp]
+        for d in range(3):  # one output per loop, so that each vectorises
+            _add4(target[i, d], u0, target[i + 1, d], u1, target[i + 2, d], u2, target[i + 3, d], u3, z[d])
+    for i in range(nrow - nrow % 4, nrow):
+        for d in range(3):
+            _axpy(target[i, d], u[i, :nzp], z[d])
     for d in range(3):
         zd = z[d]
-        for i in range(nrow):
-            _axpy(target[i, d], u[i, :nzp], zd)
         for k in range(nz):
             zd[k] = (zd[k] + h[k, d]) * scale[k]
     for i in range(nrow):
-        ui = u[i, :nzp]
-        values[i, 0] = _dot64(ui, z[0])
-        values[i, 1] = _dot64(ui, z[1])
-        values[i, 2] = _dot64(ui, z[2])
+        values[i, 0], values[i, 1], values[i, 2] = _dot64x3(u[i, :nzp], z[0], z[1], z[2])
     return z[:, :nz]
 
 
