@@ -123,7 +123,7 @@ def test_without_numba_float32_falls_back_to_float64_with_one_warning(monkeypatc
     monkeypatch.delitem(sys.modules, "ttviz.registration._kernels", raising=False)
     monkeypatch.setattr(fast_module, "_LOADED", {})
     with pytest.warns(
-        RuntimeWarning, match=r'compiled kernels unavailable \(ModuleNotFoundError.*precision="float32" runs'
+        RuntimeWarning, match=r'compiled kernels _kernels unavailable \(ModuleNotFoundError.*precision="float32" runs'
     ):
         costs = registration_costs(lib, test)
     np.testing.assert_array_equal(costs, expected)

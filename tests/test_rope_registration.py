@@ -17,6 +17,7 @@ from ttviz.registration import (
     rope_registration,
     tps_rpm_bij,
 )
+from ttviz.registration import fast as fast_module
 
 RADIUS = 0.008
 
@@ -259,3 +260,147 @@ def test_correspondence_bench_prints_one_json_object(capsys):
         assert group["true_tps"]["material"]["median_mm"] < 5.0
     with pytest.raises(InvalidInputError, match="n_tasks"):
         main(BenchCorrespondenceConfig(n_tasks=0))
+
+
+@pytest.fixture(scope="module")
+def kernels():
+
+    module = fast_module.rope_kernels()
+    assert module is not None, "numba is a dependency: the compiled rope kernels must load here"
+    return module
+
+
+def _plain_order(cloud: np.ndarray, monkeypatch: pytest.MonkeyPatch):
+    from ttviz.registration import rope
+
+    with monkeypatch.context() as m:
+        m.setattr(rope, "rope_kernels", lambda: None)
+        return order_rope(cloud)
+
+
+def _assert_same_order(cloud: np.ndarray, monkeypatch: pytest.MonkeyPatch, kernels) -> None:
+    """The compiled path reads the cloud exactly as the plain Python path: same beads, path, fractions, bit for bit."""
+    from ttviz.registration import rope
+
+    pts = np.asarray(cloud, dtype=np.float64)
+    spacing = float(np.median(rope.cKDTree(pts).query(pts, k=2)[0][:, 1]))
+    beads, label = rope._beads(pts, rope._BEAD_RADIUS * spacing, None)
+    fast_beads, fast_label = rope._beads(pts, rope._BEAD_RADIUS * spacing, kernels)
+    np.testing.assert_array_equal(fast_beads, beads)
+    np.testing.assert_array_equal(fast_label, label)
+    if len(beads) >= 3:
+        dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
+        assert kernels._starts(dist, rope._STARTS).tolist() == rope._starts(dist)
+    try:
+        plain = _plain_order(cloud, monkeypatch)
+    except RopeShapeError as exc:
+        with pytest.raises(RopeShapeError) as fast:
+            order_rope(cloud)
+        assert str(fast.value) == str(exc)
+        return
+    fast = order_rope(cloud)
+    for field in ("beads", "fraction", "bead_fraction"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(plain, field))
+    assert (fast.length, fast.missed) == (plain.length, plain.missed)
+
+
+def _synthetic_clouds() -> list[np.ndarray]:
+    """Straight, curved, bowed, looped and spiral ropes, at several noise levels and voxel sizes, some with pieces
+    missing; then exactly regular clouds (many tied distances) and clouds of only a few beads."""
+    rng = np.random.default_rng(11)
+    t = np.linspace(0.0, 1.0, 200)
+    ring = 0.2 + 0.3 * t
+    shapes = [
+        _rope(np.column_stack([t, np.zeros_like(t)])),
+        _curved(),
+        _crossing(),
+        _rope(np.column_stack([t, 0.3 * np.sin(np.pi * t)])),
+        _rope(np.column_stack([ring * np.cos(4 * np.pi * t), ring * np.sin(4 * np.pi * t)]), length=1.5),
+    ]
+    clouds = []
+    for nodes in shapes:
+        for noise, voxel in ((0.001, 0.015), (0.002, 0.025), (0.004, 0.035)):
+            cloud = _cloud(_rigid(nodes, rng.uniform(-3.0, 3.0), (0.1, 0.0, 0.0)), rng, noise=noise, voxel=voxel)
+            frac = arc_fractions(cloud, nodes)
+            clouds += [cloud, cloud[(frac < 0.4) | (frac > 0.45)], cloud[::-1]]
+    grid = np.stack(np.meshgrid(np.arange(24.0), np.arange(3.0), [0.0], indexing="ij"), axis=-1).reshape(-1, 3)
+    clouds += [grid / 64, np.column_stack([np.arange(60.0) / 32, np.zeros(60), np.zeros(60)])]
+    angle = np.linspace(0.0, 2 * np.pi, 80, endpoint=False)
+    clouds.append(np.column_stack([np.cos(angle), np.sin(angle), np.zeros(80)]))
+    for _ in range(12):  # 3 to 8 beads: scipy's shortest_path takes Floyd–Warshall for the fewest
+        n = int(rng.integers(10, 30))
+        xs = np.sort(rng.uniform(0.0, 0.02 * rng.integers(1, 5), n))
+        clouds.append(np.column_stack([xs, rng.normal(0.0, 0.002, (n, 2))]))
+    return clouds
+
+
+def test_compiled_kernels_read_ropes_exactly_as_the_plain_path(monkeypatch, kernels):
+    for cloud in _synthetic_clouds():
+        _assert_same_order(cloud, monkeypatch, kernels)
+
+
+@pytest.mark.slow
+def test_compiled_kernels_read_the_shipped_library_exactly_as_the_plain_path(monkeypatch, kernels):
+    from ttviz.assets import default_library
+    from ttviz.library import load_library
+
+    for entry in load_library(default_library()).entries:
+        _assert_same_order(entry.cloud, monkeypatch, kernels)
+
+
+def test_compiled_starts_break_ties_as_scipy(kernels):
+    from ttviz.registration import rope
+
+    rng = np.random.default_rng(12)
+    for k in range(3, 12):
+        for _ in range(20):
+            # Integer coordinates: many distances tie exactly, and which tied edge joins the tree decides the starts.
+            beads = rng.integers(0, 4, (k, 3)).astype(float) if rng.random() < 0.5 else rng.normal(size=(k, 3))
+            dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
+            assert kernels._starts(dist, rope._STARTS).tolist() == rope._starts(dist)
+
+
+def test_default_order_is_the_compiled_one_and_without_numba_the_plain_one_with_one_warning(monkeypatch, kernels):
+    import sys
+    import warnings
+
+    cloud = _cloud(_crossing(), np.random.default_rng(13))
+    fast = order_rope(cloud)
+    monkeypatch.setitem(sys.modules, "numba", None)  # `import numba` raises ImportError
+    monkeypatch.delitem(sys.modules, "ttviz.registration._rope_kernels", raising=False)
+    monkeypatch.setattr(fast_module, "_LOADED", {})
+    with pytest.warns(RuntimeWarning, match=r"_rope_kernels unavailable \(ModuleNotFoundError.*plain Python path"):
+        plain = order_rope(cloud)
+    assert fast_module.rope_kernels() is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = order_rope(cloud)
+    for order in (plain, again):
+        np.testing.assert_array_equal(order.fraction, fast.fraction)
+        np.testing.assert_array_equal(order.beads, fast.beads)
+
+
+def test_compiled_beam_search_and_2opt_break_ties_as_the_plain_code(kernels):
+    """Beads on an integer lattice: links, turns and prices tie exactly, so only the same tie-breaking (stable
+    sorts, the first state per head bead) gives the same paths."""
+    from ttviz.registration import rope
+
+    rng = np.random.default_rng(14)
+    values = rng.integers(0, 3, 40).astype(float)
+    out = np.empty(40, dtype=np.int64)
+    for n, count in ((40, 3), (40, 40), (2, 3), (0, 3)):
+        size = kernels._head(values, n, count, out)
+        np.testing.assert_array_equal(out[:size], np.argsort(values[:n], kind="stable")[:count])
+    lattice = np.stack(np.meshgrid(np.arange(4), np.arange(4), np.arange(2), indexing="ij"), -1).reshape(-1, 3)
+    for trial in range(150):
+        if trial % 3 == 0:
+            beads = np.column_stack([np.arange(20), np.arange(20) % 2, np.zeros(20)])[: 3 + trial % 18]  # zigzag
+        else:
+            beads = lattice[rng.choice(len(lattice), int(rng.integers(3, len(lattice))), replace=False)]
+        beads = beads.astype(float)
+        dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
+        spacing = float(np.median(np.partition(dist + np.diag(np.full(len(beads), np.inf)), 1, axis=1)[:, 0]))
+        assert list(rope._trace(beads, dist, spacing, kernels)) == rope._trace(beads, dist, spacing, None)
+        path, sparse = rng.permutation(len(beads)), rng.random(len(beads)) < 0.5
+        fast = rope._untangle(dist, path, spacing, sparse, kernels)
+        assert list(fast) == rope._untangle(dist, list(path), spacing, sparse, None)

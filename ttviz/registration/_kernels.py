@@ -84,6 +84,11 @@ def exp32_array(x):
     return out
 
 
+def warm_up() -> None:
+    """Compile (or load from the cache) a first kernel: `fast` falls back to float64 where this fails."""
+    exp32_array(np.zeros(1, dtype=np.float32))
+
+
 @_jit(inline="always")
 def padded(count):
     """count rounded up to a multiple of LANES."""

@@ -1,7 +1,9 @@
-"""The compiled kernels behind `precision="float32"`, loaded once per process (None, with one warning, without numba).
+"""Loading the compiled (numba) kernels, once per process: None, with one warning, where they cannot compile.
 
-Anything that stops numba from compiling and running a probe kernel (numba or llvmlite missing or broken, no
-executable memory) sends the float32 path to the float64 one: slower, never an error.
+Anything that stops numba from compiling and running a module's warm-up (numba or llvmlite missing or broken, no
+executable memory) sends its callers to their plain paths: slower, never an error. `kernels()` is the float32
+registration path's (`_kernels`: else precision="float32" runs the float64 one); `rope_kernels()` the rope reading's
+(`_rope_kernels`: else the plain Python reference, with the same results).
 """
 
 from __future__ import annotations
@@ -11,8 +13,6 @@ import threading
 import warnings
 from types import ModuleType
 
-import numpy as np
-
 # The kernels' vector loops run over rows padded to a multiple of this many floats (no scalar remainder loop).
 LANES = 32
 _LOCK = threading.Lock()
@@ -21,22 +21,30 @@ _LOADED: dict[str, ModuleType | None] = {}
 
 def kernels() -> ModuleType | None:
     """The `_kernels` module, or None where it cannot compile (warned once per process)."""
+    return _compiled("_kernels", 'precision="float32" runs the float64 path instead')
+
+
+def rope_kernels() -> ModuleType | None:
+    """The `_rope_kernels` module, or None where it cannot compile (warned once per process)."""
+    return _compiled("_rope_kernels", "order_rope runs its plain Python path instead (same results, slower)")
+
+
+def _compiled(name: str, fallback: str) -> ModuleType | None:
     with _LOCK:
-        if "kernels" not in _LOADED:
-            _LOADED["kernels"] = _load()
-        return _LOADED["kernels"]
+        if name not in _LOADED:
+            _LOADED[name] = _load(name, fallback)
+        return _LOADED[name]
 
 
-def _load() -> ModuleType | None:
+def _load(name: str, fallback: str) -> ModuleType | None:
     try:
-        compiled = importlib.import_module("ttviz.registration._kernels")
-        compiled.exp32_array(np.zeros(1, dtype=np.float32))
-    except Exception as exc:  # whatever broke, the float64 path still works
+        compiled = importlib.import_module(f"ttviz.registration.{name}")
+        compiled.warm_up()
+    except Exception as exc:  # whatever broke, the plain path still works
         warnings.warn(
-            f"ttviz.registration: compiled kernels unavailable ({type(exc).__name__}: {exc}); "
-            'precision="float32" runs the float64 path instead',
+            f"ttviz.registration: compiled kernels {name} unavailable ({type(exc).__name__}: {exc}); {fallback}",
             RuntimeWarning,
-            stacklevel=4,
+            stacklevel=5,
         )
         return None
     return compiled

@@ -19,8 +19,9 @@ returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
   locally cheaper shortcut), started from the ends of the beads' minimum-spanning-tree diameter and its leaves;
   gaps up to 5 bead spacings (occlusion, the voxel filter) are bridged at a price. A short 2-opt pass and dropping
   sparse beads the path detours to keep the arc length honest. Each point gets the fraction of its projection onto
-  the path segments beside its own bead, past the end beads included. `order_from_nodes`: the exact order of a
-  cloud whose rope nodes are known (library entries).
+  the path segments beside its own bead, past the end beads included. The sampling, beam search and 2-opt run
+  as numba kernels (`_rope_kernels`) that tests pin bit for bit to the plain code here, which runs where numba
+  cannot compile. `order_from_nodes`: the exact order of a cloud whose rope nodes are known (library entries).
 - Cross-check: TPS-RPM (the paper's, same settings) slides along the rope but keeps its topology, so x's curve
   warped by it reads y in x's fractions to within a few centimetres. That reading fixes the orientation (which end
   of y's order is x's first end), and where y's own order disagrees with it by more than `TEMPLATE_TOL` (a stretch
@@ -32,13 +33,15 @@ returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
 Limits: an order misread inside a tight knot (after the tuck) misplaces that stretch; a missing rope end compresses
 the fractions of the rest (a missing stretch inside the rope is bridged and costs only its chord).
 
-One module on purpose (≈ 420 lines): reading a cloud as a curve, the cross-check and the fit are one method whose
+One module on purpose (≈ 470 lines): reading a cloud as a curve, the cross-check and the fit are one method whose
 thresholds are tuned together; the docstring above is its only description.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Literal
 
 import numpy as np
@@ -47,6 +50,7 @@ from scipy.spatial import cKDTree
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import arc_fractions, check_points, cumulative_arclength, polyline_length
+from ttviz.registration.fast import rope_kernels
 from ttviz.registration.rpm import Registration, balance, tps_rpm_bij
 from ttviz.registration.settings import EXECUTION, RegistrationSettings
 from ttviz.registration.tps import ThinPlateSpline, UnitBox, fit_from_correspondence
@@ -108,15 +112,18 @@ class RopeRegistration(Registration):
     y_fraction: np.ndarray | None = None
 
 
-def _beads(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def _beads(points: np.ndarray, radius: float, kernels: ModuleType | None) -> tuple[np.ndarray, np.ndarray]:
     """(K,3) bead centres covering the (N,3) points within radius, and each point's bead (N,)."""
     first = int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))
-    seeds = [first]
-    dist = np.linalg.norm(points - points[first], axis=1)
-    while dist.max() > radius:
-        k = int(np.argmax(dist))
-        seeds.append(k)
-        np.minimum(dist, np.linalg.norm(points - points[k], axis=1), out=dist)
+    if kernels is not None:
+        seeds = kernels.farthest_seeds(np.ascontiguousarray(points), first, radius)
+    else:
+        seeds = [first]
+        dist = np.linalg.norm(points - points[first], axis=1)
+        while dist.max() > radius:
+            k = int(np.argmax(dist))
+            seeds.append(k)
+            np.minimum(dist, np.linalg.norm(points - points[k], axis=1), out=dist)
     label = cKDTree(points[seeds]).query(points)[1]
     counts = np.bincount(label, minlength=len(seeds))
     sums = np.zeros((len(seeds), 3))
@@ -126,21 +133,40 @@ def _beads(points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     return centres, cKDTree(centres).query(points)[1]
 
 
-def _trace(beads: np.ndarray) -> tuple[list[int], float]:
-    """Bead indices of the cheapest open path found by beam search, and the median bead spacing."""
-    k = len(beads)
-    dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
-    spacing = float(np.median(np.partition(dist + np.diag(np.full(k, np.inf)), 1, axis=1)[:, 0]))
+def _links(beads: np.ndarray, dist: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The beam search's graph over (K,3) beads with distances (K,K): reach (K,K) bool, link price (K,K) and
+    unit[i, j] (K,K,3), the direction i -> j."""
+    reach = dist < _GAP * spacing
+    np.fill_diagonal(reach, False)
+    link_price = dist / spacing + np.where(dist > _LINK * spacing, _GAP_PRICE, 0.0)
+    unit = (beads[None] - beads[:, None]) / np.maximum(dist, 1e-300)[..., None]
+    return reach, link_price, unit
+
+
+def _starts(dist: np.ndarray) -> list[int]:
+    """Up to `_STARTS` beads to start the beam search from, of the beads' (K,K) distances: the ends of their
+    minimum spanning tree's longest path, then its leaves."""
     tree = minimum_spanning_tree(dist).toarray()
     tree = tree + tree.T
     hops = shortest_path(tree, directed=False)
     a, b = np.unravel_index(np.argmax(hops), hops.shape)
     leaves = np.flatnonzero((tree > 0).sum(axis=1) == 1)
-    starts = list(dict.fromkeys([int(a), int(b), *leaves.tolist()]))[:_STARTS]
-    reach = dist < _GAP * spacing
-    np.fill_diagonal(reach, False)
-    link_price = dist / spacing + np.where(dist > _LINK * spacing, _GAP_PRICE, 0.0)
-    unit = (beads[None] - beads[:, None]) / np.maximum(dist, 1e-300)[..., None]  # unit[i, j]: direction i -> j
+    return list(dict.fromkeys([int(a), int(b), *leaves.tolist()]))[:_STARTS]
+
+
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a (..., 3) · b (3,) summed in plain order (BLAS kernels round differently), as the compiled kernels sum."""
+    return a[..., 0] * b[0] + a[..., 1] * b[1] + a[..., 2] * b[2]
+
+
+def _trace(beads: np.ndarray, dist: np.ndarray, spacing: float, kernels: ModuleType | None) -> Sequence[int]:
+    """Bead indices of the cheapest open path found by beam search over (K,3) beads with distances dist (K,K) and
+    median spacing; the compiled `trace` where there is one (this plain code is its reference)."""
+    reach, link_price, unit = _links(beads, dist, spacing)
+    if kernels is not None:
+        return kernels.trace(beads, dist, reach, link_price, unit, _STARTS, _BEAM, _BRANCH, _TURN, _MISS_PRICE)
+    k = len(beads)
+    starts = _starts(dist)
     best: tuple[float, list[int]] = (np.inf, [starts[0]])
     for start in starts:
         visited = np.zeros(k, dtype=bool)
@@ -160,8 +186,8 @@ def _trace(beads: np.ndarray) -> tuple[list[int], float]:
                 if len(path) > 1:
                     # Heading over the last two links: one jittery bead does not turn the path.
                     heading = beads[head] - beads[path[max(len(path) - 3, 0)]]
-                    heading /= np.linalg.norm(heading)
-                    step = step + _TURN * (1.0 - unit[head, cand] @ heading)
+                    heading /= np.sqrt(_dot3(heading, heading))
+                    step = step + _TURN * (1.0 - _dot3(unit[head, cand], heading))
                 for j in np.argsort(step, kind="stable")[:_BRANCH]:
                     now = seen.copy()
                     now[cand[j]] = True
@@ -173,34 +199,32 @@ def _trace(beads: np.ndarray) -> tuple[list[int], float]:
             for child in children:
                 unique.setdefault(child[1][-1], child)
             beam = list(unique.values())[:_BEAM]
-    return best[1], spacing
+    return best[1]
 
 
-def _untangle(beads: np.ndarray, path: list[int], spacing: float, sparse: np.ndarray) -> list[int]:
+def _untangle(
+    dist: np.ndarray, path: Sequence[int], spacing: float, sparse: np.ndarray, kernels: ModuleType | None
+) -> Sequence[int]:
     """The path with short stretches reversed while that shortens it (2-opt within `_WINDOW` beads: the beam takes
     two beads side by side across the rope in either order), then without the sparse beads (K,) bool it detours to
-    by more than `_DETOUR` spacings (stray points beside the rope): both would inflate the arc length."""
+    by more than `_DETOUR` spacings (stray points beside the rope): both would inflate the arc length. dist (K,K):
+    bead distances; the compiled `untangle` where there is one."""
+    if kernels is not None:
+        return kernels.untangle(dist, np.asarray(path), sparse, spacing, _WINDOW, _DETOUR)
     p = list(path)
     improved = True
     while improved:
         improved = False
         for i in range(1, len(p) - 1):
             for j in range(i + 1, min(i + _WINDOW, len(p) - 1)):
-                a, b, c, d = beads[p[i - 1]], beads[p[i]], beads[p[j]], beads[p[j + 1]]
-                if (
-                    np.linalg.norm(a - c) + np.linalg.norm(b - d)
-                    < np.linalg.norm(a - b) + np.linalg.norm(c - d) - 1e-12
-                ):
+                if dist[p[i - 1], p[j]] + dist[p[i], p[j + 1]] < dist[p[i - 1], p[i]] + dist[p[j], p[j + 1]] - 1e-12:
                     p[i : j + 1] = p[i : j + 1][::-1]
                     improved = True
     keep = [p[0]]
     for i in range(1, len(p) - 1):
-        a, b, c = beads[keep[-1]], beads[p[i]], beads[p[i + 1]]
-        if (
-            not sparse[p[i]]
-            or np.linalg.norm(a - b) + np.linalg.norm(b - c) - np.linalg.norm(a - c) <= _DETOUR * spacing
-        ):
-            keep.append(p[i])
+        a, b, c = keep[-1], p[i], p[i + 1]
+        if not sparse[b] or dist[a, b] + dist[b, c] - dist[a, c] <= _DETOUR * spacing:
+            keep.append(b)
     keep.append(p[-1])
     return keep
 
@@ -213,10 +237,13 @@ def order_rope(points: np.ndarray, *, name: str = "points") -> RopeOrder:
     point_spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1]))
     if not point_spacing > 0:
         raise RopeShapeError(f"{name}: most points coincide; cannot read the cloud as a curve")
-    beads, label = _beads(pts, _BEAD_RADIUS * point_spacing)
+    kernels = rope_kernels()
+    beads, label = _beads(pts, _BEAD_RADIUS * point_spacing, kernels)
     if len(beads) < 3:
         raise RopeShapeError(f"{name}: the cloud spans only {len(beads)} beads; too short to order as a rope")
-    path, spacing = _trace(beads)
+    dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
+    spacing = float(np.median(np.partition(dist + np.diag(np.full(len(beads), np.inf)), 1, axis=1)[:, 0]))
+    path = _trace(beads, dist, spacing, kernels)
     missed = len(beads) - len(path)
     if missed > MAX_MISSED * len(beads):
         raise RopeShapeError(
@@ -224,7 +251,7 @@ def order_rope(points: np.ndarray, *, name: str = "points") -> RopeOrder:
             f"(separate pieces, or a gap wider than {_GAP:g} bead spacings)"
         )
     counts = np.bincount(label, minlength=len(beads))
-    path = _untangle(beads, path, spacing, counts < 0.5 * np.median(counts))
+    path = _untangle(dist, path, spacing, counts < 0.5 * np.median(counts), kernels)
     ordered = beads[path]
     seg = np.diff(ordered, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
@@ -303,19 +330,22 @@ def arc_prior(s_x: np.ndarray, s_y: np.ndarray, *, length: float, width: float) 
 def _box_cost(
     f: ThinPlateSpline,
     x: np.ndarray,
-    targets: np.ndarray,
-    weights: np.ndarray,
+    y: np.ndarray,
+    prior: np.ndarray,
     box_x: UnitBox,
     box_y: UnitBox,
     *,
     settings: RegistrationSettings,
 ) -> float:
-    """`settings.cost` of the world-coordinate fit f: x -> targets, in the unit-box coordinates TPS-RPM uses."""
+    """`settings.cost` of the world-coordinate fit f: x (N,3) -> y (M,3) on the prior (N,M), in the unit-box
+    coordinates TPS-RPM uses."""
     ratio = box_x.scale / box_y.scale
     bending = f.bending_energy() * box_x.scale / ratio**2  # −r is homogeneous: tr(WᵀKW) scales with W² and 1/scale
     if settings.cost == "bending":
         return bending
-    residual = float(weights @ np.sum((f.transform(x) - targets) ** 2, axis=1)) * box_y.scale**2
+    mass = prior.sum(axis=1)
+    targets = (prior @ y) / mass[:, None]
+    residual = float(mass @ np.sum((f.transform(x) - targets) ** 2, axis=1)) * box_y.scale**2
     rot = float(np.sum(settings.rot_coefs()[:, None] * (f.lin / ratio - np.eye(3)) ** 2))
     return residual + settings.bend_final * bending + rot
 
@@ -325,10 +355,8 @@ def _fit_on_prior(
 ) -> tuple[ThinPlateSpline, float]:
     """The TPS x -> y fitted on the arc-length correspondence prior (N,M), and its unit-box cost."""
     f = fit_from_correspondence(x, y, prior, bend_coef=settings.bend_final, rot_coef=settings.rot_coef)
-    mass = prior.sum(axis=1)
-    targets = (prior @ y) / mass[:, None]
     box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
-    return f, _box_cost(f, x, targets, mass, box_x, box_y, settings=settings)
+    return f, _box_cost(f, x, y, prior, box_x, box_y, settings=settings)
 
 
 def curve_fractions(points: np.ndarray, curve: np.ndarray, curve_fraction: np.ndarray) -> np.ndarray:
