@@ -74,6 +74,15 @@ def test_fast_costs_do_not_depend_on_threads(compiled) -> None:
     np.testing.assert_array_equal(registration_costs([c.copy() for c in lib], test.copy()), costs)
 
 
+def test_a_test_cloud_without_a_fit_operator_is_rejected_alike_by_every_thread_count(compiled) -> None:
+    lib, (test, *_) = _library_and_tests(25, 5, 1)
+    flat = np.c_[test[:, :2], np.zeros(len(test))]  # coplanar, and no rotation penalty on z
+    settings = dataclasses.replace(SELECTION, rot_coef=(1e-3, 1e-3, 0.0))
+    for workers in (1, 2, 3):
+        with pytest.raises(InvalidInputError, match=r"^test_cloud: points are coplanar or collinear"):
+            registration_costs(lib[:-1], flat, settings, workers=workers)  # (the last entry is coplanar too)
+
+
 @pytest.mark.parametrize("settings", [SELECTION, EXECUTION], ids=["selection", "execution"])
 def test_fast_pair_registration_matches_float64(compiled, settings) -> None:
     rng = np.random.default_rng(22)

@@ -2,13 +2,15 @@
 
 The correspondence weights exp(-d / 2r) and the Sinkhorn passes over them run in float32 (distances from hi/lo
 split coordinates, a vectorised exp of our own: numba has no SIMD exp here); sums that decide targets, the targets
-and the TPS fits run in float64. `correspond` is one TPS-RPM iteration's correspondence step; `score_entries`
-runs every iteration of the unit-weight (selection) fits of a set of library entries against one test cloud;
+and the TPS fits run in float64. `correspond` is one TPS-RPM iteration's correspondence step, its passes over the
+(N, W) weights by blocks of four rows (shared loads, one float64 widening per block). `first_correspondences` runs
+the first iteration of the unit-weight (selection) fits of a set of library entries against one test cloud and
+`score_entries` the rest;
 `rpm_iterations` runs `tps_rpm_bij`'s iterations with Cholesky fits on the values (`value_fit`). Per-entry work is
 sequential and entries are independent, so results do not depend on how entries are split between threads.
 Kernels compile lazily on first call and are cached on disk when a cache directory is writable.
 
-One module on purpose (≈ 430 lines): numba compiles a module's kernels together and they call one another's inlined
+One module on purpose (≈ 530 lines): numba compiles a module's kernels together and they call one another's inlined
 helpers (the float32 exp, the distance and Sinkhorn passes); splitting them would duplicate those helpers or add
 cross-module compilation for no reader's benefit.
 """
@@ -375,12 +377,45 @@ def _fit_cost(z, values, target, sigma, lin, rho, lam, objective):
 
 
 @_jit(fastmath=_FASTMATH, nogil=True)
+def first_correspondences(
+    entries, points, sizes, medians, ys, test_median, rads, prior, frac, iters, floor, x_targets, y_targets
+):  # fmt: skip
+    """The first iteration's correspondence step of the selection fits of each library entry e in entries: writes
+    its fit targets x_targets[e] (≥ N_e,3), y_targets[e] (M,3).
+
+    It needs no fit operator of the test cloud (both clouds start median-aligned), so it can run while that is
+    prepared. Library arrays as in `PreparedLibrary`; ys (M,3) the test cloud in its unit box, test_median (3,).
+    """
+    m, n_max = ys.shape[0], points.shape[1]
+    width = padded(m)
+    ys_split = split_soa(ys, width)
+    prob = np.empty((n_max, width), dtype=np.float32)
+    c = np.empty(width, dtype=np.float32)
+    w_n, w_m = np.empty(n_max), np.empty(m)
+    x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
+    for e in entries:
+        n = sizes[e]
+        xs, xw = points[e, :n], x_warped[:n]
+        for d in range(3):
+            shift = test_median[d] - medians[e, d]
+            for i in range(n):
+                xw[i, d] = xs[i, d] + shift
+            for j in range(m):
+                y_warped[j, d] = ys[j, d] - shift
+        correspond(
+            xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[0]), prior, frac, iters, floor,
+            prob[:n], c, x_targets[e, :n], y_targets[e], w_n[:n], w_m,
+        )  # fmt: skip
+
+
+@_jit(fastmath=_FASTMATH, nogil=True)
 def score_entries(
-    entries, points, sizes, zsizes, u, sigma, h, lin, medians,
-    ys, test_u, test_sigma, test_h, test_lin, test_median,
+    entries, points, sizes, zsizes, u, sigma, h, lin, x_targets, y_targets,
+    ys, test_u, test_sigma, test_h, test_lin,
     rho, lams, rads, prior, frac, iters, floor, objective, out,
 ):  # fmt: skip
-    """out[e] = selection cost (unit-weight fits) of library entry e against the test cloud, for each e in entries.
+    """out[e] = selection cost (unit-weight fits) of library entry e against the test cloud, for each e in entries,
+    from the first iteration's targets x_targets[e], y_targets[e] (`first_correspondences`) on.
 
     Library arrays as in `PreparedLibrary` (entry e uses sizes[e] rows and zsizes[e] basis columns, u zero-padded to
     a multiple of LANES columns); test cloud ys (M,3) with its fit operator test_u (M,Zg'), test_sigma (Zg,),
@@ -398,17 +433,14 @@ def score_entries(
     for e in entries:
         n, nz = sizes[e], zsizes[e]
         xs, xw, xt = points[e, :n], x_warped[:n], x_target[:n]
-        for d in range(3):
-            shift = test_median[d] - medians[e, d]
-            for i in range(n):
-                xw[i, d] = xs[i, d] + shift
-            for j in range(m):
-                y_warped[j, d] = ys[j, d] - shift
+        xt[:] = x_targets[e, :n]
+        y_target[:] = y_targets[e]
         for it in range(lams.shape[0]):
-            correspond(
-                xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters, floor,
-                prob[:n], c, xt, y_target, w_n[:n], w_m,
-            )  # fmt: skip
+            if it > 0:
+                correspond(
+                    xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters,
+                    floor, prob[:n], c, xt, y_target, w_n[:n], w_m,
+                )  # fmt: skip
             z_f = _fit_values(u[e], n, nz, 1.0 / (1.0 + lams[it] * sigma[e, :nz]), h[e], xt, xw)
             z_g = _fit_values(test_u, m, zg, 1.0 / (1.0 + lams[it] * test_sigma), test_h, y_target, y_warped)
         lam = lams[lams.shape[0] - 1]

@@ -280,10 +280,10 @@ def registration_costs(
     else:
         lib = prepare_library(library_clouds, settings=settings, workers=workers)
     test = check_points("test_cloud", test_cloud, min_points=2)
-    prep = prepare_cloud(test, lib.rho, name="test_cloud")
     compiled = kernels() if settings.precision == "float32" else None
     if compiled is not None:
-        return _score_compiled(compiled, lib, prep, settings, workers)
+        return _score_compiled(compiled, lib, test, settings, workers)
+    prep = prepare_cloud(test, lib.rho, name="test_cloud")
     chunks = [slice(start, start + _CHUNK) for start in range(0, len(lib), _CHUNK)]
     if workers == 1 or len(chunks) == 1:
         return np.concatenate([_score_chunk(lib, sl, prep, settings) for sl in chunks])
@@ -292,22 +292,64 @@ def registration_costs(
 
 
 def _score_compiled(
-    compiled: ModuleType, lib: PreparedLibrary, test: PreparedCloud, settings: RegistrationSettings, workers: int
+    compiled: ModuleType, lib: PreparedLibrary, test_cloud: np.ndarray, settings: RegistrationSettings, workers: int
 ) -> np.ndarray:
-    """`registration_costs` by the compiled float32 kernel, entries split between `workers` threads."""
+    """`registration_costs` by the compiled float32 kernels, entries split between `workers` threads.
+
+    The first iteration's correspondences need no fit operator of the test cloud, so with workers >= 2 one thread
+    runs them for every entry, part by part, while another prepares that operator (an eigendecomposition, ≈ 10 % of
+    the scoring at 150 entries); each part's scoring starts once both are ready. Every entry is computed alone and in
+    the same order of operations, so the costs do not depend on `workers`.
+    """
+    box = UnitBox.of(test_cloud, name="test_cloud")
+    ys = box.apply(test_cloud)
     out = np.empty(len(lib))
-    args = (
-        lib.points, lib.sizes, lib.zsizes, lib.u, lib.sigma, lib.h, lib.lin, lib.medians,
-        test.points, _padded_columns(test.u), test.sigma, test.h, test.lin, np.median(test.points, axis=0),
-        lib.rho, settings.bend_schedule(), settings.radius_schedule(), settings.outlier_prior, settings.outlier_frac,
-        settings.sinkhorn_iters, CORR_FLOOR, settings.cost == "objective", out,
-    )  # fmt: skip
+    x_targets, y_targets = np.empty(lib.points.shape), np.empty((len(lib), len(ys), 3))
+    rads, iters = settings.radius_schedule(), settings.sinkhorn_iters
+    prior, frac = settings.outlier_prior, settings.outlier_frac
+    lib_args = (lib.points, lib.sizes, lib.medians, ys, np.median(ys, axis=0), rads, prior, frac, iters, CORR_FLOOR)
+
+    def first(part: np.ndarray) -> None:
+        compiled.first_correspondences(part, *lib_args, x_targets, y_targets)
+
+    def score(part: np.ndarray, test: PreparedCloud) -> None:
+        compiled.score_entries(
+            part, lib.points, lib.sizes, lib.zsizes, lib.u, lib.sigma, lib.h, lib.lin, x_targets, y_targets,
+            ys, _padded_columns(test.u), test.sigma, test.h, test.lin,
+            lib.rho, settings.bend_schedule(), rads, prior, frac, iters, CORR_FLOOR, settings.cost == "objective",
+            out,
+        )  # fmt: skip
+
     parts = np.array_split(np.arange(len(lib)), min(workers, len(lib)))
     if len(parts) == 1:
-        compiled.score_entries(parts[0], *args)
-    else:
-        with ThreadPoolExecutor(len(parts)) as pool:
-            list(pool.map(lambda part: compiled.score_entries(part, *args), parts))
+        test = prepare_cloud(test_cloud, lib.rho, name="test_cloud")
+        first(parts[0])
+        score(parts[0], test)
+        return out
+    ready = [threading.Event() for _ in parts]
+
+    def first_parts() -> None:
+        try:
+            for part, event in zip(parts, ready, strict=True):
+                first(part)
+                event.set()
+        finally:
+            for event in ready:  # wake every waiter; a failure is raised below
+                event.set()
+
+    with ThreadPoolExecutor(len(parts)) as pool:
+        firsts = pool.submit(first_parts)
+        test = pool.submit(prepare_cloud, test_cloud, lib.rho, name="test_cloud")
+
+        def score_part(i: int) -> None:
+            ready[i].wait()
+            if not firsts.done() or firsts.exception() is None:
+                score(parts[i], test.result())
+
+        scored = [pool.submit(score_part, i) for i in range(len(parts))]
+        firsts.result()
+        for job in scored:
+            job.result()
     return out
 
 
