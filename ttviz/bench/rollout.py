@@ -83,8 +83,8 @@ def baseline_records(
     from ttviz.engine.backend import LocalBackend
     from ttviz.engine.work import EvalTask, RunSpec
 
-    spec = RunSpec(seed, max_steps, None, 3, 0)
     backend = LocalBackend(workers)
+    spec = RunSpec(seed, max_steps, None, 3, 0, selection_threads=backend.selection_threads)
     try:
         tasks = [indices[i : i + chunk] for i in range(0, len(indices), chunk)]
         for k, part in enumerate(tasks):

@@ -23,6 +23,9 @@ _SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREAD
 
 
 class Backend(Protocol):
+    # Threads each worker may give its selection scoring (`RunSpec.selection_threads`).
+    selection_threads: int
+
     def submit(self, task: TrainTask | EvalTask) -> None: ...
 
     def next_message(self, timeout: float) -> Message | None: ...
@@ -48,10 +51,18 @@ def _run_streaming(task: TrainTask | EvalTask) -> None:
     _QUEUE.put(("done", task.task_id, None))
 
 
+def idle_cores_per_worker(workers: int) -> int:
+    """The cores of this process's affinity set per worker, at least 1: with fewer workers than cores, each
+    worker's selection scoring can use the rest (its costs do not depend on its thread count)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, cores // workers)
+
+
 class LocalBackend:
     """`workers` spawned processes on this machine."""
 
     def __init__(self, workers: int) -> None:
+        self.selection_threads = idle_cores_per_worker(workers)
         for name in _SINGLE_THREAD_ENV:
             os.environ[name] = "1"
         ctx = mp.get_context("spawn")

@@ -339,12 +339,12 @@ def _score_compiled(
 
     with ThreadPoolExecutor(len(parts)) as pool:
         firsts = pool.submit(first_parts)
-        test = pool.submit(prepare_cloud, test_cloud, lib.rho, name="test_cloud")
+        operator = pool.submit(prepare_cloud, test_cloud, lib.rho, name="test_cloud")
 
         def score_part(i: int) -> None:
             ready[i].wait()
             if not firsts.done() or firsts.exception() is None:
-                score(parts[i], test.result())
+                score(parts[i], operator.result())
 
         scored = [pool.submit(score_part, i) for i in range(len(parts))]
         firsts.result()
