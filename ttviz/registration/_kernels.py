@@ -17,13 +17,12 @@ cross-module compilation for no reader's benefit.
 
 from __future__ import annotations
 
-import numba as nb
 import numpy as np
 from llvmlite import ir
 from numba.core import types
 from numba.extending import intrinsic
 
-from ttviz.registration.fast import LANES
+from ttviz.registration.fast import LANES, njit_cached
 
 # reassoc lets LLVM vectorise the float32 reductions; no nnan / ninf: inputs may be far-away padding.
 _FASTMATH = {"reassoc", "contract", "nsz", "arcp"}
@@ -44,16 +43,6 @@ _FLUSH = 16
 _FAR = _F32(1e4)
 
 
-def _jit(**options):
-    def wrap(fn):
-        try:
-            return nb.njit(cache=True, **options)(fn)
-        except RuntimeError:  # no writable cache directory (read-only install, no home): compile in each process
-            return nb.njit(cache=False, **options)(fn)
-
-    return wrap
-
-
 @intrinsic
 def _float32_from_bits(typingctx, bits):
     """Reinterpret an int32's bits as a float32 (a vectorisable bitcast)."""
@@ -64,7 +53,7 @@ def _float32_from_bits(typingctx, bits):
     return types.float32(types.int32), codegen
 
 
-@_jit(inline="always")
+@njit_cached(inline="always")
 def exp32(x):
     """float32 exp: Cephes range reduction x = k ln2 + t and degree-6 polynomial (≤ 3 ulp); 0 below 2^-126."""
     x = min(x, _EXP_HI)
@@ -77,7 +66,7 @@ def exp32(x):
     return p * scale if x >= _EXP_LO else _ZERO
 
 
-@_jit(fastmath=_FASTMATH)
+@njit_cached(fastmath=_FASTMATH)
 def exp32_array(x):
     """`exp32` of each element of a (n,) float32 array (tests pin it to np.exp)."""
     out = np.empty_like(x)
@@ -91,13 +80,13 @@ def warm_up() -> None:
     exp32_array(np.zeros(1, dtype=np.float32))
 
 
-@_jit(inline="always")
+@njit_cached(inline="always")
 def padded(count):
     """count rounded up to a multiple of LANES."""
     return -(-count // LANES) * LANES
 
 
-@_jit(fastmath=_FASTMATH)
+@njit_cached(fastmath=_FASTMATH)
 def split_soa(points, width):
     """(hi, lo), each (3, width) float32, hi + lo = the (N, 3) float64 points to ≈ 1e-15; columns N.. sit far away.
 
@@ -113,14 +102,14 @@ def split_soa(points, width):
     return hi, lo
 
 
-@_jit(fastmath=_FASTMATH, inline="always")
+@njit_cached(fastmath=_FASTMATH, inline="always")
 def _axpy(a, x, y):
     """y += a x."""
     for j in range(y.shape[0]):
         y[j] += a * x[j]
 
 
-@_jit(fastmath=_FASTMATH, inline="always")
+@njit_cached(fastmath=_FASTMATH, inline="always")
 def _dot(x, y):
     """float32 x · y."""
     s = _ZERO
@@ -129,7 +118,7 @@ def _dot(x, y):
     return s
 
 
-@_jit(fastmath=_FASTMATH, inline="always")
+@njit_cached(fastmath=_FASTMATH, inline="always")
 def _dot4(p0, p1, p2, p3, c):
     """float32 (p0 · c, p1 · c, p2 · c, p3 · c): four rows share each load of c, four sums hide FMA latency."""
     s0, s1, s2, s3 = _ZERO, _ZERO, _ZERO, _ZERO
@@ -142,14 +131,14 @@ def _dot4(p0, p1, p2, p3, c):
     return s0, s1, s2, s3
 
 
-@_jit(fastmath=_FASTMATH, inline="always")
+@njit_cached(fastmath=_FASTMATH, inline="always")
 def _add4(a0, p0, a1, p1, a2, p2, a3, p3, acc):
     """acc += a0 p0 + a1 p1 + a2 p2 + a3 p3: one load and store of acc per four rows."""
     for j in range(acc.shape[0]):
         acc[j] += a0 * p0[j] + a1 * p1[j] + a2 * p2[j] + a3 * p3[j]
 
 
-@_jit(fastmath=_FASTMATH, inline="always")
+@njit_cached(fastmath=_FASTMATH, inline="always")
 def _widen_dot64x4(x, x64, a, b, c, d):
     """x64 = x widened to float64, and (x · a, x · b, x · c, x · d) in float64, in one pass over x."""
     sa, sb, sc, sd = 0.0, 0.0, 0.0, 0.0
@@ -163,7 +152,7 @@ def _widen_dot64x4(x, x64, a, b, c, d):
     return sa, sb, sc, sd
 
 
-@_jit(fastmath=_FASTMATH, inline="always")
+@njit_cached(fastmath=_FASTMATH, inline="always")
 def _flush(part, total):
     """total (float64) += part (float32); part = 0."""
     for j in range(total.shape[0]):
@@ -171,7 +160,7 @@ def _flush(part, total):
         part[j] = _ZERO
 
 
-@_jit(fastmath=_FASTMATH, inline="always")
+@njit_cached(fastmath=_FASTMATH, inline="always")
 def _dot64x3(x, a, b, c):
     """float64 (x · a, x · b, x · c) in one pass over x."""
     sa, sb, sc = 0.0, 0.0, 0.0
@@ -183,7 +172,7 @@ def _dot64x3(x, a, b, c):
     return sa, sb, sc
 
 
-@_jit(fastmath=_FASTMATH)
+@njit_cached(fastmath=_FASTMATH)
 def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m):
     """One TPS-RPM correspondence step: fills P = prob (n,W) and c (W,), returns r (n,) (float32 scalings).
 
@@ -270,7 +259,7 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
     return _last_pass(xs, ys, m, prior * c_out, floor, prob, c, x_target, y_target, w_n, w_m)
 
 
-@_jit(fastmath=_FASTMATH)
+@njit_cached(fastmath=_FASTMATH)
 def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m):
     """The last Sinkhorn row pass, r_i = 1 / (Σ_j P_ij c_j + out_mass), fused with the targets and weights.
 
@@ -329,7 +318,7 @@ def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m
     return r
 
 
-@_jit(fastmath=_FASTMATH)
+@njit_cached(fastmath=_FASTMATH)
 def _fit_values(u, nrow, nz, scale, h, target, values):
     """Unit-weight TPS fit in a cloud's eigenbasis (see `batch`): returns z (3,nz), writes values = U z (nrow,3).
 
@@ -354,7 +343,7 @@ def _fit_values(u, nrow, nz, scale, h, target, values):
     return z[:, :nz]
 
 
-@_jit(fastmath=_FASTMATH)
+@njit_cached(fastmath=_FASTMATH)
 def _fit_cost(z, values, target, sigma, lin, rho, lam, objective):
     """tr(WᵀKW) = Σ_k σ_k ‖z_k‖² of a fit, plus its residual, λ and rotation terms when objective."""
     bend = 0.0
@@ -376,7 +365,7 @@ def _fit_cost(z, values, target, sigma, lin, rho, lam, objective):
     return res + lam * bend + rot
 
 
-@_jit(fastmath=_FASTMATH, nogil=True)
+@njit_cached(fastmath=_FASTMATH, nogil=True)
 def first_correspondences(
     entries, points, sizes, medians, ys, test_median, rads, prior, frac, iters, floor, x_targets, y_targets
 ):  # fmt: skip
@@ -408,7 +397,7 @@ def first_correspondences(
         )  # fmt: skip
 
 
-@_jit(fastmath=_FASTMATH, nogil=True)
+@njit_cached(fastmath=_FASTMATH, nogil=True)
 def score_entries(
     entries, points, sizes, zsizes, u, sigma, h, lin, x_targets, y_targets,
     ys, test_u, test_sigma, test_h, test_lin,
@@ -449,7 +438,7 @@ def score_entries(
         )
 
 
-@_jit(fastmath=_FASTMATH)
+@njit_cached(fastmath=_FASTMATH)
 def value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values):
     """Weighted TPS fit on the values (see `TpsBasis.values_operators`), float64: returns tr(WᵀKW) = Σ_d u_dᵀ G u_d.
 
@@ -502,7 +491,7 @@ def value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values):
     return bend / lam
 
 
-@_jit(fastmath=_FASTMATH)
+@njit_cached(fastmath=_FASTMATH)
 def _value_fit_cost(ops, rho, lam, weights, target, values, objective):
     """`value_fit` with ops = (G, R, h, rows 1..3 of A); returns its bending energy, or its objective."""
     g, g_rot, h, rot_rows = ops
@@ -521,7 +510,7 @@ def _value_fit_cost(ops, rho, lam, weights, target, values, objective):
     return res + lam * bend + rot
 
 
-@_jit(fastmath=_FASTMATH, nogil=True)
+@njit_cached(fastmath=_FASTMATH, nogil=True)
 def rpm_iterations(
     start, stop, xs, ys, x_warped, y_warped, lams, rads, prior, frac, iters, floor, weighted, objective,
     ops_f, ops_g, rho, prob, c, costs,

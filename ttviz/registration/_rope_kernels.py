@@ -12,21 +12,15 @@ Arrays only, no lists or library sorts: they would take seconds to compile. The 
 
 from __future__ import annotations
 
-import numba as nb
 import numpy as np
+
+from ttviz.registration.fast import njit_cached
 
 # scipy masks dense-graph entries within this of 0 (np.ma.masked_values' atol): they are not edges.
 _NULL_TOL = 1e-8
 
 
-def _jit(fn):
-    try:
-        return nb.njit(cache=True)(fn)
-    except RuntimeError:  # no writable cache directory (read-only install, no home): compile in each process
-        return nb.njit(cache=False)(fn)
-
-
-@_jit
+@njit_cached()
 def _norm(points, i, j):
     """‖points[i] − points[j]‖ summed as np.linalg.norm sums three squares."""
     dx = points[i, 0] - points[j, 0]
@@ -35,7 +29,7 @@ def _norm(points, i, j):
     return np.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-@_jit
+@njit_cached()
 def farthest_seeds(points, first, radius):
     """(S,) indices of farthest-point seeds of the (N,3) points from point first until all lie within radius."""
     n = points.shape[0]
@@ -60,13 +54,13 @@ def farthest_seeds(points, first, radius):
                 dist[i] = d
 
 
-@_jit
+@njit_cached()
 def _before(w, i, j, w_best, i_best, j_best):
     """Edge (w, i, j) ranks before edge (w_best, i_best, j_best), i <= j: by weight, then row, then column."""
     return w < w_best or (w == w_best and (i < i_best or (i == i_best and j < j_best)))
 
 
-@_jit
+@njit_cached()
 def _spanning_tree(dist):
     """(K,K) symmetric weights (0: no edge) of the minimum spanning forest of the (K,K) distances, as scipy's."""
     k = dist.shape[0]
@@ -89,7 +83,7 @@ def _spanning_tree(dist):
     return tree
 
 
-@_jit
+@njit_cached()
 def _tree_lengths(tree):
     """(K,K) path lengths through the tree (inf between pieces), summed in the order scipy's `shortest_path` sums."""
     k = tree.shape[0]
@@ -129,7 +123,7 @@ def _tree_lengths(tree):
     return out
 
 
-@_jit
+@njit_cached()
 def _starts(dist, count):
     """(≤ count,) start beads: the ends of the spanning tree's longest path, then its leaves in index order."""
     k = dist.shape[0]
@@ -152,7 +146,7 @@ def _starts(dist, count):
     return starts[: min(n, count)].copy()
 
 
-@_jit
+@njit_cached()
 def _head(values, n, count, out):
     """Write into out the indices of the count smallest of values[:n], in order, the first index first among equal
     values (the head of a stable argsort); returns how many (count, or n when fewer)."""
@@ -169,7 +163,7 @@ def _head(values, n, count, out):
     return size
 
 
-@_jit
+@njit_cached()
 def trace(beads, dist, reach, link_price, unit, n_starts, beam, branch, turn, miss_price):
     """(P,) bead indices of the cheapest open path the beam search finds: rope.py's `_trace`, bit for bit.
 
@@ -251,7 +245,7 @@ def trace(beads, dist, reach, link_price, unit, n_starts, beam, branch, turn, mi
     return best[:best_length].copy()
 
 
-@_jit
+@njit_cached()
 def untangle(dist, path, sparse, spacing, window, detour):
     """(P',) rope.py's `_untangle` of the (P,) path over the (K,K) bead distances, bit for bit."""
     p = path.copy()

@@ -19,6 +19,20 @@ _LOCK = threading.Lock()
 _LOADED: dict[str, ModuleType | None] = {}
 
 
+def njit_cached(**options):
+    """`numba.njit(**options)` with the on-disk cache, where a cache directory is writable (a read-only install
+    with no home compiles in each process instead). For the kernel modules; numba is imported only here."""
+    import numba
+
+    def wrap(fn):
+        try:
+            return numba.njit(cache=True, **options)(fn)
+        except RuntimeError:
+            return numba.njit(cache=False, **options)(fn)
+
+    return wrap
+
+
 def kernels() -> ModuleType | None:
     """The `_kernels` module, or None where it cannot compile (warned once per process)."""
     return _compiled("_kernels", 'precision="float32" runs the float64 path instead')
