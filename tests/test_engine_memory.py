@@ -82,7 +82,7 @@ def _fake_unit(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
 class FakeBackend:
     """Two 'workers' taking turns on the oldest submitted units; records stream back like the real pool's."""
 
-    selection_threads = 1
+    registration_threads = 1
 
     def __init__(self, *, stop_after: int | None = None) -> None:
         self.units: deque[tuple[str, Iterator[AttemptRecord]]] = deque()

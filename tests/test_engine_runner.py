@@ -76,7 +76,7 @@ def test_one_attempt_end_to_end():
 def test_results_do_not_depend_on_worker_count_and_outputs_exist(reference_run, tmp_path):
     out = tmp_path / "w2"
     summary = run_experiment(TINY, out=out, workers=2, seed=3, library_path=LIBRARY, tasks_dir=TASKS, progress=False)
-    # The reference run's one worker also scored selections with every core's thread, these with one fewer.
+    # The reference run's one worker also registered with every core's thread, these with one fewer.
     assert idle_cores_per_worker(1) == len(os.sched_getaffinity(0)) >= idle_cores_per_worker(2) >= 1
     assert _lines(out) == _lines(reference_run)
     keys = [line["key"] for line in _lines(out)]

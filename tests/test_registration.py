@@ -24,7 +24,7 @@ from ttviz.registration import (
     warp_poses,
 )
 from ttviz.registration import batch as batch_module
-from ttviz.registration.tps import UnitBox
+from ttviz.registration.tps import TpsBasis, UnitBox
 
 
 def _cloud(rng: np.random.Generator, n: int = 40) -> np.ndarray:
@@ -115,6 +115,22 @@ def test_weights_and_coplanar_points() -> None:
     f = fit_tps(flat, target, bend_coef=0.0, rot_coef=(1e-10, 1e-10, 1e-3))
     np.testing.assert_allclose(f.transform(flat), target, atol=1e-7)
     np.testing.assert_allclose(f.lin[2], [0.0, 0.0, 1.0], atol=1e-9)
+
+
+def test_value_space_operators_equal_the_null_space_construction() -> None:
+    rng = np.random.default_rng(8)
+    x = _cloud(rng, 35)
+    basis = TpsBasis(x)
+    g, _ = basis.values_operators
+    null = basis.null
+    np.testing.assert_allclose(g, null @ np.linalg.solve(basis.bend[4:, 4:], null.T), atol=1e-9 * np.abs(g).max())
+    values = x + 0.05 * rng.normal(size=x.shape)
+    spline = basis.values_spline(values)
+    np.testing.assert_allclose(spline.transform(x), values, atol=1e-10)
+    np.testing.assert_allclose(np.c_[np.ones(35), x].T @ spline.w, 0.0, atol=1e-10)  # 1ᵀW = 0, XᵀW = 0
+    probe = _cloud(rng, 20)
+    reference = basis.spline(basis.z_of_values(values))
+    np.testing.assert_allclose(spline.transform(probe), reference.transform(probe), atol=1e-10)
 
 
 @pytest.mark.parametrize("seed", [5, 6, 7])

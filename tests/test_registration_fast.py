@@ -12,7 +12,14 @@ import pytest
 
 from ttviz.bench.registration import rope_cloud, task_clouds
 from ttviz.errors import InvalidInputError
-from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs, tps_rpm_bij
+from ttviz.registration import (
+    EXECUTION,
+    SELECTION,
+    RegistrationSettings,
+    prepare_library,
+    registration_costs,
+    tps_rpm_bij,
+)
 from ttviz.registration import fast as fast_module
 from ttviz.registration.tps import TpsBasis, UnitBox
 
@@ -100,6 +107,37 @@ def test_fast_pair_registration_matches_float64(compiled, settings) -> None:
     again = tps_rpm_bij(x, y, settings=settings)
     assert again.cost == reg.cost
     np.testing.assert_array_equal(again.corr, reg.corr)
+
+
+@pytest.mark.parametrize("settings", [SELECTION, EXECUTION], ids=["selection", "execution"])
+def test_pair_registration_does_not_depend_on_threads(compiled, settings) -> None:
+    rng = np.random.default_rng(26)
+    x, y = rope_cloud(rng, 90), rope_cloud(rng, 80)
+    reg = tps_rpm_bij(x, y, settings=settings)
+    for workers, callback in ((2, None), (3, None), (2, lambda info: None)):
+        again = tps_rpm_bij(x, y, settings=settings, workers=workers, iter_callback=callback)
+        for a, b in ((again.f.w, reg.f.w), (again.g.lin, reg.g.lin), (again.corr, reg.corr)):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(again.trace.cost, reg.trace.cost)
+
+
+def test_a_fit_that_is_not_positive_definite_is_rejected_by_every_thread_count(
+    compiled, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rng = np.random.default_rng(27)
+    x, y = rope_cloud(rng, 60), rope_cloud(rng, 60)
+    schedule = RegistrationSettings.bend_schedule
+    monkeypatch.setattr(RegistrationSettings, "bend_schedule", lambda self: -schedule(self))  # λ < 0: indefinite
+    for workers in (1, 2):
+        with pytest.raises(InvalidInputError, match=r"^x: the TPS fit is singular"):
+            tps_rpm_bij(x, y, settings=EXECUTION, workers=workers)
+
+
+@pytest.mark.parametrize("workers", [0, True, 1.5])
+def test_bad_worker_counts_are_rejected(workers) -> None:
+    x = rope_cloud(np.random.default_rng(28), 20)
+    with pytest.raises(InvalidInputError, match=r"^workers: expected an integer >= 1"):
+        tps_rpm_bij(x, x, workers=workers)
 
 
 def test_compiled_value_fit_matches_numpy_fit(compiled) -> None:

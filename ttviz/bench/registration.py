@@ -1,12 +1,13 @@
 """`ttviz bench registration`: TPS-RPM timings and library-scoring throughput, printed as one JSON object.
 
-Figures: ms per `tps_rpm_bij` (N = M = points, a fresh pair each repeat, bases included) for SELECTION and
-EXECUTION, fast (precision="float32", compiled) and float64; library scoring (`registration_costs`) in fits/s, one
-fit being one bidirectional TPS-RPM registration of one entry, for both precisions, 1 and 2 threads, on a prepared
-library (each repeat against a fresh test cloud, its preparation included) and cold (per-cloud caches emptied, the
-library's preparation included), for `entries` and `big_entries` entries; the agreement of fast and float64 costs
-(every scored test cloud); the plain per-pair float64 loop; the compiled kernels' first call (compilation or cache
-load). Wall-clock figures are the best repeat; CPU-time ones (this process) are steadier on a shared machine.
+Figures: ms per `tps_rpm_bij` (N = M = points, a fresh pair each repeat, bases included) for SELECTION and EXECUTION,
+fast (precision="float32", compiled; 1 thread, and 2: f and g fit at once) and float64; library scoring
+(`registration_costs`) in fits/s, one fit being one bidirectional TPS-RPM registration of one entry, for both
+precisions, 1 and 2 threads, on a prepared library (each repeat against a fresh test cloud, its preparation included)
+and cold (per-cloud caches emptied, the library's preparation included), for `entries` and `big_entries` entries; the
+agreement of fast and float64 costs (every scored test cloud); the plain per-pair float64 loop; the compiled kernels'
+first call (compilation or cache load). Wall-clock figures are the best repeat; CPU-time ones (this process) are
+steadier on a shared machine.
 Clouds are deterministic rope-like curves from a seeded generator.
 """
 
@@ -126,9 +127,11 @@ def main(config: BenchRegistrationConfig) -> int:
         "iterations": SELECTION.n_iter,
     }
     for kind, settings in (("selection", SELECTION), ("execution", EXECUTION)):
-        for label, precision in (("fast", "float32"), ("float64", "float64")):
+        for label, precision, threads in (("fast", "float32", 1), ("fast_2t", "float32", 2), ("float64", "float64", 1)):
             s = dataclasses.replace(settings, precision=precision)
-            wall, cpu = best(lambda s=s: tps_rpm_bij(next(fresh), next(fresh), settings=s), config.repeats)
+            wall, cpu = best(
+                lambda s=s, t=threads: tps_rpm_bij(next(fresh), next(fresh), settings=s, workers=t), config.repeats
+            )
             result[f"{kind}_ms_{label}"] = round(wall * 1e3, 2)
             result[f"{kind}_ms_{label}_cpu"] = round(cpu * 1e3, 2)
 

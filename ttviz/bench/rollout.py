@@ -84,7 +84,7 @@ def baseline_records(
     from ttviz.engine.work import EvalTask, RunSpec
 
     backend = LocalBackend(workers)
-    spec = RunSpec(seed, max_steps, None, 3, 0, selection_threads=backend.selection_threads)
+    spec = RunSpec(seed, max_steps, None, 3, 0, registration_threads=backend.registration_threads)
     try:
         tasks = [indices[i : i + chunk] for i in range(0, len(indices), chunk)]
         for k, part in enumerate(tasks):

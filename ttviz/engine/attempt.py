@@ -58,13 +58,14 @@ def run_attempt(
     top_k_logged: int = 5,
     selection: RegistrationSettings = SELECTION,
     execution: RegistrationSettings = EXECUTION,
-    selection_threads: int = 1,
+    registration_threads: int = 1,
 ) -> AttemptRecord:
     """Run one attempt from `initial_nodes` (V, 3) in `world` (a RopeWorld) and return its record (with payload).
 
     seed: SeedSequence entropy (e.g. (run seed, phase, set, attempt)). stats: training statistics aligned with
     `library.entries` (explore="ucb"). record_fps: keep execution frames in the payload for logging.
-    selection_threads: threads scoring the library (the costs, hence the record, do not depend on it).
+    registration_threads: threads of the library scoring and the execution registration (their results, hence the
+    record, do not depend on it).
     BLAS runs single-threaded inside: threaded sums differ in the last bits between thread counts, and the rope
     turns such differences into different outcomes; this keeps an attempt identical in any process.
     """
@@ -86,12 +87,18 @@ def run_attempt(
         nodes = world.rope_nodes()
         cloud = world.observe(obs_rng)
         t_observed = time.perf_counter()
-        costs = np.asarray(registration_costs(clouds, cloud, selection, workers=selection_threads), dtype=np.float64)
+        costs = np.asarray(registration_costs(clouds, cloud, selection, workers=registration_threads), dtype=np.float64)
         choice = choose(costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats)
         chosen = library.entries[choice.index]
         t1 = time.perf_counter()
         tr = transfer(
-            library, chosen, cloud, mode=policy.transfer, settings=execution, registration=policy.registration
+            library,
+            chosen,
+            cloud,
+            mode=policy.transfer,
+            settings=execution,
+            registration=policy.registration,
+            workers=registration_threads,
         )
         t2 = time.perf_counter()
         fault, grasps, slips, frames, sim_execute, sim_settle = None, (), (), None, 0.0, 0.0

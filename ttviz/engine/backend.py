@@ -23,8 +23,8 @@ _SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREAD
 
 
 class Backend(Protocol):
-    # Threads each worker may give its selection scoring (`RunSpec.selection_threads`).
-    selection_threads: int
+    # Threads each worker may give its registrations: library scoring, execution (`RunSpec.registration_threads`).
+    registration_threads: int
 
     def submit(self, task: TrainTask | EvalTask) -> None: ...
 
@@ -62,7 +62,7 @@ class LocalBackend:
     """`workers` spawned processes on this machine."""
 
     def __init__(self, workers: int) -> None:
-        self.selection_threads = idle_cores_per_worker(workers)
+        self.registration_threads = idle_cores_per_worker(workers)
         for name in _SINGLE_THREAD_ENV:
             os.environ[name] = "1"
         ctx = mp.get_context("spawn")

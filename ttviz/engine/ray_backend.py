@@ -68,7 +68,7 @@ class RayBackend:
             raise InvalidInputError(f"max_retries: expected >= 0, got {max_retries}")
         ray = import_ray()
         self._ray = ray
-        self.selection_threads = 1  # a task holds one of the cluster's CPUs
+        self.registration_threads = 1  # a task holds one of the cluster's CPUs
         self._owns = not ray.is_initialized()
         if self._owns:
             if address is None:

@@ -178,7 +178,7 @@ class _Driver:
             preset.top_k_logged,
             preset.n_burn_in,
             cache_mb,
-            backend.selection_threads,
+            backend.registration_threads,
         )
         self.eval_spec = replace(self.spec, record_fps=self.spec.record_fps if preset.rrd == "all" else None)
         self.done: set[str] = set()

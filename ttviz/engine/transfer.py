@@ -63,13 +63,18 @@ def warp_trajectory(warp: object, trajectory: Trajectory) -> Trajectory:
 
 
 def register(
-    source: LibraryEntry, test_cloud: np.ndarray, *, settings: RegistrationSettings, method: RegistrationMethod
+    source: LibraryEntry,
+    test_cloud: np.ndarray,
+    *,
+    settings: RegistrationSettings,
+    method: RegistrationMethod,
+    workers: int = 1,
 ) -> Registration:
-    """The execution registration source.cloud -> test_cloud by `method`."""
+    """The execution registration source.cloud -> test_cloud by `method`, with `workers` threads."""
     if method == "rope":
         x_order = order_from_nodes(source.cloud, source.nodes)
-        return rope_registration(source.cloud, test_cloud, settings=settings, x_order=x_order)
-    return tps_rpm_bij(source.cloud, test_cloud, settings=settings)
+        return rope_registration(source.cloud, test_cloud, settings=settings, x_order=x_order, workers=workers)
+    return tps_rpm_bij(source.cloud, test_cloud, settings=settings, workers=workers)
 
 
 def transfer(
@@ -80,14 +85,16 @@ def transfer(
     mode: TransferMode,
     settings: RegistrationSettings = EXECUTION,
     registration: RegistrationMethod = "tps_rpm",
+    workers: int = 1,
 ) -> Transfer:
-    """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method)."""
+    """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method,
+    run with `workers` threads)."""
     if mode == "warp_root" and not chosen.is_original:
         if chosen.corr_to_root is None:
             raise InvalidInputError(
                 f"chosen: entry {chosen.id!r} has no corr_to_root; warp_root needs a library grown with warp_root"
             )
-        reg = register(chosen, test_cloud, settings=settings, method=registration)
+        reg = register(chosen, test_cloud, settings=settings, method=registration, workers=workers)
         root = library.get(chosen.root)
         composed = chosen.corr_to_root @ reg.corr
         # fit_from_correspondence renormalises rows (targets) and weights each root point by its row mass; a row
@@ -107,7 +114,7 @@ def transfer(
             corr,
         )
     source = library.get(chosen.root) if mode == "selection_only" else chosen
-    reg = register(source, test_cloud, settings=settings, method=registration)
+    reg = register(source, test_cloud, settings=settings, method=registration, workers=workers)
     corr = normalise_rows(reg.corr) if mode == "warp_root" else None
     return Transfer(
         warp_trajectory(reg.f, source.trajectory),

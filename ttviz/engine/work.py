@@ -28,8 +28,8 @@ TRAIN_PHASE, EVAL_PHASE = 0, 1
 class RunSpec:
     """Per-run settings every attempt needs. cache_mb: each worker's cache budget (results do not depend on it),
     a third each for prepared registration operators of clouds, stacked libraries, and loaded snapshot libraries;
-    a cache always keeps the item in use, so a library larger than its third still works. selection_threads:
-    threads of each attempt's selection scoring (results do not depend on it either)."""
+    a cache always keeps the item in use, so a library larger than its third still works. registration_threads:
+    threads of each attempt's library scoring and execution registration (results do not depend on it either)."""
 
     seed: int
     max_steps: int
@@ -37,7 +37,7 @@ class RunSpec:
     top_k_logged: int
     n_burn_in: int
     cache_mb: int = 384
-    selection_threads: int = 1
+    registration_threads: int = 1
 
 
 @dataclass(frozen=True)
@@ -183,7 +183,7 @@ def execute_task(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
                 stats=stats_array(library, stats) if policy.explore == "ucb" else None,
                 record_fps=spec.record_fps,
                 top_k_logged=spec.top_k_logged,
-                selection_threads=spec.selection_threads,
+                registration_threads=spec.registration_threads,
             )
             library = library.with_entries(derived_entries(library, record))
             update_stats(stats, record)
@@ -211,5 +211,5 @@ def execute_task(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
             max_steps=spec.max_steps,
             record_fps=spec.record_fps,
             top_k_logged=spec.top_k_logged,
-            selection_threads=spec.selection_threads,
+            registration_threads=spec.registration_threads,
         )

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 from llvmlite import ir
+from numba import prange
 from numba.core import types
 from numba.extending import intrinsic
 
@@ -75,9 +76,20 @@ def exp32_array(x):
     return out
 
 
+@njit_cached(parallel=True)
+def _parallel_sum(x):
+    """Σ x (n,), by a parallel loop: its first call starts numba's threading layer."""
+    total = 0.0
+    for i in prange(x.shape[0]):
+        total += x[i]
+    return total
+
+
 def warm_up() -> None:
-    """Compile (or load from the cache) a first kernel: `fast` falls back to float64 where this fails."""
+    """Compile (or load from the cache) a first kernel and a parallel one: `fast` falls back to float64 where this
+    fails."""
     exp32_array(np.zeros(1, dtype=np.float32))
+    _parallel_sum(np.zeros(2))
 
 
 @njit_cached(inline="always")
@@ -493,9 +505,13 @@ def value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values):
 
 @njit_cached(fastmath=_FASTMATH)
 def _value_fit_cost(ops, rho, lam, weights, target, values, objective):
-    """`value_fit` with ops = (G, R, h, rows 1..3 of A); returns its bending energy, or its objective."""
+    """`value_fit` with ops = (G, R, h, rows 1..3 of A); returns its bending energy, or its objective; NaN where
+    the system is not positive definite (an exception cannot leave a parallel loop)."""
     g, g_rot, h, rot_rows = ops
-    bend = value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values)
+    try:
+        bend = value_fit(g, g_rot, rot_rows, rho, h, lam, weights, target, values)
+    except Exception:
+        return np.nan
     if not objective:
         return bend
     res = 0.0
@@ -510,7 +526,7 @@ def _value_fit_cost(ops, rho, lam, weights, target, values, objective):
     return res + lam * bend + rot
 
 
-@njit_cached(fastmath=_FASTMATH, nogil=True)
+@njit_cached(fastmath=_FASTMATH, nogil=True, parallel=True)
 def rpm_iterations(
     start, stop, xs, ys, x_warped, y_warped, lams, rads, prior, frac, iters, floor, weighted, objective,
     ops_f, ops_g, rho, prob, c, costs,
@@ -519,12 +535,14 @@ def rpm_iterations(
     prob and c, writes costs[i] = (cost of f, cost of g); returns the row scalings r (n,) of the last one.
 
     xs (n,3) float64, ys its `split_soa` (width W); ops_f, ops_g as `_value_fit_cost` takes them; unit weights
-    unless weighted.
+    unless weighted. The fits of f and g are independent: with numba's thread count at 2 they run at once, each
+    on one thread with the same operations as alone.
     """
     n, m, width = xs.shape[0], y_warped.shape[0], prob.shape[1]
     x_target, y_target = np.empty((n, 3)), np.empty((m, 3))
     w_n, w_m = np.empty(n), np.empty(m)
-    ones_n, ones_m = np.ones(n), np.ones(m)
+    weights_f = w_n if weighted else np.ones(n)
+    weights_g = w_m if weighted else np.ones(m)
     r = np.empty(n, dtype=np.float32)
     for it in range(start, stop):
         r = correspond(
@@ -532,6 +550,9 @@ def rpm_iterations(
             prob, c, x_target, y_target, w_n, w_m,
         )  # fmt: skip
         lam = lams[it]
-        costs[it, 0] = _value_fit_cost(ops_f, rho, lam, w_n if weighted else ones_n, x_target, x_warped, objective)
-        costs[it, 1] = _value_fit_cost(ops_g, rho, lam, w_m if weighted else ones_m, y_target, y_warped, objective)
+        for direction in prange(2):
+            if direction == 0:
+                costs[it, 0] = _value_fit_cost(ops_f, rho, lam, weights_f, x_target, x_warped, objective)
+            else:
+                costs[it, 1] = _value_fit_cost(ops_g, rho, lam, weights_g, y_target, y_warped, objective)
     return r

@@ -23,7 +23,7 @@ import scipy.linalg
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
 from ttviz.registration.fast import LANES, kernels
-from ttviz.registration.rpm import CORR_FLOOR, augment, pairwise_distance, tps_rpm_bij
+from ttviz.registration.rpm import CORR_FLOOR, augment, check_workers, pairwise_distance, tps_rpm_bij
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 from ttviz.registration.tps import TpsBasis, UnitBox
 
@@ -197,7 +197,7 @@ def prepare_library(
     lib = _LIBRARY_CACHE.get(key)
     if lib is not None:
         return lib
-    _check_workers(workers)
+    check_workers(workers)
     jobs = [(c, f"library_clouds[{i}]") for i, c in enumerate(clouds)]
     if workers == 1:
         preps = [_cached_cloud(c, rho, name) for c, name in jobs]
@@ -246,11 +246,6 @@ def _check_settings(settings: object) -> None:
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
 
 
-def _check_workers(workers: object) -> None:
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise InvalidInputError(f"workers: expected an integer >= 1, got {workers!r}")
-
-
 def registration_costs(
     library_clouds: Sequence[np.ndarray] | PreparedLibrary,
     test_cloud: np.ndarray,
@@ -266,7 +261,7 @@ def registration_costs(
     with `weighted_fit=True` have no fixed fit operator; they run `tps_rpm_bij` per entry.
     """
     _check_settings(settings)
-    _check_workers(workers)
+    check_workers(workers)
     if settings.weighted_fit:
         if isinstance(library_clouds, PreparedLibrary):
             raise InvalidInputError("library_clouds: a PreparedLibrary needs settings with weighted_fit=False")

@@ -8,15 +8,20 @@ registration path's (`_kernels`: else precision="float32" runs the float64 one);
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import threading
 import warnings
+from collections.abc import Iterator
 from types import ModuleType
 
 # The kernels' vector loops run over rows padded to a multiple of this many floats (no scalar remainder loop).
 LANES = 32
 _LOCK = threading.Lock()
 _LOADED: dict[str, ModuleType | None] = {}
+# numba's "workqueue" threading layer (the one left where neither OpenMP nor TBB loads) aborts the process when two
+# threads launch parallel kernels at once; its launches take turns here.
+_WORKQUEUE_TURN = threading.Lock()
 
 
 def njit_cached(**options):
@@ -31,6 +36,21 @@ def njit_cached(**options):
             return numba.njit(cache=False, **options)(fn)
 
     return wrap
+
+
+@contextlib.contextmanager
+def parallel_threads(count: int) -> Iterator[None]:
+    """Parallel kernels called from this thread inside the block use `count` threads (at most numba's pool)."""
+    import numba
+
+    previous = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(count, numba.config.NUMBA_NUM_THREADS)))
+    turn = _WORKQUEUE_TURN if numba.threading_layer() == "workqueue" else contextlib.nullcontext()
+    try:
+        with turn:
+            yield
+    finally:
+        numba.set_num_threads(previous)
 
 
 def kernels() -> ModuleType | None:

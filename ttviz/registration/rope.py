@@ -380,6 +380,7 @@ def rope_registration(
     on_failure: OnFailure = "tps_rpm",
     x_order: RopeOrder | None = None,
     y_order: RopeOrder | None = None,
+    workers: int = 1,
 ) -> RopeRegistration:
     """Register rope cloud x (N,3) to rope cloud y (M,3) without sliding correspondences (module docstring).
 
@@ -388,7 +389,8 @@ def rope_registration(
     RopeShapeError. x_order, y_order: `order_rope` / `order_from_nodes` of x / y when already known (a library
     cloud is ordered once, or exactly from its nodes). Returns f: x -> y, g: y -> x (λ = settings.bend_final,
     ρ = settings.rot_coef), corr (N,M) the balanced arc-length correspondence, cost per `settings.cost` in unit-box
-    coordinates (comparable with `tps_rpm_bij`'s), and the cross-check's TPS-RPM trace.
+    coordinates (comparable with `tps_rpm_bij`'s), and the cross-check's TPS-RPM trace. workers: threads of its
+    `tps_rpm_bij` (the result does not depend on it).
     """
     if not isinstance(settings, RegistrationSettings):
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
@@ -409,12 +411,12 @@ def rope_registration(
     except RopeShapeError as exc:
         if on_failure == "raise":
             raise
-        reg = tps_rpm_bij(x, y, settings=settings)
+        reg = tps_rpm_bij(x, y, settings=settings, workers=workers)
         return RopeRegistration(reg.f, reg.g, reg.corr, reg.cost, reg.trace, fallback=str(exc))
     # Cross-check: TPS-RPM slides along the rope but keeps its topology, so x's curve warped by it reads y in x's
     # fractions, right to a few centimetres. It sets the orientation, and where y's own order disagrees by more than
     # `TEMPLATE_TOL` (a stretch misread inside a knot) the warp's reading is taken.
-    rpm = tps_rpm_bij(x, y, settings=settings)
+    rpm = tps_rpm_bij(x, y, settings=settings, workers=workers)
     s_warp = curve_fractions(y, rpm.f.transform(x_order.beads), x_order.bead_fraction)
     s_own = y_order.fraction
     flipped = bool(np.mean(np.abs(1.0 - s_own - s_warp)) < np.mean(np.abs(s_own - s_warp)))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Literal
@@ -15,7 +16,7 @@ import numpy as np
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
-from ttviz.registration.fast import kernels
+from ttviz.registration.fast import kernels, parallel_threads
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 from ttviz.registration.tps import ThinPlateSpline, TpsBasis, UnitBox, unscale_spline
 
@@ -101,6 +102,11 @@ def balance(prob: np.ndarray, *, outlier_prior: float, outlier_frac: float, iter
     return full[:n, :m]
 
 
+def check_workers(workers: object) -> None:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InvalidInputError(f"workers: expected an integer >= 1, got {workers!r}")
+
+
 def check_clouds(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return check_points("x", x, min_points=2), check_points("y", y, min_points=2)
 
@@ -133,8 +139,9 @@ def _run_numpy(
     y_warped: np.ndarray,
     costs: np.ndarray,
     on_iteration: OnIteration | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The float64 reference iterations of `tps_rpm_bij`: writes costs (n_iter,), returns (z_f, z_g, corr (N,M))."""
+) -> tuple[ThinPlateSpline, ThinPlateSpline, np.ndarray]:
+    """The float64 reference iterations of `tps_rpm_bij`: writes costs (n_iter,), returns (f, g, corr (N,M)), f and g
+    in unit-box coordinates."""
     xs, ys, rho = basis_f.x, basis_g.x, settings.rot_coefs()
     xs_left, ys_right = augment(xs, side="left"), augment(ys, side="right")
     lams, rads = settings.bend_schedule(), settings.radius_schedule()
@@ -160,11 +167,12 @@ def _run_numpy(
         )
         if on_iteration is not None:
             on_iteration(i, x_warped, y_warped, lambda corr=corr: corr)
-    return z_f, z_g, np.ascontiguousarray(corr)
+    return basis_f.spline(z_f), basis_g.spline(z_g), np.ascontiguousarray(corr)
 
 
 def _run_compiled(
     compiled: ModuleType,
+    workers: int,
     basis_f: TpsBasis,
     basis_g: TpsBasis,
     settings: RegistrationSettings,
@@ -172,9 +180,9 @@ def _run_compiled(
     y_warped: np.ndarray,
     costs: np.ndarray,
     on_iteration: OnIteration | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[ThinPlateSpline, ThinPlateSpline, np.ndarray]:
     """`_run_numpy` by the compiled kernel (float32 correspondences, float64 fits on the values; non-coplanar
-    clouds), all iterations in one call unless on_iteration wants each."""
+    clouds), all iterations in one call unless on_iteration wants each; with workers >= 2, f and g fit at once."""
     xs, ys, rho = basis_f.x, basis_g.x, settings.rot_coefs()
     n, m = len(xs), len(ys)
     width = compiled.padded(m)
@@ -199,17 +207,23 @@ def _run_compiled(
 
     steps = [(i, i + 1) for i in range(settings.n_iter)] if on_iteration else [(0, settings.n_iter)]
     for start, stop in steps:
-        try:
+        with parallel_threads(workers):
             r = compiled.rpm_iterations(start, stop, *args)
-        except np.linalg.LinAlgError:
-            direction_costs[start:stop] = np.nan
         bad = ~np.isfinite(direction_costs[start:stop]).all(axis=0)
         if bad.any():
             raise InvalidInputError(f"{'x' if bad[0] else 'y'}: the TPS fit is singular (nearly duplicate points?)")
         costs[start:stop] = direction_costs[start:stop].sum(axis=1)
         if on_iteration is not None:
             on_iteration(start, x_warped, y_warped, corr)
-    return basis_f.z_of_values(x_warped), basis_g.z_of_values(y_warped), corr()
+    return basis_f.values_spline(x_warped), basis_g.values_spline(y_warped), corr()
+
+
+def _fit_basis(points: np.ndarray, name: str, rho: np.ndarray) -> TpsBasis:
+    """`TpsBasis` of points (N,3) with the operators of the value-space fits computed (where they exist)."""
+    basis = TpsBasis(points, name=name)
+    if basis.values_operators is not None:
+        basis.rotation_terms(rho)
+    return basis
 
 
 def tps_rpm_bij(
@@ -218,14 +232,25 @@ def tps_rpm_bij(
     *,
     settings: RegistrationSettings = SELECTION,
     iter_callback: Callable[[IterationInfo], None] | None = None,
+    workers: int = 1,
 ) -> Registration:
-    """Register x (N,3) to y (M,3): f: x -> y, g: y -> x, soft correspondence (N,M), cost per `settings.cost`."""
+    """Register x (N,3) to y (M,3): f: x -> y, g: y -> x, soft correspondence (N,M), cost per `settings.cost`.
+
+    workers: threads; with 2 the compiled path fits f and g at once (the result does not depend on it).
+    """
     if not isinstance(settings, RegistrationSettings):
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
+    check_workers(workers)
     x, y = check_clouds(x, y)
     box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
     xs, ys = box_x.apply(x), box_y.apply(y)
-    basis_f, basis_g = TpsBasis(xs, name="x"), TpsBasis(ys, name="y")
+    rho = settings.rot_coefs()
+    if workers == 1:
+        basis_f, basis_g = _fit_basis(xs, "x", rho), _fit_basis(ys, "y", rho)
+    else:
+        with ThreadPoolExecutor(1) as pool:  # NumPy and LAPACK release the GIL for most of it
+            later = pool.submit(_fit_basis, ys, "y", rho)
+            basis_f, basis_g = _fit_basis(xs, "x", rho), later.result()
     shift = np.median(ys, axis=0) - np.median(xs, axis=0)
     lams, rads = settings.bend_schedule(), settings.radius_schedule()
     costs = np.empty(settings.n_iter)
@@ -246,15 +271,15 @@ def tps_rpm_bij(
     compiled = kernels() if settings.precision == "float32" else None
     if basis_f.values_operators is None or basis_g.values_operators is None:
         compiled = None  # coplanar points: only the z-space fits of the float64 path handle them
-    run = _run_numpy if compiled is None else functools.partial(_run_compiled, compiled)
-    z_f, z_g, corr = run(
+    run = _run_numpy if compiled is None else functools.partial(_run_compiled, compiled, workers)
+    f, g, corr = run(
         basis_f, basis_g, settings, xs + shift, ys - shift, costs, None if iter_callback is None else on_iteration
     )
     for arr in (corr, lams, rads, costs):
         arr.flags.writeable = False
     return Registration(
-        f=unscale_spline(basis_f.spline(z_f), box_x, box_y),
-        g=unscale_spline(basis_g.spline(z_g), box_y, box_x),
+        f=unscale_spline(f, box_x, box_y),
+        g=unscale_spline(g, box_y, box_x),
         corr=corr,
         cost=float(costs[-1]),
         trace=RegistrationTrace(bend_coef=lams, radius=rads, cost=costs),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -56,7 +57,9 @@ class RegistrationSettings:
                 raise InvalidInputError(f"settings.{name}: expected a positive number, got {value!r}")
             if not (math.isfinite(value) and value > 0):
                 raise InvalidInputError(f"settings.{name}: expected a finite number > 0, got {value!r}")
-        rot_coefs(self.rot_coef, name="settings.rot_coef")
+        coefs = rot_coefs(self.rot_coef, name="settings.rot_coef")
+        if np.ndim(self.rot_coef) != 0:  # a list or array: stored as a tuple, so that settings stay hashable
+            object.__setattr__(self, "rot_coef", tuple(coefs.tolist()))
         if self.cost not in COST_KINDS:
             raise InvalidInputError(f"settings.cost: expected one of {COST_KINDS}, got {self.cost!r}")
         if not isinstance(self.weighted_fit, bool):
@@ -64,17 +67,32 @@ class RegistrationSettings:
         if self.precision not in PRECISIONS:
             raise InvalidInputError(f"settings.precision: expected one of {PRECISIONS}, got {self.precision!r}")
 
+    # The three below are read-only and cached: a registration asks for them several times (≈ 0.1 ms each).
     def bend_schedule(self) -> np.ndarray:
         """(n_iter,) λ per iteration, geometric from bend_init to bend_final."""
-        return np.geomspace(self.bend_init, self.bend_final, self.n_iter)
+        return _geometric(self.bend_init, self.bend_final, self.n_iter)
 
     def radius_schedule(self) -> np.ndarray:
         """(n_iter,) correspondence radius per iteration, geometric from rad_init to rad_final."""
-        return np.geomspace(self.rad_init, self.rad_final, self.n_iter)
+        return _geometric(self.rad_init, self.rad_final, self.n_iter)
 
     def rot_coefs(self) -> np.ndarray:
         """(3,) per-axis rotation penalty."""
-        return rot_coefs(self.rot_coef, name="settings.rot_coef")
+        return _validated_rot_coefs(self.rot_coef)
+
+
+@functools.lru_cache(maxsize=64)
+def _geometric(start: float, stop: float, count: int) -> np.ndarray:
+    out = np.geomspace(start, stop, count)
+    out.flags.writeable = False
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _validated_rot_coefs(rot_coef: float | tuple[float, float, float]) -> np.ndarray:
+    out = rot_coefs(rot_coef, name="settings.rot_coef")
+    out.flags.writeable = False
+    return out
 
 
 def rot_coefs(rot_coef: object, *, name: str = "rot_coef") -> np.ndarray:

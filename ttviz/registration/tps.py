@@ -72,7 +72,8 @@ class ThinPlateSpline:
 
 
 class TpsBasis:
-    """Per-source-cloud precomputation shared by every fit on the same points x (N,3)."""
+    """Per-source-cloud precomputation shared by every fit on the same points x (N,3); each operator is computed on
+    first use (the compiled registration needs only the value-space ones)."""
 
     def __init__(self, x: np.ndarray, *, name: str = "x") -> None:
         self.name = name
@@ -87,17 +88,34 @@ class TpsBasis:
             )
         self.x = x
         self.kernel = -dist
-        p = np.column_stack([np.ones(n), x])
-        u, s, _ = np.linalg.svd(p, full_matrices=True)
+        self._affine = np.column_stack([np.ones(n), x])  # P = [1 X] (N,4)
+        s = np.linalg.svd(self._affine, compute_uv=False)
         self.rank = int(np.sum(s > s[0] * _RANK_TOL))
-        self.null = u[:, self.rank :]  # (N, N - rank) orthonormal basis of null([1 X]ᵀ)
-        k_null = self.kernel @ self.null
-        self.phi = np.column_stack([p, k_null])  # (N, Z), Z = N + 4 - rank
-        nz = self.phi.shape[1]
-        self.bend = np.zeros((nz, nz))
-        self.bend[4:, 4:] = self.null.T @ k_null
-        self.bend[4:, 4:] = 0.5 * (self.bend[4:, 4:] + self.bend[4:, 4:].T)
         self._rot: tuple[bytes, np.ndarray, np.ndarray] | None = None
+
+    @cached_property
+    def null(self) -> np.ndarray:
+        """(N, N - rank) orthonormal basis of null([1 X]ᵀ)."""
+        u = np.linalg.svd(self._affine, full_matrices=True)[0]
+        return u[:, self.rank :]
+
+    @cached_property
+    def _k_null(self) -> np.ndarray:
+        return self.kernel @ self.null
+
+    @cached_property
+    def phi(self) -> np.ndarray:
+        """Φ = [1 X K N] (N, Z), Z = N + 4 − rank: the fitted values are Φ z."""
+        return np.column_stack([self._affine, self._k_null])
+
+    @cached_property
+    def bend(self) -> np.ndarray:
+        """(Z, Z) with zᵀ bend z = tr(WᵀKW): K̃ = NᵀKN on v, zero on [c; B]."""
+        nz = self.phi.shape[1]
+        bend = np.zeros((nz, nz))
+        k_tilde = self.null.T @ self._k_null
+        bend[4:, 4:] = 0.5 * (k_tilde + k_tilde.T)
+        return bend
 
     def check_determined(self, rho: np.ndarray, *, name: str = "x") -> None:
         """Coplanar / collinear points leave the linear part to the rotation penalty: it must be > 0."""
@@ -117,16 +135,23 @@ class TpsBasis:
         """(G (N,N), A (4,N)) when the source points are not coplanar (Φ square), else None.
 
         Values u = f(X) = P a + K N v (P = [1 X]) give v = K̃⁻¹Nᵀu, so tr(WᵀKW) = uᵀGu with G = N K̃⁻¹ Nᵀ, and
-        a = [c; B] = A u with A = (PᵀP)⁻¹Pᵀ(I − KG). A weighted fit is then posed on the values directly,
-        (D + λG + AᵀR̃A) u = D y + AᵀR̃A X, which needs no (N,N,N) product per fit.
+        a = [c; B] = A u. A weighted fit is then posed on the values directly, (D + λG + AᵀR̃A) u = D y + AᵀR̃A X,
+        which needs no (N,N,N) product per fit. G and A are the blocks of the inverse of the interpolation system
+        [[K, P], [Pᵀ, 0]] ([W; a] for values u): one (N+4)² inversion, no null-space basis.
         """
         if self.rank < 4:
             return None
-        m = scipy.linalg.solve_triangular(self._bend_chol, self.null.T, lower=True, check_finite=False)
-        g = m.T @ m  # N L⁻ᵀ L⁻¹ Nᵀ = N K̃⁻¹ Nᵀ
-        p = self.phi[:, :4]
-        a = np.linalg.solve(p.T @ p, p.T - (p.T @ self.kernel) @ g)
-        return 0.5 * (g + g.T), a
+        n = len(self.x)
+        bordered = np.zeros((n + 4, n + 4))
+        bordered[:n, :n] = self.kernel
+        bordered[:n, n:] = self._affine
+        bordered[n:, :n] = self._affine.T
+        try:
+            inverse = np.linalg.inv(bordered)
+        except np.linalg.LinAlgError:
+            raise InvalidInputError(f"{self.name}: the TPS kernel is singular (nearly duplicate points?)") from None
+        g = inverse[:n, :n]
+        return 0.5 * (g + g.T), inverse[n:, :n].copy()
 
     @cached_property
     def _bend_chol(self) -> np.ndarray:
@@ -206,6 +231,12 @@ class TpsBasis:
     def spline(self, z: np.ndarray) -> ThinPlateSpline:
         """The ThinPlateSpline of z, in the basis's own coordinates."""
         return ThinPlateSpline(centers=self.x, w=self.null @ z[4:], lin=z[1:4], trans=z[0])
+
+    def values_spline(self, values: np.ndarray) -> ThinPlateSpline:
+        """The ThinPlateSpline (non-coplanar points) whose values at X are values (N,3): W = G u, [c; B] = A u."""
+        g, a = self.values_operators  # type: ignore[misc]
+        affine = a @ values
+        return ThinPlateSpline(centers=self.x, w=g @ values, lin=affine[1:4], trans=affine[0])
 
 
 def _spd_solve(lhs: np.ndarray, rhs: np.ndarray, *, name: str) -> np.ndarray:
