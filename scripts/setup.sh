@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Idempotent setup for a fresh Debian machine: system packages (Chromium for the browser tests, EGL/Mesa for
-# offscreen MuJoCo rendering), then a virtual environment at .venv with ttviz and its test and ray extras.
+# offscreen MuJoCo rendering, GNU OpenMP for numba's thread-safe parallel layer), then a virtual environment at
+# .venv with ttviz and its test and ray extras.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-apt_packages=(chromium libegl1 libgl1 libegl-mesa0 libgles2 libosmesa6)
+apt_packages=(chromium libegl1 libgl1 libegl-mesa0 libgles2 libosmesa6 libgomp1)
 missing=()
 for p in "${apt_packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

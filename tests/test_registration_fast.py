@@ -4,6 +4,8 @@ thread-count independence, and the fallback without numba."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
 import sys
 import warnings
 
@@ -131,6 +133,39 @@ def test_a_fit_that_is_not_positive_definite_is_rejected_by_every_thread_count(
     for workers in (1, 2):
         with pytest.raises(InvalidInputError, match=r"^x: the TPS fit is singular"):
             tps_rpm_bij(x, y, settings=EXECUTION, workers=workers)
+
+
+_CONCURRENT_REGISTRATIONS = """
+import threading
+import numba
+import numpy as np
+from ttviz.bench.registration import rope_cloud
+from ttviz.registration import EXECUTION, tps_rpm_bij
+rng = np.random.default_rng(29)
+x, y = rope_cloud(rng, 60), rope_cloud(rng, 60)
+reference = tps_rpm_bij(x, y, settings=EXECUTION).cost
+costs = []
+def register(workers):
+    for _ in range(5):
+        costs.append(tps_rpm_bij(x, y, settings=EXECUTION, workers=workers).cost)
+threads = [threading.Thread(target=register, args=(w,)) for w in (1, 2, 2, 1)]
+for t in threads:
+    t.start()
+for t in threads:
+    t.join()
+print(numba.threading_layer(), len(costs), all(c == reference for c in costs))
+"""
+
+
+@pytest.mark.parametrize("layer", ["omp", "workqueue"])
+def test_registrations_from_several_threads_at_once(compiled, layer: str) -> None:
+    # workqueue aborts the process on concurrent parallel launches unless they take turns (`fast.parallel_threads`)
+    env = {**os.environ, "NUMBA_THREADING_LAYER": layer}
+    proc = subprocess.run(
+        [sys.executable, "-c", _CONCURRENT_REGISTRATIONS], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == [layer, "20", "True"]
 
 
 @pytest.mark.parametrize("workers", [0, True, 1.5])

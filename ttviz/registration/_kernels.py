@@ -1,13 +1,13 @@
 """Compiled (numba) kernels of precision="float32"; `ttviz.registration.fast` loads them, with a fallback.
 
-The correspondence weights exp(-d / 2r) and the Sinkhorn passes over them run in float32 (distances from hi/lo
-split coordinates, a vectorised exp of our own: numba has no SIMD exp here); sums that decide targets, the targets
-and the TPS fits run in float64. `correspond` is one TPS-RPM iteration's correspondence step, its passes over the
-(N, W) weights by blocks of four rows (shared loads, one float64 widening per block). `first_correspondences` runs
-the first iteration of the unit-weight (selection) fits of a set of library entries against one test cloud and
-`score_entries` the rest;
-`rpm_iterations` runs `tps_rpm_bij`'s iterations with Cholesky fits on the values (`value_fit`). Per-entry work is
-sequential and entries are independent, so results do not depend on how entries are split between threads.
+The correspondence weights exp(-d / 2r) and the Sinkhorn passes over them run in float32 (distances from hi/lo split
+coordinates, a vectorised exp of our own: numba has no SIMD exp here); sums that decide targets, the targets and the
+TPS fits run in float64. `correspond` is one TPS-RPM iteration's correspondence step, its passes over the (N, W)
+weights by blocks of four rows (shared loads, one float64 widening per block). `first_correspondences` runs the
+first iteration of the unit-weight (selection) fits of a set of library entries against one test cloud and
+`score_entries` the rest; `rpm_iterations` runs `tps_rpm_bij`'s iterations with Cholesky fits on the values
+(`value_fit`), those of f and g in a two-way parallel loop. Per-entry work is sequential and entries are
+independent, so results do not depend on how entries are split between threads.
 Kernels compile lazily on first call and are cached on disk when a cache directory is writable.
 
 One module on purpose (≈ 530 lines): numba compiles a module's kernels together and they call one another's inlined

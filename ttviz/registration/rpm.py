@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Literal
@@ -218,14 +217,6 @@ def _run_compiled(
     return basis_f.values_spline(x_warped), basis_g.values_spline(y_warped), corr()
 
 
-def _fit_basis(points: np.ndarray, name: str, rho: np.ndarray) -> TpsBasis:
-    """`TpsBasis` of points (N,3) with the operators of the value-space fits computed (where they exist)."""
-    basis = TpsBasis(points, name=name)
-    if basis.values_operators is not None:
-        basis.rotation_terms(rho)
-    return basis
-
-
 def tps_rpm_bij(
     x: np.ndarray,
     y: np.ndarray,
@@ -244,13 +235,7 @@ def tps_rpm_bij(
     x, y = check_clouds(x, y)
     box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
     xs, ys = box_x.apply(x), box_y.apply(y)
-    rho = settings.rot_coefs()
-    if workers == 1:
-        basis_f, basis_g = _fit_basis(xs, "x", rho), _fit_basis(ys, "y", rho)
-    else:
-        with ThreadPoolExecutor(1) as pool:  # NumPy and LAPACK release the GIL for most of it
-            later = pool.submit(_fit_basis, ys, "y", rho)
-            basis_f, basis_g = _fit_basis(xs, "x", rho), later.result()
+    basis_f, basis_g = TpsBasis(xs, name="x"), TpsBasis(ys, name="y")
     shift = np.median(ys, axis=0) - np.median(xs, axis=0)
     lams, rads = settings.bend_schedule(), settings.radius_schedule()
     costs = np.empty(settings.n_iter)
