@@ -328,7 +328,7 @@ def test_two_handed_pull_apart_slips_instead_of_overstretching() -> None:
     result = w.execute(traj)
     assert result.fault is None and result.status == "ok"
     assert {e.gripper for e in result.slips} == {"left", "right"}
-    assert all(e.kind == "slip" and e.vertices >= 1 and e.force > SMALL.grip_force_limit for e in result.slips)
+    assert all(e.kind == "slip" and e.force > SMALL.grip_force_limit for e in result.slips)
     assert max(stretch) < 1.15 < SMALL.max_stretch
     # Each hold slid towards its own end of the rope: the rope between the grippers gained length.
     grasped = {e.gripper: e.vertex for e in result.grasps}
@@ -337,6 +337,34 @@ def test_two_handed_pull_apart_slips_instead_of_overstretching() -> None:
         end = events[-1].vertex
         assert w.held_vertices()[g] == end and end is not None
         assert end == grasped[g] + sign * sum(e.vertices for e in events)
+
+
+def test_a_hold_pulled_past_the_rope_end_lets_go() -> None:
+    w = RopeWorld(SMALL)
+    w.reset(curve())
+    n = w.rope_nodes()
+    a, b = 0.7 * n[0] + 0.3 * n[1], n[-4]  # the left fingers on the rope's first edge
+    axis = (b - a) / np.linalg.norm(b - a)
+    up = np.array([0.0, 0.0, 0.02])
+    op = np.array([1.0, 1.0, 0.0, 0.0, 0.0])
+    left = [shift(a, 0, 0, 0.05), a, a, a + up, a + up - 0.1 * axis]
+    right = [shift(b, 0, 0, 0.05), b, b, b + up, b + up + 0.1 * axis]
+    speed = np.array([0.5, 0.5, 0.5, 0.2, 0.2])
+    result = w.execute(Trajectory(GripperTrajectory(poses(left), op), GripperTrajectory(poses(right), op), speed=speed))
+    assert result.fault is None and result.status == "ok"
+    assert [e.gripper for e in result.grasps[:2]] == ["left", "right"] and result.grasps[0].vertex == 0
+    assert w.held_vertices()["left"] is None  # the rope slid out of its fingers ...
+    assert any(e.gripper == "left" and e.vertex is None for e in result.slips)  # ... as a recorded slip
+    assert max_stretch(w) < SMALL.max_stretch
+
+
+def test_two_holds_never_share_a_vertex(world: RopeWorld) -> None:
+    e = world.rope_nodes()[6]
+    both = GripperTrajectory(poses([shift(e, 0, 0, 0.05), e, e]), np.array([1.0, 1.0, 0.0]))
+    result = world.execute(Trajectory(both, both))
+    held = world.held_vertices()  # both close on vertex 6: the right gripper takes the nearest edge left free
+    assert [(g.gripper, g.kind) for g in result.grasps] == [("left", "grasp"), ("right", "grasp")]
+    assert abs(held["right"] - held["left"]) >= 2
 
 
 def test_gentle_lift_holds_without_slipping(world: RopeWorld) -> None:

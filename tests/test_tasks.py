@@ -208,7 +208,7 @@ def _check_states(ts: TaskSet) -> None:
         world.laid_vertices(nodes)  # an attempt's reset accepts it (raises otherwise)
         assert abs(polyline_length(nodes) - 1.0) < 0.02
         assert not xy_self_intersects(nodes)
-        assert np.all(np.abs(nodes[:, 0]) < 0.8) and np.all(np.abs(nodes[:, 1]) < 0.6)
+        assert np.all(np.abs(nodes[:, :2]) < np.array(world.config.table_size) / 2)  # on the table
         assert np.all(nodes[:, 2] > 0.0) and np.all(nodes[:, 2] < 0.05)  # lying on the table
     assert np.all((ts.theta >= 0) & (ts.theta <= np.pi / 4))
 

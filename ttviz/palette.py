@@ -18,4 +18,4 @@ EVENT_RGB: dict[str, RGB] = {
     "fault": (120, 0, 120),
 }
 TABLE_RGB: RGB = (228, 224, 214)
-TABLE_SIZE = (1.6, 1.2)  # x by y, centred on the world origin, top at z = 0 (`ttviz.sim.config.RopeConfig`)
+TABLE_SIZE = (1.6, 1.6)  # x by y, centred on the world origin, top at z = 0 (`ttviz.sim.config.RopeConfig`)

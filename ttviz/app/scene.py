@@ -290,7 +290,7 @@ def gripper_mesh(*, rgb: RGB, opening: float = 1.0, max_gap: float = 0.06) -> tr
     return mesh
 
 
-def table_grid_segments(*, size: tuple[float, float] = (1.6, 1.2), cell: float = 0.1, z: float = 0.0) -> np.ndarray:
+def table_grid_segments(*, size: tuple[float, float] = TABLE_SIZE, cell: float = 0.1, z: float = 0.0) -> np.ndarray:
     """(K, 2, 3) lines of a `cell`-spaced grid on the table top (x by y `size`, centred on the origin)."""
     hx, hy = size[0] / 2, size[1] / 2
     xs = np.arange(-hx, hx + 1e-9, cell)

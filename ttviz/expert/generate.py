@@ -12,7 +12,6 @@ import numpy as np
 
 from ttviz.errors import InvalidInputError
 from ttviz.expert.plan import DEFAULT_SETTINGS, N_STEPS, ExpertSettings
-from ttviz.expert.segments import half_table
 from ttviz.expert.steps import ExpertRun, Replay, replay, tie_overhand
 
 if TYPE_CHECKING:
@@ -24,13 +23,18 @@ InitialKind = Literal["straight", "curved", "s_shape", "u_shape"]
 INITIAL_KINDS: tuple[InitialKind, ...] = ("straight", "curved", "s_shape", "u_shape")
 
 
+# Initial ropes are drawn inside this half-extent (x, y) of the table centre, the whole 1.6 x 1.2 m table of earlier
+# versions: the table now has room around them, so a rope dragged towards an edge stays on it.
+INITIAL_AREA = (0.8, 0.6)
+
+
 def initial_rope(
     kind: InitialKind,
     rng: np.random.Generator,
     *,
     length: float = 1.0,
     n_nodes: int = 51,
-    half_table: tuple[float, float] = (0.8, 0.6),
+    half_table: tuple[float, float] = INITIAL_AREA,
     margin: float = 0.15,
     max_offset: tuple[float, float] = (0.2, 0.15),
     height: float = 0.008,
@@ -111,7 +115,7 @@ def make_candidate(
     rng = np.random.default_rng(shape_seq)
     kind = INITIAL_KINDS[index % len(INITIAL_KINDS)]
     c = world.config
-    shape = initial_rope(kind, rng, length=c.length, n_nodes=c.n_vertices, half_table=half_table(world))
+    shape = initial_rope(kind, rng, length=c.length, n_nodes=c.n_vertices, half_table=INITIAL_AREA)
     # The demonstration starts from reset(initial_nodes), so replays start from exactly the same state.
     world.reset(shape)
     initial = world.rope_nodes()

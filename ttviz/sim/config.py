@@ -7,12 +7,14 @@ same knots (the expert, `ttviz demos generate`) at 2.7x the simulated seconds pe
 `ttviz bench sim`'s dragging scenario: 51 vertices at 2 ms 3.3, 51 at 4 ms 6.1, 31 at 4 ms 9.1 sim s per CPU s;
 the CG solver was slower than Newton here, 6.3).
 
-grip_force_limit (4 N): a held rope pulled harder than this slides through the fingers (`RopeWorld._slide`). Chosen
-between what the expert needs and what tears the rope. With the limit off, the expert's first 8 demonstrations of
-`ttviz demos generate --seed 0` pulled at most 2.6 to 9.0 N (peak per demonstration, while tightening; median
-pull about 0.1 N) and still tied; a slow two-handed pull apart of this rope reached 5.8 N at an edge stretch of 1.05
-and tore it (stretch 1.3) at about 12 N; a lifted rope pulls about 0.2 N. With 4 N the expert tied 36 of 36
-candidates of the shipped library; of its first 8, 7 slipped (2 to 4 slip events each) and all tied.
+grip_force_limit (4 N): a held rope pulled harder than this slides through the fingers at slip_speed
+(`RopeWorld._slide`). Chosen between what the expert needs and what tears the rope. With the limit off, the
+expert's first 8 demonstrations of `ttviz demos generate --seed 0` pulled at most 2.6 to 9.0 N (peak per
+demonstration, while tightening; median pull about 0.1 N) and still tied; a slow two-handed pull apart of this rope
+reached 5.8 N at an edge stretch of 1.05 and tore it (stretch 1.3) at about 12 N; a lifted rope pulls about 0.2 N.
+With 4 N the expert ties 36 of 36 candidates of the shipped library. The table is 1.6 x 1.6 m so that a rope
+dragged towards a long edge stays on it (initial ropes are drawn inside 1.6 x 1.2 m,
+`ttviz.expert.generate.INITIAL_AREA`).
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ class RopeConfig:
     timestep: float = 0.004
     solver: Literal["Newton", "CG"] = "Newton"
     # Table.
-    table_size: tuple[float, float] = (1.6, 1.2)
+    table_size: tuple[float, float] = (1.6, 1.6)
     table_height: float = 0.0
     # Grippers and execution.
     max_speed: float = 0.5
@@ -55,6 +57,7 @@ class RopeConfig:
     free_speed: float = 2.0  # moves that start with nothing held: the grippers cannot touch the rope
     free_angular_speed: float = 12.0
     grip_force_limit: float = 4.0  # N: a held rope pulled harder than this slides through the fingers
+    slip_speed: float = 1.0  # m/s: how fast it slides then (above any pull-apart of two grippers at max_speed)
     grasp_timeconst: float = 0.004  # raised to 2 * timestep if smaller (MuJoCo's minimum)
     grasp_reach_approach: float = 0.03  # |z_tool| of rope allowed for a grasp
     grasp_reach_lateral: float = 0.01  # |y_tool| of rope allowed for a grasp
@@ -85,8 +88,8 @@ class RopeConfig:
             raise InvalidInputError(f"n_vertices: expected >= 3, got {self.n_vertices}")
         positive = (
             "length radius mass young timestep max_speed max_angular_speed free_speed free_angular_speed "
-            "grasp_timeconst grasp_reach_approach grasp_reach_lateral settle_tol settle_window settle_max_time "
-            "voxel_size camera_height camera_fovy"
+            "slip_speed grasp_timeconst grasp_reach_approach grasp_reach_lateral settle_tol settle_window "
+            "settle_max_time voxel_size camera_height camera_fovy"
         ).split()
         for name in positive:
             value = getattr(self, name)

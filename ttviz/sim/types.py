@@ -58,9 +58,10 @@ class GraspEvent:
 class SlipEvent:
     """The held rope slid through one gripper's fingers: the pull along the rope exceeded the grip force limit.
 
-    time: simulated time of the first slide; waypoint: the one being moved to. vertices: vertex spacings slid
-    (consecutive slides in one direction during one move are one event). vertex: first held vertex afterwards,
-    None when the rope slid out past its end (the gripper then holds nothing). force: the largest pull (N).
+    time: simulated time of the first slide; waypoint: the one being moved to. vertices: rope vertices that passed
+    through the fingers (0 for a slip shorter than the rest); consecutive slides in one direction during one move
+    are one event. vertex: first held vertex afterwards, None when the rope slid out past its end (the gripper then
+    holds nothing). force: the largest pull (N).
     """
 
     gripper: GripperName

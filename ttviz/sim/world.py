@@ -302,6 +302,12 @@ class RopeWorld:
             & (np.abs(local[..., 1]) <= c.grasp_reach_lateral)
             & (np.abs(local[..., 0]) <= 0.5 * self.gripper_geometry.max_gap)
         )
+        # The other gripper's fingers occupy its held edge: two holds sharing a vertex would pin one vertex to two
+        # tools, which no slide can relieve.
+        for other in GRIPPERS:
+            j = self._held[other]
+            if other != g and j >= 0:
+                inside[max(0, j - 1) : j + 2] = False
         if not inside.any():
             return None
         dist = np.where(inside, np.linalg.norm(local, axis=-1), np.inf)
@@ -316,51 +322,65 @@ class RopeWorld:
         return i
 
     def _slide(self, waypoint: int, slips: list[SlipEvent], sliding: dict[str, tuple[int, int]]) -> None:
-        """Let every hold the rope pulls harder than `grip_force_limit` slide by one vertex.
+        """Let every hold the rope pulls harder than `grip_force_limit` slide along the rope by `slip_speed` times
+        the check interval.
 
-        The pull is the grasp equalities' constraint force on the tool (world frame): the rope's tension where it
-        leaves the fingers, whichever way it bends there. Sliding moves the rope through the fingers towards the
-        pull (the sign of the pull along the held segment): the fingers' two anchors keep their places in the
-        tool frame and take the next vertex pair away from the pull, so one edge of rope passes to the pulling
-        side. A hold on the last edge whose rope is pulled out past the end lets go. Within one move a hold slides
-        one way only: drawing the next vertices into the fingers jerks them towards the pull, and the reaction
-        would otherwise read as a pull back. Appends to `slips` (one event per gripper and move, tracked in
-        `sliding`: gripper -> (index in slips, direction)).
+        The pull is the magnitude of the grasp equalities' constraint force. The rope slides towards the side that
+        pulls: the one whose edge next to the held pair is stretched more (beyond an end of the rope nothing pulls);
+        a hold pressed on with both neighbouring edges slack does not slide. Sliding moves both anchors (the held
+        vertices' places in the tool frame) along the held edge, so the rope passes through the fingers without a
+        jerk; once the tool origin has passed a held vertex, the hold moves on to the next vertex pair, whose
+        anchors continue the old ones. A hold pulled out past the rope's end lets go. Appends to `slips`: one event
+        per gripper, move and direction, tracked in `sliding` (gripper -> (index in slips, direction)).
         """
-        m, d = self.model, self.data
+        c, m, d = self.config, self.model, self.data
         equality = d.efc_type == _EQUALITY
-        last = self.config.n_vertices - 2
+        stretch = np.linalg.norm(np.diff(self.rope_nodes(), axis=0), axis=1) / c.segment_length  # (V-1,)
+        last = c.n_vertices - 2
         for g in GRIPPERS:
             i = self._held[g]
             if i < 0:
                 continue
             e0, e1 = self._eq[g]
             rows = equality & ((d.efc_id == e0) | (d.efc_id == e1))
-            force = d.efc_force[rows].reshape(-1, 3).sum(axis=0)  # connect rows: x, y, z per equality
-            pull = float(np.linalg.norm(force))
-            if pull <= self.config.grip_force_limit:
+            pull = float(np.linalg.norm(d.efc_force[rows].reshape(-1, 3).sum(axis=0)))
+            lower = stretch[i - 1] if i >= 1 else 0.0
+            upper = stretch[i + 1] if i + 1 <= last else 0.0
+            if pull <= c.grip_force_limit or max(lower, upper) <= 1.0:
                 continue
-            ends = self._vert_body_pos[i : i + 2] + d.qpos[self._vert_qpos[i : i + 2]]
-            # pulled towards higher vertices: the fingers end up on lower ones
-            direction = -1 if float(force @ (ends[1] - ends[0])) >= 0.0 else 1
-            k, prev_direction = sliding.get(g, (-1, direction))
-            if direction != prev_direction:
-                continue
-            new = i + direction
-            if 0 <= new <= last:
-                for e, v in zip(self._eq[g], (new, new + 1), strict=True):
-                    m.eq_obj2id[e] = self._vert_body[v]
-                self._held[g] = new
-                vertex: int | None = new
-            else:
-                self._release(g)
-                vertex = None
-            if k >= 0:
+            # Pulled from above, the rope moves up through the fingers: the hold moves to lower vertices.
+            direction = -1 if upper > lower else 1
+            a0, a1 = m.eq_data[e0, 0:3].copy(), m.eq_data[e1, 0:3].copy()
+            edge = a1 - a0
+            shift = -direction * c.slip_speed * c.fault_check_steps * c.timestep / float(np.linalg.norm(edge))
+            a0, a1 = a0 + shift * edge, a1 + shift * edge
+            where = -float(a0 @ edge) / float(edge @ edge)  # the tool origin's place along the held edge
+            vertex: int | None = i
+            crossed = 0
+            if (where < 0.0) if direction < 0 else (where > 1.0):
+                new = i + direction
+                if any(abs(new - j) <= 1 for h, j in self._held.items() if h != g and j >= 0):
+                    continue  # the other gripper's fingers stop the rope (see `_grasp`)
+                if 0 <= new <= last:
+                    a0, a1 = (a0 - edge, a0) if direction < 0 else (a1, a1 + edge)
+                    for e, v in zip(self._eq[g], (new, new + 1), strict=True):
+                        m.eq_obj2id[e] = self._vert_body[v]
+                    self._held[g] = vertex = new
+                    crossed = 1
+                else:
+                    self._release(g)
+                    vertex, crossed = None, 1
+            if vertex is not None:
+                m.eq_data[e0, 0:3], m.eq_data[e1, 0:3] = a0, a1
+            k, previous = sliding.get(g, (-1, direction))
+            if k >= 0 and previous == direction:
                 e = slips[k]
-                slips[k] = dataclasses.replace(e, vertices=e.vertices + 1, vertex=vertex, force=max(e.force, pull))
+                slips[k] = dataclasses.replace(
+                    e, vertices=e.vertices + crossed, vertex=vertex, force=max(e.force, pull)
+                )
             else:
                 sliding[g] = (len(slips), direction)
-                slips.append(SlipEvent(g, waypoint, float(d.time), 1, vertex, pull))
+                slips.append(SlipEvent(g, waypoint, float(d.time), crossed, vertex, pull))
 
     def _release(self, g: str) -> int | None:
         held = self._held[g]
