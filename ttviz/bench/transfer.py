@@ -64,7 +64,8 @@ def main(config: BenchTransferConfig) -> int:
     indices = list(range(config.start, config.start + config.n))
     records = []
     t0 = time.perf_counter()
-    with tqdm(total=config.n, desc="baseline attempts", unit="attempt") as bar:
+    desc = "baseline attempts" if config.registration == "tps_rpm" else "rope-aware attempts"
+    with tqdm(total=config.n, desc=desc, unit="attempt") as bar:
         for record in baseline_records(
             Path(library), eval_file, indices, workers=config.workers, seed=config.seed,
             max_steps=config.max_steps, chunk=5, variant="baseline" if config.registration == "tps_rpm" else "rope",
