@@ -335,7 +335,7 @@ class RopeWorld:
         """
         c, m, d = self.config, self.model, self.data
         equality = d.efc_type == _EQUALITY
-        stretch = np.linalg.norm(np.diff(self.rope_nodes(), axis=0), axis=1) / c.segment_length  # (V-1,)
+        stretch: np.ndarray | None = None  # (V-1,) edge stretch, read only when some hold is pulled too hard
         last = c.n_vertices - 2
         for g in GRIPPERS:
             i = self._held[g]
@@ -344,9 +344,13 @@ class RopeWorld:
             e0, e1 = self._eq[g]
             rows = equality & ((d.efc_id == e0) | (d.efc_id == e1))
             pull = float(np.linalg.norm(d.efc_force[rows].reshape(-1, 3).sum(axis=0)))
+            if pull <= c.grip_force_limit:
+                continue
+            if stretch is None:
+                stretch = np.linalg.norm(np.diff(self.rope_nodes(), axis=0), axis=1) / c.segment_length
             lower = stretch[i - 1] if i >= 1 else 0.0
             upper = stretch[i + 1] if i + 1 <= last else 0.0
-            if pull <= c.grip_force_limit or max(lower, upper) <= 1.0:
+            if max(lower, upper) <= 1.0:
                 continue
             # Pulled from above, the rope moves up through the fingers: the hold moves to lower vertices.
             direction = -1 if upper > lower else 1
