@@ -221,6 +221,13 @@ def test_retiming_honours_speed_caps(world: RopeWorld) -> None:
     traj = Trajectory(GripperTrajectory(np.stack([there, turned]), closed), parked(world, "right", 2))
     expected = (math.pi / 2) / SMALL.max_angular_speed
     assert world.execute(traj).sim_time == pytest.approx(expected, abs=SMALL.timestep)
+    # Each gripper has its own caps: while left holds the rope, right (holding nothing) moves at the free speed.
+    right_here = world.gripper_poses()["right"]
+    right_far = make_pose(right_here[:3, :3], right_here[:3, 3] + [0.0, 0.8, 0.0])
+    right = GripperTrajectory(np.stack([right_here, right_far]), np.ones(2))
+    left = GripperTrajectory(np.stack([turned, there]), closed)
+    expected = max(0.8 / SMALL.free_speed, (math.pi / 2) / SMALL.max_angular_speed)
+    assert world.execute(Trajectory(left, right, speed=[1.0, 1.0])).sim_time == pytest.approx(expected, abs=SMALL.timestep)
     # Holding nothing, the grippers cannot touch the rope: moves run at the free speeds whatever the caps say.
     world.move_grippers_away()
     here = world.gripper_poses()["left"]

@@ -12,7 +12,7 @@ grip_force_limit (4 N): a held rope pulled harder than this slides through the f
 expert's first 8 demonstrations of `ttviz demos generate --seed 0` pulled at most 2.6 to 9.0 N (peak per
 demonstration, while tightening; median pull about 0.1 N) and still tied; a slow two-handed pull apart of this rope
 reached 5.8 N at an edge stretch of 1.05 and tore it (stretch 1.3) at about 12 N; a lifted rope pulls about 0.2 N.
-With 4 N the expert ties 36 of 36 candidates of the shipped library. The table is 1.6 x 1.6 m so that a rope
+With 4 N the expert ties 36 of the 37 candidates the shipped library needed. The table is 1.6 x 1.6 m so that a rope
 dragged towards a long edge stays on it (initial ropes are drawn inside 1.6 x 1.2 m,
 `ttviz.expert.generate.INITIAL_AREA`).
 """

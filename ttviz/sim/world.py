@@ -444,10 +444,11 @@ class RopeWorld:
     def execute(self, trajectory: Trajectory, *, record_fps: float | None = None) -> ExecutionResult:
         """Drive both grippers through the waypoints; close/open on arrival where the opening crosses 0.5.
 
-        The move into waypoint t lasts max(distance / v_t, rotation angle / w) for the farther-moving gripper,
-        v_t = min(max_speed, trajectory.speed[t]) and w = max_angular_speed; the first move starts from the
-        grippers' current poses. A move that starts with neither gripper holding the rope runs at free_speed and
-        free_angular_speed instead: the grippers have no contacts, so it cannot disturb the rope. Waypoints outside
+        The move into waypoint t lasts the longest of each gripper's max(distance / v, rotation angle / w): a
+        gripper holding the rope at the start of the move has v = min(max_speed, trajectory.speed[t]) and
+        w = max_angular_speed, one holding nothing has free_speed and free_angular_speed (the grippers have no
+        contacts, so only a hold can disturb the rope). The first move starts from the grippers' current poses.
+        Waypoints outside
         the workspace: see `_reachable_positions`. Every
         fault_check_steps physics steps of the world's clock the rope is checked for faults and over-pulled holds
         slide (`_slide`).
@@ -476,11 +477,14 @@ class RopeWorld:
         fault: SimFault | None = None
         for j in range(n_way):
             cur = {g: self._tool_pose(g) for g in GRIPPERS}
-            dist = max(float(np.linalg.norm(targets[g][0][j] - cur[g][:3, 3])) for g in GRIPPERS)
-            ang = max(_rotation_angle(cur[g][:3, :3], targets[g][1][j]) for g in GRIPPERS)
+            duration = 0.0
+            for g in GRIPPERS:
+                holds = self._held[g] >= 0
+                v_cap, w_cap = (speed[j], c.max_angular_speed) if holds else (c.free_speed, c.free_angular_speed)
+                dist = float(np.linalg.norm(targets[g][0][j] - cur[g][:3, 3]))
+                duration = max(duration, dist / v_cap, _rotation_angle(cur[g][:3, :3], targets[g][1][j]) / w_cap)
             free = all(v < 0 for v in self._held.values())
-            v_cap, w_cap = (c.free_speed, c.free_angular_speed) if free else (speed[j], c.max_angular_speed)
-            n = math.ceil(max(dist / v_cap, ang / w_cap) / c.timestep - 1e-9)
+            n = math.ceil(duration / c.timestep - 1e-9)
             if n > 0:
                 mpos, mquat = self._leg_mocap(cur, targets, j, n)
                 sliding: dict[str, tuple[int, int]] = {}
