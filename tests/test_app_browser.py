@@ -447,9 +447,10 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
                   "the current event's label")  # fmt: skip
             assert "**▶ 2." in app.gui.events.content
             _set_slider(page, "Speed", 2.0, lambda: st.speed == 2.0)
-            _set_slider(page, "Frame", 20, lambda: st.frame == 20)
+            middle = len(rollout.times) // 2
+            _set_slider(page, "Frame", middle, lambda: st.frame == middle)
             page.get_by_role("button", name="Play / pause").click()
-            _wait(lambda: st.frame > 20, 30, "playback")
+            _wait(lambda: st.frame > middle, 30, "playback")
             rope = h["/rollout/main/rope"]
             np.testing.assert_allclose(
                 np.asarray(rope.batched_positions)[0],

@@ -140,7 +140,7 @@ def test_transfer_command_simulates_a_knot_from_a_scanned_loop(tmp_path, library
     from ttviz.sim.observe import surface_points
 
     world = RopeWorld(library_rope_config(library))
-    world.reset(library.get("demo02.step1").nodes)
+    world.reset(library.get("demo00.step1").nodes)
     rng = np.random.default_rng(11)
     rope = surface_points(world.rope_nodes(), 0.008, rng, samples=20000, noise=0.001)
     table = rng.uniform([-0.8, -0.6, -0.003], [0.8, 0.6, 0.001], (20000, 3))
@@ -152,8 +152,8 @@ def test_transfer_command_simulates_a_knot_from_a_scanned_loop(tmp_path, library
     printed = capsys.readouterr().out
     assert "KNOT (overhand)" in printed
     doc = load_trajectory_file(out)
-    assert doc.chosen == "demo02.step1" and doc.simulation is not None and doc.simulation.knot
-    assert doc.n_read == 40000 and len(doc.trajectory) == len(library.get("demo02.step1").trajectory)
+    assert doc.chosen == "demo00.step1" and doc.simulation is not None and doc.simulation.knot
+    assert doc.n_read == 40000 and len(doc.trajectory) == len(library.get("demo00.step1").trajectory)
     assert json.loads(out.read_text())["settings"]["cloud"] == {"units": "mm", "crop": None, "min_height": 0.004}
     from rerun.chunk import RrdReader
 

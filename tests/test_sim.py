@@ -86,7 +86,7 @@ def world() -> RopeWorld:
 
 def test_default_config_matches_spec_rope() -> None:
     c = RopeConfig()
-    assert (c.n_vertices, c.length, c.radius, c.mass, c.young, c.timestep) == (31, 1.0, 0.008, 0.1, 2e4, 0.004)
+    assert (c.n_vertices, c.length, c.radius, c.mass, c.young, c.timestep) == (31, 1.0, 0.008, 0.1, 2e4, 0.005)
     w = RopeWorld(c)
     assert w.rope_nodes().shape == (31, 3)
     assert w.model.opt.integrator == mujoco.mjtIntegrator.mjINT_DISCRETE

@@ -1,11 +1,12 @@
 """Frozen configuration of the rope world (no mujoco import here, so the CLI can build it cheaply).
 
 Defaults: a 1-D flexcomp rod of 31 vertices over 1.0 m, radius 8 mm, mass 0.1 kg, Young's modulus 2e4, edge and
-contact solref "0.004 1" (MuJoCo raises time constants below 2 dt to 2 dt), friction 1, self-collision on, dt 4 ms,
+contact solref "0.004 1" (MuJoCo raises time constants below 2 dt to 2 dt), friction 1, self-collision on, dt 5 ms,
 discrete integrator, Newton solver. The prototype's rope (SPEC §9) had 51 vertices at dt 2 ms; this one ties the
-same knots (the expert, `ttviz demos generate`) at 2.7x the simulated seconds per CPU second (measured with
-`ttviz bench sim`'s dragging scenario: 51 vertices at 2 ms 3.3, 51 at 4 ms 6.1, 31 at 4 ms 9.1 sim s per CPU s;
-the CG solver was slower than Newton here, 6.3).
+same knots (the expert, `ttviz demos generate`) at 2.7x the simulated seconds per CPU second (measured at dt 4 ms
+with `ttviz bench sim`'s dragging scenario: 51 vertices at 2 ms 3.3, 51 at 4 ms 6.1, 31 at 4 ms 9.1 sim s per CPU
+s; the CG solver was slower than Newton here, 6.3). 5 ms cut the CPU time of the library's replayed steps by
+10-20 % more, with the same demonstrations tied (README, Design decisions).
 
 grip_force_limit (4 N): a held rope pulled harder than this slides through the fingers at slip_speed
 (`RopeWorld._slide`). Chosen between what the expert needs and what tears the rope. With the limit off, the
@@ -46,7 +47,7 @@ class RopeConfig:
     friction: float = 1.0
     selfcollide: bool = True
     # Physics.
-    timestep: float = 0.004
+    timestep: float = 0.005
     solver: Literal["Newton", "CG"] = "Newton"
     # Table.
     table_size: tuple[float, float] = (1.6, 1.6)
@@ -54,8 +55,8 @@ class RopeConfig:
     # Grippers and execution.
     max_speed: float = 0.5
     max_angular_speed: float = 3.0
-    free_speed: float = 2.0  # moves that start with nothing held: the grippers cannot touch the rope
-    free_angular_speed: float = 12.0
+    free_speed: float = 6.0  # a gripper holding nothing: it cannot touch the rope, so only time is at stake
+    free_angular_speed: float = 36.0
     grip_force_limit: float = 4.0  # N: a held rope pulled harder than this slides through the fingers
     slip_speed: float = 1.0  # m/s: how fast it slides then (above any pull-apart of two grippers at max_speed)
     grasp_timeconst: float = 0.004  # raised to 2 * timestep if smaller (MuJoCo's minimum)
