@@ -448,10 +448,8 @@ class RopeWorld:
         gripper holding the rope at the start of the move has v = min(max_speed, trajectory.speed[t]) and
         w = max_angular_speed, one holding nothing has free_speed and free_angular_speed (the grippers have no
         contacts, so only a hold can disturb the rope). The first move starts from the grippers' current poses.
-        Waypoints outside
-        the workspace: see `_reachable_positions`. Every
-        fault_check_steps physics steps of the world's clock the rope is checked for faults and over-pulled holds
-        slide (`_slide`).
+        Waypoints outside the workspace: see `_reachable_positions`. Every fault_check_steps physics steps of the
+        world's clock the rope is checked for faults and over-pulled holds slide (`_slide`).
         record_fps: also return `Frames` sampled at that rate.
         """
         positions = self._reachable_positions(trajectory)
