@@ -227,7 +227,8 @@ def test_retiming_honours_speed_caps(world: RopeWorld) -> None:
     right = GripperTrajectory(np.stack([right_here, right_far]), np.ones(2))
     left = GripperTrajectory(np.stack([turned, there]), closed)
     expected = max(0.8 / SMALL.free_speed, (math.pi / 2) / SMALL.max_angular_speed)
-    assert world.execute(Trajectory(left, right, speed=[1.0, 1.0])).sim_time == pytest.approx(expected, abs=SMALL.timestep)
+    both = Trajectory(left, right, speed=[1.0, 1.0])
+    assert world.execute(both).sim_time == pytest.approx(expected, abs=SMALL.timestep)
     # Holding nothing, the grippers cannot touch the rope: moves run at the free speeds whatever the caps say.
     world.move_grippers_away()
     here = world.gripper_poses()["left"]
