@@ -5,8 +5,8 @@ contact solref "0.004 1" (MuJoCo raises time constants below 2 dt to 2 dt), fric
 discrete integrator, Newton solver. The prototype's rope (SPEC §9) had 51 vertices at dt 2 ms; this one ties the
 same knots (the expert, `ttviz demos generate`) at 2.7x the simulated seconds per CPU second (measured at dt 4 ms
 with `ttviz bench sim`'s dragging scenario: 51 vertices at 2 ms 3.3, 51 at 4 ms 6.1, 31 at 4 ms 9.1 sim s per CPU
-s; the CG solver was slower than Newton here, 6.3). 5 ms cut the CPU time of the library's replayed steps by
-10-20 % more, with the same demonstrations tied (README, Design decisions).
+s; the CG solver was slower than Newton here, 6.3). At 5 ms the library's replayed steps cost 0.33-0.42 CPU s
+each against 0.43-0.47 at 4 ms, with the same demonstrations tied (README, Design decisions).
 
 grip_force_limit (4 N): a held rope pulled harder than this slides through the fingers at slip_speed
 (`RopeWorld._slide`). Chosen between what the expert needs and what tears the rope. With the limit off, the
