@@ -475,13 +475,13 @@ class RopeWorld:
         fault: SimFault | None = None
         for j in range(n_way):
             cur = {g: self._tool_pose(g) for g in GRIPPERS}
+            holds = {g: self._held[g] >= 0 for g in GRIPPERS}
             duration = 0.0
             for g in GRIPPERS:
-                holds = self._held[g] >= 0
-                v_cap, w_cap = (speed[j], c.max_angular_speed) if holds else (c.free_speed, c.free_angular_speed)
+                v_cap, w_cap = (speed[j], c.max_angular_speed) if holds[g] else (c.free_speed, c.free_angular_speed)
                 dist = float(np.linalg.norm(targets[g][0][j] - cur[g][:3, 3]))
                 duration = max(duration, dist / v_cap, _rotation_angle(cur[g][:3, :3], targets[g][1][j]) / w_cap)
-            free = all(v < 0 for v in self._held.values())
+            free = not any(holds.values())
             n = math.ceil(duration / c.timestep - 1e-9)
             if n > 0:
                 mpos, mquat = self._leg_mocap(cur, targets, j, n)
