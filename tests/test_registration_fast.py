@@ -236,3 +236,29 @@ def test_fast_scoring_agrees_with_float64_on_task_clouds_against_the_shipped_lib
     assert max(worst) <= 2e-3
     assert np.median(worst) <= 1e-5
     assert np.mean(np.array(worst) <= 1e-4) >= 0.95  # measured: 216 of 220
+
+
+def _blas_threads() -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [info["num_threads"] for info in threadpool_info() if info["user_api"] == "blas"]
+
+
+def test_compiled_paths_run_blas_single_threaded_and_restore_it(compiled) -> None:
+    from threadpoolctl import threadpool_limits
+
+    x, y = (rope_cloud(np.random.default_rng(s), 40) for s in (31, 32))
+    seen: list[list[int]] = []
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = _blas_threads()
+        assert before and all(n == 2 for n in before)
+        tps_rpm_bij(x, y, settings=SELECTION, iter_callback=lambda info: seen.append(_blas_threads()))
+        with fast_module.single_threaded_blas():
+            with fast_module.single_threaded_blas():  # nested blocks share one limit
+                registration_costs([x], y, workers=2)
+            inner = _blas_threads()
+        assert _blas_threads() == before  # restored by the outermost block only
+        tps_rpm_bij(x, y, settings=F64_SELECTION, iter_callback=lambda info: seen.append(_blas_threads()))
+    assert all(n == 1 for threads in seen[: SELECTION.n_iter] for n in threads)
+    assert all(n == 1 for n in inner)
+    assert seen[SELECTION.n_iter :] == [before] * SELECTION.n_iter  # the float64 path keeps BLAS as it is

@@ -184,6 +184,34 @@ def _dot64x3(x, a, b, c):
     return sa, sb, sc
 
 
+@njit_cached(fastmath=_FASTMATH, inline="always")
+def _dot64x2x3(x, y, a, b, c):
+    """float64 (x · a, x · b, x · c, y · a, y · b, y · c): two rows share each load of a, b, c."""
+    sa, sb, sc, ta, tb, tc = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    for j in range(a.shape[0]):
+        xj, yj, aj, bj, cj = x[j], y[j], a[j], b[j], c[j]
+        sa += xj * aj
+        sb += xj * bj
+        sc += xj * cj
+        ta += yj * aj
+        tb += yj * bj
+        tc += yj * cj
+    return sa, sb, sc, ta, tb, tc
+
+
+@njit_cached(fastmath=_FASTMATH, inline="always")
+def _add4x3(t, i, u0, u1, u2, u3, z0, z1, z2):
+    """z_d += Σ_q t[i+q, d] u_q for d = 0, 1, 2: each load of the four rows u_q serves all three outputs."""
+    a0, a1, a2, a3 = t[i, 0], t[i + 1, 0], t[i + 2, 0], t[i + 3, 0]
+    b0, b1, b2, b3 = t[i, 1], t[i + 1, 1], t[i + 2, 1], t[i + 3, 1]
+    c0, c1, c2, c3 = t[i, 2], t[i + 1, 2], t[i + 2, 2], t[i + 3, 2]
+    for j in range(z0.shape[0]):
+        v0, v1, v2, v3 = u0[j], u1[j], u2[j], u3[j]
+        z0[j] += a0 * v0 + a1 * v1 + a2 * v2 + a3 * v3
+        z1[j] += b0 * v0 + b1 * v1 + b2 * v2 + b3 * v3
+        z2[j] += c0 * v0 + c1 * v1 + c2 * v2 + c3 * v3
+
+
 @njit_cached(fastmath=_FASTMATH)
 def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m):
     """One TPS-RPM correspondence step: fills P = prob (n,W) and c (W,), returns r (n,) (float32 scalings).
@@ -335,14 +363,14 @@ def _fit_values(u, nrow, nz, scale, h, target, values):
     """Unit-weight TPS fit in a cloud's eigenbasis (see `batch`): returns z (3,nz), writes values = U z (nrow,3).
 
     u (≥ nrow, ≥ nz) (columns nz.. zero up to padded(nz)), scale (nz,) = 1 / (1 + λσ), h (nz,3), target (nrow,3):
-    z[d,k] = (Σ_i U_ik target_id + h_kd) scale_k. float64; Uᵀ target by blocks of four rows of U.
+    z[d,k] = (Σ_i U_ik target_id + h_kd) scale_k. float64; Uᵀ target by blocks of four rows of U and
+    U z by pairs of rows: loads, not FMAs, bound both passes.
     """
     nzp = padded(nz)
     z = np.zeros((3, nzp))
+    z0, z1, z2 = z[0], z[1], z[2]
     for i in range(0, nrow - 3, 4):
-        u0, u1, u2, u3 = u[i, :nzp], u[i + 1, :nzp], u[i + 2, :nzp], u[i + 3, :nzp]
-        for d in range(3):  # one output per loop, so that each vectorises
-            _add4(target[i, d], u0, target[i + 1, d], u1, target[i + 2, d], u2, target[i + 3, d], u3, z[d])
+        _add4x3(target, i, u[i, :nzp], u[i + 1, :nzp], u[i + 2, :nzp], u[i + 3, :nzp], z0, z1, z2)
     for i in range(nrow - nrow % 4, nrow):
         for d in range(3):
             _axpy(target[i, d], u[i, :nzp], z[d])
@@ -350,8 +378,12 @@ def _fit_values(u, nrow, nz, scale, h, target, values):
         zd = z[d]
         for k in range(nz):
             zd[k] = (zd[k] + h[k, d]) * scale[k]
-    for i in range(nrow):
-        values[i, 0], values[i, 1], values[i, 2] = _dot64x3(u[i, :nzp], z[0], z[1], z[2])
+    for i in range(0, nrow - 1, 2):
+        v0, v1, v2, w0, w1, w2 = _dot64x2x3(u[i, :nzp], u[i + 1, :nzp], z0, z1, z2)
+        values[i, 0], values[i, 1], values[i, 2] = v0, v1, v2
+        values[i + 1, 0], values[i + 1, 1], values[i + 1, 2] = w0, w1, w2
+    if nrow % 2:
+        values[nrow - 1, 0], values[nrow - 1, 1], values[nrow - 1, 2] = _dot64x3(u[nrow - 1, :nzp], z0, z1, z2)
     return z[:, :nz]
 
 

@@ -22,7 +22,7 @@ import scipy.linalg
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
-from ttviz.registration.fast import LANES, kernels
+from ttviz.registration.fast import LANES, kernels, single_threaded_blas
 from ttviz.registration.rpm import CORR_FLOOR, augment, check_workers, pairwise_distance, tps_rpm_bij
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 from ttviz.registration.tps import TpsBasis, UnitBox
@@ -277,7 +277,8 @@ def registration_costs(
     test = check_points("test_cloud", test_cloud, min_points=2)
     compiled = kernels() if settings.precision == "float32" else None
     if compiled is not None:
-        return _score_compiled(compiled, lib, test, settings, workers)
+        with single_threaded_blas():
+            return _score_compiled(compiled, lib, test, settings, workers)
     prep = prepare_cloud(test, lib.rho, name="test_cloud")
     chunks = [slice(start, start + _CHUNK) for start in range(0, len(lib), _CHUNK)]
     if workers == 1 or len(chunks) == 1:

@@ -9,6 +9,7 @@ registration path's (`_kernels`: else precision="float32" runs the float64 one);
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
 import threading
 import warnings
@@ -51,6 +52,42 @@ def parallel_threads(count: int) -> Iterator[None]:
             yield
     finally:
         numba.set_num_threads(previous)
+
+
+_BLAS_LOCK = threading.Lock()
+_blas_users = 0
+_blas_limit: object = None
+
+
+@functools.cache
+def _blas_controller() -> object:
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+@contextlib.contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """BLAS and LAPACK (every loaded library) run on one thread while any thread is inside such a block.
+
+    For the compiled paths: their BLAS work (N ≈ 150: bases, Cholesky factorisations) gains nothing from BLAS's own
+    threads, and those threads, spinning between calls, starve numba's (an execution registration with its two fits
+    at once: 25 ms with BLAS threads, 11.7 ms without). Nested and concurrent blocks share one limit, restored when
+    the last one leaves.
+    """
+    global _blas_users, _blas_limit
+    with _BLAS_LOCK:
+        if _blas_users == 0:
+            _blas_limit = _blas_controller().limit(limits=1, user_api="blas")  # type: ignore[attr-defined]
+        _blas_users += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _blas_users -= 1
+            if _blas_users == 0:
+                _blas_limit.restore_original_limits()  # type: ignore[attr-defined]
+                _blas_limit = None
 
 
 def kernels() -> ModuleType | None:

@@ -5,6 +5,7 @@ This is the per-pair reference implementation; `registration_costs` computes the
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,7 +16,7 @@ import numpy as np
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
-from ttviz.registration.fast import kernels, parallel_threads
+from ttviz.registration.fast import kernels, parallel_threads, single_threaded_blas
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 from ttviz.registration.tps import ThinPlateSpline, TpsBasis, UnitBox, unscale_spline
 
@@ -233,6 +234,20 @@ def tps_rpm_bij(
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
     check_workers(workers)
     x, y = check_clouds(x, y)
+    compiled = kernels() if settings.precision == "float32" else None
+    with contextlib.nullcontext() if compiled is None else single_threaded_blas():
+        return _register(x, y, settings, compiled, iter_callback, workers)
+
+
+def _register(
+    x: np.ndarray,
+    y: np.ndarray,
+    settings: RegistrationSettings,
+    compiled: ModuleType | None,
+    iter_callback: Callable[[IterationInfo], None] | None,
+    workers: int,
+) -> Registration:
+    """`tps_rpm_bij` on checked clouds, by the compiled kernels unless compiled is None."""
     box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
     xs, ys = box_x.apply(x), box_y.apply(y)
     basis_f, basis_g = TpsBasis(xs, name="x"), TpsBasis(ys, name="y")
@@ -253,7 +268,6 @@ def tps_rpm_bij(
             )
         )
 
-    compiled = kernels() if settings.precision == "float32" else None
     if basis_f.values_operators is None or basis_g.values_operators is None:
         compiled = None  # coplanar points: only the z-space fits of the float64 path handle them
     run = _run_numpy if compiled is None else functools.partial(_run_compiled, compiled, workers)
