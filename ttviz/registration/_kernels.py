@@ -212,6 +212,17 @@ def _add4x3(t, i, u0, u1, u2, u3, z0, z1, z2):
         z2[j] += c0 * v0 + c1 * v1 + c2 * v2 + c3 * v3
 
 
+@njit_cached(fastmath=_FASTMATH, inline="always")
+def _add4x2(weights, d, p0, p1, p2, p3, acc0, acc1):
+    """acc_e += Σ_k weights[d + e, k] p_k for e = 0, 1 (float64 rows p_k)."""
+    a0, a1, a2, a3 = weights[d, 0], weights[d, 1], weights[d, 2], weights[d, 3]
+    b0, b1, b2, b3 = weights[d + 1, 0], weights[d + 1, 1], weights[d + 1, 2], weights[d + 1, 3]
+    for j in range(acc0.shape[0]):
+        v0, v1, v2, v3 = p0[j], p1[j], p2[j], p3[j]
+        acc0[j] += a0 * v0 + a1 * v1 + a2 * v2 + a3 * v3
+        acc1[j] += b0 * v0 + b1 * v1 + b2 * v2 + b3 * v3
+
+
 @njit_cached(fastmath=_FASTMATH)
 def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m):
     """One TPS-RPM correspondence step: fills P = prob (n,W) and c (W,), returns r (n,) (float32 scalings).
@@ -343,11 +354,8 @@ def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m
             x_target[i, 2] = (ri64 * s2 + floor * sum_y2) / w
         for k in range(count, 4):  # a last, short block adds zeros
             weights[:, k] = 0.0
-        for d in range(4):  # one output per loop, so that each vectorises
-            _add4(
-                weights[d, 0], rows64[0], weights[d, 1], rows64[1], weights[d, 2], rows64[2], weights[d, 3],
-                rows64[3], bwd[d],
-            )  # fmt: skip
+        for d in range(0, 4, 2):  # two outputs per loop: each load of a row serves both, and all stays in registers
+            _add4x2(weights, d, rows64[0], rows64[1], rows64[2], rows64[3], bwd[d], bwd[d + 1])
     for j in range(m):
         cj = c64[j]
         w = cj * bwd[3, j] + floor * n
