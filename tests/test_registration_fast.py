@@ -231,11 +231,11 @@ def test_fast_scoring_agrees_with_float64_on_task_clouds_against_the_shipped_lib
         worst.append(_rel(costs, expected))
         assert np.argmin(costs) == np.argmin(expected), f"query {i}"
     # The last annealing iterations (radius 0.005, λ = 1e-3) amplify any perturbation ~1e5-fold on some of these
-    # clouds (moving the test points of query 113 by 10 nm changes its float64 costs by up to 1.5e-3), so float32
-    # rounding reaches 1e-4 on a few queries and 1e-3 on the worst: most are far below.
-    assert max(worst) <= 2e-3
-    assert np.median(worst) <= 1e-5
-    assert np.mean(np.array(worst) <= 1e-4) >= 0.95  # measured: 216 of 220
+    # clouds (moving the test points of query 8 by 10 nm changes its float64 costs by up to 8.9e-4), so float32
+    # rounding passes 1e-4 on a few queries: most are far below.
+    assert max(worst) <= 2e-3  # measured: 6.6e-4
+    assert np.median(worst) <= 1e-5  # measured: 2.1e-6
+    assert np.mean(np.array(worst) <= 1e-4) >= 0.95  # measured: 218 of 220
 
 
 def _blas_threads() -> list[int]:

@@ -29,7 +29,7 @@ class RegistrationSettings:
     unit weights, which lets `registration_costs` precompute each cloud's fit operator (the authors' GPU code).
     `precision`: "float32" (default) runs compiled kernels: correspondences (distances, exponentials, Sinkhorn
     weights) in float32, their sums and the TPS fits in float64; costs match "float64", the numpy reference path, to
-    ≈ 2e-6 relative typically, 3e-4 at worst on the shipped task clouds (the last annealing iterations amplify
+    ≈ 2e-6 relative typically, 7e-4 at worst on the shipped task clouds (the last annealing iterations amplify
     rounding). Without a working numba, "float32" runs "float64" (with one warning).
     """
 
