@@ -162,12 +162,16 @@ def test_library_nodes_give_the_exact_order():
     assert np.median(_material_error(reg, nodes, y_nodes)) < 0.006
 
 
-def test_curve_fractions_interpolate_along_the_closest_segment():
-    from ttviz.registration.rope import curve_fractions
+def test_curve_reading_is_arc_length_along_the_closest_segment_past_the_ends():
+    from ttviz.registration.rope import curve_reading
 
     curve = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0]])
-    points = np.array([[0.25, 0.1, 0.0], [1.1, 0.5, 0.0], [-1.0, 0.0, 0.0], [2.0, 3.0, 0.0]])
-    np.testing.assert_allclose(curve_fractions(points, curve, np.array([0.0, 0.4, 1.0])), [0.1, 0.7, 0.0, 1.0])
+    # arc lengths 0.25, 1.5, -0.5 (before the first end) and 4.0 (past the last): read 0 and 1 at the extremes
+    points = np.array([[0.25, 0.1, 0.0], [1.1, 0.5, 0.0], [-0.5, 0.0, 0.0], [1.0, 3.0, 0.1]])
+    np.testing.assert_allclose(curve_reading(points, curve), [0.75 / 4.5, 2.0 / 4.5, 0.0, 1.0])
+    # a curve whose parameter slid along the rope (uneven vertices) reads the same arc length
+    uneven = np.array([[0.0, 0.0, 0.0], [0.9, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0]])
+    np.testing.assert_allclose(curve_reading(points, uneven), curve_reading(points, curve), atol=1e-12)
 
 
 def test_result_has_the_registration_shape_and_is_deterministic():

@@ -23,9 +23,12 @@ returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
   as numba kernels (`_rope_kernels`) that tests pin bit for bit to the plain code here, which runs where numba
   cannot compile. `order_from_nodes`: the exact order of a cloud whose rope nodes are known (library entries).
 - Cross-check: TPS-RPM (the paper's, same settings) slides along the rope but keeps its topology, so x's curve
-  warped by it reads y in x's fractions to within a few centimetres. That reading fixes the orientation (which end
-  of y's order is x's first end), and where y's own order disagrees with it by more than `TEMPLATE_TOL` (a stretch
-  misread inside a knot) the reading is taken instead. This costs one `tps_rpm_bij`.
+  warped by it lies along y, and arc length along that warped curve (not its slid parameter: the rope is
+  inextensible) reads y's fractions to within a few centimetres (`curve_reading`). That reading fixes the
+  orientation (which end of y's order is x's first end); where y's own order disagrees with it by more than
+  `TEMPLATE_TOL` (a stretch misread inside a knot) the reading is taken instead, and where the two agree to within
+  `prior_width` their mean (y's order read off the cloud is no better than the warp's reading there). This costs
+  one `tps_rpm_bij`.
 - Fallback: a cloud that cannot be read as one curve (fewer than `MIN_POINTS` points, more than `MAX_MISSED` of
   its beads off the path, x and y path lengths more than `MAX_LENGTH_RATIO` apart) is registered by plain
   `tps_rpm_bij`, and the result says why in `fallback`; with `on_failure="raise"` it raises `RopeShapeError`.
@@ -89,13 +92,15 @@ class RopeShapeError(InvalidInputError):
 class RopeOrder:
     """A cloud read as one curve. beads (K,3) ordered end to end; fraction (N,) in [0, 1] per point; length: the
     rope's length along the bead path, out to the points past its end beads; missed: beads the path left off
-    (their points are projected onto the nearest segment); bead_fraction (K,): each bead's fraction."""
+    (their points are projected onto the nearest segment); bead_fraction (K,): each bead's fraction; exact: from
+    the rope's nodes (`order_from_nodes`), not read off the cloud."""
 
     beads: np.ndarray
     fraction: np.ndarray
     length: float
     missed: int
     bead_fraction: np.ndarray
+    exact: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -300,7 +305,7 @@ def order_from_nodes(points: np.ndarray, nodes: np.ndarray, *, name: str = "poin
     bead_fraction = cumulative_arclength(nd) / length
     for arr in (beads, fraction, bead_fraction):
         arr.flags.writeable = False
-    return RopeOrder(beads=beads, fraction=fraction, length=length, missed=0, bead_fraction=bead_fraction)
+    return RopeOrder(beads=beads, fraction=fraction, length=length, missed=0, bead_fraction=bead_fraction, exact=True)
 
 
 def _given_order(order: RopeOrder | None, points: np.ndarray, name: str) -> RopeOrder:
@@ -359,16 +364,25 @@ def _fit_on_prior(
     return f, _box_cost(f, x, y, prior, box_x, box_y, settings=settings)
 
 
-def curve_fractions(points: np.ndarray, curve: np.ndarray, curve_fraction: np.ndarray) -> np.ndarray:
-    """(M,) fraction of each of (M,3) points at its closest point on the (K,3) polyline whose vertices have
-    fractions curve_fraction (K,) (linear along each segment)."""
+def curve_reading(points: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    """(M,) fraction of each of (M,3) points read along the (K,3) polyline: the arc length of its closest point on
+    the curve (the end segments extended past the ends), rescaled so that the points' extremes read 0 and 1.
+
+    A rope is inextensible, so a material point's fraction is its share of the arc length along the rope. Read
+    off a curve that lies along the rope (x's order warped by TPS-RPM), the arc length is right even where the
+    warp slid the curve's own parameter along the rope, and the rescaling puts the ends where the cloud ends.
+    """
     a, ab = curve[:-1], np.diff(curve, axis=0)
     seg_len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-300)
-    t = np.clip(np.einsum("mkd,kd->mk", points[:, None, :] - a[None], ab) / seg_len2, 0.0, 1.0)
+    t = np.einsum("mkd,kd->mk", points[:, None, :] - a[None], ab) / seg_len2
+    low, high = np.zeros(len(ab)), np.ones(len(ab))
+    low[0], high[-1] = -np.inf, np.inf
+    t = np.clip(t, low, high)
     d2 = np.sum((points[:, None, :] - (a[None] + t[..., None] * ab[None])) ** 2, axis=2)
     k = np.argmin(d2, axis=1)
-    t_k = t[np.arange(len(points)), k]
-    return curve_fraction[k] + t_k * (curve_fraction[k + 1] - curve_fraction[k])
+    arc = cumulative_arclength(curve)[k] + t[np.arange(len(points)), k] * np.sqrt(seg_len2[k])
+    span = arc.max() - arc.min()
+    return (arc - arc.min()) / span if span > 0 else np.zeros(len(points))
 
 
 def rope_registration(
@@ -413,18 +427,22 @@ def rope_registration(
             raise
         reg = tps_rpm_bij(x, y, settings=settings, workers=workers)
         return RopeRegistration(reg.f, reg.g, reg.corr, reg.cost, reg.trace, fallback=str(exc))
-    # Cross-check: TPS-RPM slides along the rope but keeps its topology, so x's curve warped by it reads y in x's
-    # fractions, right to a few centimetres. It sets the orientation, and where y's own order disagrees by more than
-    # `TEMPLATE_TOL` (a stretch misread inside a knot) the warp's reading is taken.
+    # Cross-check: TPS-RPM slides along the rope but keeps its topology, so x's curve warped by it lies along y, and
+    # arc length along it reads y's fractions to a few centimetres (`curve_reading`). It sets the orientation; where
+    # y's own order disagrees by more than `TEMPLATE_TOL` (a stretch misread inside a knot) the warp's reading is
+    # taken, and where the two agree to within the prior's width their mean (an exact y_order is kept as it is).
     rpm = tps_rpm_bij(x, y, settings=settings, workers=workers)
-    s_warp = curve_fractions(y, rpm.f.transform(x_order.beads), x_order.bead_fraction)
+    s_warp = curve_reading(y, rpm.f.transform(x_order.beads))
     s_own = y_order.fraction
     flipped = bool(np.mean(np.abs(1.0 - s_own - s_warp)) < np.mean(np.abs(s_own - s_warp)))
     if flipped:
         s_own = 1.0 - s_own
     length = 0.5 * (x_order.length + y_order.length)
-    agree = np.abs(s_own - s_warp) * length < TEMPLATE_TOL
+    gap = np.abs(s_own - s_warp) * length
+    agree = gap < TEMPLATE_TOL
     s_y = np.where(agree, s_own, s_warp)
+    if not y_order.exact:
+        s_y = np.where(gap < width, 0.5 * (s_own + s_warp), s_y)
     prior = arc_prior(x_order.fraction, s_y, length=length, width=width)
     f, cost_f = _fit_on_prior(x, y, prior, settings)
     g, cost_g = _fit_on_prior(y, x, np.ascontiguousarray(prior.T), settings)
