@@ -26,9 +26,10 @@ returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
   warped by it lies along y, and arc length along that warped curve (not its slid parameter: the rope is
   inextensible) reads y's fractions to within a few centimetres (`curve_reading`). That reading fixes the
   orientation (which end of y's order is x's first end); where y's own order disagrees with it by more than
-  `TEMPLATE_TOL` (a stretch misread inside a knot) the reading is taken instead, and where the two agree to within
-  `prior_width` their mean (y's order read off the cloud is no better than the warp's reading there). This costs
-  one `tps_rpm_bij`.
+  `TEMPLATE_TOL` (a stretch misread) the reading is taken instead, and where the two agree to within `prior_width`
+  their mean (y's order read off the cloud is no better than the warp's reading there). When x's curve crosses
+  itself `KNOTTED_CROSSINGS` times or more (a knot, where the beam search switches strands), y's own order counts
+  only within `prior_width`. This costs one `tps_rpm_bij`.
 - Fallback: a cloud that cannot be read as one curve (fewer than `MIN_POINTS` points, more than `MAX_MISSED` of
   its beads off the path, x and y path lengths more than `MAX_LENGTH_RATIO` apart) is registered by plain
   `tps_rpm_bij`, and the result says why in `fallback`; with `on_failure="raise"` it raises `RopeShapeError`.
@@ -53,6 +54,7 @@ from scipy.spatial import cKDTree
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import arc_fractions, check_points, cumulative_arclength, polyline_length
+from ttviz.knots import crossings
 from ttviz.registration.fast import rope_kernels
 from ttviz.registration.rpm import Registration, balance, tps_rpm_bij
 from ttviz.registration.settings import EXECUTION, RegistrationSettings
@@ -78,8 +80,11 @@ _DETOUR = 0.6
 # Fraction of beads the path may leave off and the largest x/y path-length ratio for the cloud to count as a rope.
 MAX_MISSED = 0.1
 MAX_LENGTH_RATIO = 1.35
-# Arc length (metres) by which y's own order may disagree with TPS-RPM's reading before the reading wins.
+# Arc length (metres) by which y's own order may disagree with TPS-RPM's reading before the reading wins; inside a
+# knot (x's curve crosses itself at least KNOTTED_CROSSINGS times) only the prior's width, as the beam search
+# switches strands there.
 TEMPLATE_TOL = 0.08
+KNOTTED_CROSSINGS = 2
 
 OnFailure = Literal["tps_rpm", "raise"]
 
@@ -439,7 +444,8 @@ def rope_registration(
         s_own = 1.0 - s_own
     length = 0.5 * (x_order.length + y_order.length)
     gap = np.abs(s_own - s_warp) * length
-    agree = gap < TEMPLATE_TOL
+    knotted = len(crossings(x_order.beads)) >= KNOTTED_CROSSINGS
+    agree = gap < (width if knotted else TEMPLATE_TOL)
     s_y = np.where(agree, s_own, s_warp)
     if not y_order.exact:
         s_y = np.where(gap < width, 0.5 * (s_own + s_warp), s_y)
