@@ -434,7 +434,7 @@ def rope_registration(
         return RopeRegistration(reg.f, reg.g, reg.corr, reg.cost, reg.trace, fallback=str(exc))
     # Cross-check: TPS-RPM slides along the rope but keeps its topology, so x's curve warped by it lies along y, and
     # arc length along it reads y's fractions to a few centimetres (`curve_reading`). It sets the orientation; where
-    # y's own order disagrees by more than `TEMPLATE_TOL` (a stretch misread inside a knot) the warp's reading is
+    # y's own order disagrees by more than `TEMPLATE_TOL` (by the prior's width inside a knot) the warp's reading is
     # taken, and where the two agree to within the prior's width their mean (an exact y_order is kept as it is).
     rpm = tps_rpm_bij(x, y, settings=settings, workers=workers)
     s_warp = curve_reading(y, rpm.f.transform(x_order.beads))
