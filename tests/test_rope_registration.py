@@ -408,3 +408,33 @@ def test_compiled_beam_search_and_2opt_break_ties_as_the_plain_code(kernels):
         path, sparse = rng.permutation(len(beads)), rng.random(len(beads)) < 0.5
         fast = rope._untangle(dist, path, spacing, sparse, kernels)
         assert list(fast) == rope._untangle(dist, list(path), spacing, sparse, None)
+
+
+def test_inside_a_knot_the_warp_reading_overrides_a_slid_stretch_of_y_order(monkeypatch) -> None:
+    """A tucked library state (3 crossings) moved rigidly; y's order given with a stretch slid by 5 cm (inside
+    `TEMPLATE_TOL`, as the beam search misreads knots): only the knot rule lets the warp's reading replace it."""
+    import dataclasses
+
+    from ttviz.assets import default_library
+    from ttviz.knots import crossings
+    from ttviz.library import load_library
+    from ttviz.registration import rope
+
+    entry = next(e for e in load_library(default_library()).entries if e.step == 2)
+    assert len(crossings(entry.nodes)) >= rope.KNOTTED_CROSSINGS
+    rng = np.random.default_rng(8)
+    x_nodes, y_nodes = entry.nodes, _rigid(entry.nodes, 0.4, (0.05, -0.03, 0.0))
+    x, y = _cloud(x_nodes, rng), _cloud(y_nodes, rng)
+    y_true = order_from_nodes(y, y_nodes)
+    stretch = (y_true.fraction > 0.4) & (y_true.fraction < 0.6)
+    slid = dataclasses.replace(y_true, fraction=np.where(stretch, y_true.fraction + 0.05, y_true.fraction), exact=False)
+    s = np.linspace(0.0, 1.0, len(x_nodes))
+    inside = (s > 0.42) & (s < 0.58)
+
+    def stretch_error() -> float:
+        reg = rope_registration(x, y, x_order=order_from_nodes(x, x_nodes), y_order=slid)
+        return float(np.median(_material_error(reg, x_nodes, y_nodes)[inside]))
+
+    with_rule = stretch_error()
+    monkeypatch.setattr(rope, "KNOTTED_CROSSINGS", 10**6)
+    assert with_rule < 0.005 and stretch_error() > 0.03  # measured: 2.4 and 47 mm
