@@ -280,9 +280,10 @@ class RopeWorld:
         r, gmax = self.config.radius, self.gripper_geometry.max_gap
         return 0.5 * (2 * r + np.asarray(opening) * (gmax - 2 * r))
 
-    def _set_mocap(self, g: str, p: np.ndarray, q: np.ndarray, opening: float) -> None:
+    def _set_mocap(self, g: str, p: np.ndarray, q: np.ndarray, opening: float, R: np.ndarray | None = None) -> None:
+        """Tool pose (p, quaternion q) and finger opening of gripper g; R: `_quat_to_mat(q)` when known."""
         tool, fa, fb = self._mocap[g]
-        x_axis = _quat_to_mat(q)[:, 0]
+        x_axis = (_quat_to_mat(q) if R is None else R)[:, 0]
         half = float(self._finger_offsets(np.array(opening)))
         d = self.data
         d.mocap_pos[tool], d.mocap_pos[fa], d.mocap_pos[fb] = p, p - half * x_axis, p + half * x_axis
@@ -402,10 +403,12 @@ class RopeWorld:
         if self._warnings() > warn0:
             bad = [name for i, name in _RESET_WARNINGS.items() if d.warning[i].number > 0]
             return SimFault("unstable", f"{', '.join(bad)}: MuJoCo found a bad state and reset the data")
-        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+        # A sum is finite exactly when every term is (short of overflow, far beyond MuJoCo's own 1e10 limits).
+        if not (math.isfinite(d.qpos.sum()) and math.isfinite(d.qvel.sum())):
             return SimFault("unstable", "NaN or inf in the rope state")
         nodes = self.rope_nodes()
-        stretch = float(np.linalg.norm(np.diff(nodes, axis=0), axis=1).max()) / c.segment_length
+        edges = nodes[1:] - nodes[:-1]
+        stretch = math.sqrt((edges * edges).sum(axis=1).max()) / c.segment_length  # the longest edge's norm
         if stretch > c.max_stretch:
             return SimFault(
                 "overstretch",
@@ -461,20 +464,32 @@ class RopeWorld:
         recorder = _Recorder(self, record_fps) if record_fps is not None else None
         n_way = len(trajectory)
         speed = np.full(n_way, c.max_speed) if trajectory.speed is None else np.minimum(trajectory.speed, c.max_speed)
-        targets = {
-            g: (
+        targets = {}
+        # The tool rotation once waypoint t is set, and the quaternion the move after it starts from, as
+        # `_tool_pose` and `_mat_to_quat` would give them then (batched: one conversion per waypoint costs more
+        # than a physics step, and batched conversions are the same bit for bit).
+        settled_rot, start_quat = {}, {}
+        for g in GRIPPERS:
+            quat = _mat_to_quat(trajectory.gripper(g).T_world_tool[:, :3, :3])
+            targets[g] = (
                 positions[g],
                 trajectory.gripper(g).T_world_tool[:, :3, :3],
-                _mat_to_quat(trajectory.gripper(g).T_world_tool[:, :3, :3]),
+                quat,
                 trajectory.gripper(g).opening,
             )
-            for g in GRIPPERS
-        }
+            settled_rot[g] = _quat_to_mat(quat)
+            start_quat[g] = _mat_to_quat(settled_rot[g])
         events: list[GraspEvent] = []
         slips: list[SlipEvent] = []
         fault: SimFault | None = None
+        cur = {g: self._tool_pose(g) for g in GRIPPERS}
+        cur_quat = {g: _mat_to_quat(cur[g][:3, :3]) for g in GRIPPERS}
         for j in range(n_way):
-            cur = {g: self._tool_pose(g) for g in GRIPPERS}
+            if j > 0:  # the tools are where `_set_mocap` put them at waypoint j - 1
+                for g in GRIPPERS:
+                    cur[g] = np.eye(4)
+                    cur[g][:3, :3], cur[g][:3, 3] = settled_rot[g][j - 1], targets[g][0][j - 1]
+                    cur_quat[g] = start_quat[g][j - 1]
             holds = {g: self._held[g] >= 0 for g in GRIPPERS}
             duration = 0.0
             for g in GRIPPERS:
@@ -484,7 +499,7 @@ class RopeWorld:
             free = not any(holds.values())
             n = math.ceil(duration / c.timestep - 1e-9)
             if n > 0:
-                mpos, mquat = self._leg_mocap(cur, targets, j, n)
+                mpos, mquat = self._leg_mocap(cur, cur_quat, targets, j, n)
                 sliding: dict[str, tuple[int, int]] = {}
                 # Checks fall on multiples of fault_check_steps of the world's step count (time is in the state),
                 # so a trajectory executed in parts slides exactly as in one call.
@@ -506,7 +521,7 @@ class RopeWorld:
             was_closed = {g: self._opening[g] < CLOSED_BELOW for g in GRIPPERS}
             for g in GRIPPERS:
                 self._opening[g] = float(targets[g][3][j])
-                self._set_mocap(g, targets[g][0][j], targets[g][2][j], self._opening[g])
+                self._set_mocap(g, targets[g][0][j], targets[g][2][j], self._opening[g], settled_rot[g][j])
             for g in GRIPPERS:
                 want_closed = self._opening[g] < CLOSED_BELOW
                 if want_closed and not was_closed[g]:
@@ -529,15 +544,18 @@ class RopeWorld:
             wall_time=time.perf_counter() - wall0,
         )
 
-    def _leg_mocap(self, cur: dict[str, np.ndarray], targets: dict, j: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Per-step mocap positions (n, nmocap, 3) and quaternions (n, nmocap, 4) for the move into waypoint j."""
+    def _leg_mocap(
+        self, cur: dict[str, np.ndarray], cur_quat: dict[str, np.ndarray], targets: dict, j: int, n: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-step mocap positions (n, nmocap, 3) and quaternions (n, nmocap, 4) for the move into waypoint j from
+        tool poses cur (4, 4) with rotations cur_quat (4,)."""
         s = np.arange(1, n + 1) / n
         mpos = np.repeat(self.data.mocap_pos[None], n, axis=0)
         mquat = np.repeat(self.data.mocap_quat[None], n, axis=0)
         for g in GRIPPERS:
             p0, p1 = cur[g][:3, 3], targets[g][0][j]
             pos = p0[None] + s[:, None] * (p1 - p0)[None]
-            quat = _slerp(_mat_to_quat(cur[g][:3, :3]), targets[g][2][j], s)
+            quat = _slerp(cur_quat[g], targets[g][2][j], s)
             x_axis = _quat_to_mat(quat)[:, :, 0]
             half = self._finger_offsets(self._opening[g] + s * (targets[g][3][j] - self._opening[g]))
             tool, fa, fb = self._mocap[g]
