@@ -438,3 +438,37 @@ def test_inside_a_knot_the_warp_reading_overrides_a_slid_stretch_of_y_order(monk
     with_rule = stretch_error()
     monkeypatch.setattr(rope, "KNOTTED_CROSSINGS", 10**6)
     assert with_rule < 0.005 and stretch_error() > 0.03  # measured: 2.4 and 47 mm
+
+
+def test_a_cloud_crosses_itself_exactly_where_its_rope_does() -> None:
+    """Every shipped library cloud (flat at step 0, looped, tucked): raised points mark the crossings of the rope's
+    own nodes."""
+    from ttviz.assets import default_library
+    from ttviz.knots import crossings
+    from ttviz.library import load_library
+    from ttviz.registration.rope import crosses_itself
+
+    entries = load_library(default_library()).entries
+    assert [crosses_itself(e.cloud) for e in entries] == [len(crossings(e.nodes)) > 0 for e in entries]
+    assert {e.step for e in entries} == {0, 1, 2}
+    assert not crosses_itself(_cloud(_curved(), np.random.default_rng(3)))
+
+
+def test_a_flat_rope_against_a_knotted_one_reads_y_by_its_own_order(monkeypatch) -> None:
+    """Demonstration 4 before its first step (flat) and after its tuck: TPS-RPM's warp between the two shapes is no
+    reading of y, so y's own order is used throughout, and the material points land near their places."""
+    from ttviz.assets import default_library
+    from ttviz.library import load_library
+    from ttviz.registration import rope
+
+    library = load_library(default_library())
+    flat, tucked = (library.get(library.demos[4].entry_ids[k]) for k in (0, 2))
+
+    def error() -> tuple[float, float]:
+        reg = rope_registration(flat.cloud, tucked.cloud, x_order=order_from_nodes(flat.cloud, flat.nodes))
+        return float(np.median(_material_error(reg, flat.nodes, tucked.nodes))), reg.agreement
+
+    with_rule, agreement = error()
+    monkeypatch.setattr(rope, "crosses_itself", lambda points: False)
+    without, _ = error()
+    assert agreement == 1.0 and with_rule < 0.012 and without > 0.03  # measured: 7.3 and 55.8 mm

@@ -29,7 +29,10 @@ returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
   `TEMPLATE_TOL` (a stretch misread) the reading is taken instead, and where the two agree to within `prior_width`
   their mean (y's order read off the cloud is no better than the warp's reading there). When x's curve crosses
   itself `KNOTTED_CROSSINGS` times or more (a knot, where the beam search switches strands), y's own order counts
-  only within `prior_width`. This costs one `tps_rpm_bij`.
+  only within `prior_width`. When one cloud lies flat and the other crosses itself (`crosses_itself`: points raised
+  on top of other strands), the warp maps between different shapes of the rope and its reading of fractions is not
+  trusted: y's own order is used throughout (the mean still where the two agree; the warp still sets the
+  orientation). This costs one `tps_rpm_bij`.
 - Fallback: a cloud that cannot be read as one curve (fewer than `MIN_POINTS` points, more than `MAX_MISSED` of
   its beads off the path, x and y path lengths more than `MAX_LENGTH_RATIO` apart) is registered by plain
   `tps_rpm_bij`, and the result says why in `fallback`; with `on_failure="raise"` it raises `RopeShapeError`.
@@ -85,6 +88,9 @@ MAX_LENGTH_RATIO = 1.35
 # switches strands there.
 TEMPLATE_TOL = 0.08
 KNOTTED_CROSSINGS = 2
+# A point lies on a strand that crosses over another when its height above the cloud's low end exceeds this many
+# times the median point's (a strand lying on another sits one rope diameter higher).
+RAISED_HEIGHT = 2.5
 
 OnFailure = Literal["tps_rpm", "raise"]
 
@@ -390,6 +396,14 @@ def curve_reading(points: np.ndarray, curve: np.ndarray) -> np.ndarray:
     return (arc - arc.min()) / span if span > 0 else np.zeros(len(points))
 
 
+def crosses_itself(points: np.ndarray) -> bool:
+    """Whether a rope cloud (N,3) lying on a table (z up) crosses itself: some point is raised more than
+    `RAISED_HEIGHT` times the median point's height above the cloud's low end (its 5th percentile)."""
+    z = points[:, 2]
+    low = np.percentile(z, 5)
+    return bool(np.max(z) - low > RAISED_HEIGHT * (np.median(z) - low))
+
+
 def rope_registration(
     x: np.ndarray,
     y: np.ndarray,
@@ -436,6 +450,7 @@ def rope_registration(
     # arc length along it reads y's fractions to a few centimetres (`curve_reading`). It sets the orientation; where
     # y's own order disagrees by more than `TEMPLATE_TOL` (by the prior's width inside a knot) the warp's reading is
     # taken, and where the two agree to within the prior's width their mean (an exact y_order is kept as it is).
+    # A flat cloud against one that crosses itself: y's own order throughout (the warp still sets the orientation).
     rpm = tps_rpm_bij(x, y, settings=settings, workers=workers)
     s_warp = curve_reading(y, rpm.f.transform(x_order.beads))
     s_own = y_order.fraction
@@ -445,7 +460,10 @@ def rope_registration(
     length = 0.5 * (x_order.length + y_order.length)
     gap = np.abs(s_own - s_warp) * length
     knotted = len(crossings(x_order.beads)) >= KNOTTED_CROSSINGS
-    agree = gap < (width if knotted else TEMPLATE_TOL)
+    if crosses_itself(x) != crosses_itself(y):
+        agree = np.ones(len(y), dtype=bool)
+    else:
+        agree = gap < (width if knotted else TEMPLATE_TOL)
     s_y = np.where(agree, s_own, s_warp)
     if not y_order.exact:
         s_y = np.where(gap < width, 0.5 * (s_own + s_warp), s_y)
