@@ -452,11 +452,15 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             page.get_by_role("button", name="Play / pause").click()
             _wait(lambda: st.frame > middle, 30, "playback")
             rope = h["/rollout/main/rope"]
-            np.testing.assert_allclose(
-                np.asarray(rope.batched_positions)[0],
-                rollout.rope_nodes[app.rollout_view.drawn[1], :2].mean(0),
-                atol=1e-6,
-            )
+
+            def rope_of_drawn_frame() -> bool:
+                # Playback redraws meanwhile: a read counts only if the drawn frame did not move during it.
+                frame = app.rollout_view.drawn[1]
+                drawn = np.asarray(rope.batched_positions)[0]
+                expected = rollout.rope_nodes[frame, :2].mean(0)
+                return app.rollout_view.drawn[1] == frame and np.allclose(drawn, expected, rtol=0, atol=1e-6)
+
+            _wait(rope_of_drawn_frame, 30, "the drawn frame's rope")
             # At the end: the verdict and the crossing diagram.
             last = len(rollout.times) - 1
             page.get_by_role("button", name="Play / pause").click()  # pause (or restart, then the slider stops it)

@@ -437,7 +437,7 @@ def test_inside_a_knot_the_warp_reading_overrides_a_slid_stretch_of_y_order(monk
 
     with_rule = stretch_error()
     monkeypatch.setattr(rope, "KNOTTED_CROSSINGS", 10**6)
-    assert with_rule < 0.005 and stretch_error() > 0.03  # measured: 2.4 and 47 mm
+    assert with_rule < 0.005 and stretch_error() > 0.03  # measured: 3.0 and 48 mm
 
 
 def test_a_cloud_crosses_itself_exactly_where_its_rope_does() -> None:
@@ -471,4 +471,35 @@ def test_a_flat_rope_against_a_knotted_one_reads_y_by_its_own_order(monkeypatch)
     with_rule, agreement = error()
     monkeypatch.setattr(rope, "crosses_itself", lambda points: False)
     without, _ = error()
-    assert agreement == 1.0 and with_rule < 0.012 and without > 0.03  # measured: 7.3 and 55.8 mm
+    assert agreement == 1.0 and with_rule < 0.012 and without > 0.03  # measured: 7.1 and 54.7 mm
+
+
+def test_smoothing_spline_is_scipys_make_smoothing_spline() -> None:
+    from scipy.interpolate import make_smoothing_spline
+
+    from ttviz.registration.rope import smoothing_spline
+
+    rng = np.random.default_rng(5)
+    for n, lam in ((5, 1e-3), (12, 1e-6), (130, 1e-5), (130, 1e-2)):
+        t = np.sort(rng.uniform(0.0, 1.0, n))
+        values = rng.normal(size=(n, 3))
+        at = np.concatenate([t, rng.uniform(t[0], t[-1], 40)])
+        np.testing.assert_allclose(
+            smoothing_spline(t, values, at, lam=lam), make_smoothing_spline(t, values, lam=lam)(at), atol=1e-8
+        )
+
+
+def test_curve_points_follow_a_bend_where_chords_cut_it() -> None:
+    """Points every 2.5 cm on a circle of radius 4 cm (a tight loop): the centre line between two of them stays
+    within 1 mm of the circle, where their midpoint lies 2 mm inside it."""
+    from ttviz.registration.rope import curve_points
+
+    radius, length = 0.04, 2 * np.pi * 0.04
+    s = np.linspace(0.0, 1.0, 11)
+    angle = s * 2 * np.pi
+    points = np.column_stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros_like(s)])
+    mid = 0.5 * (s[3:8] + s[4:9])
+    on_curve = curve_points(s, points, mid, length=length)
+    chord = 0.5 * (points[3:8] + points[4:9])
+    assert np.all(radius - np.linalg.norm(chord, axis=1) > 0.0019)
+    assert np.all(np.abs(np.linalg.norm(on_curve, axis=1) - radius) < 0.001)  # measured: 0.42 mm

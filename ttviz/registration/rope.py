@@ -4,13 +4,14 @@ TPS-RPM (SPEC §3) matches points by proximity only; on a rope every point of th
 the other cloud, so the correspondence slides along the rope and a grasp lands centimetres from the material point
 it was meant for. Both clouds here are one curve of the same length, so each point has an arc-length fraction s in
 [0, 1], and a material point keeps its fraction. `rope_registration` reads that fraction off each cloud and fits
-the TPS on it: point n of x corresponds to the points of y near fraction s_n (a Gaussian of `prior_width` metres in
-arc length).
+the TPS on it: point n of x goes to y's centre line at fraction s_n (`curve_points`: a smoothing spline through y's
+points in the order of their fractions), and the returned correspondence matches it to the points of y near s_n (a
+Gaussian of `prior_width` metres in arc length).
 
 The paper's (Gupta et al. 2014, SPEC §2–3): the TPS model and its fit (`fit_from_correspondence`: unit boxes,
-λ = the execution λ_final, per-axis ρ, each point weighted by its correspondence mass), the bidirectional pair
-f: x -> y and g: y -> x, the cost (bending of f plus that of g, or the fit objectives), the Sinkhorn balancing of the
-returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
+λ = the execution λ_final, per-axis ρ), the bidirectional pair f: x -> y and g: y -> x, the cost (bending of f plus
+that of g, or the fit objectives), the Sinkhorn balancing of the returned correspondence. Ours (*ttviz*), replacing
+the annealed soft matching:
 
 - `order_rope`: read a cloud as one curve. Beads by farthest-point sampling (radius 2 median neighbour spacings,
   one Lloyd step), then a beam search for the open path through the beads that is short and turns little, keeping
@@ -38,9 +39,9 @@ returned correspondence. Ours (*ttviz*), replacing the annealed soft matching:
   `tps_rpm_bij`, and the result says why in `fallback`; with `on_failure="raise"` it raises `RopeShapeError`.
 
 Limits: an order misread inside a tight knot (after the tuck) misplaces that stretch; a missing rope end compresses
-the fractions of the rest (a missing stretch inside the rope is bridged and costs only its chord).
+the fractions of the rest (a missing stretch inside the rope is bridged by the centre line's spline).
 
-One module on purpose (≈ 470 lines): reading a cloud as a curve, the cross-check and the fit are one method whose
+One module on purpose (≈ 500 lines): reading a cloud as a curve, the cross-check and the fit are one method whose
 thresholds are tuned together; the docstring above is its only description.
 """
 
@@ -52,6 +53,7 @@ from types import ModuleType
 from typing import Literal
 
 import numpy as np
+import scipy.linalg
 from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
 from scipy.spatial import cKDTree
 
@@ -91,6 +93,9 @@ KNOTTED_CROSSINGS = 2
 # A point lies on a strand that crosses over another when its height above the cloud's low end exceeds this many
 # times the median point's (a strand lying on another sits one rope diameter higher).
 RAISED_HEIGHT = 2.5
+# Smoothing (m³) of the curve through a cloud's points in the order read (`smoothing_spline`'s λ on arc length in
+# metres): a loop of radius 4 cm sampled every 2.5 cm comes 0.4 mm inside, against 2 mm for the chords.
+CURVE_SMOOTHING = 1e-6
 
 OnFailure = Literal["tps_rpm", "raise"]
 
@@ -336,43 +341,83 @@ def _check_width(width: object) -> float:
 
 
 def arc_prior(s_x: np.ndarray, s_y: np.ndarray, *, length: float, width: float) -> np.ndarray:
-    """(N,M) exp(−(length·(s_x − s_y))² / (2 width²)) for fractions s_x (N,), s_y (M,); a row whose fraction no
-    point of y comes near (missing in y) has little mass, hence little weight in the fit."""
+    """(N,M) exp(−(length·(s_x − s_y))² / (2 width²)) for fractions s_x (N,), s_y (M,): the correspondence a
+    `RopeRegistration` returns (balanced); a row whose fraction no point of y comes near (missing in y) has little
+    mass."""
     diff = (s_x[:, None] - s_y[None, :]) * (length / width)
-    # The floor keeps every row's mass > 0 (a fit needs a target for each point) without weighing in.
+    # The floor keeps every row's mass > 0 (balancing divides by it) without weighing in.
     return np.exp(-0.5 * diff * diff) + 1e-12
 
 
 def _box_cost(
     f: ThinPlateSpline,
     x: np.ndarray,
-    y: np.ndarray,
-    prior: np.ndarray,
+    targets: np.ndarray,
     box_x: UnitBox,
-    box_y: UnitBox,
+    box_t: UnitBox,
     *,
     settings: RegistrationSettings,
 ) -> float:
-    """`settings.cost` of the world-coordinate fit f: x (N,3) -> y (M,3) on the prior (N,M), in the unit-box
+    """`settings.cost` of the world-coordinate fit f: x (N,3) -> targets (N,3) (unit weights), in the unit-box
     coordinates TPS-RPM uses."""
-    ratio = box_x.scale / box_y.scale
+    ratio = box_x.scale / box_t.scale
     bending = f.bending_energy() * box_x.scale / ratio**2  # −r is homogeneous: tr(WᵀKW) scales with W² and 1/scale
     if settings.cost == "bending":
         return bending
-    mass = prior.sum(axis=1)
-    targets = (prior @ y) / mass[:, None]
-    residual = float(mass @ np.sum((f.transform(x) - targets) ** 2, axis=1)) * box_y.scale**2
+    residual = float(np.sum((f.transform(x) - targets) ** 2)) * box_t.scale**2
     rot = float(np.sum(settings.rot_coefs()[:, None] * (f.lin / ratio - np.eye(3)) ** 2))
     return residual + settings.bend_final * bending + rot
 
 
-def _fit_on_prior(
-    x: np.ndarray, y: np.ndarray, prior: np.ndarray, settings: RegistrationSettings
+def smoothing_spline(t: np.ndarray, values: np.ndarray, at: np.ndarray, *, lam: float) -> np.ndarray:
+    """(K,D) values at `at` (K,) in [t[0], t[-1]] of the natural cubic smoothing spline through (M,D) values at
+    increasing t (M,), M >= 3: the minimiser of Σ ‖values_i − g(t_i)‖² + lam ∫ ‖g''‖² (as scipy's
+    `make_smoothing_spline`, which tests pin it to; Reinsch's banded solve, vectorised over D, is ≈ 8× faster).
+    """
+    h = np.diff(t)
+    inv = 1.0 / h
+    # Q (M, M-2): column j has 1/h_j, -1/h_j - 1/h_{j+1}, 1/h_{j+1} in rows j, j+1, j+2; Qᵀg = Rγ for the spline's
+    # values g and interior second derivatives γ, R tridiagonal.
+    qa, qb, qc = inv[:-1], -inv[:-1] - inv[1:], inv[1:]
+    band = np.zeros((3, len(t) - 2))  # R + lam QᵀQ (pentadiagonal), upper form
+    band[2] = (h[:-1] + h[1:]) / 3.0 + lam * (qa**2 + qb**2 + qc**2)
+    band[1, 1:] = h[1:-1] / 6.0 + lam * (qb[:-1] * qc[:-1] + qa[1:] * qb[1:])
+    band[0, 2:] = lam * qc[:-2] * qa[2:]
+    gamma = scipy.linalg.solveh_banded(
+        band, qa[:, None] * values[:-2] + qb[:, None] * values[1:-1] + qc[:, None] * values[2:]
+    )
+    g = values.astype(np.float64)
+    g[:-2] -= lam * qa[:, None] * gamma
+    g[1:-1] -= lam * qb[:, None] * gamma
+    g[2:] -= lam * qc[:, None] * gamma
+    second = np.zeros_like(g)
+    second[1:-1] = gamma
+    k = np.clip(np.searchsorted(t, at, side="right") - 1, 0, len(t) - 2)
+    a, b, hk = (at - t[k])[:, None], (t[k + 1] - at)[:, None], h[k][:, None]
+    return (a * g[k + 1] + b * g[k]) / hk - a * b / 6.0 * ((1.0 + a / hk) * second[k + 1] + (1.0 + b / hk) * second[k])
+
+
+def curve_points(fraction: np.ndarray, points: np.ndarray, at: np.ndarray, *, length: float) -> np.ndarray:
+    """(K,3) points at fractions `at` (K,) of the smoothing spline through (M,3) points taken in the order of their
+    fractions (M,) (`CURVE_SMOOTHING`, arc length = fraction · length metres; `at` clipped to the points' range).
+
+    The rope's centre line read off its cloud: a voxel-filtered cloud has a point every 1–2.5 cm, and a weighted
+    mean of neighbouring points lies on their chord, inside every bend.
+    """
+    order = np.argsort(fraction, kind="stable")
+    arc, pts = fraction[order] * length, points[order]
+    first = np.concatenate([[True], np.diff(arc) > 1e-9 * length])  # a spline needs distinct abscissae
+    arc, pts = arc[first], pts[first]
+    return smoothing_spline(arc, pts, np.clip(at * length, arc[0], arc[-1]), lam=CURVE_SMOOTHING)
+
+
+def _fit_to_targets(
+    x: np.ndarray, targets: np.ndarray, settings: RegistrationSettings
 ) -> tuple[ThinPlateSpline, float]:
-    """The TPS x -> y fitted on the arc-length correspondence prior (N,M), and its unit-box cost."""
-    f = fit_from_correspondence(x, y, prior, bend_coef=settings.bend_final, rot_coef=settings.rot_coef)
-    box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
-    return f, _box_cost(f, x, y, prior, box_x, box_y, settings=settings)
+    """The TPS x (N,3) -> targets (N,3) (unit weights), and its unit-box cost."""
+    f = fit_from_correspondence(x, targets, np.eye(len(x)), bend_coef=settings.bend_final, rot_coef=settings.rot_coef)
+    box_x, box_t = UnitBox.of(x, name="x"), UnitBox.of(targets, name="targets")
+    return f, _box_cost(f, x, targets, box_x, box_t, settings=settings)
 
 
 def curve_reading(points: np.ndarray, curve: np.ndarray) -> np.ndarray:
@@ -467,9 +512,10 @@ def rope_registration(
     s_y = np.where(agree, s_own, s_warp)
     if not y_order.exact:
         s_y = np.where(gap < width, 0.5 * (s_own + s_warp), s_y)
+    # Each point's target: the other cloud's centre line at the point's fraction.
+    f, cost_f = _fit_to_targets(x, curve_points(s_y, y, x_order.fraction, length=length), settings)
+    g, cost_g = _fit_to_targets(y, curve_points(x_order.fraction, x, s_y, length=length), settings)
     prior = arc_prior(x_order.fraction, s_y, length=length, width=width)
-    f, cost_f = _fit_on_prior(x, y, prior, settings)
-    g, cost_g = _fit_on_prior(y, x, np.ascontiguousarray(prior.T), settings)
     corr = balance(
         prior,
         outlier_prior=settings.outlier_prior,
