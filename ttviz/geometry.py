@@ -46,20 +46,27 @@ def point_at_fraction(nodes: np.ndarray, fraction: float | np.ndarray) -> np.nda
     return np.stack([np.interp(t, s, nodes[:, d]) for d in range(nodes.shape[1])], axis=-1)
 
 
+def arc_positions(points: np.ndarray, nodes: np.ndarray, *, extend_ends: bool = False) -> np.ndarray:
+    """(M,) arc length along the (N, 3) polyline of the closest point on it to each of (M, 3) points; with
+    extend_ends, on its end segments extended past the ends (negative before the start, beyond the length after)."""
+    a, b = nodes[:-1], nodes[1:]
+    ab = b - a
+    seg_len2 = np.maximum((ab * ab).sum(1), 1e-18)
+    low, high = np.zeros(len(ab)), np.ones(len(ab))
+    if extend_ends:
+        low[0], high[-1] = -np.inf, np.inf
+    t = np.clip(np.einsum("mnd,nd->mn", points[:, None, :] - a[None], ab) / seg_len2, low, high)
+    closest = a[None] + t[..., None] * ab[None]
+    k = np.argmin(((points[:, None, :] - closest) ** 2).sum(-1), axis=1)
+    return cumulative_arclength(nodes)[k] + t[np.arange(len(points)), k] * np.sqrt(seg_len2[k])
+
+
 def arc_fractions(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     """(M,) arc-length fraction in [0, 1] of the closest point on the (N, 3) polyline to each of (M, 3) points.
 
     This is the rope's own parameterisation: it gives true correspondences between two clouds of the same rope.
     """
-    a, b = nodes[:-1], nodes[1:]
-    ab = b - a
-    seg_len2 = np.maximum((ab * ab).sum(1), 1e-18)
-    t = np.clip(np.einsum("mnd,nd->mn", points[:, None, :] - a[None], ab) / seg_len2, 0.0, 1.0)
-    closest = a[None] + t[..., None] * ab[None]
-    k = np.argmin(((points[:, None, :] - closest) ** 2).sum(-1), axis=1)
-    s = cumulative_arclength(nodes)
-    rows = np.arange(len(points))
-    return (s[k] + t[rows, k] * np.sqrt(seg_len2[k])) / s[-1]
+    return arc_positions(points, nodes) / cumulative_arclength(nodes)[-1]
 
 
 def nearest_rotation(M: np.ndarray) -> np.ndarray:

@@ -58,7 +58,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree, shortest_path
 from scipy.spatial import cKDTree
 
 from ttviz.errors import InvalidInputError
-from ttviz.geometry import arc_fractions, check_points, cumulative_arclength, polyline_length
+from ttviz.geometry import arc_fractions, arc_positions, check_points, cumulative_arclength, polyline_length
 from ttviz.knots import crossings
 from ttviz.registration.fast import rope_kernels
 from ttviz.registration.rpm import Registration, balance, tps_rpm_bij
@@ -428,15 +428,7 @@ def curve_reading(points: np.ndarray, curve: np.ndarray) -> np.ndarray:
     off a curve that lies along the rope (x's order warped by TPS-RPM), the arc length is right even where the
     warp slid the curve's own parameter along the rope, and the rescaling puts the ends where the cloud ends.
     """
-    a, ab = curve[:-1], np.diff(curve, axis=0)
-    seg_len2 = np.maximum(np.sum(ab * ab, axis=1), 1e-300)
-    t = np.einsum("mkd,kd->mk", points[:, None, :] - a[None], ab) / seg_len2
-    low, high = np.zeros(len(ab)), np.ones(len(ab))
-    low[0], high[-1] = -np.inf, np.inf
-    t = np.clip(t, low, high)
-    d2 = np.sum((points[:, None, :] - (a[None] + t[..., None] * ab[None])) ** 2, axis=2)
-    k = np.argmin(d2, axis=1)
-    arc = cumulative_arclength(curve)[k] + t[np.arange(len(points)), k] * np.sqrt(seg_len2[k])
+    arc = arc_positions(points, curve, extend_ends=True)
     span = arc.max() - arc.min()
     return (arc - arc.min()) / span if span > 0 else np.zeros(len(points))
 
