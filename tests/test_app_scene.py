@@ -117,20 +117,13 @@ def _rope(shape: str, n: int = 51) -> np.ndarray:
     return resample_polyline(pts, n)
 
 
-def test_known_targets_follow_the_rope_parameterisation() -> None:
+def test_known_correspondence_matrix_matches_by_arc_fraction() -> None:
     demo, test = _rope("straight"), _rope("arc")
     rng = np.random.default_rng(2)
     frac = rng.uniform(0, 1, 40)
     from ttviz.geometry import point_at_fraction
 
-    lift = rng.uniform(-0.008, 0.008, 40)
-    cloud = point_at_fraction(demo, frac) + np.stack([np.zeros(40), np.zeros(40), lift], axis=1)
-    targets = scene.known_targets(cloud, demo, test)
-    expected = point_at_fraction(test, frac)
-    expected[:, 2] += lift
-    np.testing.assert_allclose(targets, expected, atol=1e-9)
-    # Same rope: targets are the points themselves.
-    np.testing.assert_allclose(scene.known_targets(cloud, demo, demo), cloud, atol=1e-9)
+    cloud, expected = point_at_fraction(demo, frac), point_at_fraction(test, frac)
     corr = scene.known_correspondence_matrix(cloud, demo, expected, test)
     np.testing.assert_array_equal(np.argmax(corr, axis=1), np.arange(40))
     np.testing.assert_array_equal(corr.sum(1), 1.0)

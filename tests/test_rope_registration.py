@@ -12,6 +12,8 @@ from ttviz.registration import (
     SELECTION,
     RopeRegistration,
     RopeShapeError,
+    known_registration,
+    known_targets,
     order_from_nodes,
     order_rope,
     rope_registration,
@@ -248,6 +250,79 @@ def test_engine_transfer_and_policy_take_the_rope_option():
     assert VARIANTS["rope"].registration == "rope"
     with pytest.raises(InvalidInputError, match="registration"):
         Policy(registration="cpd")  # type: ignore[arg-type]
+
+
+def test_known_targets_follow_the_rope_parameterisation() -> None:
+    from ttviz.geometry import point_at_fraction
+
+    demo, test = _curved(), _rigid(_crossing(), 0.4, (0.1, 0.0, 0.0))
+    rng = np.random.default_rng(12)
+    frac = rng.uniform(0, 1, 40)
+    lift = rng.uniform(-RADIUS, RADIUS, 40)
+    cloud = point_at_fraction(demo, frac) + np.column_stack([np.zeros((40, 2)), lift])
+    expected = point_at_fraction(test, frac)
+    expected[:, 2] += lift
+    np.testing.assert_allclose(known_targets(cloud, demo, test), expected, atol=1e-9)
+    # Same rope: the targets are the points themselves.
+    np.testing.assert_allclose(known_targets(cloud, demo, demo), cloud, atol=1e-9)
+
+
+def test_known_registration_recovers_a_translation_from_either_end():
+    from ttviz.geometry import point_at_fraction
+
+    rng = np.random.default_rng(13)
+    x_nodes = _curved()
+    shift = np.array([0.12, -0.07, 0.0])
+    # Points on the centre line and above it: their images are known exactly (a point beside it maps onto it).
+    x = point_at_fraction(x_nodes, rng.uniform(0, 1, 120))
+    x[:, 2] += rng.uniform(0, RADIUS, 120)
+    y = x + shift
+    for y_nodes in (x_nodes + shift, (x_nodes + shift)[::-1]):  # a rope numbered from its other end
+        reg = known_registration(x, x_nodes, y, y_nodes)
+        # Translation is not regularised: the fit to exact images is exact.
+        np.testing.assert_allclose(reg.f.transform(x_nodes), x_nodes + shift, atol=1e-6)
+        np.testing.assert_allclose(reg.g.transform(y), x, atol=1e-6)
+        assert reg.corr.shape == (len(x), len(y)) and np.isfinite(reg.cost) and len(reg.trace.cost) == 0
+
+
+def test_known_correspondences_beat_both_registrations_on_a_bowed_rope():
+    rng = np.random.default_rng(14)
+    t = np.linspace(0.0, 1.0, 51)
+    x_nodes = _rope(np.column_stack([t, np.zeros_like(t)]))
+    y_nodes = _rope(np.column_stack([t, 0.3 * np.sin(np.pi * t)]))
+    x, y = _cloud(x_nodes, rng), _cloud(y_nodes, rng)
+    known = np.median(_material_error(known_registration(x, x_nodes, y, y_nodes), x_nodes, y_nodes))
+    rope = np.median(_material_error(rope_registration(x, y), x_nodes, y_nodes))
+    assert known < 0.003 and known < rope
+
+
+def test_known_registration_rejects_bad_nodes():
+    x_nodes = _curved()
+    x = _cloud(x_nodes, np.random.default_rng(15))
+    with pytest.raises(InvalidInputError, match="y_nodes"):
+        known_registration(x, x_nodes, x, x_nodes[:1])
+    with pytest.raises(InvalidInputError, match="x_nodes"):
+        known_registration(x, np.full((5, 3), np.nan), x, x_nodes)
+
+
+def test_engine_transfer_takes_the_known_option_only_with_the_test_nodes():
+    from ttviz.engine.presets import VARIANTS
+    from ttviz.engine.transfer import transfer
+    from ttviz.library import Library, LibraryEntry
+    from ttviz.trajectory import GripperTrajectory, Trajectory
+
+    rng = np.random.default_rng(16)
+    nodes = _curved()
+    y_nodes = _rigid(nodes, 0.3, (0.05, 0.02, 0.0))
+    T = np.stack([make_pose(np.eye(3), p) for p in nodes[[10, 40]]])
+    traj = Trajectory(GripperTrajectory(T, np.array([1.0, 0.0])), GripperTrajectory(T, np.array([1.0, 0.0])), None)
+    entry = LibraryEntry("A", 0, None, "A", _cloud(nodes, rng), nodes, traj)
+    y = _cloud(y_nodes, rng)
+    out = transfer(Library((entry,)), entry, y, mode="iterated", registration="known", test_nodes=y_nodes)
+    np.testing.assert_allclose(out.trajectory.left.T_world_tool[:, :3, 3], y_nodes[[10, 40]], atol=0.005)
+    assert VARIANTS["known"].registration == "known"
+    with pytest.raises(InvalidInputError, match="test rope's nodes"):
+        transfer(Library((entry,)), entry, y, mode="iterated", registration="known")
 
 
 @pytest.mark.slow

@@ -14,7 +14,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from ttviz.errors import InvalidInputError
-from ttviz.geometry import arc_fractions, check_points, point_at_fraction
+from ttviz.geometry import arc_fractions, check_points
 from ttviz.palette import (  # noqa: F401  (the app draws with scene.X_RGB)
     CORR_RGB,
     DEMO_RGB,
@@ -178,22 +178,6 @@ def select_correspondences(
         weights=w[n, m],
         segments=np.stack([x[n], y[m]], axis=1),
     )
-
-
-def known_targets(demo_cloud: np.ndarray, demo_nodes: np.ndarray, test_nodes: np.ndarray) -> np.ndarray:
-    """(N, 3) true images of demo cloud points on the test rope, from the rope's own parameterisation.
-
-    Each demo point gets its arc-length fraction along the demo rope's (V, 3) nodes; its target is the test rope's
-    centreline point at that fraction, raised by the demo point's height above its own centreline point. The
-    horizontal surface offset (≤ the rope radius) is dropped: its direction has no meaning once the rope bends.
-    """
-    x = check_points("demo_cloud", demo_cloud)
-    nd = check_points("demo_nodes", demo_nodes, min_points=2)
-    nt = check_points("test_nodes", test_nodes, min_points=2)
-    frac = arc_fractions(x, nd)
-    targets = point_at_fraction(nt, frac)
-    targets[:, 2] += x[:, 2] - point_at_fraction(nd, frac)[:, 2]
-    return targets
 
 
 def known_correspondence_matrix(

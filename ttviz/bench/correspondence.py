@@ -87,19 +87,11 @@ def _grasps(trajectory):
     return np.array(out).reshape(-1, 3)
 
 
-def _true_targets(points, source_nodes, test_nodes):
-    """(K,3) the test rope's points at the source points' arc-length fractions, raised by their height."""
-    from ttviz.geometry import arc_fractions, point_at_fraction
-
-    frac = arc_fractions(points, source_nodes)
-    targets = point_at_fraction(test_nodes, frac)
-    targets[:, 2] += points[:, 2] - point_at_fraction(source_nodes, frac)[:, 2]
-    return targets
-
-
 def _errors(warp, pair):
     """(material (V,), grasp (G,)) errors in metres, the better node order when the pair is symmetric."""
     import numpy as np
+
+    from ttviz.registration import known_targets
 
     warped = warp.transform(pair.source_nodes)
     grasp = _grasps(pair.source_traj)
@@ -107,7 +99,7 @@ def _errors(warp, pair):
     best = None
     for nodes in (pair.test_nodes, pair.test_nodes[::-1]) if pair.symmetric else (pair.test_nodes,):
         mat = np.linalg.norm(warped - nodes, axis=1)
-        gr = np.linalg.norm(warped_grasp - _true_targets(grasp, pair.source_nodes, nodes), axis=1)
+        gr = np.linalg.norm(warped_grasp - known_targets(grasp, pair.source_nodes, nodes), axis=1)
         if best is None or mat.mean() < best[0].mean():
             best = (mat, gr)
     return best
@@ -130,7 +122,14 @@ def _run_methods(pair, methods):
 def _methods():
     import numpy as np
 
-    from ttviz.registration import EXECUTION, fit_from_correspondence, order_from_nodes, rope_registration, tps_rpm_bij
+    from ttviz.registration import (
+        EXECUTION,
+        fit_from_correspondence,
+        known_targets,
+        order_from_nodes,
+        rope_registration,
+        tps_rpm_bij,
+    )
 
     def warp_root(pair):
         derived_cloud, corr_to_root = pair.chain
@@ -141,7 +140,7 @@ def _methods():
         )
 
     def true_tps(pair):
-        targets = _true_targets(pair.source_cloud, pair.source_nodes, pair.test_nodes)
+        targets = known_targets(pair.source_cloud, pair.source_nodes, pair.test_nodes)
         return fit_from_correspondence(
             pair.source_cloud,
             targets,

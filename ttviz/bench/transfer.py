@@ -2,7 +2,8 @@
 
 Runs the originals-only nearest-neighbour baseline on evaluation states start .. start + n - 1 exactly as `ttviz
 run` evaluates it (same seeds, so the same records), in a local pool; `--registration rope` runs the same policy
-with the rope-aware execution registration (on the same states and noise, so the two pair state by state). Prints
+with the rope-aware execution registration, `--registration known` with the true correspondences read off the
+simulated rope (on the same states and noise, so the runs pair state by state). Prints
 one JSON object: outcomes by cause (knot, no_knot, sim_fault by kind, invalid_transfer), misgrasp and slip counts,
 the success rate with its 95 % Wilson interval, the fault and invalid-transfer rates, and attempts per hour.
 """
@@ -31,8 +32,9 @@ class BenchTransferConfig:
     """Worker processes."""
     max_steps: int = 5
     """Step limit per attempt (the paper's)."""
-    registration: Literal["tps_rpm", "rope"] = "tps_rpm"
-    """Execution registration of the transfer: the paper's TPS-RPM (the baseline) or the rope-aware one."""
+    registration: Literal["tps_rpm", "rope", "known"] = "tps_rpm"
+    """Execution registration of the transfer: the paper's TPS-RPM (the baseline), the rope-aware one, or the true
+    correspondences from the simulated rope (an oracle: what perfect correspondences would give)."""
     seed: int = 0
     """Run seed (the observation noise of `ttviz run --seed`)."""
     library: Path | None = None
@@ -64,11 +66,12 @@ def main(config: BenchTransferConfig) -> int:
     indices = list(range(config.start, config.start + config.n))
     records = []
     t0 = time.perf_counter()
-    desc = "baseline attempts" if config.registration == "tps_rpm" else "rope-aware attempts"
-    with tqdm(total=config.n, desc=desc, unit="attempt") as bar:
+    variant = "baseline" if config.registration == "tps_rpm" else config.registration
+    desc = {"baseline": "baseline attempts", "rope": "rope-aware attempts", "known": "known-correspondence attempts"}
+    with tqdm(total=config.n, desc=desc[variant], unit="attempt") as bar:
         for record in baseline_records(
             Path(library), eval_file, indices, workers=config.workers, seed=config.seed,
-            max_steps=config.max_steps, chunk=5, variant="baseline" if config.registration == "tps_rpm" else "rope",
+            max_steps=config.max_steps, chunk=5, variant=variant,
         ):  # fmt: skip
             records.append(record)
             bar.update()

@@ -99,6 +99,7 @@ def run_attempt(
             settings=execution,
             registration=policy.registration,
             workers=registration_threads,
+            test_nodes=nodes,
         )
         t2 = time.perf_counter()
         fault, grasps, slips, frames, sim_execute, sim_settle = None, (), (), None, 0.0, 0.0

@@ -16,12 +16,21 @@ from ttviz.errors import InvalidInputError
 
 SelectionRule = Literal["nn", "eq2"]
 TransferMode = Literal["iterated", "warp_root", "selection_only"]
-RegistrationMethod = Literal["tps_rpm", "rope"]
+RegistrationMethod = Literal["tps_rpm", "rope", "known"]
 Exploration = Literal["greedy", "softmax", "ucb"]
-VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope"]
+VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope", "known"]
 PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
-VARIANT_NAMES: tuple[VariantName, ...] = ("iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope")
+VARIANT_NAMES: tuple[VariantName, ...] = (
+    "iterated",
+    "warp_root",
+    "selection_only",
+    "eq2",
+    "softmax",
+    "ucb",
+    "rope",
+    "known",
+)
 
 
 @dataclass(frozen=True)
@@ -36,8 +45,9 @@ class Policy:
     c / c_min - ucb_weight * (s + 1) / (n + 2) - ucb_c * sqrt(ln(1 + N) / (1 + n)) over the top_k cheapest, with n,
     s an entry's training choices and successes and N all choices so far. originals_only restricts candidates to
     the original demonstrations (burn-in, baseline). registration: the execution registration of the transfer,
-    "tps_rpm" (the paper's) or "rope" (`rope_registration`: arc-length correspondences that do not slide, the
-    entry's rope nodes giving its order).
+    "tps_rpm" (the paper's), "rope" (`rope_registration`: arc-length correspondences that do not slide, the
+    entry's rope nodes giving its order) or "known" (`known_registration`: the true correspondences from the
+    simulated test rope's nodes; an oracle for benchmarks, the paper's Fig. 4(c) in attempts).
     """
 
     selection: SelectionRule = "nn"
@@ -57,8 +67,8 @@ class Policy:
             raise InvalidInputError(f"ucb_c, ucb_weight: expected >= 0, got {self.ucb_c}, {self.ucb_weight}")
         if self.top_k < 1:
             raise InvalidInputError(f"top_k: expected >= 1, got {self.top_k}")
-        if self.registration not in ("tps_rpm", "rope"):
-            raise InvalidInputError(f'registration: expected "tps_rpm" or "rope", got {self.registration!r}')
+        if self.registration not in ("tps_rpm", "rope", "known"):
+            raise InvalidInputError(f'registration: expected "tps_rpm", "rope" or "known", got {self.registration!r}')
 
     def greedy(self) -> Policy:
         """The same selection and transfer without exploration (used for evaluation)."""
@@ -77,6 +87,7 @@ VARIANTS: dict[VariantName, Policy] = {
     "softmax": Policy(transfer="iterated", explore="softmax"),
     "ucb": Policy(transfer="iterated", explore="ucb"),
     "rope": Policy(transfer="iterated", registration="rope"),
+    "known": Policy(transfer="iterated", registration="known"),
 }
 BASELINE = Policy(originals_only=True)
 

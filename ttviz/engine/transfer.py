@@ -7,7 +7,9 @@
   ρ), applied to the root's trajectory.
 - selection_only: fresh TPS-RPM root -> test applied to the root's trajectory.
 Every "TPS-RPM" above is `tps_rpm_bij`, or with registration="rope" `rope_registration` (arc-length
-correspondences; the source entry's rope nodes give its cloud's order, so only the test cloud is read as a curve).
+correspondences; the source entry's rope nodes give its cloud's order, so only the test cloud is read as a curve),
+or with registration="known" `known_registration` (the true correspondences: needs the test rope's nodes, which
+only the simulator has).
 Positions and orientations go through `warp_poses`; the opening sequence (root timing) and speed caps are kept.
 """
 
@@ -25,6 +27,7 @@ from ttviz.registration import (
     Registration,
     RegistrationSettings,
     fit_from_correspondence,
+    known_registration,
     order_from_nodes,
     rope_registration,
     tps_rpm_bij,
@@ -69,8 +72,14 @@ def register(
     settings: RegistrationSettings,
     method: RegistrationMethod,
     workers: int = 1,
+    test_nodes: np.ndarray | None = None,
 ) -> Registration:
-    """The execution registration source.cloud -> test_cloud by `method`, with `workers` threads."""
+    """The execution registration source.cloud -> test_cloud by `method`, with `workers` threads (test_nodes: the
+    test rope's (V, 3) nodes, which "known" needs)."""
+    if method == "known":
+        if test_nodes is None:
+            raise InvalidInputError('registration "known": needs the test rope\'s nodes (test_nodes)')
+        return known_registration(source.cloud, source.nodes, test_cloud, test_nodes, settings=settings)
     if method == "rope":
         x_order = order_from_nodes(source.cloud, source.nodes)
         return rope_registration(source.cloud, test_cloud, settings=settings, x_order=x_order, workers=workers)
@@ -86,15 +95,18 @@ def transfer(
     settings: RegistrationSettings = EXECUTION,
     registration: RegistrationMethod = "tps_rpm",
     workers: int = 1,
+    test_nodes: np.ndarray | None = None,
 ) -> Transfer:
     """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method,
-    run with `workers` threads)."""
+    run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known")."""
     if mode == "warp_root" and not chosen.is_original:
         if chosen.corr_to_root is None:
             raise InvalidInputError(
                 f"chosen: entry {chosen.id!r} has no corr_to_root; warp_root needs a library grown with warp_root"
             )
-        reg = register(chosen, test_cloud, settings=settings, method=registration, workers=workers)
+        reg = register(
+            chosen, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes
+        )
         root = library.get(chosen.root)
         composed = chosen.corr_to_root @ reg.corr
         # fit_from_correspondence renormalises rows (targets) and weights each root point by its row mass; a row
@@ -114,7 +126,7 @@ def transfer(
             corr,
         )
     source = library.get(chosen.root) if mode == "selection_only" else chosen
-    reg = register(source, test_cloud, settings=settings, method=registration, workers=workers)
+    reg = register(source, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes)
     corr = normalise_rows(reg.corr) if mode == "warp_root" else None
     return Transfer(
         warp_trajectory(reg.f, source.trajectory),

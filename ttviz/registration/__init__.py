@@ -1,6 +1,7 @@
 """Registration engine (SPEC §2–4): thin plate splines, bidirectional TPS-RPM, batched scoring, pose transfer."""
 
 from ttviz.registration.batch import PreparedLibrary, prepare_library, registration_costs
+from ttviz.registration.known import known_registration, known_targets
 from ttviz.registration.rope import (
     RopeOrder,
     RopeRegistration,
@@ -31,6 +32,8 @@ __all__ = [
     "compose",
     "fit_from_correspondence",
     "fit_tps",
+    "known_registration",
+    "known_targets",
     "order_from_nodes",
     "order_rope",
     "prepare_library",

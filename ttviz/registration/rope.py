@@ -411,9 +411,7 @@ def curve_points(fraction: np.ndarray, points: np.ndarray, at: np.ndarray, *, le
     return smoothing_spline(arc, pts, np.clip(at * length, arc[0], arc[-1]), lam=CURVE_SMOOTHING)
 
 
-def _fit_to_targets(
-    x: np.ndarray, targets: np.ndarray, settings: RegistrationSettings
-) -> tuple[ThinPlateSpline, float]:
+def fit_to_targets(x: np.ndarray, targets: np.ndarray, settings: RegistrationSettings) -> tuple[ThinPlateSpline, float]:
     """The TPS x (N,3) -> targets (N,3) (unit weights), and its unit-box cost."""
     f = fit_from_correspondence(x, targets, np.eye(len(x)), bend_coef=settings.bend_final, rot_coef=settings.rot_coef)
     box_x, box_t = UnitBox.of(x, name="x"), UnitBox.of(targets, name="targets")
@@ -505,8 +503,8 @@ def rope_registration(
     if not y_order.exact:
         s_y = np.where(gap < width, 0.5 * (s_own + s_warp), s_y)
     # Each point's target: the other cloud's centre line at the point's fraction.
-    f, cost_f = _fit_to_targets(x, curve_points(s_y, y, x_order.fraction, length=length), settings)
-    g, cost_g = _fit_to_targets(y, curve_points(x_order.fraction, x, s_y, length=length), settings)
+    f, cost_f = fit_to_targets(x, curve_points(s_y, y, x_order.fraction, length=length), settings)
+    g, cost_g = fit_to_targets(y, curve_points(x_order.fraction, x, s_y, length=length), settings)
     prior = arc_prior(x_order.fraction, s_y, length=length, width=width)
     corr = balance(
         prior,
