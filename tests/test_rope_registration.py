@@ -14,6 +14,7 @@ from ttviz.registration import (
     RopeShapeError,
     known_registration,
     known_targets,
+    nearer_order,
     order_from_nodes,
     order_rope,
     rope_registration,
@@ -278,6 +279,8 @@ def test_known_registration_recovers_a_translation_from_either_end():
     x[:, 2] += rng.uniform(0, RADIUS, 120)
     y = x + shift
     for y_nodes in (x_nodes + shift, (x_nodes + shift)[::-1]):  # a rope numbered from its other end
+        np.testing.assert_array_equal(nearer_order(x_nodes, y_nodes), x_nodes + shift)
+        np.testing.assert_array_equal(nearer_order(x_nodes[::2], y_nodes), x_nodes + shift)  # ends decide
         reg = known_registration(x, x_nodes, y, y_nodes)
         # Translation is not regularised: the fit to exact images is exact.
         np.testing.assert_allclose(reg.f.transform(x_nodes), x_nodes + shift, atol=1e-6)

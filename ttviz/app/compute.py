@@ -207,10 +207,10 @@ def tps_rpm_view(entry: LibraryEntry, test: TestScene, *, quality: Quality = "ex
 
 def known_view(entry: LibraryEntry, test: TestScene) -> WarpView:
     """TPS fitted to the true correspondences of the rope parameterisation (execution's final regularisation)."""
-    from ttviz.registration import EXECUTION, fit_from_correspondence, known_targets
+    from ttviz.registration import EXECUTION, fit_from_correspondence, known_targets, nearer_order
 
     t0 = time.perf_counter()
-    targets = known_targets(entry.cloud, entry.nodes, test.rope())
+    targets = known_targets(entry.cloud, entry.nodes, nearer_order(entry.nodes, test.rope()))
     corr = np.eye(len(targets))
     # One-to-one correspondences through the unit-box fit, so λ and ρ mean what they mean in TPS-RPM.
     f = fit_from_correspondence(entry.cloud, targets, corr, bend_coef=EXECUTION.bend_final, rot_coef=EXECUTION.rot_coef)

@@ -1,7 +1,7 @@
 """Registration engine (SPEC §2–4): thin plate splines, bidirectional TPS-RPM, batched scoring, pose transfer."""
 
 from ttviz.registration.batch import PreparedLibrary, prepare_library, registration_costs
-from ttviz.registration.known import known_registration, known_targets
+from ttviz.registration.known import known_registration, known_targets, nearer_order
 from ttviz.registration.rope import (
     RopeOrder,
     RopeRegistration,
@@ -34,6 +34,7 @@ __all__ = [
     "fit_tps",
     "known_registration",
     "known_targets",
+    "nearer_order",
     "order_from_nodes",
     "order_rope",
     "prepare_library",

@@ -33,6 +33,21 @@ def known_targets(x: np.ndarray, x_nodes: np.ndarray, y_nodes: np.ndarray) -> np
     return targets
 
 
+def nearer_order(x_nodes: np.ndarray, y_nodes: np.ndarray) -> np.ndarray:
+    """y's (W,3) nodes in the end-to-end order that lies closer to x's (V,3): node by node when V == W, else by the
+    ends. A rope has no preferred end: a demonstration whose rope is numbered from the other end is the same one."""
+    nx = check_points("x_nodes", x_nodes, min_points=2)
+    ny = check_points("y_nodes", y_nodes, min_points=2)
+    if len(nx) == len(ny):
+        flipped = np.linalg.norm(nx - ny[::-1], axis=1).mean() < np.linalg.norm(nx - ny, axis=1).mean()
+    else:
+        flipped = (
+            np.linalg.norm(nx[[0, -1]] - ny[[-1, 0]], axis=1).sum()
+            < np.linalg.norm(nx[[0, -1]] - ny[[0, -1]], axis=1).sum()
+        )
+    return ny[::-1] if flipped else ny
+
+
 def known_registration(
     x: np.ndarray,
     x_nodes: np.ndarray,
@@ -44,23 +59,16 @@ def known_registration(
 ) -> Registration:
     """Register rope cloud x (N,3) to rope cloud y (M,3) on their known correspondences (nodes (V,3) and (W,3)).
 
-    y's nodes are taken in the order that lies closer to x's (a rope has no preferred end: a demonstration whose
-    rope is numbered from the other end is the same demonstration). f: x -> `known_targets`, g: y -> the images of
-    y on x, both fitted as `rope_registration` fits (unit weights, λ = settings.bend_final, ρ = settings.rot_coef,
-    cost in the same unit-box terms); corr (N,M): the balanced arc-length prior of width prior_width (metres). The
-    trace is empty: nothing is iterated.
+    y's nodes are taken in the order that lies closer to x's (`nearer_order`). f: x -> `known_targets`, g: y -> the
+    images of y on x, both fitted as `rope_registration` fits (unit weights, λ = settings.bend_final, ρ =
+    settings.rot_coef, cost in the same unit-box terms); corr (N,M): the balanced arc-length prior of width
+    prior_width (metres). The trace is empty: nothing is iterated.
     """
     x = check_points("x", x, min_points=2)
     y = check_points("y", y, min_points=2)
     nx = check_points("x_nodes", x_nodes, min_points=2)
     ny = check_points("y_nodes", y_nodes, min_points=2)
-    if len(nx) == len(ny):
-        reversed_closer = np.linalg.norm(nx - ny[::-1], axis=1).mean() < np.linalg.norm(nx - ny, axis=1).mean()
-    else:
-        ends = np.linalg.norm(nx[[0, -1]] - ny[[0, -1]], axis=1).sum()
-        reversed_closer = np.linalg.norm(nx[[0, -1]] - ny[[-1, 0]], axis=1).sum() < ends
-    if reversed_closer:
-        ny = ny[::-1]
+    ny = nearer_order(nx, ny)
     f, cost_f = fit_to_targets(x, known_targets(x, nx, ny), settings)
     g, cost_g = fit_to_targets(y, known_targets(y, ny, nx), settings)
     length = 0.5 * (polyline_length(nx) + polyline_length(ny))
