@@ -109,14 +109,18 @@ def test_known_rigid_motion_of_a_looped_rope_is_recovered():
     assert np.median(_material_error(exact, x_nodes, y_nodes)) < 0.003
 
 
-def test_material_points_do_not_slide_where_tps_rpm_lets_them():
-    """A straight rope pulled along its own axis into a bow: a material point moves along the rope."""
-    rng = np.random.default_rng(3)
+def _bowed_pair(rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """A straight rope and the same rope bowed: nodes (51, 3) each and clouds of both."""
     t = np.linspace(0.0, 1.0, 51)
     x_nodes = _rope(np.column_stack([t, np.zeros_like(t)]))
     # Same material points, re-spaced non-uniformly (inextensibility aside): node i keeps its fraction on y.
     y_nodes = _rope(np.column_stack([t, 0.3 * np.sin(np.pi * t)]))
-    x, y = _cloud(x_nodes, rng), _cloud(y_nodes, rng)
+    return x_nodes, y_nodes, _cloud(x_nodes, rng), _cloud(y_nodes, rng)
+
+
+def test_material_points_do_not_slide_where_tps_rpm_lets_them():
+    """A straight rope pulled along its own axis into a bow: a material point moves along the rope."""
+    x_nodes, y_nodes, x, y = _bowed_pair(np.random.default_rng(3))
     rope = np.median(_material_error(rope_registration(x, y), x_nodes, y_nodes))
     plain = np.median(_material_error(tps_rpm_bij(x, y, settings=EXECUTION), x_nodes, y_nodes))
     assert rope < 0.008 and rope < 0.5 * plain
@@ -289,11 +293,7 @@ def test_known_registration_recovers_a_translation_from_either_end():
 
 
 def test_known_correspondences_beat_both_registrations_on_a_bowed_rope():
-    rng = np.random.default_rng(14)
-    t = np.linspace(0.0, 1.0, 51)
-    x_nodes = _rope(np.column_stack([t, np.zeros_like(t)]))
-    y_nodes = _rope(np.column_stack([t, 0.3 * np.sin(np.pi * t)]))
-    x, y = _cloud(x_nodes, rng), _cloud(y_nodes, rng)
+    x_nodes, y_nodes, x, y = _bowed_pair(np.random.default_rng(14))
     known = np.median(_material_error(known_registration(x, x_nodes, y, y_nodes), x_nodes, y_nodes))
     rope = np.median(_material_error(rope_registration(x, y), x_nodes, y_nodes))
     assert known < 0.003 and known < rope
