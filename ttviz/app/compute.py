@@ -207,13 +207,14 @@ def tps_rpm_view(entry: LibraryEntry, test: TestScene, *, quality: Quality = "ex
 
 def known_view(entry: LibraryEntry, test: TestScene) -> WarpView:
     """TPS fitted to the true correspondences of the rope parameterisation (execution's final regularisation)."""
-    from ttviz.registration import EXECUTION, fit_from_correspondence, known_targets, nearer_order
+    from ttviz.registration import EXECUTION, known_targets, nearer_order
+    from ttviz.registration.rope import fit_to_targets
 
     t0 = time.perf_counter()
     targets = known_targets(entry.cloud, entry.nodes, nearer_order(entry.nodes, test.rope()))
     corr = np.eye(len(targets))
-    # One-to-one correspondences through the unit-box fit, so λ and ρ mean what they mean in TPS-RPM.
-    f = fit_from_correspondence(entry.cloud, targets, corr, bend_coef=EXECUTION.bend_final, rot_coef=EXECUTION.rot_coef)
+    # The fit `known_registration` makes (unit-box, so λ and ρ mean what they mean in TPS-RPM).
+    f, _ = fit_to_targets(entry.cloud, targets, EXECUTION)
     traj = warp_trajectory(f, entry.trajectory)
     return _grid_and_view("known", (entry.id,), f, entry.cloud, corr, targets, traj, None, t0, "execution")
 

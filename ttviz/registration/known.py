@@ -27,7 +27,11 @@ def known_targets(x: np.ndarray, x_nodes: np.ndarray, y_nodes: np.ndarray) -> np
     pts = check_points("x", x)
     nx = check_points("x_nodes", x_nodes, min_points=2)
     ny = check_points("y_nodes", y_nodes, min_points=2)
-    frac = arc_fractions(pts, nx)
+    return _images(pts, arc_fractions(pts, nx), nx, ny)
+
+
+def _images(pts: np.ndarray, frac: np.ndarray, nx: np.ndarray, ny: np.ndarray) -> np.ndarray:
+    """`known_targets` of points (N,3) at their fractions (N,) along nodes nx."""
     targets = point_at_fraction(ny, frac)
     targets[:, 2] += pts[:, 2] - point_at_fraction(nx, frac)[:, 2]
     return targets
@@ -69,10 +73,11 @@ def known_registration(
     nx = check_points("x_nodes", x_nodes, min_points=2)
     ny = check_points("y_nodes", y_nodes, min_points=2)
     ny = nearer_order(nx, ny)
-    f, cost_f = fit_to_targets(x, known_targets(x, nx, ny), settings)
-    g, cost_g = fit_to_targets(y, known_targets(y, ny, nx), settings)
+    s_x, s_y = arc_fractions(x, nx), arc_fractions(y, ny)
+    f, cost_f = fit_to_targets(x, _images(x, s_x, nx, ny), settings)
+    g, cost_g = fit_to_targets(y, _images(y, s_y, ny, nx), settings)
     length = 0.5 * (polyline_length(nx) + polyline_length(ny))
-    prior = arc_prior(arc_fractions(x, nx), arc_fractions(y, ny), length=length, width=prior_width)
+    prior = arc_prior(s_x, s_y, length=length, width=prior_width)
     corr = balance(
         prior, outlier_prior=settings.outlier_prior, outlier_frac=settings.outlier_frac, iters=settings.sinkhorn_iters
     )
