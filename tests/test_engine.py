@@ -168,7 +168,8 @@ def test_policy_inputs_are_checked():
 # ------------------------------------------------------------------------------------------------ records
 def test_record_json_round_trip_and_comparable():
     rng = np.random.default_rng(1)
-    rec = _record(3, (_step(0, "A", rng, slips=2), _step(1, "B", rng, knot=True)), rng, success=True)
+    staged = replace(_step(1, "B", rng, knot=True), stage_before="loop", stage_after="knot", chosen_stage="loop")
+    rec = _record(3, (_step(0, "A", rng, slips=2), staged), rng, success=True)
     line = rec.to_line()
     back = AttemptRecord.from_json(json.loads(line), "test")
     assert back == rec  # trajectories and timings are not compared
@@ -185,12 +186,21 @@ def test_record_json_round_trip_and_comparable():
     with pytest.raises(FileFormatError, match="positive 'n'"):
         decode_trajectory({}, "x")
     assert back.steps[0].slips == rec.steps[0].slips and back.steps[1].grasps == rec.steps[1].grasps
+    assert back.steps[0].stage_before is None and "stages" not in json.loads(line)["steps"][0]  # older records
+    assert (back.steps[1].stage_before, back.steps[1].stage_after, back.steps[1].chosen_stage) == (
+        "loop",
+        "knot",
+        "loop",
+    )
+    with pytest.raises(InvalidInputError, match="stage_before, stage_after, chosen_stage"):
+        replace(staged, chosen_stage=None)
     for path, value, match in (
         (("steps", 0, "status"), "sim_error", r"steps\[0\]: field 'status': expected one of"),
         (("steps", 0, "fault"), "overstretch", r"steps\[0\]: fault: expected one of .* exactly when"),
         (("steps", 0, "slips", 0, "gripper"), "middle", r"slips\[0\]: field 'gripper'"),
         (("outcome",), "no_knot", "field 'outcome': 'no_knot' disagrees with the steps \\('knot'\\)"),
         (("slips",), 5, "field 'slips'"),
+        (("steps", 1, "stages", "after"), "tied", r"steps\[1\]: field 'stages.after': expected one of"),
         (("policy", "explore"), "greedy-ish", r"where: field 'policy.explore': expected one of"),
         (("policy", "top_k"), "5", r"where: field 'policy.top_k': expected int, got str"),
         (("seed",), [0, "1"], r"where: field 'seed': expected a list of non-negative integers"),

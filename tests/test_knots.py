@@ -10,7 +10,7 @@ import pytest
 from ttviz import knots
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import resample_polyline, rot_z
-from ttviz.knots import crossings, is_overhand, knot_determinant, paper_pattern_is_knot
+from ttviz.knots import crossings, is_overhand, knot_determinant, paper_pattern_is_knot, rope_stage
 
 RADIUS = 0.008  # rope radius (m): a strand lying on another is 2 radii higher
 
@@ -193,6 +193,19 @@ def test_shapes_have_the_designed_crossings() -> None:
     assert crossings(shapes["straight"][0]) == ()
     assert all(c.over_arc > c.under_arc for c in crossings(shapes["laid_over"][0]))
     assert all(c.over_arc < c.under_arc for c in crossings(shapes["laid_under"][0]))
+
+
+def test_rope_stage_on_the_designed_shapes_and_the_shipped_demonstrations() -> None:
+    shapes = _shapes()
+    want = {"straight": "straight", "loose_loop": "loop", "laid_trefoil": "knot", "trefoil": "knot"}
+    want |= {"granny": "tucked", "curls": "tucked", "laid_over": "tucked", "figure_eight": "tucked"}
+    for name, stage in want.items():
+        assert rope_stage(shapes[name][0]) == stage, name
+    from ttviz import assets
+    from ttviz.library import load_library
+
+    stages = {(e.step, rope_stage(e.nodes)) for e in load_library(assets.default_library()).entries}
+    assert stages == {(0, "straight"), (1, "loop"), (2, "knot")}
 
 
 @pytest.mark.parametrize("q", [3, 5, 7])

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import Literal
 
 import numpy as np
 
@@ -328,3 +329,21 @@ def paper_pattern_is_knot(nodes: np.ndarray) -> bool:
         return False
 
     return matches(_PAPER_PATTERNS) or (not parity_ok and matches(_PAPER_VARIATIONS))
+
+
+RopeStage = Literal["straight", "loop", "tucked", "knot"]
+ROPE_STAGES: tuple[RopeStage, ...] = ("straight", "loop", "tucked", "knot")
+
+
+def rope_stage(nodes: np.ndarray) -> RopeStage:
+    """Where the rope (N, 3) stands on the way to an overhand knot, read off its crossing diagram from above.
+
+    "knot": an overhand knot (determinant 3); "straight": no crossing; "loop": exactly one crossing (the first
+    step's result); "tucked": two or more crossings without the knot (an end passed over or under, not through).
+    The shipped demonstrations start their steps straight, looped and knotted (the third step tightens).
+    """
+    dg = _diagram(nodes)
+    if _determinant(dg) == 3:
+        return "knot"
+    n = len(_rope_crossings(dg))
+    return "straight" if n == 0 else "loop" if n == 1 else "tucked"

@@ -12,6 +12,7 @@ function of (world config, library, initial nodes, policy, seed, stats).
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Sequence
 
@@ -23,7 +24,7 @@ from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
 from ttviz.engine.transfer import transfer
 from ttviz.errors import InvalidInputError, SimulationError
-from ttviz.knots import is_overhand
+from ttviz.knots import RopeStage, rope_stage
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
 
@@ -41,6 +42,16 @@ def library_table(library: Library) -> tuple[list[np.ndarray], np.ndarray, np.nd
     roots = np.array([index[e.root] for e in library.entries], dtype=np.int64)
     is_original = np.array([e.is_original for e in library.entries], dtype=bool)
     return clouds, roots, is_original
+
+
+def entry_stages(library: Library) -> list[RopeStage]:
+    """The `rope_stage` of every entry's state, in entry order (≈ 1 ms per entry, so cached by the nodes' bytes)."""
+    return [_stage_of(e.nodes.tobytes(), e.nodes.shape[0]) for e in library.entries]
+
+
+@functools.lru_cache(maxsize=8192)
+def _stage_of(nodes: bytes, n: int) -> RopeStage:
+    return rope_stage(np.frombuffer(nodes, dtype=np.float64).reshape(n, 3))
 
 
 @threadpool_limits.wrap(limits=1, user_api="blas")
@@ -75,6 +86,7 @@ def run_attempt(
         raise InvalidInputError("library: expected at least one entry")
     obs_rng, pol_rng = attempt_generators(seed)
     clouds, roots, is_original = library_table(library)
+    stages = entry_stages(library)
     t_start = time.perf_counter()
     world.reset(np.asarray(initial_nodes, dtype=np.float64))
     steps: list[StepRecord] = []
@@ -118,7 +130,8 @@ def run_attempt(
         t_settled = time.perf_counter()
         status: StepStatus = "invalid_transfer" if invalid else ("ok" if fault is None else "sim_fault")
         detail = invalid if invalid else (None if fault is None else fault.message)
-        knot = bool(is_overhand(world.rope_nodes()))
+        stage_after = rope_stage(world.rope_nodes())
+        knot = stage_after == "knot"
         t4 = time.perf_counter()
         top = top_k(costs, top_k_logged)
         steps.append(
@@ -142,6 +155,9 @@ def run_attempt(
                 knot=knot,
                 sim_time=float(sim_execute + sim_settle),
                 n_cloud=len(cloud),
+                stage_before=rope_stage(nodes),
+                stage_after=stage_after,
+                chosen_stage=stages[choice.index],
             )
         )
         payload.append(StepPayload(cloud=cloud, nodes=nodes, corr_to_root=tr.corr_to_root, frames=frames))

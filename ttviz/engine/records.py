@@ -30,6 +30,7 @@ from scipy.spatial.transform import Rotation
 from ttviz.engine.presets import Policy
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.jsonfields import Fields
+from ttviz.knots import ROPE_STAGES, RopeStage
 from ttviz.sim.types import FAULT_KINDS, FaultKind, GraspEvent, SlipEvent
 from ttviz.trajectory import GRIPPERS, GripperTrajectory, Trajectory
 
@@ -112,7 +113,9 @@ class StepRecord:
     chosen's root). top: the top-k (entry id, cost) of the scoring. registration: cost and bending energies of
     the execution registration (f: source -> test, g: test -> source). status: "ok", "sim_fault" (fault: its
     kind) or "invalid_transfer"; detail: the fault's or the rejected waypoint's message. grasps, slips: the
-    execution's events. knot: verdict after settling. sim_time: simulated seconds of execution + settling."""
+    execution's events. knot: verdict after settling. sim_time: simulated seconds of execution + settling.
+    stage_before, stage_after: the rope's `rope_stage` at the step's start and end (after a fault: the restored
+    start); chosen_stage: that of the chosen entry's state. None in records written before stages were kept."""
 
     step: int
     chosen: str
@@ -133,6 +136,9 @@ class StepRecord:
     knot: bool
     sim_time: float
     n_cloud: int
+    stage_before: RopeStage | None = None
+    stage_after: RopeStage | None = None
+    chosen_stage: RopeStage | None = None
 
     def __post_init__(self) -> None:
         if self.status not in STEP_STATUSES:
@@ -144,6 +150,11 @@ class StepRecord:
                 f"fault: expected one of {FAULT_KINDS} exactly when status is 'sim_fault', got {self.fault!r} "
                 f"with status {self.status!r}"
             )
+        stages = (self.stage_before, self.stage_after, self.chosen_stage)
+        if stages != (None,) * 3 and not all(s in ROPE_STAGES for s in stages):
+            raise InvalidInputError(
+                f"stage_before, stage_after, chosen_stage: expected all None or all of {ROPE_STAGES}, got {stages}"
+            )
 
     @property
     def misgrasps(self) -> int:
@@ -154,6 +165,7 @@ class StepRecord:
         return self.misgrasps > 0
 
     def to_json(self) -> dict[str, Any]:
+        stages = {"before": self.stage_before, "after": self.stage_after, "chosen": self.chosen_stage}
         return {
             "step": self.step,
             "chosen": self.chosen,
@@ -172,7 +184,7 @@ class StepRecord:
             "knot": self.knot,
             "sim_time": self.sim_time,
             "n_cloud": self.n_cloud,
-        }
+        } | ({} if self.stage_before is None else {"stages": stages})
 
     @staticmethod
     def from_json(d: Any, where: str) -> StepRecord:
@@ -199,9 +211,22 @@ class StepRecord:
                 knot=r.get("knot", bool),
                 sim_time=r.number("sim_time"),
                 n_cloud=r.get("n_cloud", int),
+                **_stages(r),
             )
         except InvalidInputError as exc:
             raise FileFormatError(f"{where}: {exc}") from exc
+
+
+def _stages(r: Fields) -> dict[str, RopeStage | None]:
+    """The optional "stages" object {"before", "after", "chosen"} as StepRecord fields (older records lack it)."""
+    if "stages" not in r.obj:
+        return {}
+    st = r.sub("stages")
+    return {
+        "stage_before": st.choice("before", ROPE_STAGES),
+        "stage_after": st.choice("after", ROPE_STAGES),
+        "chosen_stage": st.choice("chosen", ROPE_STAGES),
+    }
 
 
 def _top_item(item: Any, where: str) -> tuple[str, float]:
