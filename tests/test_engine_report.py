@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from ttviz import cli
-from ttviz.engine.report import is_derived, load_reading, read_run, to_markdown
+from ttviz.engine.report import is_derived, load_reading, read_run, stage_table, to_markdown
 from ttviz.errors import InvalidInputError
 
 
@@ -80,3 +80,35 @@ def test_a_directory_without_results_is_refused(tmp_path):
     with pytest.raises(InvalidInputError, match=r"results\.jsonl not found"):
         load_reading(tmp_path)
     assert cli.main(["report", "--run", str(tmp_path)]) == 2
+
+
+def _staged(outcome, stages):
+    return {"outcome": outcome, "steps": [{"stages": dict(zip(("before", "chosen", "after"), st, strict=True))}
+                                          for st in stages]}  # fmt: skip
+
+
+def test_stage_table_locates_the_first_wrong_stage_choice():
+    records = [
+        _staged("knot", [("straight", "straight", "loop"), ("loop", "loop", "knot")]),
+        _staged("knot", [("straight", "straight", "loop"), ("loop", "loop", "knot")]),
+        _staged(
+            "no_knot", [("straight", "straight", "loop"), ("loop", "knot", "tucked"), ("tucked", "knot", "tucked")]
+        ),
+        _staged("sim_fault", [("straight", "straight", "straight")]),
+        {"outcome": "no_knot", "steps": [{"chosen": ORIG}]},  # written before stages were kept
+    ]
+    t = stage_table(records)
+    assert t.sequences == {
+        "straight loop": {"knot": 2},
+        "straight": {"sim_fault": 1},
+        "straight knot knot": {"no_knot": 1},
+    }
+    assert t.failures_first_wrong_stage == {"step 1: loop rope, knot entry": 1, "none": 1}
+    assert t.steps["step 1: loop rope, loop entry"] == {"n": 2, "after": {"knot": 2}}
+    assert t.steps["step 0: straight rope, straight entry"] == {"n": 4, "after": {"loop": 3, "straight": 1}}
+    assert t.unstaged == 1
+    reading = read_run([{**_rec("eval", "baseline", None, None, i, r["outcome"] == "knot", []), **r}
+                        for i, r in enumerate(records)])  # fmt: skip
+    text = to_markdown(reading)
+    assert "| baseline | straight loop: knot 2; straight: sim_fault 1; straight knot knot: no_knot 1 (1 records" in text
+    assert "step 1: loop rope, knot entry (1); none (1) |" in text

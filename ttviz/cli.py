@@ -41,6 +41,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.rollout import BenchRolloutConfig
     from ttviz.bench.ropefit import BenchRopeFitConfig
     from ttviz.bench.sim import BenchSimConfig
+    from ttviz.bench.stability import BenchStabilityConfig
     from ttviz.bench.transfer import BenchTransferConfig
     from ttviz.demos_cli import DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
     from ttviz.engine.config import ReportConfig, RunConfig
@@ -65,6 +66,9 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "ropefit": Command(BenchRopeFitConfig, "ttviz.bench.ropefit:main", "ropes fitted to clouds: right/wrong"),
             "memory": Command(BenchMemoryConfig, "ttviz.bench.memory:main", "driver and worker RSS over N attempts"),
             "transfer": Command(BenchTransferConfig, "ttviz.bench.transfer:main", "baseline outcomes by cause"),
+            "stability": Command(
+                BenchStabilityConfig, "ttviz.bench.stability:main", "outcomes: the state's or the noise's (by stage)"
+            ),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
             ),

@@ -59,6 +59,56 @@ class StepOrigins:
 
 
 @dataclass(frozen=True)
+class StageTable:
+    """Where attempts go wrong, by the rope's stage (`rope_stage`) and the chosen entry's, from the step records.
+
+    steps: per "step k: <rope stage> rope, <entry stage> entry", how many steps and the stages they left the rope
+    in. sequences: per sequence of chosen entries' stages, the attempts' outcomes. failures_first_wrong_stage: failed
+    attempts by their first step whose entry's stage differs from the rope's ("none": every choice matched).
+    Records written before stages were kept are left out (counted in `unstaged`)."""
+
+    steps: dict[str, dict[str, Any]]
+    sequences: dict[str, dict[str, int]]
+    failures_first_wrong_stage: dict[str, int]
+    unstaged: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "steps": self.steps,
+            "sequences": self.sequences,
+            "failures_first_wrong_stage": self.failures_first_wrong_stage,
+            "unstaged": self.unstaged,
+        }
+
+
+def stage_table(records: list[dict[str, Any]]) -> StageTable:
+    """The `StageTable` of records in slim JSON form (or any dicts with "outcome" and "steps": [{"stages"}])."""
+    steps: dict[str, Counter[str]] = {}
+    sequences: dict[str, Counter[str]] = {}
+    first_wrong: Counter[str] = Counter()
+    unstaged = 0
+    for r in records:
+        stages = [s.get("stages") for s in r["steps"]]
+        if not stages or any(st is None for st in stages):
+            unstaged += 1
+            continue
+        for k, st in enumerate(stages):
+            steps.setdefault(f"step {k}: {st['before']} rope, {st['chosen']} entry", Counter())[st["after"]] += 1
+        sequences.setdefault(" ".join(st["chosen"] for st in stages), Counter())[r["outcome"]] += 1
+        if r["outcome"] != "knot":
+            wrong = next((k for k, st in enumerate(stages) if st["before"] != st["chosen"]), None)
+            where = "none" if wrong is None else f"step {wrong}: {stages[wrong]['before']} rope, "
+            first_wrong[where if wrong is None else where + f"{stages[wrong]['chosen']} entry"] += 1
+    by_count = sorted(sequences.items(), key=lambda kv: (-sum(kv[1].values()), kv[0]))
+    return StageTable(
+        {k: {"n": sum(c.values()), "after": dict(c)} for k, c in sorted(steps.items())},
+        {k: dict(c) for k, c in by_count},
+        dict(first_wrong.most_common()),
+        unstaged,
+    )
+
+
+@dataclass(frozen=True)
 class GroupReading:
     """One evaluated library: a variant's set at a snapshot."""
 
@@ -71,6 +121,7 @@ class GroupReading:
     paired: Paired
     origins: StepOrigins
     first_step_derived: tuple[int, int]  # (attempts whose first step used a derived entry, of them successes)
+    stages: StageTable
 
 
 @dataclass(frozen=True)
@@ -87,6 +138,7 @@ class RunReading:
     baseline_n: int
     baseline_successes: int
     baseline_outcomes: dict[str, int]
+    baseline_stages: StageTable
     groups: tuple[GroupReading, ...]
     training: tuple[TrainingReading, ...]
 
@@ -144,6 +196,7 @@ def read_run(records: list[dict[str, Any]]) -> RunReading:
                 _paired(base_success, {r["index"]: bool(r["success"]) for r in recs}),
                 _origins(recs),
                 (len(first_derived), sum(bool(r["success"]) for r in first_derived)),
+                stage_table(recs),
             )
         )
     train = tuple(
@@ -160,6 +213,7 @@ def read_run(records: list[dict[str, Any]]) -> RunReading:
         len(baseline),
         sum(base_success.values()),
         dict(Counter(r["outcome"] for r in baseline)),
+        stage_table(baseline),
         tuple(readings),
         train,
     )
@@ -217,6 +271,24 @@ def to_markdown(reading: RunReading) -> str:
             f"{d['invalid_transfer']} | {o.knots['derived']} / {o.knots['original']} | "
             f"{_pct(g.first_step_derived[1], g.first_step_derived[0])} of {g.first_step_derived[0]} |"
         )
+    lines += [
+        "",
+        "Stages (the rope's and the chosen entry's, `rope_stage`): the commonest sequences of chosen entries' stages"
+        " with their outcomes, and failed attempts by their first choice of an entry of another stage than the rope's.",
+        "",
+        "| library | sequences of chosen stages: outcomes | failures by first wrong-stage choice |",
+        "|---|---|---|",
+    ]
+    tables = [("baseline", reading.baseline_stages)]
+    tables += [(f"{g.variant} set {g.set_index} after {g.snapshot}", g.stages) for g in reading.groups]
+    for name, t in tables:
+        seqs = "; ".join(
+            f"{seq or '(none)'}: " + ", ".join(f"{o} {n}" for o, n in ends.items())
+            for seq, ends in list(t.sequences.items())[:4]
+        )
+        fails = "; ".join(f"{where} ({n})" for where, n in list(t.failures_first_wrong_stage.items())[:3])
+        unstaged = f" ({t.unstaged} records without stages)" if t.unstaged else ""
+        lines.append(f"| {name} | {seqs or 'n/a'}{unstaged} | {fails or 'n/a'} |")
     lines += ["", "| variant | set | training attempts | success [95 %] | entries added |", "|---|---|---|---|---|"]
     for t in reading.training:
         lines.append(
