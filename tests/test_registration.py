@@ -13,6 +13,7 @@ from ttviz.geometry import rot_z
 from ttviz.registration import (
     EXECUTION,
     SELECTION,
+    AveragedWarp,
     RegistrationSettings,
     ThinPlateSpline,
     compose,
@@ -146,6 +147,13 @@ def test_jacobian_matches_finite_differences(seed: int) -> None:
     np.testing.assert_allclose(h.jacobian(probe), _fd_jacobian(h, probe), atol=1e-6)
     hh = compose(h, f)
     np.testing.assert_allclose(hh.jacobian(probe), _fd_jacobian(hh, probe), atol=1e-6)
+    mean = AveragedWarp((f, g, h))
+    np.testing.assert_allclose(
+        mean.transform(probe), (f.transform(probe) + g.transform(probe) + h.transform(probe)) / 3
+    )
+    np.testing.assert_allclose(mean.jacobian(probe), _fd_jacobian(mean, probe), atol=1e-6)
+    with pytest.raises(InvalidInputError, match="warps: expected at least one"):
+        AveragedWarp(())
 
 
 def test_unit_box_scaling_gives_world_coordinate_warps() -> None:

@@ -13,6 +13,7 @@ from scipy.spatial import cKDTree
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import make_pose, polyline_length, rot_z
 from ttviz.sim import RopeConfig, RopeWorld, SimState
+from ttviz.sim.observe import surface_points, voxel_downsample
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
 # A short rope keeps the suite fast: 20 vertices at 2 cm spacing.
@@ -253,6 +254,24 @@ def test_observation_modes_near_rope_and_agree(world: RopeWorld) -> None:
     assert np.array_equal(surface, world.observe(np.random.default_rng(3)))
     assert np.array_equal(depth, world.observe(np.random.default_rng(3), mode="depth"))
     assert not np.array_equal(surface, world.observe(np.random.default_rng(4)))
+
+
+def test_observe_grids_downsamples_one_observation_on_offset_grids(world: RopeWorld) -> None:
+    clouds = world.observe_grids(np.random.default_rng(3), 2)
+    assert len(clouds) == 4 and np.array_equal(clouds[0], world.observe(np.random.default_rng(3)))
+    points = surface_points(world.rope_nodes(), SMALL.radius, np.random.default_rng(3), samples=SMALL.surface_samples,
+                            noise=SMALL.surface_noise)  # fmt: skip
+    half = SMALL.voxel_size / 2
+    for cloud, origin in zip(clouds, [(0, 0, 0), (0, half, 0), (half, 0, 0), (half, half, 0)], strict=True):
+        np.testing.assert_array_equal(
+            cloud, voxel_downsample(points, SMALL.voxel_size, SMALL.max_points, origin=origin)
+        )
+    # Shifting the points and the grid's corner together gives the same cells.
+    dx = np.array([0.01, 0.0, 0.0])
+    moved = voxel_downsample(points + dx, SMALL.voxel_size, 10_000, origin=(0.01, 0.0, 0.0)) - dx
+    np.testing.assert_allclose(moved, voxel_downsample(points, SMALL.voxel_size, 10_000), atol=1e-12)
+    with pytest.raises(InvalidInputError, match="grids: expected an integer >= 1"):
+        world.observe_grids(np.random.default_rng(0), 0)
 
 
 def test_default_rope_cloud_at_most_150_points() -> None:

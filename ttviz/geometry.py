@@ -92,14 +92,17 @@ def make_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     return T
 
 
-def voxel_downsample(points: np.ndarray, voxel: float, max_points: int) -> np.ndarray:
-    """(M, 3) centroids of the occupied cells of a world-anchored grid of size `voxel`, in cell order; the cell
-    grows by 10 % steps until at most `max_points` cells are occupied."""
+def voxel_downsample(
+    points: np.ndarray, voxel: float, max_points: int, *, origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> np.ndarray:
+    """(M, 3) centroids of the occupied cells of a world-anchored grid of size `voxel` with a corner at `origin`,
+    in cell order; the cell grows by 10 % steps until at most `max_points` cells are occupied."""
     if len(points) == 0:
         return np.zeros((0, 3))
     size = voxel
+    anchored = points - np.asarray(origin, dtype=np.float64) if any(origin) else points
     while True:
-        keys = np.floor(points / size).astype(np.int64)
+        keys = np.floor(anchored / size).astype(np.int64)
         _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
         if len(counts) <= max_points:
             break

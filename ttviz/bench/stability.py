@@ -53,6 +53,8 @@ class BenchStabilityConfig:
     """Rigid shifts of the whole rope along x (m), each run with the first seed."""
     variant: str = "baseline"
     """The policy: "baseline" (originals-only nearest neighbour) or a variant name, run greedily on the library."""
+    grids: int | None = None
+    """Override the policy's voxel grids of the execution warp (`Policy.grids`; method §10)."""
     workers: int = 2
     """Worker processes."""
     max_steps: int = 5
@@ -82,7 +84,9 @@ class Probe:
 _W: dict[str, Any] = {}
 
 
-def _init(library: str, eval_file: str, variant: str, max_steps: int) -> None:
+def _init(library: str, eval_file: str, variant: str, grids: int | None, max_steps: int) -> None:
+    from dataclasses import replace
+
     from ttviz.engine.work import eval_policy
     from ttviz.library import load_library
     from ttviz.sim import RopeConfig, RopeWorld
@@ -94,7 +98,7 @@ def _init(library: str, eval_file: str, variant: str, max_steps: int) -> None:
         pristine=world.get_state(),
         library=load_library(library),
         tasks=load_tasks(eval_file),
-        policy=eval_policy(variant),
+        policy=eval_policy(variant) if grids is None else replace(eval_policy(variant), grids=grids),
         max_steps=max_steps,
     )
 
@@ -154,11 +158,11 @@ def run_probe(probe: Probe) -> dict[str, Any]:
     world.reset(nodes)
     world.move_grippers_away()
     test_nodes = world.rope_nodes()
-    cloud = world.observe(obs_rng)
+    cloud, *grid_clouds = world.observe_grids(obs_rng, policy.grids)
     entry = library.get(probe.entry)
     tr = transfer(
         library, entry, cloud, mode=policy.transfer, settings=EXECUTION, registration=policy.registration,
-        test_nodes=test_nodes,
+        test_nodes=test_nodes, grid_clouds=grid_clouds,
     )  # fmt: skip
     if np.any(shift):
         world.set_state(_W["pristine"])
@@ -266,6 +270,7 @@ def analyse(
         "seeds": list(config.seeds),
         "shifts": list(config.shifts),
         "variant": config.variant,
+        "grids": config.grids,
         "max_steps": config.max_steps,
         "success_rate": float(success.mean()),
         "success_rate_per_seed": {str(s): float(success[:, j].mean()) for j, s in enumerate(config.seeds)},
@@ -368,6 +373,8 @@ def main(config: BenchStabilityConfig) -> int:
         raise InvalidInputError(f"seeds: expected at least two distinct run seeds, got {list(config.seeds)}")
     if any(not d for d in config.shifts):
         raise InvalidInputError(f"shifts: expected non-zero shifts (m), got {list(config.shifts)}")
+    if config.grids is not None and not 1 <= config.grids <= 4:
+        raise InvalidInputError(f"grids: expected an integer from 1 to 4, got {config.grids}")
     if config.variant != "baseline" and config.variant not in VARIANTS:
         raise InvalidInputError(f'variant: expected "baseline" or one of {", ".join(VARIANTS)}, got {config.variant!r}')
     library = config.library if config.library is not None else assets.default_library()
@@ -382,7 +389,7 @@ def main(config: BenchStabilityConfig) -> int:
         os.environ[name] = "1"
     states = range(config.start, config.start + config.n)
     t0 = time.perf_counter()
-    initargs = (str(library), str(eval_file), config.variant, config.max_steps)
+    initargs = (str(library), str(eval_file), config.variant, config.grids, config.max_steps)
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_init, initargs=initargs) as pool:
         probes = [Probe("attempt", i, s) for i in states for s in config.seeds]

@@ -97,7 +97,7 @@ def run_attempt(
         t0 = time.perf_counter()
         world.move_grippers_away()
         nodes = world.rope_nodes()
-        cloud = world.observe(obs_rng)
+        cloud, *grid_clouds = world.observe_grids(obs_rng, policy.grids)
         t_observed = time.perf_counter()
         costs = np.asarray(registration_costs(clouds, cloud, selection, workers=registration_threads), dtype=np.float64)
         choice = choose(costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats)
@@ -112,6 +112,7 @@ def run_attempt(
             registration=policy.registration,
             workers=registration_threads,
             test_nodes=nodes,
+            grid_clouds=grid_clouds,
         )
         t2 = time.perf_counter()
         fault, grasps, slips, frames, sim_execute, sim_settle = None, (), (), None, 0.0, 0.0

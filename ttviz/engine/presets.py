@@ -47,7 +47,9 @@ class Policy:
     the original demonstrations (burn-in, baseline). registration: the execution registration of the transfer,
     "tps_rpm" (the paper's), "rope" (`rope_registration`: arc-length correspondences that do not slide, the
     entry's rope nodes giving its order) or "known" (`known_registration`: the true correspondences from the
-    simulated test rope's nodes; an oracle for benchmarks, the paper's Fig. 4(c) in attempts).
+    simulated test rope's nodes; an oracle for benchmarks, the paper's Fig. 4(c) in attempts). grids: the
+    execution warp is the mean of the warps onto the observation downsampled on grids x grids offset voxel grids
+    (1: one grid, as the paper; method §10).
     """
 
     selection: SelectionRule = "nn"
@@ -59,6 +61,7 @@ class Policy:
     top_k: int = 5
     originals_only: bool = False
     registration: RegistrationMethod = "tps_rpm"
+    grids: int = 1
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -67,6 +70,8 @@ class Policy:
             raise InvalidInputError(f"ucb_c, ucb_weight: expected >= 0, got {self.ucb_c}, {self.ucb_weight}")
         if self.top_k < 1:
             raise InvalidInputError(f"top_k: expected >= 1, got {self.top_k}")
+        if isinstance(self.grids, bool) or not isinstance(self.grids, int) or not 1 <= self.grids <= 4:
+            raise InvalidInputError(f"grids: expected an integer from 1 to 4, got {self.grids!r}")
         if self.registration not in ("tps_rpm", "rope", "known"):
             raise InvalidInputError(f'registration: expected "tps_rpm", "rope" or "known", got {self.registration!r}')
 

@@ -298,6 +298,8 @@ def _policy(r: Fields) -> Policy:
     p = r.sub("policy")
     values: dict[str, Any] = {}
     for f, hint in get_type_hints(Policy).items():
+        if f == "grids" and f not in p.obj:
+            continue  # records from before the field ran on one grid, its default
         choices = get_args(hint)
         if choices and all(isinstance(c, str) for c in choices):
             values[f] = p.choice(f, choices)

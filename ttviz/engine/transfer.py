@@ -15,6 +15,7 @@ Positions and orientations go through `warp_poses`; the opening sequence (root t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,8 +25,10 @@ from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
 from ttviz.registration import (
     EXECUTION,
+    AveragedWarp,
     Registration,
     RegistrationSettings,
+    Warp,
     fit_from_correspondence,
     known_registration,
     order_from_nodes,
@@ -86,19 +89,30 @@ def register(
     return tps_rpm_bij(source.cloud, test_cloud, settings=settings, workers=workers)
 
 
-def transfer(
+@dataclass(frozen=True)
+class _Fit:
+    """One cloud's warp for `transfer`: the warp, the entry whose trajectory it moves, the registration's cost and
+    bending energies, and the row-normalised correspondence root -> cloud (warp_root only)."""
+
+    warp: Warp
+    source: LibraryEntry
+    reg_cost: float
+    bending_f: float
+    bending_g: float
+    corr_to_root: np.ndarray | None
+
+
+def _fit(
     library: Library,
     chosen: LibraryEntry,
     test_cloud: np.ndarray,
     *,
     mode: TransferMode,
-    settings: RegistrationSettings = EXECUTION,
-    registration: RegistrationMethod = "tps_rpm",
-    workers: int = 1,
-    test_nodes: np.ndarray | None = None,
-) -> Transfer:
-    """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method,
-    run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known")."""
+    settings: RegistrationSettings,
+    registration: RegistrationMethod,
+    workers: int,
+    test_nodes: np.ndarray | None,
+) -> _Fit:
     if mode == "warp_root" and not chosen.is_original:
         if chosen.corr_to_root is None:
             raise InvalidInputError(
@@ -116,23 +130,45 @@ def transfer(
         warp = fit_from_correspondence(
             root.cloud, test_cloud, composed, bend_coef=settings.bend_final, rot_coef=settings.rot_coef
         )
-        corr = normalise_rows(composed)
-        return Transfer(
-            warp_trajectory(warp, root.trajectory),
-            root.id,
-            float(reg.cost),
-            float(warp.bending_energy()),
-            float(reg.g.bending_energy()),
-            corr,
-        )
+        return _Fit(
+            warp, root, float(reg.cost), float(warp.bending_energy()), float(reg.g.bending_energy()),
+            normalise_rows(composed),
+        )  # fmt: skip
     source = library.get(chosen.root) if mode == "selection_only" else chosen
     reg = register(source, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes)
     corr = normalise_rows(reg.corr) if mode == "warp_root" else None
+    return _Fit(reg.f, source, float(reg.cost), float(reg.f.bending_energy()), float(reg.g.bending_energy()), corr)
+
+
+def transfer(
+    library: Library,
+    chosen: LibraryEntry,
+    test_cloud: np.ndarray,
+    *,
+    mode: TransferMode,
+    settings: RegistrationSettings = EXECUTION,
+    registration: RegistrationMethod = "tps_rpm",
+    workers: int = 1,
+    test_nodes: np.ndarray | None = None,
+    grid_clouds: Sequence[np.ndarray] = (),
+) -> Transfer:
+    """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method,
+    run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known").
+
+    grid_clouds: the same observation downsampled on other voxel-grid offsets (`RopeWorld.observe_grids`, after
+    `test_cloud`). The trajectory is then moved by the mean of the warps onto every one of them
+    (`AveragedWarp`): which cells the sensor's random sampling happens to fill, a partly filled cell counting as a
+    whole point, is evened out (method §10). reg_cost and the bending energies are then the means over the
+    grids; corr_to_root stays that of `test_cloud`, the cloud a grown library keeps."""
+    options = dict(mode=mode, settings=settings, registration=registration, workers=workers, test_nodes=test_nodes)
+    fits = [_fit(library, chosen, cloud, **options) for cloud in (test_cloud, *grid_clouds)]  # type: ignore[arg-type]
+    first = fits[0]
+    warp = first.warp if len(fits) == 1 else AveragedWarp(tuple(f.warp for f in fits))
     return Transfer(
-        warp_trajectory(reg.f, source.trajectory),
-        source.id,
-        float(reg.cost),
-        float(reg.f.bending_energy()),
-        float(reg.g.bending_energy()),
-        corr,
+        warp_trajectory(warp, first.source.trajectory),
+        first.source.id,
+        float(np.mean([f.reg_cost for f in fits])),
+        float(np.mean([f.bending_f for f in fits])),
+        float(np.mean([f.bending_g for f in fits])),
+        first.corr_to_root,
     )

@@ -13,11 +13,12 @@ from ttviz.registration.rope import (
 from ttviz.registration.rpm import IterationInfo, Registration, RegistrationTrace, tps_rpm_bij
 from ttviz.registration.settings import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.registration.tps import ThinPlateSpline, fit_from_correspondence, fit_tps
-from ttviz.registration.transfer import ComposedWarp, Warp, compose, warp_poses
+from ttviz.registration.transfer import AveragedWarp, ComposedWarp, Warp, compose, warp_poses
 
 __all__ = [
     "EXECUTION",
     "SELECTION",
+    "AveragedWarp",
     "ComposedWarp",
     "IterationInfo",
     "PreparedLibrary",

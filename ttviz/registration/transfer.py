@@ -35,6 +35,25 @@ class ComposedWarp:
         return self.second.jacobian(self.first.transform(pts)) @ self.first.jacobian(pts)
 
 
+@dataclass(frozen=True)
+class AveragedWarp:
+    """x -> mean_k warps[k](x); its Jacobian is the mean of theirs (the exact derivative of the mean)."""
+
+    warps: tuple[Warp, ...]
+
+    def __post_init__(self) -> None:
+        if not self.warps:
+            raise InvalidInputError("warps: expected at least one warp to average")
+        for k, w in enumerate(self.warps):
+            _check_warp(f"warps[{k}]", w)
+
+    def transform(self, points: np.ndarray) -> np.ndarray:
+        return np.mean([w.transform(points) for w in self.warps], axis=0)
+
+    def jacobian(self, points: np.ndarray) -> np.ndarray:
+        return np.mean([w.jacobian(points) for w in self.warps], axis=0)
+
+
 def _check_warp(name: str, warp: object) -> Warp:
     if not isinstance(warp, Warp):
         raise InvalidInputError(f"{name}: expected a warp with .transform and .jacobian, got {type(warp).__name__}")

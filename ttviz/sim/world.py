@@ -573,6 +573,16 @@ class RopeWorld:
         "surface": points sampled on the rope's capsules plus Gaussian noise. "depth": the overhead depth camera's
         rope pixels (segmentation), depth noise added, back-projected. Deterministic given rng.
         """
+        return self.observe_grids(rng, 1, mode=mode)[0]
+
+    def observe_grids(
+        self, rng: np.random.Generator, grids: int, *, mode: _observe.Mode = "surface"
+    ) -> tuple[np.ndarray, ...]:
+        """One observation downsampled on grids x grids voxel grids offset in x and y by voxel / grids steps:
+        grids² (M_k, 3) clouds of the same sensed points, the unshifted grid's first (that is `observe`'s cloud,
+        bit for bit, with the same draws from rng)."""
+        if isinstance(grids, bool) or not isinstance(grids, int) or grids < 1:
+            raise InvalidInputError(f"grids: expected an integer >= 1, got {grids!r}")
         if not isinstance(rng, np.random.Generator):
             raise InvalidInputError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
         c = self.config
@@ -588,7 +598,9 @@ class RopeWorld:
             points = self._renderer.rope_points(self.data, rng, noise=c.depth_noise)
         else:
             raise InvalidInputError(f'mode: expected "surface" or "depth", got {mode!r}')
-        return _observe.voxel_downsample(points, c.voxel_size, c.max_points)
+        step = c.voxel_size / grids
+        offsets = [(a * step, b * step, 0.0) for a in range(grids) for b in range(grids)]
+        return tuple(_observe.voxel_downsample(points, c.voxel_size, c.max_points, origin=o) for o in offsets)
 
     def close(self) -> None:
         """Free the offscreen renderer (if one was created)."""
