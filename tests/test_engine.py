@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from ttviz import assets
 from ttviz.engine import work
 from ttviz.engine.library_growth import (
     count_choices,
@@ -20,7 +21,7 @@ from ttviz.engine.library_growth import (
     update_stats,
 )
 from ttviz.engine.policies import EntryStats, choose
-from ttviz.engine.presets import PRESETS, VARIANTS, Policy, Preset
+from ttviz.engine.presets import BASELINE, PRESETS, VARIANTS, Policy, Preset
 from ttviz.engine.records import (
     AttemptIdentity,
     AttemptRecord,
@@ -34,7 +35,7 @@ from ttviz.engine.rundir import ResultsWriter, RunDir, check_or_write_config, re
 from ttviz.engine.summary import outcome_stats, summarise, wilson
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.geometry import make_pose, rot_z
-from ttviz.library import Library, LibraryEntry
+from ttviz.library import Library, LibraryEntry, load_library
 from ttviz.sim.types import GraspEvent, SlipEvent
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
@@ -478,3 +479,29 @@ def test_transfer_variants_on_real_registration():
     with pytest.raises(InvalidInputError, match="corr_to_root"):
         transfer(Library((root, replace(child, corr_to_root=None))), replace(child, corr_to_root=None), z,
                  mode="warp_root")  # fmt: skip
+
+
+def test_allowed_restricts_the_candidates_unless_it_leaves_none():
+    costs = np.array([0.1, 0.2, 0.3, 0.4])
+    roots, rng = np.arange(4), np.random.default_rng(0)
+
+    def pick(allowed, *, is_original=None, roots=roots):
+        originals = np.ones(4, dtype=bool) if is_original is None else is_original
+        return choose(costs, roots=roots, is_original=originals, policy=BASELINE, rng=rng, allowed=allowed).index
+
+    assert pick(None) == 0 and pick(np.array([False, False, True, True])) == 2
+    assert pick(np.zeros(4, dtype=bool)) == 0  # nothing allowed: every entry competes
+    half = np.array([True, True, False, False])
+    # Allowed only outside the originals (the baseline's candidates): the originals compete.
+    assert pick(~half, is_original=half, roots=np.array([0, 1, 0, 1])) == 0
+    with pytest.raises(InvalidInputError, match=r"allowed: expected a \(4,\) bool array"):
+        pick(np.ones(3, dtype=bool))
+
+
+def test_cloud_stage_reads_the_library_states():
+    from ttviz.engine.attempt import cloud_stage
+    from ttviz.sim import RopeConfig
+
+    library = load_library(assets.default_library())
+    read = [(e.step, cloud_stage(e.cloud, RopeConfig())) for e in library.entries[:12]]
+    assert read == [(k % 3, ("straight", "loop", None)[k % 3]) for k in range(12)]  # a knot's tangle: no rope fits

@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -27,6 +28,7 @@ from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
+from ttviz.scan.rope_fit import fit_rope
 
 
 def attempt_generators(seed: Sequence[int]) -> tuple[np.random.Generator, np.random.Generator]:
@@ -42,6 +44,19 @@ def library_table(library: Library) -> tuple[list[np.ndarray], np.ndarray, np.nd
     roots = np.array([index[e.root] for e in library.entries], dtype=np.int64)
     is_original = np.array([e.is_original for e in library.entries], dtype=bool)
     return clouds, roots, is_original
+
+
+def cloud_stage(cloud: np.ndarray, config: Any) -> RopeStage | None:
+    """The `rope_stage` of a rope fitted along the (M, 3) cloud (`ttviz.scan.rope_fit`; config: the world's
+    RopeConfig), or None when no single rope fits it (a tight knot's tangle, a gap)."""
+    try:
+        fit = fit_rope(
+            cloud, n_vertices=config.n_vertices, length=config.length, radius=config.radius,
+            table_height=config.table_height, spacing=config.voxel_size,
+        )  # fmt: skip
+    except InvalidInputError:
+        return None
+    return rope_stage(fit.nodes)
 
 
 def entry_stages(library: Library) -> list[RopeStage]:
@@ -100,7 +115,11 @@ def run_attempt(
         cloud, *grid_clouds = world.observe_grids(obs_rng, policy.grids)
         t_observed = time.perf_counter()
         costs = np.asarray(registration_costs(clouds, cloud, selection, workers=registration_threads), dtype=np.float64)
-        choice = choose(costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats)
+        read = cloud_stage(cloud, world.config) if policy.stages else None
+        allowed = None if read is None else np.array([st == read for st in stages])
+        choice = choose(
+            costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats, allowed=allowed
+        )
         chosen = library.entries[choice.index]
         t1 = time.perf_counter()
         tr = transfer(

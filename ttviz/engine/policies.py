@@ -60,11 +60,13 @@ def choose(
     policy: Policy,
     rng: np.random.Generator,
     stats: EntryStats | None = None,
+    allowed: np.ndarray | None = None,
 ) -> Choice:
     """Pick the entry to transfer from.
 
     costs (L,): registration cost per entry (NaN counts as +inf). roots (L,) int: index of each entry's root.
-    is_original (L,) bool. stats: needed for explore="ucb" (None means no experience yet).
+    is_original (L,) bool. stats: needed for explore="ucb" (None means no experience yet). allowed (L,) bool:
+    restricts the candidates further (the stage-aware extension); ignored where it would leave none.
     """
     costs = np.asarray(costs, dtype=np.float64)
     roots = np.asarray(roots)
@@ -79,6 +81,12 @@ def choose(
         raise InvalidInputError("roots: every entry's root must index an original entry")
     costs = np.where(np.isnan(costs), np.inf, costs)
     mask = is_original if policy.originals_only else np.ones(n, dtype=bool)
+    if allowed is not None:
+        allowed = np.asarray(allowed, dtype=bool)
+        if allowed.shape != (n,):
+            raise InvalidInputError(f"allowed: expected a ({n},) bool array, got shape {allowed.shape}")
+        if np.any(mask & allowed):
+            mask = mask & allowed
     reps, witnesses, group_costs = _candidate_groups(costs, roots, mask, policy)
     order = np.argsort(group_costs, kind="stable")  # ties: lowest entry index first (groups are index-sorted)
     if policy.explore == "greedy" or len(order) == 1:

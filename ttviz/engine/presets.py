@@ -18,7 +18,7 @@ SelectionRule = Literal["nn", "eq2"]
 TransferMode = Literal["iterated", "warp_root", "selection_only"]
 RegistrationMethod = Literal["tps_rpm", "rope", "known"]
 Exploration = Literal["greedy", "softmax", "ucb"]
-VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope", "known"]
+VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope", "known", "stage"]
 PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
 VARIANT_NAMES: tuple[VariantName, ...] = (
@@ -30,6 +30,7 @@ VARIANT_NAMES: tuple[VariantName, ...] = (
     "ucb",
     "rope",
     "known",
+    "stage",
 )
 
 
@@ -49,7 +50,9 @@ class Policy:
     entry's rope nodes giving its order) or "known" (`known_registration`: the true correspondences from the
     simulated test rope's nodes; an oracle for benchmarks, the paper's Fig. 4(c) in attempts). grids: the
     execution warp is the mean of the warps onto the observation downsampled on grids x grids offset voxel grids
-    (1: one grid, as the paper; method §10).
+    (1: one grid, as the paper; method §10). stages: an extension beyond the paper; candidates are the entries
+    whose state has the rope stage (`rope_stage`) read off the observed cloud (`cloud_stage`: a rope fitted along
+    it), all of them when no rope fits or no entry has that stage.
     """
 
     selection: SelectionRule = "nn"
@@ -62,6 +65,7 @@ class Policy:
     originals_only: bool = False
     registration: RegistrationMethod = "tps_rpm"
     grids: int = 1
+    stages: bool = False
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -93,6 +97,7 @@ VARIANTS: dict[VariantName, Policy] = {
     "ucb": Policy(transfer="iterated", explore="ucb"),
     "rope": Policy(transfer="iterated", registration="rope"),
     "known": Policy(transfer="iterated", registration="known"),
+    "stage": Policy(transfer="iterated", stages=True),
 }
 BASELINE = Policy(originals_only=True)
 

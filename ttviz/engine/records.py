@@ -293,13 +293,16 @@ class AttemptIdentity:
         )
 
 
+_POLICY_FIELDS_ADDED = ("grids", "stages")
+
+
 def _policy(r: Fields) -> Policy:
     """The `Policy` stored in field 'policy': its fields, each of its type (string choices among their values)."""
     p = r.sub("policy")
     values: dict[str, Any] = {}
     for f, hint in get_type_hints(Policy).items():
-        if f == "grids" and f not in p.obj:
-            continue  # records from before the field ran on one grid, its default
+        if f in _POLICY_FIELDS_ADDED and f not in p.obj:
+            continue  # a record from before the field ran with its default
         choices = get_args(hint)
         if choices and all(isinstance(c, str) for c in choices):
             values[f] = p.choice(f, choices)
