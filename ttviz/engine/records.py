@@ -293,7 +293,8 @@ class AttemptIdentity:
         )
 
 
-_POLICY_FIELDS_ADDED = ("grids", "stages")
+# Policy fields newer than some records, with the value those records ran with.
+_POLICY_FIELDS_ADDED: dict[str, Any] = {"grids": 1, "stages": False}
 
 
 def _policy(r: Fields) -> Policy:
@@ -302,7 +303,8 @@ def _policy(r: Fields) -> Policy:
     values: dict[str, Any] = {}
     for f, hint in get_type_hints(Policy).items():
         if f in _POLICY_FIELDS_ADDED and f not in p.obj:
-            continue  # a record from before the field ran with its default
+            values[f] = _POLICY_FIELDS_ADDED[f]  # a record from before the field: what it ran with
+            continue
         choices = get_args(hint)
         if choices and all(isinstance(c, str) for c in choices):
             values[f] = p.choice(f, choices)
