@@ -19,3 +19,11 @@ class MissingDependencyError(TtvizError, ImportError):
 
 class SimulationError(TtvizError):
     """The simulator was driven outside what it supports (not a physics fault: those are results)."""
+
+
+class OutputError(TtvizError):
+    """An output cannot be written (disk full, read-only or unwritable directory). The message names the path."""
+
+
+class IncompleteRunError(TtvizError):
+    """A run ended with work units skipped after their retries; the message names them. Re-running resumes them."""

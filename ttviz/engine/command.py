@@ -69,6 +69,7 @@ def main(config: RunConfig) -> int:
         address=config.address,
         progress=config.progress,
         cache_mb=config.cache_mb,
+        unit_retries=config.unit_retries,
     )
     base = summary["baseline"]
     print(f"baseline: {_pct(base['rate'])} [{_pct(base['ci95'][0])}, {_pct(base['ci95'][1])}] (n={base['n']})")

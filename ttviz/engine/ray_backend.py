@@ -1,30 +1,30 @@
 """Ray backend: work units as Ray tasks on a local Ray instance or a cluster; the driver alone writes files.
 
 Each unit runs as a streaming Ray generator task that yields its attempt records as they finish, so the driver
-receives them exactly as from the local pool. A unit lost to a dead worker (killed, out of memory, node gone) is
-re-executed by Ray up to `max_retries` times; Ray replays it from its start and drops the records the driver has
-already received (attempts are deterministic, so the replay is identical; the runner also ignores re-sent keys).
-An exception raised by the work itself is not retried: it comes back as an ("error", ...) message. Task sets and
-snapshot libraries travel through Ray's object store, so worker nodes need ttviz installed but no access to the
-driver's files. Ray is imported lazily: it is the optional `ttviz[ray]` extra.
+receives them exactly as from the local pool. A unit whose worker died (killed, out of memory, node gone) or whose
+work raised an exception other than a `TtvizError` is re-executed by Ray itself, up to `max_retries` times (the
+run's --unit-retries): a crash comes back wrapped in `UnitCrash`, the one exception retried (`retry_exceptions`).
+Ray replays a unit from its start and drops the records the driver has already received (attempts are
+deterministic, so the replay is identical; the runner also ignores re-sent keys). A `TtvizError` is not retried,
+and a unit whose retries ran out comes back as a ("failed", ...) message. Task sets and snapshot libraries travel
+through Ray's object store, so worker nodes need ttviz installed but no access to the driver's files. Ray is
+imported lazily: it is the optional `ttviz[ray]` extra.
 """
 
 from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
-from ttviz.engine.backend import _SINGLE_THREAD_ENV, Message
+from ttviz.engine.backend import _SINGLE_THREAD_ENV, Execute, Message, Task, crash_cause
 from ttviz.engine.records import AttemptRecord
-from ttviz.engine.work import EvalTask, TrainTask, cache_inputs, execute_task
-from ttviz.errors import InvalidInputError, MissingDependencyError
+from ttviz.engine.work import EvalTask, cache_inputs, execute_task
+from ttviz.errors import InvalidInputError, MissingDependencyError, TtvizError
 from ttviz.library import Library, load_library
 from ttviz.tasks import TaskSet, load_tasks
 
-Task = TrainTask | EvalTask
-Execute = Callable[[Task], Iterable[AttemptRecord]]
 INSTALL_HINT = "pip install 'ttviz[ray]'"
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")  # Ray colours its remote tracebacks
 
@@ -38,6 +38,10 @@ def import_ray() -> Any:
     return ray
 
 
+class UnitCrash(Exception):
+    """An exception of the work other than a `TtvizError`, as one line (`crash_cause`): Ray retries these."""
+
+
 def _run_unit(execute: Execute, task: Task, tasks: TaskSet, library: Library | None) -> Iterator[AttemptRecord]:
     """Worker side (one Ray task): seed this process's caches with the shipped inputs, then run the unit.
 
@@ -47,7 +51,25 @@ def _run_unit(execute: Execute, task: Task, tasks: TaskSet, library: Library | N
         tasks={task.tasks_file: tasks},
         libraries={task.library_path: library} if isinstance(task, EvalTask) and library is not None else {},
     )
-    yield from execute(task)
+    try:
+        yield from execute(task)
+    except TtvizError:
+        raise
+    except Exception as exc:
+        raise UnitCrash(crash_cause(exc)) from exc
+
+
+def _failure(exc: Exception, retries: int) -> str:
+    """One line for a unit Ray gave up on: the work's own error, or Ray's (worker or node died) after its retries."""
+    cause = getattr(exc, "cause", None)  # RayTaskError carries the exception the work raised
+    if isinstance(cause, TtvizError):
+        return " ".join(f"{type(cause).__name__}: {cause}".split())
+    if isinstance(cause, UnitCrash):
+        text = str(cause)
+    else:
+        lines = [line for line in _ANSI.sub("", str(exc)).splitlines() if line.strip()]
+        text = f"{type(exc).__name__}: {lines[0].strip() if lines else ''}"
+    return f"{text} (after {retries} Ray retries)"
 
 
 class RayBackend:
@@ -56,11 +78,12 @@ class RayBackend:
     address None starts a local Ray instance with `workers` CPUs (no dashboard); "auto" or "HOST:PORT" joins a
     running cluster and uses all its CPUs (`workers` is then ignored). If Ray is already initialised in this process
     (a caller's own `ray.init`) that connection is used and left open on close. `execute` runs one unit on the
-    worker (default: the engine's `execute_task`); `max_retries`: re-executions of a unit whose worker died.
+    worker (default: the engine's `execute_task`); `max_retries`: re-executions of a unit whose worker died or
+    whose work crashed.
     """
 
     def __init__(
-        self, *, workers: int, address: str | None = None, max_retries: int = 3, execute: Execute = execute_task
+        self, *, workers: int, address: str | None = None, max_retries: int = 2, execute: Execute = execute_task
     ) -> None:
         if workers < 1:
             raise InvalidInputError(f"workers: expected >= 1, got {workers}")
@@ -83,11 +106,12 @@ class RayBackend:
         self._remote = ray.remote(
             num_cpus=1,
             max_retries=max_retries,
-            retry_exceptions=False,
+            retry_exceptions=[UnitCrash],
             # One BLAS thread, as in the local pool: sums then do not depend on the machine's thread count.
             runtime_env={"env_vars": dict.fromkeys(_SINGLE_THREAD_ENV, "1")},
         )(_run_unit)
         self._execute = execute
+        self._max_retries = max_retries
         self._streams: dict[Any, str] = {}  # ObjectRefGenerator -> task id
         self._inputs: dict[str, Any] = {}  # file path -> object ref of its loaded content, while a unit uses it
         self._users: dict[str, set[str]] = {}  # file path -> ids of the outstanding units using it
@@ -133,8 +157,8 @@ class RayBackend:
             return ("done", self._finished(stream), None)
         try:
             return ("record", self._streams[stream], self._ray.get(ref))
-        except Exception as exc:  # the work raised (RayTaskError carries the remote traceback) or retries ran out
-            return ("error", self._finished(stream), _ANSI.sub("", f"{type(exc).__name__}: {exc}"))
+        except Exception as exc:  # a TtvizError of the work, or Ray's retries ran out
+            return ("failed", self._finished(stream), _failure(exc, self._max_retries))
 
     def close(self) -> None:
         if self._owns:

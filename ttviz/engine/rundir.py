@@ -14,6 +14,8 @@ interrupted write and is dropped on resume; any other unreadable line is an erro
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -231,18 +233,26 @@ def read_record(run: RunDir, key: str) -> AttemptRecord:
 
 
 class ResultsWriter:
-    """Appends one line per attempt with a single write() + fsync."""
+    """Appends one line per attempt with a single write() + fsync; a line that cannot be written whole (disk full,
+    read-only) is cut off again, and the OSError names the file."""
 
     def __init__(self, run: RunDir) -> None:
         run.root.mkdir(parents=True, exist_ok=True)
+        self._path = run.results
         self._fd = os.open(run.results, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
 
     def append(self, line: str) -> None:
         data = (line + "\n").encode()
-        written = os.write(self._fd, data)
-        if written != len(data):
-            raise OSError(f"short write to results.jsonl ({written} of {len(data)} bytes)")
-        os.fsync(self._fd)
+        size = os.fstat(self._fd).st_size
+        try:
+            written = os.write(self._fd, data)
+            if written != len(data):
+                raise OSError(errno.ENOSPC, f"short write ({written} of {len(data)} bytes)")
+            os.fsync(self._fd)
+        except OSError as exc:
+            with contextlib.suppress(OSError):  # where truncating fails too, resume drops the unterminated line
+                os.ftruncate(self._fd, size)
+            raise OSError(exc.errno, exc.strerror or str(exc), str(self._path)) from exc
 
     def close(self) -> None:
         os.close(self._fd)

@@ -4,9 +4,12 @@ The driver owns every file of the run directory (see `ttviz.engine.rundir`); wor
 (variant, set) the driver mirrors the growing library from the records it receives, writes each successful
 attempt's delta before its results line, freezes snapshots as their attempt counts are reached and then queues
 their evaluation. On start it reads what is already done and submits only the rest, so re-running the same
-command after a kill resumes. When everything is done it sorts results.jsonl by key (identical content for equal
-seeds whatever --workers is; wall-clock timings live in each line's "timing" field) and writes summary.json and
-fig3.png.
+command after a kill resumes. A unit whose worker died is re-run from its first unrecorded attempt, at most
+`unit_retries` times; one that keeps failing is skipped with one line, the rest of the run goes on, and the run ends
+with an `IncompleteRunError` naming what is missing (a re-run resumes it). When everything is done it sorts
+results.jsonl by key (identical content for equal seeds whatever --workers is; wall-clock timings live in each
+line's "timing" field) and writes summary.json and fig3.png. A run directory that cannot be written (disk full,
+read-only) stops the run with one `OutputError` line; what was written stays consistent, so a re-run resumes.
 
 One module on purpose (≈ 450 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
 one state machine over one run directory; the command line around it is `ttviz.engine.command`.
@@ -14,12 +17,13 @@ one state machine over one run directory; the command line around it is `ttviz.e
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import signal
 import sys
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -29,6 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ttviz.assets import task_file
+from ttviz.engine.backend import Execute
 from ttviz.engine.context import training_library
 from ttviz.engine.fig3 import plot_fig3
 from ttviz.engine.library_growth import (
@@ -53,8 +58,8 @@ from ttviz.engine.rundir import (
     write_text_atomic,
 )
 from ttviz.engine.summary import summarise
-from ttviz.engine.work import EvalTask, RunSpec, TrainTask
-from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.engine.work import EvalTask, RunSpec, TrainTask, execute_task
+from ttviz.errors import FileFormatError, IncompleteRunError, InvalidInputError, OutputError
 from ttviz.library import Library, LibraryEntry, load_library, save_library
 from ttviz.tasks import load_tasks
 
@@ -145,9 +150,11 @@ class _Driver:
         backend: Any,
         progress: bool,
         cache_mb: int = 384,
+        unit_retries: int = 2,
         on_record: Callable[[int], None] | None = None,
     ) -> None:
         self.preset, self.seed, self.backend, self.on_record = preset, seed, backend, on_record
+        self.unit_retries = unit_retries
         self.run = RunDir(Path(out))
         self.library_path = Path(library_path)
         self.originals = load_library(self.library_path)
@@ -168,9 +175,10 @@ class _Driver:
                     f"--burn-in/--snapshots: preset {preset.name!r} needs {preset.n_train} training states "
                     f"({preset.n_burn_in} burn-in + {preset.n_boot}), {f} has {n}"
                 )
-        check_or_write_config(self.run, self._config_json(), flags=CONFIG_FLAGS)
-        inputs = {"library": str(self.library_path.resolve()), "tasks_dir": str(Path(tasks_dir).resolve())}
-        write_text_atomic(self.run.root / INPUTS, json.dumps(inputs, indent=1) + "\n")
+        with run_directory_errors(self.run.root):
+            check_or_write_config(self.run, self._config_json(), flags=CONFIG_FLAGS)
+            inputs = {"library": str(self.library_path.resolve()), "tasks_dir": str(Path(tasks_dir).resolve())}
+            write_text_atomic(self.run.root / INPUTS, json.dumps(inputs, indent=1) + "\n")
         self.spec = RunSpec(
             seed,
             preset.max_steps,
@@ -185,7 +193,10 @@ class _Driver:
         self.unit_done: Counter[str] = Counter()  # attempts done per unit id (`_unit_id`)
         self.units: dict[tuple[str, int], _Unit] = {}
         self.rates: dict[str, _Rate] = {}
-        self.outstanding: set[str] = set()
+        # Submitted units by task id, with what a re-run needs: a training unit's state, an evaluation chunk's task.
+        self.outstanding: dict[str, _Unit | EvalTask] = {}
+        self.reruns: Counter[str] = Counter()  # re-runs per task id
+        self.skipped: dict[str, str] = {}  # task id -> why it was given up
         self.writer: ResultsWriter | None = None
         self.recorder: Any = None
         self.bar: Any = None
@@ -266,34 +277,35 @@ class _Driver:
         for c in range(0, len(missing), self.preset.eval_chunk):
             chunk = tuple(missing[c : c + self.preset.eval_chunk])
             task_id = f"{eval_key(variant, set_index, snapshot, chunk[0])}+{len(chunk)}"
-            self.outstanding.add(task_id)
-            self.backend.submit(
-                EvalTask(
-                    task_id, variant, set_index, snapshot, chunk, str(library_path), str(self.eval_file), self.eval_spec
-                )
+            task = EvalTask(
+                task_id, variant, set_index, snapshot, chunk, str(library_path), str(self.eval_file), self.eval_spec
             )
+            self.outstanding[task_id] = task
+            self.backend.submit(task)
+
+    def _train_task(self, unit: _Unit) -> TrainTask:
+        """The unit's remaining attempts. A resumed or re-run unit's library is rebuilt from its deltas; a fresh one
+        shares the originals."""
+        library = self._library(unit, unit.done) if unit.successes else self.originals
+        unit.lineage.add(library.entries[len(self.originals) :])
+        return TrainTask(
+            f"train/{unit.variant}/set{unit.set_index:02d}",
+            unit.variant,
+            unit.set_index,
+            unit.done,
+            self.preset.n_train,
+            library,
+            unit.stats,
+            str(self.train_files[unit.set_index]),
+            self.spec,
+        )
 
     def _submit_all(self) -> None:
-        for (variant, s), unit in self.units.items():
+        for unit in self.units.values():
             if unit.done < self.preset.n_train:
-                task_id = f"train/{variant}/set{s:02d}"
-                self.outstanding.add(task_id)
-                # A resumed unit's library is rebuilt from its deltas; a fresh one shares the originals.
-                library = self._library(unit, unit.done) if unit.successes else self.originals
-                unit.lineage.add(library.entries[len(self.originals) :])
-                self.backend.submit(
-                    TrainTask(
-                        task_id,
-                        variant,
-                        s,
-                        unit.done,
-                        self.preset.n_train,
-                        library,
-                        unit.stats,
-                        str(self.train_files[s]),
-                        self.spec,
-                    )
-                )
+                task = self._train_task(unit)
+                self.outstanding[task.task_id] = unit
+                self.backend.submit(task)
         self._submit_eval("baseline", None, None, self.library_path)
         for (variant, s), _unit in self.units.items():
             for snap in self.preset.snapshots:
@@ -362,6 +374,34 @@ class _Driver:
         if self.on_record is not None:
             self.on_record(len(self.done))
 
+    def _unrecorded(self, task_id: str) -> int:
+        """Attempts of an outstanding unit not recorded yet."""
+        unit = self.outstanding[task_id]
+        if isinstance(unit, _Unit):
+            return self.preset.n_train - unit.done
+        return sum(eval_key(unit.variant, unit.set_index, unit.snapshot, i) not in self.done for i in unit.indices)
+
+    def _lost(self, task_id: str, cause: str) -> None:
+        """A unit stopped early: run it again from its first unrecorded attempt, or give it up."""
+        if self._unrecorded(task_id) == 0:  # its worker died after the last record
+            del self.outstanding[task_id]
+        elif self.reruns[task_id] >= self.unit_retries:
+            self._skip(task_id, f"{cause} (after {self.reruns[task_id]} re-runs)")
+        else:
+            self.reruns[task_id] += 1
+            unit = self.outstanding[task_id]
+            if isinstance(unit, _Unit):
+                self.backend.submit(self._train_task(unit))
+            else:
+                key = partial(eval_key, unit.variant, unit.set_index, unit.snapshot)
+                self.backend.submit(replace(unit, indices=tuple(i for i in unit.indices if key(i) not in self.done)))
+
+    def _skip(self, task_id: str, cause: str) -> None:
+        n = self._unrecorded(task_id)
+        self.bar.write(f"ttviz: skipped work unit {task_id} ({n} attempts not run): {cause}", file=sys.stderr)
+        self.skipped[task_id] = cause
+        del self.outstanding[task_id]
+
     @staticmethod
     def _pct(rate: _Rate) -> str:
         return f"{rate.successes}/{rate.n}" if rate.n else "-"
@@ -388,9 +428,11 @@ class _Driver:
                 if kind == "record":
                     self._accept(body)
                 elif kind == "done":
-                    self.outstanding.discard(task_id)
+                    del self.outstanding[task_id]
+                elif kind == "lost":
+                    self._lost(task_id, body)
                 else:
-                    raise RuntimeError(f"work unit {task_id} failed in a worker:\n{body}")
+                    self._skip(task_id, body)
         finally:
             self.writer.close()
             self.recorder.close()  # the unit recordings' footers
@@ -399,21 +441,37 @@ class _Driver:
     def finish(self) -> dict[str, Any]:
         rewrite_sorted(self.run)
         summary = summarise(list(iter_results(self.run)), self.preset, seed=self.seed)
+        if self.skipped:
+            summary["skipped_units"] = self.skipped
         write_text_atomic(self.run.root / "summary.json", json.dumps(summary, indent=1, sort_keys=True) + "\n")
         plot_fig3(summary, self.run.root / "fig3.png")
         return summary
 
 
-def _make_backend(kind: str, workers: int, address: str | None) -> Any:
+def _make_backend(kind: str, workers: int, address: str | None, unit_retries: int, execute: Execute) -> Any:
     if kind == "local":
         from ttviz.engine.backend import LocalBackend
 
-        return LocalBackend(workers)
+        return LocalBackend(workers, execute=execute)
     if kind == "ray":
         from ttviz.engine.ray_backend import RayBackend
 
-        return RayBackend(workers=workers, address=address)
+        return RayBackend(workers=workers, address=address, max_retries=unit_retries, execute=execute)
     raise InvalidInputError(f"backend: expected 'local' or 'ray', got {kind!r}")
+
+
+@contextlib.contextmanager
+def run_directory_errors(root: Path) -> Iterator[None]:
+    """An OSError while the driver reads and writes its run directory (disk full, read-only, permissions) as one
+    `OutputError` line. Every file there is written atomically or appended whole, so nothing is left half-written."""
+    try:
+        yield
+    except OSError as exc:
+        where = exc.filename or root
+        raise OutputError(
+            f"out: cannot write the run directory {root} ({where}: {exc.strerror or exc}); make room or fix its "
+            "permissions and re-run the same command to resume"
+        ) from exc
 
 
 def run_experiment(
@@ -428,14 +486,23 @@ def run_experiment(
     address: str | None = None,
     progress: bool = True,
     cache_mb: int = 384,
+    unit_retries: int = 2,
     on_record: Callable[[int], None] | None = None,
+    execute: Execute = execute_task,
 ) -> dict[str, Any]:
-    """Run (or resume) `preset` into `out`; returns the summary. on_record(attempts done) after each new record."""
+    """Run (or resume) `preset` into `out`; returns the summary. on_record(attempts done) after each new record.
+
+    unit_retries: re-runs of a unit whose worker died or crashed (local: from its first unrecorded attempt; Ray: its
+    own task retries) before it is skipped; if any was skipped, the summary is written and `IncompleteRunError`
+    raised. execute: runs one unit in a worker (default `execute_task`; tests and `ttviz bench faults` wrap it).
+    """
     if workers < 1:
         raise InvalidInputError(f"workers: expected >= 1, got {workers}")
     if cache_mb < 1:
         raise InvalidInputError(f"cache_mb: expected >= 1, got {cache_mb}")
-    back = _make_backend(backend, workers, address)
+    if unit_retries < 0:
+        raise InvalidInputError(f"unit_retries: expected >= 0, got {unit_retries}")
+    back = _make_backend(backend, workers, address, unit_retries, execute)
     previous = signal.getsignal(signal.SIGTERM)
     # SIGTERM unwinds like Ctrl-C so the pool's workers are stopped; what was written stays consistent anyway.
     signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -449,13 +516,23 @@ def run_experiment(
             backend=back,
             progress=progress,
             cache_mb=cache_mb,
+            unit_retries=unit_retries,
             on_record=on_record,
         )
-        driver.execute()
+        with run_directory_errors(driver.run.root):
+            driver.execute()
     finally:
         back.close()
         signal.signal(signal.SIGTERM, previous)
-    return driver.finish()
+    with run_directory_errors(driver.run.root):
+        summary = driver.finish()
+    if driver.skipped:
+        units = "; ".join(f"{task_id}: {cause}" for task_id, cause in driver.skipped.items())
+        raise IncompleteRunError(
+            f"{summary['n_missing']} of {preset.n_attempts()} attempts not run, {len(driver.skipped)} work unit(s) "
+            f"skipped ({units}); re-run the same command to resume them"
+        )
+    return summary
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:

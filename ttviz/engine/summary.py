@@ -68,7 +68,7 @@ def outcome_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def summarise(records: list[dict[str, Any]], preset: Preset, *, seed: int) -> dict[str, Any]:
-    """Summary of a complete run's records (JSON form)."""
+    """Summary of a run's records (JSON form); a run with skipped units counts their attempts in n_missing."""
     evals: dict[tuple[str, int | None, int | None], list[dict[str, Any]]] = {}
     train: dict[tuple[str, int], list[dict[str, Any]]] = {}
     for r in records:
@@ -81,6 +81,7 @@ def summarise(records: list[dict[str, Any]], preset: Preset, *, seed: int) -> di
         "preset": preset.name,
         "seed": seed,
         "n_attempts": len(records),
+        "n_missing": preset.n_attempts() - len(records),  # attempts of skipped units (see IncompleteRunError)
         "baseline": outcome_stats(evals.get(("baseline", None, None), [])),
         "variants": {},
         "paper_fig3": PAPER_FIG3,
