@@ -1,12 +1,15 @@
-"""Ray backend (issue 9): same results as the local pool, dead workers' units retried, clear missing-extra error.
+"""Ray backend (issues 9, 33): same results as the local pool, units of killed or crashed workers retried by Ray,
+a TtvizError not retried and its unit skipped, clear missing-extra error.
 
-Every Ray instance here is local (2 CPUs, no dashboard) and shut down when its test ends.
+The runs join one two-node Ray cluster on this machine (`ray.cluster_utils.Cluster`: a head and a second node, 1 CPU
+each, no dashboard), shut down when the module's tests end.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,12 +23,12 @@ from ttviz.engine.presets import PRESETS
 from ttviz.engine.ray_backend import RayBackend
 from ttviz.engine.records import comparable
 from ttviz.engine.work import execute_task
-from ttviz.errors import InvalidInputError, MissingDependencyError
+from ttviz.errors import IncompleteRunError, InvalidInputError, MissingDependencyError, SimulationError
 
 SMOKE = PRESETS["smoke"]
 
 
-def _run(out: Path, **backend: Any) -> dict[str, Any]:
+def _run(out: Path, **options: Any) -> dict[str, Any]:
     return runner.run_experiment(
         SMOKE,
         out=out,
@@ -33,7 +36,7 @@ def _run(out: Path, **backend: Any) -> dict[str, Any]:
         library_path=assets.default_library(),
         tasks_dir=assets.default_tasks_dir(),
         progress=False,
-        **backend,
+        **options,
     )
 
 
@@ -51,25 +54,37 @@ def local_smoke(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def ray_instance() -> Iterator[Any]:
-    """One local Ray instance for this module's runs (a backend joins it and leaves it running)."""
+    """A two-node Ray cluster on this machine for this module's runs (a backend joins it and leaves it running)."""
     import ray
+    from ray.cluster_utils import Cluster
 
-    ray.init(num_cpus=2, include_dashboard=False)
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
     try:
+        cluster.add_node(num_cpus=1)
+        ray.init(address=cluster.address)
+        cluster.wait_for_nodes()
+        assert len(ray.nodes()) == 2
         yield ray
     finally:
         ray.shutdown()
+        cluster.shutdown()
 
 
-def _dies_once(marker: str) -> Any:
-    """A unit executor whose first training unit kills its own worker process after one record, once."""
+def _faults_once(marker_dir: str) -> Any:
+    """A unit executor whose training unit's worker is killed (SIGKILL) after one record and whose first baseline
+    chunk raises a ValueError (a crash of the work) before its attempt, each once."""
 
     def execute(task: Any) -> Iterator[Any]:
+        crash = Path(marker_dir, "crashed")
+        if task.task_id.startswith("eval/baseline/") and not crash.exists():
+            crash.touch()
+            raise ValueError("a crash in the work")
         for record in execute_task(task):
             yield record
-            if task.task_id.startswith("train/") and not os.path.exists(marker):
-                Path(marker).touch()
-                os._exit(1)  # a dead worker, as if killed or out of memory
+            killed = Path(marker_dir, "killed")
+            if task.task_id.startswith("train/") and not killed.exists():
+                killed.touch()
+                os.kill(os.getpid(), signal.SIGKILL)  # as the kernel's out-of-memory killer or a `kill -9` would
 
     return execute
 
@@ -101,43 +116,43 @@ def test_ray_results_equal_local(local_smoke: Path, tmp_path: Path, ray_instance
 
 
 @pytest.mark.slow
-def test_dead_worker_unit_is_retried(
-    local_smoke: Path, tmp_path: Path, ray_instance: Any, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    marker = tmp_path / "died"
-    monkeypatch.setattr(
-        runner,
-        "_make_backend",
-        lambda kind, workers, address: RayBackend(workers=workers, execute=_dies_once(str(marker))),
-    )
-    _run(tmp_path / "ray", backend="ray")
-    assert marker.exists()  # the training unit's worker died once, mid-unit; Ray re-ran the unit
+def test_killed_and_crashed_units_are_retried_by_ray(local_smoke: Path, tmp_path: Path, ray_instance: Any) -> None:
+    _run(tmp_path / "ray", backend="ray", execute=_faults_once(str(tmp_path)))
+    # The training unit's worker was killed mid-unit and a baseline chunk crashed; Ray re-ran both.
+    assert (tmp_path / "killed").exists() and (tmp_path / "crashed").exists()
     assert _results(tmp_path / "ray") == _results(local_smoke)
 
 
 def _raises(log_dir: str) -> Any:
-    """A unit executor that fails in the work itself, logging each start per unit."""
+    """A unit executor whose baseline chunks fail with a TtvizError, logging each start per unit."""
 
     def execute(task: Any) -> Iterator[Any]:
-        with open(os.path.join(log_dir, task.task_id.replace("/", "_")), "a") as fh:
-            fh.write("x")
-        raise ValueError(f"bad unit {task.task_id}")
-        yield
+        if task.task_id.startswith("eval/baseline/"):
+            with open(os.path.join(log_dir, task.task_id.replace("/", "_")), "a") as fh:
+                fh.write("x")
+            raise SimulationError(f"bad unit {task.task_id}")
+        yield from execute_task(task)
 
     return execute
 
 
 @pytest.mark.slow
-def test_errors_in_the_work_are_reported_not_retried(
-    tmp_path: Path, ray_instance: Any, monkeypatch: pytest.MonkeyPatch
+def test_ttviz_errors_are_not_retried_and_their_units_skipped(
+    local_smoke: Path, tmp_path: Path, ray_instance: Any, capsys: Any
 ) -> None:
     log = tmp_path / "starts"
     log.mkdir()
-    monkeypatch.setattr(
-        runner, "_make_backend", lambda kind, workers, address: RayBackend(workers=workers, execute=_raises(str(log)))
-    )
-    with pytest.raises(RuntimeError, match=r"(?s)failed in a worker:\nRayTaskError\(ValueError\).*bad unit") as info:
-        _run(tmp_path / "ray", backend="ray")
-    assert "\x1b[" not in str(info.value)
+    with pytest.raises(IncompleteRunError) as info:
+        _run(tmp_path / "ray", backend="ray", execute=_raises(str(log)))
+    message = str(info.value)
+    assert len(message.splitlines()) == 1 and "\x1b[" not in message
+    assert "2 of 8 attempts not run, 2 work unit(s) skipped" in message
+    assert "eval/baseline/e0000+1: SimulationError: bad unit eval/baseline/e0000+1" in message
+    skipped = [line for line in capsys.readouterr().err.splitlines() if line.startswith("ttviz: skipped")]
+    assert len(skipped) == 2 and "eval/baseline/e0001+1 (1 attempts not run): SimulationError" in skipped[1]
     starts = [p.read_text() for p in log.iterdir()]
-    assert starts and all(s == "x" for s in starts)  # started once each: an exception is not a lost worker
+    assert len(starts) == 2 and all(s == "x" for s in starts)  # started once each: a TtvizError is not retried
+    # Everything else ran; the summary counts what is missing, and a re-run resumes it.
+    assert json.loads((tmp_path / "ray" / "summary.json").read_text())["n_missing"] == 2
+    _run(tmp_path / "ray", backend="ray")
+    assert _results(tmp_path / "ray") == _results(local_smoke)
