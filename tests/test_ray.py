@@ -152,7 +152,6 @@ def test_ttviz_errors_are_not_retried_and_their_units_skipped(
     assert len(skipped) == 2 and "eval/baseline/e0001+1 (1 attempts not run): SimulationError" in skipped[1]
     starts = [p.read_text() for p in log.iterdir()]
     assert len(starts) == 2 and all(s == "x" for s in starts)  # started once each: a TtvizError is not retried
-    # Everything else ran; the summary counts what is missing, and a re-run resumes it.
+    # Everything else ran (a re-run resumes the rest: test_faults.py), and the summary counts what is missing.
     assert json.loads((tmp_path / "ray" / "summary.json").read_text())["n_missing"] == 2
-    _run(tmp_path / "ray", backend="ray")
-    assert _results(tmp_path / "ray") == _results(local_smoke)
+    assert _results(tmp_path / "ray") == [r for r in _results(local_smoke) if not r["key"].startswith("eval/baseline")]
