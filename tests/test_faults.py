@@ -21,6 +21,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from test_engine_memory import PRESET as FAKE
+from test_engine_memory import FakeBackend
+from test_engine_memory import _driver as _fake_driver
 
 from ttviz import assets, cli
 from ttviz.engine import rundir
@@ -131,6 +134,57 @@ def test_killed_workers_are_replaced_units_resume_or_are_skipped_and_a_rerun_fin
     summary = _run(out, workers=1)
     assert summary["n_missing"] == 0 and "skipped_units" not in summary
     assert _lines(out) == _lines(undisturbed)
+
+
+class _LosingBackend(FakeBackend):
+    """test_engine_memory's fake pool, losing each training unit's worker after every record but the last (the unit
+    got further each time) and the first baseline chunk's at every start (it never does)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.starts: list[tuple[str, int]] = []
+
+    def submit(self, task: Any) -> None:
+        self.starts.append((task.task_id, task.start if isinstance(task, TrainTask) else task.indices[0]))
+        super().submit(task)
+        task_id, unit = self.units[-1]
+        self.units[-1] = (task_id, self._losing(task, unit))
+
+    @staticmethod
+    def _losing(task: Any, unit: Iterator[AttemptRecord]) -> Iterator[AttemptRecord | None]:
+        if task.task_id == "eval/baseline/e0000+2":
+            yield None
+        for record in unit:
+            yield record
+            if isinstance(task, TrainTask) and record.index < task.stop - 1:
+                yield None
+
+    def next_message(self, timeout: float) -> Any:
+        if not self.units:
+            return None
+        self.turn = (self.turn + 1) % min(2, len(self.units))
+        task_id, unit = self.units[self.turn]
+        item = next(unit, "done")
+        if isinstance(item, AttemptRecord):
+            return ("record", task_id, item)
+        del self.units[self.turn]
+        return ("done", task_id, None) if item == "done" else ("lost", task_id, "worker died (SIGKILL)")
+
+
+def test_reruns_start_at_the_first_unrecorded_attempt_and_count_from_the_last_progress(tmp_path: Path) -> None:
+    calm = _fake_driver(tmp_path / "calm", FakeBackend())
+    calm.execute()
+    backend = _LosingBackend()
+    driver = _fake_driver(tmp_path / "rough", backend)
+    driver.unit_retries = 1
+    driver.execute()
+    # Each training unit lost its worker after 5 of its 6 attempts and went on each time: one re-run since its
+    # last progress is never exceeded. The baseline chunk made no progress: skipped after its one re-run.
+    assert driver.skipped == {"eval/baseline/e0000+2": "worker died (SIGKILL) (after 1 re-runs)"}
+    assert [i for tid, i in backend.starts if tid == "train/iterated/set00"] == list(range(FAKE.n_train))
+    assert [i for tid, i in backend.starts if tid == "eval/baseline/e0000+2"] == [0, 0]
+    baseline = {"eval/baseline/e0000", "eval/baseline/e0001"}
+    assert sorted(driver.done) == sorted(calm.done - baseline)
 
 
 def test_a_crash_of_the_work_may_be_retried_a_ttviz_error_may_not() -> None:

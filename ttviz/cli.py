@@ -35,6 +35,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.app.config import FigureFig4Config, ViewConfig
     from ttviz.bench.app import BenchAppConfig
     from ttviz.bench.correspondence import BenchCorrespondenceConfig
+    from ttviz.bench.faults import BenchFaultsConfig
     from ttviz.bench.knots import BenchKnotsConfig
     from ttviz.bench.memory import BenchMemoryConfig
     from ttviz.bench.registration import BenchRegistrationConfig
@@ -65,6 +66,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "ropefit": Command(BenchRopeFitConfig, "ttviz.bench.ropefit:main", "ropes fitted to clouds: right/wrong"),
             "memory": Command(BenchMemoryConfig, "ttviz.bench.memory:main", "driver and worker RSS over N attempts"),
             "transfer": Command(BenchTransferConfig, "ttviz.bench.transfer:main", "baseline outcomes by cause"),
+            "faults": Command(BenchFaultsConfig, "ttviz.bench.faults:main", "a run with workers killed vs undisturbed"),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
             ),

@@ -3,8 +3,9 @@
 A backend implements `submit(task)`, `next_message(timeout) -> Message | None` and `close()`. Messages are
 ("record", task_id, AttemptRecord), ("done", task_id, None), ("lost", task_id, cause): the unit stopped early and
 re-running it from its first unrecorded attempt may finish it (its worker died, or the work raised an exception
-that is not a `TtvizError`), and ("failed", task_id, cause): it will not finish (a `TtvizError`, which says what is
-wrong with the run's inputs, or a Ray unit whose retries ran out). A cause is one line.
+that is not a `TtvizError`; Ray: its retries ran out after it delivered new records), and ("failed", task_id,
+cause): it will not finish (a `TtvizError`, which says what is wrong with the run's inputs, or a Ray unit whose
+retries ran out without new records). A cause is one line.
 
 `LocalBackend` is a pool of spawned processes on this machine, each with its own pipe to the driver, so a worker
 that dies (killed, segfault, out of memory) breaks only its own pipe: the driver reads the records it sent before

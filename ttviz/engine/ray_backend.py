@@ -6,7 +6,8 @@ work raised an exception other than a `TtvizError` is re-executed by Ray itself,
 run's --unit-retries): a crash comes back wrapped in `UnitCrash`, the one exception retried (`retry_exceptions`).
 Ray replays a unit from its start and drops the records the driver has already received (attempts are
 deterministic, so the replay is identical; the runner also ignores re-sent keys). A `TtvizError` is not retried,
-and a unit whose retries ran out comes back as a ("failed", ...) message. Task sets and snapshot libraries travel
+and a unit whose retries ran out comes back "lost" if it delivered new records meanwhile (the driver then submits
+its rest as a new task), else "failed". Task sets and snapshot libraries travel
 through Ray's object store, so worker nodes need ttviz installed but no access to the driver's files. Ray is
 imported lazily: it is the optional `ttviz[ray]` extra.
 """
@@ -113,6 +114,7 @@ class RayBackend:
         self._execute = execute
         self._max_retries = max_retries
         self._streams: dict[Any, str] = {}  # ObjectRefGenerator -> task id
+        self._delivered: set[Any] = set()  # streams that delivered a record
         self._inputs: dict[str, Any] = {}  # file path -> object ref of its loaded content, while a unit uses it
         self._users: dict[str, set[str]] = {}  # file path -> ids of the outstanding units using it
         self._paths: dict[str, tuple[str, ...]] = {}  # task id -> the input paths it uses
@@ -137,6 +139,7 @@ class RayBackend:
     def _finished(self, stream: Any) -> str:
         """Forget a finished unit and release the inputs no outstanding unit needs any more."""
         task_id = self._streams.pop(stream)
+        self._delivered.discard(stream)
         for path in self._paths.pop(task_id):
             self._users[path].discard(task_id)
             if not self._users[path]:
@@ -156,9 +159,12 @@ class RayBackend:
         except StopIteration:
             return ("done", self._finished(stream), None)
         try:
-            return ("record", self._streams[stream], self._ray.get(ref))
+            record = self._ray.get(ref)
         except Exception as exc:  # a TtvizError of the work, or Ray's retries ran out
-            return ("failed", self._finished(stream), _failure(exc, self._max_retries))
+            got_further = stream in self._delivered and not isinstance(getattr(exc, "cause", None), TtvizError)
+            return ("lost" if got_further else "failed", self._finished(stream), _failure(exc, self._max_retries))
+        self._delivered.add(stream)
+        return ("record", self._streams[stream], record)
 
     def close(self) -> None:
         if self._owns:
@@ -167,6 +173,7 @@ class RayBackend:
             for stream in self._streams:
                 self._ray.cancel(stream, force=True)
         self._streams.clear()
+        self._delivered.clear()
         self._inputs.clear()
         self._users.clear()
         self._paths.clear()

@@ -5,11 +5,12 @@ The driver owns every file of the run directory (see `ttviz.engine.rundir`); wor
 attempt's delta before its results line, freezes snapshots as their attempt counts are reached and then queues
 their evaluation. On start it reads what is already done and submits only the rest, so re-running the same
 command after a kill resumes. A unit whose worker died is re-run from its first unrecorded attempt, at most
-`unit_retries` times; one that keeps failing is skipped with one line, the rest of the run goes on, and the run ends
-with an `IncompleteRunError` naming what is missing (a re-run resumes it). When everything is done it sorts
-results.jsonl by key (identical content for equal seeds whatever --workers is; wall-clock timings live in each
-line's "timing" field) and writes summary.json and fig3.png. A run directory that cannot be written (disk full,
-read-only) stops the run with one `OutputError` line; what was written stays consistent, so a re-run resumes.
+`unit_retries` times in a row without getting further; one that keeps failing is skipped with one line, the rest of
+the run goes on, and the run ends with an `IncompleteRunError` naming what is missing (a re-run resumes it). When
+everything is done it sorts results.jsonl by key (identical content for equal seeds whatever --workers is;
+wall-clock timings live in each line's "timing" field) and writes summary.json and fig3.png. A run directory that
+cannot be written (disk full, read-only) stops the run with one `OutputError` line; what was written stays
+consistent, so a re-run resumes.
 
 One module on purpose (≈ 450 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
 one state machine over one run directory; the command line around it is `ttviz.engine.command`.
@@ -195,7 +196,8 @@ class _Driver:
         self.rates: dict[str, _Rate] = {}
         # Submitted units by task id, with what a re-run needs: a training unit's state, an evaluation chunk's task.
         self.outstanding: dict[str, _Unit | EvalTask] = {}
-        self.reruns: Counter[str] = Counter()  # re-runs per task id
+        self.reruns: Counter[str] = Counter()  # re-runs per task id since the unit last recorded a new attempt
+        self.left: dict[str, int] = {}  # task id -> its attempts not recorded when it was last submitted
         self.skipped: dict[str, str] = {}  # task id -> why it was given up
         self.writer: ResultsWriter | None = None
         self.recorder: Any = None
@@ -280,8 +282,7 @@ class _Driver:
             task = EvalTask(
                 task_id, variant, set_index, snapshot, chunk, str(library_path), str(self.eval_file), self.eval_spec
             )
-            self.outstanding[task_id] = task
-            self.backend.submit(task)
+            self._submit(task, task)
 
     def _train_task(self, unit: _Unit) -> TrainTask:
         """The unit's remaining attempts. A resumed or re-run unit's library is rebuilt from its deltas; a fresh one
@@ -300,12 +301,15 @@ class _Driver:
             self.spec,
         )
 
+    def _submit(self, task: TrainTask | EvalTask, unit: _Unit | EvalTask) -> None:
+        self.outstanding[task.task_id] = unit
+        self.left[task.task_id] = self._unrecorded(task.task_id)
+        self.backend.submit(task)
+
     def _submit_all(self) -> None:
         for unit in self.units.values():
             if unit.done < self.preset.n_train:
-                task = self._train_task(unit)
-                self.outstanding[task.task_id] = unit
-                self.backend.submit(task)
+                self._submit(self._train_task(unit), unit)
         self._submit_eval("baseline", None, None, self.library_path)
         for (variant, s), _unit in self.units.items():
             for snap in self.preset.snapshots:
@@ -382,19 +386,24 @@ class _Driver:
         return sum(eval_key(unit.variant, unit.set_index, unit.snapshot, i) not in self.done for i in unit.indices)
 
     def _lost(self, task_id: str, cause: str) -> None:
-        """A unit stopped early: run it again from its first unrecorded attempt, or give it up."""
-        if self._unrecorded(task_id) == 0:  # its worker died after the last record
+        """A unit stopped early: run it again from its first unrecorded attempt, or give it up. Its re-runs are
+        counted from the last time it got further, so a long unit is not given up over faults far apart."""
+        left = self._unrecorded(task_id)
+        if left == 0:  # its worker died after the last record
             del self.outstanding[task_id]
-        elif self.reruns[task_id] >= self.unit_retries:
+            return
+        if left < self.left[task_id]:
+            self.reruns[task_id] = 0
+        if self.reruns[task_id] >= self.unit_retries:
             self._skip(task_id, f"{cause} (after {self.reruns[task_id]} re-runs)")
+            return
+        self.reruns[task_id] += 1
+        unit = self.outstanding[task_id]
+        if isinstance(unit, _Unit):
+            self._submit(self._train_task(unit), unit)
         else:
-            self.reruns[task_id] += 1
-            unit = self.outstanding[task_id]
-            if isinstance(unit, _Unit):
-                self.backend.submit(self._train_task(unit))
-            else:
-                key = partial(eval_key, unit.variant, unit.set_index, unit.snapshot)
-                self.backend.submit(replace(unit, indices=tuple(i for i in unit.indices if key(i) not in self.done)))
+            key = partial(eval_key, unit.variant, unit.set_index, unit.snapshot)
+            self._submit(replace(unit, indices=tuple(i for i in unit.indices if key(i) not in self.done)), unit)
 
     def _skip(self, task_id: str, cause: str) -> None:
         n = self._unrecorded(task_id)
