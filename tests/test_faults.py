@@ -278,3 +278,30 @@ def test_a_directory_turning_unwritable_mid_line_leaves_no_half_record(
     monkeypatch.undo()
     assert cli.main(["run", *TINY_ARGS, "--out", str(out)]) == 0
     assert len((out / "results.jsonl").read_text().splitlines()) == 4
+
+
+def test_bench_faults_compares_records_bit_for_bit_and_finds_busy_workers(tmp_path: Path, capsys: Any) -> None:
+    from ttviz.bench.faults import busy_workers, records_differing
+
+    def write(run: Path, records: list[dict]) -> Path:
+        run.mkdir()
+        (run / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+        return run
+
+    a = [{"key": "eval/baseline/e0000", "reg_cost": 0.1, "timing": {"total": 1.0}}, {"key": "eval/baseline/e0001"}]
+    retimed = [{**a[0], "timing": {"total": 2.0}}, a[1]]
+    nudged = [{**a[0], "reg_cost": 0.1 + 2**-56}, a[1]]  # the next float after 0.1
+    calm = write(tmp_path / "calm", a)
+    assert records_differing(calm, write(tmp_path / "retimed", retimed)) == []
+    assert records_differing(calm, write(tmp_path / "nudged", nudged)) == ["eval/baseline/e0000"]
+    assert records_differing(calm, write(tmp_path / "short", a[:1])) == ["eval/baseline/e0001"]
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    log = tmp_path / "units.log"
+    me = os.getpid()
+    log.write_text(f"start {me} train/a\nend {me} train/a\nstart {me} eval/b\nstart {dead.pid} eval/c\n")
+    assert busy_workers(log) == {me: "eval/b"}
+    log.write_text(f"start {me} train/a\nend {me} train/a\n")
+    assert busy_workers(log) == {}
+    assert cli.main(["bench", "faults", "--every", "0"]) == 2
+    assert capsys.readouterr().err.startswith("ttviz: error: every, workers: expected > 0")
