@@ -152,7 +152,7 @@ def _ray_cluster(nodes: int) -> Any:
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
     for _ in range(nodes - 1):
         cluster.add_node(num_cpus=1)
-    ray.init(address=cluster.address)
+    ray.init(address=cluster.address, log_to_driver=False)  # stdout holds the one JSON object
     cluster.wait_for_nodes()
     return cluster
 
