@@ -12,7 +12,7 @@ wall-clock timings live in each line's "timing" field) and writes summary.json a
 cannot be written (disk full, read-only) stops the run with one `OutputError` line; what was written stays
 consistent, so a re-run resumes.
 
-One module on purpose (≈ 450 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
+One module on purpose (≈ 550 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
 one state machine over one run directory; the command line around it is `ttviz.engine.command`.
 """
 
@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ttviz.assets import task_file
-from ttviz.engine.backend import Execute
+from ttviz.engine.backend import Execute, LocalBackend
 from ttviz.engine.context import training_library
 from ttviz.engine.fig3 import plot_fig3
 from ttviz.engine.library_growth import (
@@ -459,8 +459,6 @@ class _Driver:
 
 def _make_backend(kind: str, workers: int, address: str | None, unit_retries: int, execute: Execute) -> Any:
     if kind == "local":
-        from ttviz.engine.backend import LocalBackend
-
         return LocalBackend(workers, execute=execute)
     if kind == "ray":
         from ttviz.engine.ray_backend import RayBackend
