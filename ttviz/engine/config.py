@@ -52,10 +52,7 @@ class RunConfig:
     cache_mb: int = 384
     """Cache budget per worker in MiB (registration operators, snapshot libraries); lower saves memory, not results."""
     unit_retries: int = 2
-    """Re-runs of a work unit whose worker died (killed, crashed, out of memory) or whose work raised an exception
-    other than a ttviz error, counted since it last got further (local: from its first unrecorded attempt; ray:
-    Ray's task retries); a unit still failing is skipped, the rest of the run finishes, and the run exits with
-    status 2 naming it (re-running resumes it). Not part of config.json: results do not depend on it."""
+    """Re-runs of a unit whose worker died or crashed, counted since it last got further; then it is skipped (exit 2)"""
     progress: bool = True
     """Show tqdm progress bars on stderr."""
 
