@@ -52,7 +52,7 @@ class RunConfig:
     cache_mb: int = 384
     """Cache budget per worker in MiB (registration operators, snapshot libraries); lower saves memory, not results."""
     unit_retries: int = 2
-    """Re-runs of a unit whose worker died or crashed, counted since it last got further; then it is skipped (exit 2)"""
+    """Re-runs of a unit whose worker died or crashed, counted since it last got further; then skipped (exit 2)."""
     progress: bool = True
     """Show tqdm progress bars on stderr."""
 
