@@ -35,6 +35,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.app.config import FigureFig4Config, ViewConfig
     from ttviz.bench.app import BenchAppConfig
     from ttviz.bench.correspondence import BenchCorrespondenceConfig
+    from ttviz.bench.faults import BenchFaultsConfig
     from ttviz.bench.knots import BenchKnotsConfig
     from ttviz.bench.memory import BenchMemoryConfig
     from ttviz.bench.registration import BenchRegistrationConfig
@@ -69,6 +70,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "stability": Command(
                 BenchStabilityConfig, "ttviz.bench.stability:main", "outcomes: the state's or the noise's (by stage)"
             ),
+            "faults": Command(BenchFaultsConfig, "ttviz.bench.faults:main", "a run with workers killed vs undisturbed"),
             "registration": Command(
                 BenchRegistrationConfig, "ttviz.bench.registration:main", "TPS-RPM ms per fit, library fits/s"
             ),
