@@ -11,14 +11,14 @@ entry -> test state), at each step of the knot:
   that step against the least-cost entry of another demonstration. Different ropes: the truth holds up to the
   rope's end-to-end symmetry, so each method is scored against the better of the two node orders.
 
-Methods: `tps_rpm` (`tps_rpm_bij`, execution settings), `rope` (`rope_registration`, execution settings, both
-clouds ordered from the points alone), `rope_nodes` (the same with the source entry's order from its rope nodes,
-as the engine's `registration="rope"` transfer does),
+Methods, at the execution settings, through the engine's registration methods (`ttviz.engine.registrations`) and
+its warp_root fit: `tps_rpm` (registration="tps_rpm"), `rope` (`rope_registration` with both clouds ordered from
+the points alone), `rope_nodes` (registration="rope": the source entry's order from its rope nodes),
 `warp_root` (perturbed pairs only: the bootstrapped chain root -> derived -> test of SPEC §4 (b), where the derived
 entry is another task state of the same rope, the one of least selection cost, with its TPS-RPM correspondence
-from the root as its corr_to_root), `true_tps` (a TPS on the true correspondences: each source cloud point to the
-test rope's centreline point at the same arc-length fraction, raised by the point's height above its own
-centreline, execution λ_final and ρ, as the app's "known" warp).
+from the root as its corr_to_root; `ttviz.engine.transfer.fit_composed`), `true_tps` (registration="known": a TPS
+on the true correspondences, each source cloud point to the test rope's centreline point at the same arc-length
+fraction, raised by the point's height above its own centreline; the app's "known" warp).
 
 Errors (mm) are pooled over pairs: material = ‖f(node_i of source) − node_i of test‖ over every node; grasp =
 ‖f(p) − p*‖ for every gripper close in the source entry's trajectory, p the tool position at the close, p* the
@@ -65,7 +65,7 @@ class _Pair:
     test_cloud: object
     test_nodes: object
     symmetric: bool
-    chain: tuple | None = None  # (derived cloud, derived corr_to_root) for warp_root
+    chain: tuple | None = None  # (derived cloud, derived nodes, derived corr_to_root) for warp_root
     candidates: object = None  # (L,) bool: library entries the engine could choose from (engine pairs)
 
 
@@ -120,48 +120,31 @@ def _run_methods(pair, methods):
 
 
 def _methods():
-    import numpy as np
+    from ttviz.engine.registrations import METHODS
+    from ttviz.engine.transfer import fit_composed
+    from ttviz.registration import EXECUTION, rope_registration
 
-    from ttviz.registration import (
-        EXECUTION,
-        fit_from_correspondence,
-        known_targets,
-        order_from_nodes,
-        rope_registration,
-        tps_rpm_bij,
-    )
+    def registered(name):
+        def fit(p):
+            return (
+                METHODS[name]
+                .register(p.source_cloud, p.source_nodes, p.test_cloud, settings=EXECUTION, y_nodes=p.test_nodes)
+                .f
+            )
+
+        return fit
 
     def warp_root(pair):
-        derived_cloud, corr_to_root = pair.chain
-        composed = corr_to_root @ tps_rpm_bij(derived_cloud, pair.test_cloud, settings=EXECUTION).corr
-        composed[composed.sum(axis=1) <= 0] = 1e-12 / composed.shape[1]
-        return fit_from_correspondence(
-            pair.source_cloud, pair.test_cloud, composed, bend_coef=EXECUTION.bend_final, rot_coef=EXECUTION.rot_coef
-        )
-
-    def true_tps(pair):
-        targets = known_targets(pair.source_cloud, pair.source_nodes, pair.test_nodes)
-        return fit_from_correspondence(
-            pair.source_cloud,
-            targets,
-            np.eye(len(targets)),
-            bend_coef=EXECUTION.bend_final,
-            rot_coef=EXECUTION.rot_coef,
-        )
+        derived_cloud, derived_nodes, corr_to_root = pair.chain
+        reg = METHODS["tps_rpm"].register(derived_cloud, derived_nodes, pair.test_cloud, settings=EXECUTION)
+        return fit_composed(pair.source_cloud, pair.test_cloud, corr_to_root @ reg.corr, settings=EXECUTION)
 
     return {
-        "tps_rpm": lambda p: tps_rpm_bij(p.source_cloud, p.test_cloud, settings=EXECUTION).f,
+        "tps_rpm": registered("tps_rpm"),
         "rope": lambda p: rope_registration(p.source_cloud, p.test_cloud, settings=EXECUTION).f,
-        "rope_nodes": lambda p: (
-            rope_registration(
-                p.source_cloud,
-                p.test_cloud,
-                settings=EXECUTION,
-                x_order=order_from_nodes(p.source_cloud, p.source_nodes),
-            ).f
-        ),
+        "rope_nodes": registered("rope"),
         "warp_root": warp_root,
-        "true_tps": true_tps,
+        "true_tps": registered("known"),
     }
 
 
@@ -240,9 +223,11 @@ def build_pairs(config: BenchCorrespondenceConfig):
     import numpy as np
 
     from ttviz.assets import default_eval_tasks, default_library
+    from ttviz.engine.registrations import METHODS
+    from ttviz.engine.transfer import normalise_rows
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
-    from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs, tps_rpm_bij
+    from ttviz.registration import EXECUTION, SELECTION, prepare_library, registration_costs
     from ttviz.scan.pipeline import library_rope_config
     from ttviz.tasks import load_tasks
 
@@ -270,9 +255,10 @@ def build_pairs(config: BenchCorrespondenceConfig):
             clouds = [
                 _observe(tasks.initial_nodes[j], np.random.default_rng([config.seed, int(j)]), rope) for j in siblings
             ]
-            mid = clouds[int(np.argmin(registration_costs(clouds, test_clouds[i], SELECTION)))]
-            corr = tps_rpm_bij(root.cloud, mid, settings=EXECUTION).corr
-            chain = (mid, corr / corr.sum(axis=1, keepdims=True))
+            k = int(np.argmin(registration_costs(clouds, test_clouds[i], SELECTION)))
+            mid = clouds[k]
+            corr = METHODS["tps_rpm"].register(root.cloud, root.nodes, mid, settings=EXECUTION).corr
+            chain = (mid, tasks.initial_nodes[siblings[k]], normalise_rows(corr))
         pair = _Pair("perturbed", root.cloud, root.nodes, root.trajectory, test_clouds[i], test_nodes[i], False, chain)
         pairs.append(pair)
     every = np.ones(len(entries), dtype=bool)

@@ -1,16 +1,15 @@
-"""Trajectory transfer from a chosen library entry onto a test cloud (SPEC §4), in the three variants.
+"""Trajectory transfer from a chosen library entry onto a test cloud (SPEC §4), in the three modes: the one attempt
+step (register, warp) that the engine, the app, `ttviz transfer` and the benches all run.
 
-- iterated: fresh TPS-RPM entry -> test (execution settings), applied to the entry's stored (possibly already
-  warped) trajectory: f_{2->3}(f_{1->2}(t)).
+- iterated: fresh registration entry -> test (execution settings), applied to the entry's stored (possibly
+  already warped) trajectory: f_{2->3}(f_{1->2}(t)).
 - warp_root: C_root->test = C_root->entry · C_entry->test, rows renormalised (row mass kept as the fit weight),
-  then one TPS root -> test fitted on those correspondences (`fit_from_correspondence`, execution λ_final and
-  ρ), applied to the root's trajectory.
-- selection_only: fresh TPS-RPM root -> test applied to the root's trajectory.
-Every "TPS-RPM" above is `tps_rpm_bij`, or with registration="rope" `rope_registration` (arc-length
-correspondences; the source entry's rope nodes give its cloud's order, so only the test cloud is read as a curve),
-or with registration="known" `known_registration` (the true correspondences: needs the test rope's nodes, which
-only the simulator has).
-Positions and orientations go through `warp_poses`; the opening sequence (root timing) and speed caps are kept.
+  then one TPS root -> test fitted on those correspondences (`fit_composed`, execution λ_final and ρ), applied to
+  the root's trajectory.
+- selection_only: fresh registration root -> test applied to the root's trajectory.
+The registration is the policy's method (`ttviz.engine.registrations`: tps_rpm, rope, known); `transfer` is the
+only place a transfer mode becomes code. Positions and orientations go through `warp_poses`; the opening sequence
+(root timing) and speed caps are kept.
 """
 
 from __future__ import annotations
@@ -20,28 +19,29 @@ from dataclasses import dataclass
 import numpy as np
 
 from ttviz.engine.presets import RegistrationMethod, TransferMode
+from ttviz.engine.registrations import method_named
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
 from ttviz.registration import (
     EXECUTION,
     Registration,
     RegistrationSettings,
+    ThinPlateSpline,
+    Warp,
     fit_from_correspondence,
-    known_registration,
-    order_from_nodes,
-    rope_registration,
-    tps_rpm_bij,
     warp_poses,
 )
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Transfer:
     """trajectory: the warped trajectory to execute. source: id of the entry whose trajectory was warped.
     reg_cost, bending_f, bending_g: the execution registration's cost and the bending energies of the applied
     warp and of the reverse warp. corr_to_root: (N_root, M) row-normalised composed correspondence root -> test
-    (warp_root only, else None)."""
+    (warp_root only, else None). warp: the warp applied to the source's trajectory (source cloud -> test).
+    registration: the registration fitted (entry or root -> test; under warp_root from a derived entry, the
+    derived entry's, whose correspondence was composed)."""
 
     trajectory: Trajectory
     source: str
@@ -49,6 +49,8 @@ class Transfer:
     bending_f: float
     bending_g: float
     corr_to_root: np.ndarray | None
+    warp: Warp
+    registration: Registration
 
 
 def normalise_rows(corr: np.ndarray) -> np.ndarray:
@@ -65,6 +67,26 @@ def warp_trajectory(warp: object, trajectory: Trajectory) -> Trajectory:
     return Trajectory(parts[0], parts[1], trajectory.speed)
 
 
+def pad_empty_rows(corr: np.ndarray) -> np.ndarray:
+    """A copy of `corr` (N, M) in which a row whose mass underflowed (a point every registration called an outlier)
+    has a negligible uniform mass instead: `fit_from_correspondence` weights each point by its row mass and would
+    fail on a zero row."""
+    padded = np.array(corr, dtype=np.float64)
+    padded[padded.sum(axis=1) <= 0] = 1e-12 / padded.shape[1]
+    return padded
+
+
+def fit_composed(
+    root_cloud: np.ndarray, target_cloud: np.ndarray, composed: np.ndarray, *, settings: RegistrationSettings
+) -> ThinPlateSpline:
+    """The TPS root (N, 3) -> target (M, 3) on a composed correspondence (N, M) (SPEC §4 (b); rows renormalised
+    inside, each root point weighted by its row mass, empty rows padded by `pad_empty_rows`), at the settings'
+    λ_final and ρ."""
+    return fit_from_correspondence(
+        root_cloud, target_cloud, pad_empty_rows(composed), bend_coef=settings.bend_final, rot_coef=settings.rot_coef
+    )
+
+
 def register(
     source: LibraryEntry,
     test_cloud: np.ndarray,
@@ -76,14 +98,9 @@ def register(
 ) -> Registration:
     """The execution registration source.cloud -> test_cloud by `method`, with `workers` threads (test_nodes: the
     test rope's (V, 3) nodes, which "known" needs)."""
-    if method == "known":
-        if test_nodes is None:
-            raise InvalidInputError('registration "known": needs the test rope\'s nodes (test_nodes)')
-        return known_registration(source.cloud, source.nodes, test_cloud, test_nodes, settings=settings)
-    if method == "rope":
-        x_order = order_from_nodes(source.cloud, source.nodes)
-        return rope_registration(source.cloud, test_cloud, settings=settings, x_order=x_order, workers=workers)
-    return tps_rpm_bij(source.cloud, test_cloud, settings=settings, workers=workers)
+    return method_named(method).register(
+        source.cloud, source.nodes, test_cloud, settings=settings, y_nodes=test_nodes, workers=workers
+    )
 
 
 def transfer(
@@ -99,6 +116,8 @@ def transfer(
 ) -> Transfer:
     """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method,
     run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known")."""
+    if mode not in ("iterated", "warp_root", "selection_only"):
+        raise InvalidInputError(f'mode: expected "iterated", "warp_root" or "selection_only", got {mode!r}')
     if mode == "warp_root" and not chosen.is_original:
         if chosen.corr_to_root is None:
             raise InvalidInputError(
@@ -108,22 +127,17 @@ def transfer(
             chosen, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes
         )
         root = library.get(chosen.root)
-        composed = chosen.corr_to_root @ reg.corr
-        # fit_from_correspondence renormalises rows (targets) and weights each root point by its row mass; a row
-        # whose mass underflowed gets a negligible uniform one instead of failing the fit.
-        empty = composed.sum(axis=1) <= 0
-        composed[empty] = 1e-12 / composed.shape[1]
-        warp = fit_from_correspondence(
-            root.cloud, test_cloud, composed, bend_coef=settings.bend_final, rot_coef=settings.rot_coef
-        )
-        corr = normalise_rows(composed)
+        composed = pad_empty_rows(chosen.corr_to_root @ reg.corr)
+        warp = fit_composed(root.cloud, test_cloud, composed, settings=settings)
         return Transfer(
             warp_trajectory(warp, root.trajectory),
             root.id,
             float(reg.cost),
             float(warp.bending_energy()),
             float(reg.g.bending_energy()),
-            corr,
+            normalise_rows(composed),
+            warp,
+            reg,
         )
     source = library.get(chosen.root) if mode == "selection_only" else chosen
     reg = register(source, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes)
@@ -135,4 +149,6 @@ def transfer(
         float(reg.f.bending_energy()),
         float(reg.g.bending_energy()),
         corr,
+        reg.f,
+        reg,
     )

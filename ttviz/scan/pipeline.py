@@ -1,9 +1,9 @@
 """From a test cloud to a warped trajectory, and that trajectory executed on a rope fitted to the cloud.
 
 The same steps as one step of an attempt (`ttviz.engine.attempt.run_attempt`): score every library entry with
-the selection settings, choose greedily by the policy, register with the execution settings and warp the
-trajectory, all with single-threaded BLAS (as attempts run) so a cloud saved from a simulated observation gives
-the attempt's choice and trajectory bit for bit.
+the selection settings, choose greedily by the policy, register with the policy's execution registration and warp
+the trajectory (`ttviz.engine.transfer.transfer`, the attempt's own step), all with single-threaded BLAS (as
+attempts run) so a cloud saved from a simulated observation gives the attempt's choice and trajectory bit for bit.
 """
 
 from __future__ import annotations
@@ -20,8 +20,7 @@ from ttviz.engine.policies import choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.transfer import Transfer, transfer
 from ttviz.library import Library
-from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs, tps_rpm_bij
-from ttviz.registration.transfer import Warp
+from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
 from ttviz.scan.rope_fit import RopeFit, fit_rope
 from ttviz.scan.trajectory_file import Simulation
 from ttviz.trajectory import Trajectory
@@ -61,23 +60,16 @@ def transfer_to_cloud(
     k: int = 5,
 ) -> CloudTransfer:
     """Select over `library` for the (M, 3) test cloud and warp the chosen entry's trajectory onto it.
-    The policy is used greedily (exploration needs a training history a scan does not have)."""
+    The policy is used greedily (exploration needs a training history a scan does not have); its registration
+    "known" is refused (a scan has no rope nodes)."""
     clouds, roots, is_original = library_table(library)
     costs = np.asarray(registration_costs(clouds, cloud, selection), dtype=np.float64)
     # Greedy choices never draw from the generator; it is only the argument `choose` requires.
     choice = choose(costs, roots=roots, is_original=is_original, policy=policy.greedy(), rng=np.random.default_rng(0))
     chosen = library.entries[choice.index]
-    tr = transfer(library, chosen, cloud, mode=policy.transfer, settings=execution)
+    tr = transfer(library, chosen, cloud, mode=policy.transfer, settings=execution, registration=policy.registration)
     top = tuple((library.entries[i].id, float(costs[i])) for i in top_k(costs, k))
     return CloudTransfer(costs, top, chosen.id, tr)
-
-
-@threadpool_limits.wrap(limits=1, user_api="blas")
-def display_warp(library: Library, result: CloudTransfer, cloud: np.ndarray, execution: RegistrationSettings) -> Warp:
-    """The registration of the warped trajectory's source entry onto the cloud, for drawing (a second fit, made
-    only when a picture is asked for; under warp_root from a derived entry the applied warp is the composed one,
-    which this approximates by a fresh fit from the root)."""
-    return tps_rpm_bij(library.get(result.transfer.source).cloud, cloud, settings=execution).f
 
 
 def fit_rope_to_cloud(points: np.ndarray, rope_config: Any) -> RopeFit:

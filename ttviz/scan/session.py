@@ -16,7 +16,6 @@ from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.scan.pipeline import (
     CloudTransfer,
-    display_warp,
     execute_on_rope,
     fit_rope_to_cloud,
     library_rope_config,
@@ -133,7 +132,7 @@ def run_scan_transfer(
                 doc,
                 entry_cloud=library.get(result.chosen).cloud,
                 source_cloud=source,
-                warp=display_warp(library, result, cloud.points, execution),
+                warp=result.transfer.warp,
                 fitted_rope=None if fit is None else fit.nodes,
                 frames=frames,
             )

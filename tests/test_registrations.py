@@ -1,0 +1,95 @@
+"""The one registration-and-transfer API: one method per `Policy.registration`, the engine's transfer built on it,
+and `ttviz transfer` running the policy's registration."""
+
+from __future__ import annotations
+
+from typing import get_args
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_limits
+
+from ttviz.assets import default_eval_tasks, default_library
+from ttviz.engine.presets import Policy, RegistrationMethod
+from ttviz.engine.registrations import METHODS, method_named
+from ttviz.engine.transfer import fit_composed, pad_empty_rows, transfer
+from ttviz.errors import InvalidInputError
+from ttviz.library import Library, load_library
+from ttviz.registration import (
+    EXECUTION,
+    fit_from_correspondence,
+    known_registration,
+    order_from_nodes,
+    rope_registration,
+    tps_rpm_bij,
+)
+from ttviz.scan.pipeline import transfer_to_cloud
+from ttviz.sim import RopeWorld
+from ttviz.tasks import load_tasks
+
+
+@pytest.fixture(scope="module")
+def scene() -> tuple[Library, np.ndarray, np.ndarray]:
+    """(the first two demonstrations' entries, a task rope's observed cloud, its nodes)."""
+    library = load_library(default_library())
+    small = Library(library.entries[:6], library.demos[:2], library.meta)
+    world = RopeWorld()
+    world.reset(load_tasks(default_eval_tasks()).initial_nodes[5])
+    world.move_grippers_away()
+    cloud, nodes = world.observe(np.random.default_rng(4)), world.rope_nodes()
+    world.close()
+    return small, cloud, nodes
+
+
+def test_every_policy_registration_has_one_method() -> None:
+    assert tuple(METHODS) == get_args(RegistrationMethod)
+    assert all(method_named(name).name == name for name in METHODS)
+    with pytest.raises(InvalidInputError, match=r"registration: expected one of \('tps_rpm', 'rope', 'known'\)"):
+        method_named("icp")
+
+
+def test_the_methods_are_the_registrations_they_name(scene) -> None:
+    library, cloud, nodes = scene
+    entry = library.entries[0]
+    direct = {
+        "tps_rpm": tps_rpm_bij(entry.cloud, cloud, settings=EXECUTION),
+        "rope": rope_registration(
+            entry.cloud, cloud, settings=EXECUTION, x_order=order_from_nodes(entry.cloud, entry.nodes)
+        ),
+        "known": known_registration(entry.cloud, entry.nodes, cloud, nodes, settings=EXECUTION),
+    }
+    for name, want in direct.items():
+        got = transfer(library, entry, cloud, mode="iterated", registration=name, test_nodes=nodes)
+        probe = entry.trajectory.left.positions
+        assert np.array_equal(got.warp.transform(probe), want.f.transform(probe)), name
+        assert got.reg_cost == float(want.cost) and np.array_equal(got.registration.corr, want.corr), name
+    with pytest.raises(InvalidInputError, match='"known": needs the test rope\'s nodes'):
+        transfer(library, entry, cloud, mode="iterated", registration="known")
+
+
+def test_warp_root_pads_the_rows_every_registration_called_outliers(scene) -> None:
+    library, cloud, _ = scene
+    root = library.entries[0]
+    corr = tps_rpm_bij(root.cloud, cloud, settings=EXECUTION).corr.copy()
+    corr[:3] = 0.0  # three root points matched nothing
+    padded = pad_empty_rows(corr)
+    assert np.all(padded[:3] == 1e-12 / corr.shape[1]) and np.array_equal(padded[3:], corr[3:])
+    assert np.all(corr[:3] == 0.0)  # the argument is left alone
+    warp = fit_composed(root.cloud, cloud, corr, settings=EXECUTION)
+    want = fit_from_correspondence(
+        root.cloud, cloud, padded, bend_coef=EXECUTION.bend_final, rot_coef=EXECUTION.rot_coef
+    )
+    assert np.array_equal(warp.transform(root.cloud), want.transform(root.cloud))
+
+
+def test_a_scan_transfer_runs_the_policys_registration(scene) -> None:
+    library, cloud, _ = scene
+    result = transfer_to_cloud(library, cloud, Policy(registration="rope"))
+    chosen = library.get(result.chosen)
+    with threadpool_limits(limits=1, user_api="blas"):  # as the scan transfer (and every attempt) runs
+        want = transfer(library, chosen, cloud, mode="iterated", registration="rope")
+        plain = transfer(library, chosen, cloud, mode="iterated")
+    assert np.array_equal(result.transfer.trajectory.left.T_world_tool, want.trajectory.left.T_world_tool)
+    assert not np.allclose(plain.trajectory.left.T_world_tool, want.trajectory.left.T_world_tool, atol=1e-4)
+    with pytest.raises(InvalidInputError, match="only a simulated rope has"):
+        transfer_to_cloud(library, cloud, Policy(registration="known"))
