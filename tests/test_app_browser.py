@@ -194,14 +194,14 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     lib, tasks = load_library(data["library"]), load_tasks(data["tasks"])
     test = compute.task_scene(RopeWorld(), tasks, 0)
     entry = lib.get("d0-s0")
-    known = compute.known_view(entry, test)
+    known = compute.registration_view(lib, entry, test, "known")
     # True correspondences: the warped demo cloud lands on the test rope (within its radius plus the fit's slack).
     from ttviz.geometry import arc_fractions, point_at_fraction
 
     on_rope = point_at_fraction(test.nodes, arc_fractions(known.warped_cloud, test.nodes))
     assert np.median(np.linalg.norm(known.warped_cloud - on_rope, axis=1)) < 0.01
-    assert known.cost is None and known.chain == ("d0-s0",)
-    preview = compute.tps_rpm_view(entry, test, quality="preview")
+    assert known.quality == "execution" and known.chain == ("d0-s0",)
+    preview = compute.registration_view(lib, entry, test, "tps_rpm", quality="preview")
     assert (
         preview.quality == "preview"
         and preview.cost is not None
@@ -219,9 +219,10 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
         boot.grid_segments[:, 0], boot.warp.transform(boot.grid.polylines[:, :-1].reshape(-1, 3)), atol=1e-12
     )
     # Rope-aware: correspondences by arc length, so the warped demo cloud lands on the test rope too.
-    rope = compute.rope_view(entry, test)
+    rope = compute.registration_view(lib, entry, test, "rope", quality="preview")
     on_rope = point_at_fraction(test.nodes, arc_fractions(rope.warped_cloud, test.nodes))
-    assert rope.method == "rope" and np.median(np.linalg.norm(rope.warped_cloud - on_rope, axis=1)) < 0.01
+    assert rope.method == "rope" and rope.quality == "execution"  # one fit: no preview
+    assert np.median(np.linalg.norm(rope.warped_cloud - on_rope, axis=1)) < 0.01
     with pytest.raises(InvalidInputError, match="'d0-s0' is an original entry"):
         compute.bootstrapped_view(lib, entry, test)
     # An entry grown by iterated transfer stores no correspondence: the root -> derived link is the execution

@@ -22,6 +22,8 @@ from ttviz.errors import InvalidInputError
 from ttviz.trajectory import GRIPPERS, Trajectory
 
 if TYPE_CHECKING:
+    from ttviz.engine.presets import Policy, RegistrationMethod
+    from ttviz.engine.records import StepRecord
     from ttviz.library import Library, LibraryEntry
     from ttviz.registration import RegistrationSettings, Warp
     from ttviz.sim import RopeWorld
@@ -82,7 +84,7 @@ class WarpView:
     source_cloud (N, 3) and grid live in the source (demonstration) frame; warped_cloud (N, 3), grid_segments
     (K, 2, 3) and trajectory in the test frame. corr (N, M) relates source_cloud to corr_targets (M, 3).
     chain: entry ids from the source state to the test (one entry for a direct warp, root then derived entry for
-    an iterated one). cost: the registration cost of the fit that produced the warp (None for known).
+    an iterated one). cost: the registration cost of the fit that produced the warp.
     """
 
     method: WarpMethod
@@ -96,7 +98,7 @@ class WarpView:
     grid_segments: np.ndarray
     grid_colors: np.ndarray
     trajectory: Trajectory
-    cost: float | None
+    cost: float
     compute_s: float
     quality: Quality = "execution"
 
@@ -163,7 +165,7 @@ def _grid_and_view(
     corr: np.ndarray,
     corr_targets: np.ndarray,
     trajectory: Trajectory,
-    cost: float | None,
+    cost: float,
     t0: float,
     quality: Quality,
 ) -> WarpView:
@@ -187,51 +189,45 @@ def _grid_and_view(
     )
 
 
-def warp_trajectory(warp: Warp, trajectory: Trajectory) -> Trajectory:
-    """The trajectory pushed through `warp` exactly as the engine does it (openings and speed caps kept)."""
-    from ttviz.engine.transfer import warp_trajectory as engine_warp
+def previewed(method: WarpMethod) -> bool:
+    """Whether view `method` is drawn first from a preview (selection-settings) fit: an annealed registration, or
+    the bootstrapped chain's TPS-RPM; a one-fit method is only ever drawn at the execution settings."""
+    from ttviz.engine.registrations import method_named
 
-    return engine_warp(warp, trajectory)
-
-
-def tps_rpm_view(entry: LibraryEntry, test: TestScene, *, quality: Quality = "execution") -> WarpView:
-    """Fresh bidirectional TPS-RPM from the entry's cloud to the test cloud."""
-    from ttviz.registration import tps_rpm_bij
-
-    t0 = time.perf_counter()
-    reg = tps_rpm_bij(entry.cloud, test.cloud, settings=settings_for(quality))
-    traj = warp_trajectory(reg.f, entry.trajectory)
-    cost = float(reg.cost)
-    return _grid_and_view("tps_rpm", (entry.id,), reg.f, entry.cloud, reg.corr, test.cloud, traj, cost, t0, quality)
+    return method == "bootstrapped" or method_named(method).annealed
 
 
-def known_view(entry: LibraryEntry, test: TestScene) -> WarpView:
-    """TPS fitted to the true correspondences of the rope parameterisation (execution's final regularisation)."""
-    from ttviz.registration import EXECUTION, known_targets, nearer_order
-    from ttviz.registration.rope import fit_to_targets
-
-    t0 = time.perf_counter()
-    targets = known_targets(entry.cloud, entry.nodes, nearer_order(entry.nodes, test.rope()))
-    corr = np.eye(len(targets))
-    # The fit `known_registration` makes (unit-box, so λ and ρ mean what they mean in TPS-RPM).
-    f, _ = fit_to_targets(entry.cloud, targets, EXECUTION)
-    traj = warp_trajectory(f, entry.trajectory)
-    return _grid_and_view("known", (entry.id,), f, entry.cloud, corr, targets, traj, None, t0, "execution")
-
-
-def rope_view(entry: LibraryEntry, test: TestScene) -> WarpView:
-    """Rope-aware registration (`ttviz.registration.rope_registration`): correspondences by arc-length fraction
-    along each cloud read as one curve, at the execution settings; the entry's cloud ordered by its own nodes."""
-    from ttviz.registration import EXECUTION, rope_registration
-    from ttviz.registration.rope import order_from_nodes
+def registration_view(
+    library: Library,
+    entry: LibraryEntry,
+    test: TestScene,
+    method: RegistrationMethod,
+    *,
+    quality: Quality = "execution",
+) -> WarpView:
+    """The registration `method` from the entry's cloud to the test cloud and the entry's trajectory through it:
+    the engine's iterated transfer (`ttviz.engine.transfer.transfer`). Only an annealed method has a preview; the
+    others always fit at the execution settings. "known" needs the test rope (a scan's fitted one)."""
+    from ttviz.engine.registrations import method_named
+    from ttviz.engine.transfer import transfer
 
     t0 = time.perf_counter()
-    reg = rope_registration(
-        entry.cloud, test.cloud, settings=EXECUTION, x_order=order_from_nodes(entry.cloud, entry.nodes)
+    how = method_named(method)
+    quality = quality if how.annealed else "execution"
+    nodes = test.rope() if how.needs_test_nodes else test.nodes
+    tr = transfer(
+        library,
+        entry,
+        test.cloud,
+        mode="iterated",
+        settings=settings_for(quality),
+        registration=method,
+        test_nodes=nodes,
     )
-    traj = warp_trajectory(reg.f, entry.trajectory)
-    cost = float(reg.cost)
-    return _grid_and_view("rope", (entry.id,), reg.f, entry.cloud, reg.corr, test.cloud, traj, cost, t0, "execution")
+    corr = tr.registration.corr
+    return _grid_and_view(
+        method, (entry.id,), tr.warp, entry.cloud, corr, test.cloud, tr.trajectory, tr.reg_cost, t0, quality
+    )
 
 
 def bootstrapped_view(
@@ -239,90 +235,84 @@ def bootstrapped_view(
 ) -> WarpView:
     """Iterated warp root -> derived -> test (SPEC §4 variant (a)).
 
-    The derived entry's stored (already warped) trajectory is warped by a fresh TPS-RPM derived -> test; the grid
-    and the root cloud are drawn through the composition of the root -> derived TPS (refitted from the stored
-    correspondence matrix) with that fresh fit, so the panel shows the whole iterated map from the root state.
+    The derived entry's stored (already warped) trajectory is warped by a fresh TPS-RPM derived -> test (the
+    engine's iterated transfer); the grid and the root cloud are drawn through the composition of the root ->
+    derived TPS (refitted from the stored correspondence matrix) with that fresh fit, so the panel shows the whole
+    iterated map from the root state.
     """
-    from ttviz.registration import compose, tps_rpm_bij
+    from ttviz.engine.transfer import normalise_rows, pad_empty_rows, transfer
+    from ttviz.registration import compose
 
     if derived.is_original:
         raise InvalidInputError(f"bootstrap entry: {derived.id!r} is an original entry; pick a derived one")
     t0 = time.perf_counter()
     root = library.get(derived.root)
     f_root, corr_root = _root_to_derived(library, derived)
-    reg = tps_rpm_bij(derived.cloud, test.cloud, settings=settings_for(quality))
-    traj = warp_trajectory(reg.f, derived.trajectory)
-    corr = _compose_corr_rows(corr_root, reg.corr)
+    tr = transfer(library, derived, test.cloud, mode="iterated", settings=settings_for(quality))
+    corr = normalise_rows(pad_empty_rows(corr_root @ tr.registration.corr))  # as warp_root composes it
     return _grid_and_view(
         "bootstrapped",
         chain_of(library, derived.id),
-        compose(f_root, reg.f),
+        compose(f_root, tr.warp),
         root.cloud,
         corr,
         test.cloud,
-        traj,
-        float(reg.cost),
+        tr.trajectory,
+        tr.reg_cost,
         t0,
         quality,
     )
 
 
-def _compose_corr_rows(c_root_parent: np.ndarray, c_parent_test: np.ndarray) -> np.ndarray:
-    """Row-normalised C_root->test = C_root->parent · C_parent->test (SPEC §4 (b), renormalised)."""
-    from ttviz.engine.transfer import normalise_rows
-
-    return normalise_rows(c_root_parent) @ normalise_rows(c_parent_test)
-
-
 def _root_to_derived(library: Library, derived: LibraryEntry) -> tuple[Warp, np.ndarray]:
-    """The warp root -> derived state and its (N_root, N_derived) correspondence.
+    """The warp root -> derived state and its (N_root, N_derived) row-normalised correspondence.
 
-    Entries grown by warp_root store C_root->derived: one TPS is refitted from it. Entries grown by iterated or
-    selection-only transfer were reached by execution TPS-RPM fits, which are deterministic in the two clouds,
-    so the chain is refitted link by link along the parent links.
+    Entries grown by warp_root store C_root->derived: one TPS is refitted from it as warp_root fits one
+    (`fit_composed`: rows every registration called outliers padded, not dropped). Entries grown by iterated or
+    selection-only transfer were reached by execution TPS-RPM fits, which are deterministic in the two clouds, so
+    the chain is refitted link by link along the parent links.
     """
-    from ttviz.registration import EXECUTION, compose, fit_from_correspondence, tps_rpm_bij
+    from ttviz.engine.transfer import fit_composed, normalise_rows, pad_empty_rows, register
+    from ttviz.registration import EXECUTION, compose
 
     root = library.get(derived.root)
     if derived.corr_to_root is not None:
-        matched = derived.corr_to_root.sum(axis=1) > 0  # root points the stored registration called outliers
-        warp = fit_from_correspondence(
-            root.cloud[matched],
-            derived.cloud,
-            derived.corr_to_root[matched],
-            bend_coef=EXECUTION.bend_final,
-            rot_coef=EXECUTION.rot_coef,
-        )
+        warp = fit_composed(root.cloud, derived.cloud, derived.corr_to_root, settings=EXECUTION)
         return warp, derived.corr_to_root
     links = [
-        tps_rpm_bij(library.get(a).cloud, library.get(b).cloud, settings=EXECUTION)
+        register(library.get(a), library.get(b).cloud, settings=EXECUTION, method="tps_rpm")
         for a, b in itertools.pairwise(chain_of(library, derived.id))
     ]
-    warp, corr = links[0].f, links[0].corr
+    warp, corr = links[0].f, normalise_rows(links[0].corr)
     for reg in links[1:]:
-        warp, corr = compose(warp, reg.f), _compose_corr_rows(corr, reg.corr)
+        warp, corr = compose(warp, reg.f), normalise_rows(pad_empty_rows(corr @ reg.corr))
     return warp, corr
 
 
 def intermediate_entry(
-    world: RopeWorld, root: LibraryEntry, test: TestScene, *, fraction: float = 0.5, quality: Quality = "execution"
+    world: RopeWorld,
+    library: Library,
+    root: LibraryEntry,
+    test: TestScene,
+    *,
+    fraction: float = 0.5,
+    quality: Quality = "execution",
 ) -> LibraryEntry:
     """A derived entry of `root` made in simulation at the rope state `fraction` of the way to the test state
     (Fig. 4 (d) for a library without bootstrapped entries; it is not a training success, and says so in its id).
 
     Node i of both ropes is the same material point (same vertex count and order), so blending node positions
     blends the two shapes; the blend is laid on the table, settled and observed, and the root's trajectory is
-    transferred onto it with TPS-RPM (the correspondence kept as the entry's corr_to_root).
+    transferred onto it as warp_root grows an entry (TPS-RPM; the correspondence kept as the entry's corr_to_root).
     """
-    from ttviz.engine.transfer import normalise_rows
+    from ttviz.engine.transfer import transfer
     from ttviz.geometry import resample_polyline
     from ttviz.library import LibraryEntry
-    from ttviz.registration import tps_rpm_bij
 
     n = max(len(root.nodes), len(test.rope()))
     blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.rope(), n)
     nodes, cloud = observe_scene(world, blend, test.seed + 1)
-    reg = tps_rpm_bij(root.cloud, cloud, settings=settings_for(quality))
+    tr = transfer(library, root, cloud, mode="warp_root", settings=settings_for(quality))
     return LibraryEntry(
         id=f"{root.id}+halfway",
         step=root.step,
@@ -330,8 +320,8 @@ def intermediate_entry(
         root=root.id,
         cloud=cloud,
         nodes=nodes,
-        trajectory=warp_trajectory(reg.f, root.trajectory),
-        corr_to_root=normalise_rows(reg.corr),
+        trajectory=tr.trajectory,
+        corr_to_root=tr.corr_to_root,
     )
 
 
@@ -344,13 +334,9 @@ def warp_view(
     derived: LibraryEntry | None,
     quality: Quality = "execution",
 ) -> WarpView:
-    """Dispatch on the warp method; `derived` is the bootstrapped method's derived entry."""
-    if method == "tps_rpm":
-        return tps_rpm_view(entry, test, quality=quality)
-    if method == "known":
-        return known_view(entry, test)
-    if method == "rope":
-        return rope_view(entry, test)
+    """The view `method`: a registration method's, or the bootstrapped chain through `derived`."""
+    if method != "bootstrapped":
+        return registration_view(library, entry, test, method, quality=quality)
     if derived is None:
         raise InvalidInputError(f"bootstrapped: the library has no derived entry with root {entry.root!r}")
     return bootstrapped_view(library, derived, test, quality=quality)
@@ -431,17 +417,30 @@ def demonstration_rollout(world: RopeWorld, entry: LibraryEntry, *, record_fps: 
     return _execute(world, entry.nodes, entry.trajectory, f"demonstration {entry.id}", record_fps=record_fps)
 
 
-def attempt_step_view(entry: LibraryEntry, test: TestScene, trajectory: Trajectory, reg_cost: float) -> WarpView:
-    """The registration of an attempt's step: execution TPS-RPM from the chosen entry's cloud to the cloud the
-    attempt observed (deterministic in the two clouds, so the attempt's own fit), drawn with the trajectory the
-    attempt executed (from its record) and the record's registration cost."""
-    from ttviz.registration import EXECUTION, tps_rpm_bij
+def attempt_step_view(library: Library, step: StepRecord, policy: Policy, test: TestScene) -> WarpView:
+    """The transfer of an attempt's step as it ran: the attempt's own step (`ttviz.engine.transfer.transfer` with
+    the record's policy: its registration and transfer mode) from the chosen entry onto the cloud the attempt
+    observed (`test`: the step's scene, with the true rope "known" needs). Deterministic in its inputs, so the
+    trajectory drawn is the one executed (the record keeps it at float32) and the warp the one applied; the source
+    drawn is the entry whose trajectory was warped (the root under selection_only and warp_root)."""
+    from ttviz.engine.transfer import transfer
+    from ttviz.registration import EXECUTION
 
     t0 = time.perf_counter()
-    reg = tps_rpm_bij(entry.cloud, test.cloud, settings=EXECUTION)
-    chain = (entry.id,)
+    tr = transfer(
+        library,
+        library.get(step.chosen),
+        test.cloud,
+        mode=policy.transfer,
+        settings=EXECUTION,
+        registration=policy.registration,
+        test_nodes=test.nodes,
+    )
+    corr = tr.corr_to_root if tr.corr_to_root is not None else tr.registration.corr
+    source = library.get(tr.source).cloud
+    chain = (tr.source,) if tr.source == step.chosen else (tr.source, step.chosen)
     return _grid_and_view(
-        "tps_rpm", chain, reg.f, entry.cloud, reg.corr, test.cloud, trajectory, reg_cost, t0, "execution"
+        policy.registration, chain, tr.warp, source, corr, test.cloud, tr.trajectory, tr.reg_cost, t0, "execution"
     )
 
 

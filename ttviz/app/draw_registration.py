@@ -183,8 +183,9 @@ def write_panel_text(
         if isinstance(v, str):
             lines.append(f"- {v}")
         elif v is not None:
-            cost = f"{v.cost:.4g}" if v.cost is not None else "n/a (no registration)"
-            lines.append(f"- {scene.WARP_LABELS[v.method]}: registration cost {cost}, fit {v.compute_s * 1e3:.0f} ms")
+            lines.append(
+                f"- {scene.WARP_LABELS[v.method]}: registration cost {v.cost:.4g}, fit {v.compute_s * 1e3:.0f} ms"
+            )
     if costs is not None:
         rank = 1 + sum(c < costs[entry.id] for c in costs.values())
         lines.append(f"- selection cost of {entry.id}: {costs[entry.id]:.4g} (rank {rank} of {len(costs)})")

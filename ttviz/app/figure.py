@@ -56,8 +56,8 @@ def fig4_panels(
     """Compute the three warps of Fig. 4 for `test` (entry: `entry_id` or the nearest original)."""
     entry = library.get(entry_id) if entry_id is not None else nearest_original(library, test.cloud)
     root = library.get(entry.root)
-    tps = compute.tps_rpm_view(root, test, quality=quality)
-    known = compute.known_view(root, test)
+    tps = compute.registration_view(library, root, test, "tps_rpm", quality=quality)
+    known = compute.registration_view(library, root, test, "known")
     candidates = compute.derived_entries(library, root.id)
     if not entry.is_original:
         derived, source = entry, "library"
@@ -65,7 +65,7 @@ def fig4_panels(
         costs = compute.selection_costs(candidates, test.cloud)
         derived, source = candidates[int(np.argmin(costs))], "library"
     else:
-        derived = compute.intermediate_entry(world, root, test, quality=quality)
+        derived = compute.intermediate_entry(world, library, root, test, quality=quality)
         library = library.with_entries([derived])
         source = "made in simulation"
     boot = compute.bootstrapped_view(library, derived, test, quality=quality)

@@ -50,7 +50,7 @@ def pool_for(key: JobKey) -> Pool:
     if isinstance(key, CostsJob | DownloadJob):
         return "score"
     if isinstance(key, ViewJob):
-        return "fit" if key.quality == "execution" and key.method not in ("known", "rope") else "fast"
+        return "fit" if key.quality == "execution" and compute.previewed(key.method) else "fast"
     if isinstance(key, StepViewJob):
         return "fit"
     return "sim"
@@ -105,7 +105,7 @@ class Jobs:
             self._submit(
                 key,
                 f"making a derived state of {root.id} halfway to {test.label}",
-                lambda: compute.intermediate_entry(self.world(), root, test),
+                lambda: compute.intermediate_entry(self.world(), library, root, test),
                 lambda d: st.made.__setitem__(key, MadeState(d, library.with_entries([d]))),
             )
         else:
@@ -180,9 +180,7 @@ class Jobs:
         self._submit(
             key,
             f"fitting step {key.step} of failed attempt #{key.index}",
-            lambda: compute.attempt_step_view(
-                rep.library.get(step.chosen), failures.step_scene(rep, key.step), step.trajectory, step.reg_cost
-            ),
+            lambda: compute.attempt_step_view(rep.library, step, rep.record.policy, failures.step_scene(rep, key.step)),
             lambda view: self.state.step_views.__setitem__(key, view),
         )
 

@@ -102,9 +102,7 @@ def plan_registration(sel: Selection, library: Library, caches: Caches) -> Regis
                 continue
             derived_id = derived.id
         best: Panel = None
-        # The known-correspondence and rope-aware warps are one fit each: no preview of them.
-        one_fit = method in ("known", "rope")
-        qualities: tuple[Quality, ...] = ("execution",) if one_fit else ("execution", "preview")
+        qualities: tuple[Quality, ...] = ("execution", "preview") if compute.previewed(method) else ("execution",)
         for quality in qualities:
             vkey = ViewJob(entry.id, key, method, derived_id, quality)
             wanted.add(vkey)
