@@ -43,7 +43,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.sim import BenchSimConfig
     from ttviz.bench.transfer import BenchTransferConfig
     from ttviz.demos_cli import DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
-    from ttviz.engine.config import ReportConfig, RunConfig
+    from ttviz.engine.config import ExplainConfig, ReportConfig, RunConfig
     from ttviz.scan.command import TransferConfig
 
     return {
@@ -57,6 +57,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
         "transfer": Command(TransferConfig, "ttviz.scan.command:main", "scan file in, warped trajectory file out"),
         "run": Command(RunConfig, "ttviz.engine.command:main", "bootstrap, evaluate, summarise (Fig. 3)"),
         "report": Command(ReportConfig, "ttviz.engine.report:main", "a run paired with its baseline, derived entries"),
+        "explain": Command(ExplainConfig, "ttviz.engine.explain:main", "one attempt step by step, recomputed"),
         "bench": {
             "knots": Command(BenchKnotsConfig, "ttviz.bench.knots:main", "ms per knot_determinant, 50-500 nodes"),
             "app": Command(BenchAppConfig, "ttviz.bench.app:main", "app redraw ms per selection change, playback fps"),

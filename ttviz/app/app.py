@@ -227,8 +227,10 @@ class App:
         with self.server.atomic():
             self.rollout_view.set_visible(False)
             self.registration_view.handles.set_visible(True)
-            self.registration_view.draw(replace(sel, side_by_side=False, method="tps_rpm"), entry, test, (view,))
-            self.gui.step_info.content = step_text(rep.attempt.record, step, replayed=True)
+            drawn = replace(sel, side_by_side=False, method=sel.method if isinstance(view, str) else view.method)
+            self.registration_view.draw(drawn, entry, test, (view,))
+            recomputed = None if isinstance(view, str) else view.trajectory
+            self.gui.step_info.content = step_text(rep.attempt.record, step, library=rep.library, recomputed=recomputed)
         self._record_timing(version, (view,) if not isinstance(view, str) else (), t0, time.perf_counter())
         self._drawn_signature = signature
 

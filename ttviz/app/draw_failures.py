@@ -17,6 +17,8 @@ from ttviz.app.state import AppState, Selection
 
 if TYPE_CHECKING:
     from ttviz.app.failures import FailedAttempt, RunContext
+    from ttviz.library import Library
+    from ttviz.trajectory import Trajectory
 
 
 class FailureList:
@@ -61,29 +63,21 @@ class FailureList:
             if self.gui.step.value != sel.step:
                 self.gui.step.value = sel.step
             self._attempt = (sel.attempt, sel.step)
-            replayed = sel.attempt in self.state.replays
-            self.gui.step_info.content = step_text(attempt.record, sel.step, replayed=replayed)
+            rep = self.state.replays.get(sel.attempt)
+            library = None if rep is None else rep.library
+            self.gui.step_info.content = step_text(attempt.record, sel.step, library=library)
 
 
-def step_text(record: Any, k: int, *, replayed: bool) -> str:
-    """Step `k` of an attempt record: the chosen entry, the top-k candidates with their costs, the outcome."""
+def step_text(record: Any, k: int, *, library: Library | None = None, recomputed: Trajectory | None = None) -> str:
+    """Step `k` of an attempt record as `ttviz explain` tells it (`ttviz.engine.explain.step_markdown`); library:
+    the one the attempt ran with (known once replayed: the lineage), recomputed: the step view's trajectory."""
+    from ttviz.engine.explain import explain_step, step_markdown
+
     if not record.steps:
         return "no steps"
     k = min(k, len(record.steps) - 1)
-    s = record.steps[k]
-    top = "\n".join(
-        f"  {n}. {'**' if i == s.chosen else ''}{i}{'**' if i == s.chosen else ''} {c:.4g}"
-        + (" (witness)" if i == s.witness and i != s.chosen else "")
-        for n, (i, c) in enumerate(s.top, start=1)
-    )
-    outcome = "knot" if s.knot else (f"{s.status}: {s.detail}" if s.status != "ok" else "no knot")
-    events = ", ".join(f"{e.kind} {e.gripper} {e.time:.1f} s" for e in sorted(s.grasps + s.slips, key=lambda e: e.time))
-    seen = "" if replayed else "  \n(*Show step registration* replays the attempt first)"
-    return (
-        f"**step {k} of {len(record.steps)}**: chose **{s.chosen}** of {s.n_candidates} ({s.transfer}), "
-        f"registration cost {s.reg_cost:.4g}; outcome: {outcome}{', misgrasp' if s.misgrasp else ''}  \n"
-        f"events: {events or 'none'}  \ntop {len(s.top)} by selection cost:\n\n{top}{seen}"
-    )
+    text = step_markdown(explain_step(record, k, library=library, recomputed=recomputed), len(record.steps))
+    return text if library is not None else text + "  \n(*Show step registration* replays the attempt first)"
 
 
 def recording_path(run: RunContext, attempt: FailedAttempt) -> Path:

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ttviz.engine.explain import failure_kind, step_events
 from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
@@ -69,25 +70,6 @@ class RunContext:
     @property
     def root(self) -> Path:
         return self.reader.run.root
-
-
-@dataclass(frozen=True)
-class Event:
-    """A grasp event on the replay's timeline: gripper, time (s), kind ("grasp", "release", "misgrasp", "slip")."""
-
-    gripper: str
-    time: float
-    kind: str
-
-
-def failure_kind(record: AttemptRecord) -> str:
-    """The record's outcome (no_knot, sim_fault with its kind, invalid_transfer) and its misgrasp and slip counts,
-    e.g. "sim_fault (off_table), 1 misgrasp, 2 slips"."""
-    kind = record.outcome if record.fault is None else f"{record.outcome} ({record.fault})"
-    for n, what in ((record.misgrasps, "misgrasp"), (record.slips, "slip")):
-        if n:
-            kind += f", {n} {what}{'s' if n > 1 else ''}"
-    return kind
 
 
 def filter_failures(
@@ -162,7 +144,7 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Att
             offset = last - t[0] + 1.0 / record_fps
         times.append(t + offset)
         last = times[-1][-1]
-        events += sorted((Event(e.gripper, e.time + offset, e.kind) for e in step.grasps + step.slips), key=_time)
+        events += [replace(e, time=e.time + offset) for e in step_events(step)]
     knot, n_crossings, diagram = verdict_of(np.asarray(parts[-1].rope_nodes[-1]))
     steps = ", ".join(
         f"step {s.step}: {s.chosen} ({s.status}{', misgrasp' if s.misgrasp else ''}{', slip' if s.slips else ''})"
@@ -184,17 +166,18 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Att
     return AttemptReplay(attempt, run.library, fresh, rollout)
 
 
-def _time(e: Event) -> float:
-    return e.time
-
-
 def step_scene(rep: AttemptReplay, k: int) -> TestScene:
-    """Step `k`'s scene exactly as the attempt saw it: the true rope and the cloud observed with the attempt's
-    own noise (from the replay's payload), as a `ttviz.app.compute.TestScene`."""
+    """Step `k`'s scene exactly as the attempt saw it (`observed_scene` of the replay)."""
+    _payload(rep, k)
+    return observed_scene(rep.record, k, label=f"{rep.attempt.key} step {k}")
+
+
+def observed_scene(record: AttemptRecord, k: int, *, label: str) -> TestScene:
+    """Step `k` of a freshly run or replayed attempt (its payload) as a `ttviz.app.compute.TestScene`: the true
+    rope at the step's start and the cloud observed with the attempt's own noise."""
     from ttviz.app.compute import TestScene
 
-    payload = _payload(rep, k)
-    label = f"{rep.attempt.key} step {k}"
+    payload = (record.payload or ())[k]
     return TestScene(label, "attempt", ("attempt", k), np.asarray(payload.nodes), np.asarray(payload.cloud), -1)
 
 
@@ -205,7 +188,7 @@ def step_rollout(rep: AttemptReplay, k: int, *, beside: Rollout | None = None) -
     step, frames = rep.record.steps[k], _payload(rep, k).frames
     if frames is None or not len(frames.times):
         raise InvalidInputError(f"replay: step {k} of {rep.attempt.key} recorded no frames")
-    events = tuple(sorted((Event(e.gripper, e.time, e.kind) for e in step.grasps + step.slips), key=_time))
+    events = step_events(step)
     label = f"{rep.attempt.key} step {k}: {step.chosen} ({step.status}{', misgrasp' if step.misgrasp else ''})"
     rollout = rollout_from_frames(label, frames, events, step.status, np.asarray(frames.rope_nodes[-1]), 0.0)
     return replace(rollout, beside=beside)

@@ -200,11 +200,13 @@ def replay_attempt(
     *,
     stats: EntryStats | None = None,
     record_fps: float | None = 10.0,
+    strict: bool = True,
 ) -> AttemptRecord:
     """Re-run a stored attempt exactly (same library, initial state, policy, seed and stats as when it ran) and
     return the fresh record, whose payload carries the clouds and frames to step through.
 
-    Raises SimulationError if the replay diverges from the stored record (chosen entries, knot verdicts, success).
+    Raises SimulationError if the replay diverges from the stored record (chosen entries, knot verdicts, success),
+    unless not `strict` (`ttviz explain` reports a divergence step by step instead).
     """
     if len(library) != record.library_size:
         raise InvalidInputError(
@@ -224,7 +226,7 @@ def replay_attempt(
     )
     got = [(s.chosen, s.knot, s.status, len(s.slips)) for s in fresh.steps]
     want = [(s.chosen, s.knot, s.status, len(s.slips)) for s in record.steps]
-    if got != want or fresh.success != record.success:
+    if strict and (got != want or fresh.success != record.success):
         raise SimulationError(
             f"replay of {record.key!r} diverged from the stored record: steps (chosen, knot, status, slips) {got} vs "
             f"{want}"

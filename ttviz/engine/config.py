@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from ttviz.engine.presets import PresetName, VariantName
 
@@ -65,3 +67,22 @@ class ReportConfig:
     """run directory of `ttviz run`"""
     out: Path | None = None
     """also write the Markdown to this file (default: print only)"""
+
+
+@dataclass(frozen=True)
+class ExplainConfig:
+    """The story of one attempt of a run, step by step: the rope's stage before and after, the chosen entry (stage,
+    original or derived, lineage) and the runners-up with their costs and margins, the registration's cost and
+    bending, grasp / slip / fault events with their times, the knot verdict. Each step is recomputed from the
+    record's inputs (the attempt replayed, its transfer run again) and checked against the executed trajectory."""
+
+    run: Path
+    """run directory of `ttviz run`"""
+    key: Annotated[str, tyro.conf.Positional]
+    """attempt key, e.g. eval/baseline/e0000 (as in results.jsonl)"""
+    json: bool = False
+    """print one JSON object instead of text (each step says whether it matches the record: "matches_record")"""
+    library: Path | None = None
+    """the run's base library (default: the one its inputs.json names)"""
+    tasks: Path | None = None
+    """the run's task-set directory (default: the one its inputs.json names)"""
