@@ -291,14 +291,15 @@ def step_markdown(story: StepStory, n_steps: int) -> str:
     stages = (
         f"rope {story.stage_before} → {story.stage_after}" if story.stage_before is not None else "stages not recorded"
     )
-    kind = "" if story.original is None else (" original" if story.original else " derived")
-    line = "" if story.lineage is None or len(story.lineage) == 1 else f", lineage {' → '.join(story.lineage)}"
+    about = [] if story.original is None else ["original" if story.original else "derived"]
+    about += [] if story.chosen_stage is None else [f"{story.chosen_stage} state"]
+    about += [] if story.lineage is None or len(story.lineage) == 1 else [f"lineage {' → '.join(story.lineage)}"]
+    details = f" ({', '.join(about)})" if about else ""
     flag = (
         f"  \n**wrong stage**: chose a {story.chosen_stage} state for a {story.stage_before} rope"
         if story.wrong_stage
         else ""
     )
-    chosen_stage = f", {story.chosen_stage}" if story.chosen_stage is not None else ""
     top = "\n".join(
         f"  {n}. {'**' if c.chosen else ''}{c.entry}{'**' if c.chosen else ''} {c.cost:.4g}"
         + ("" if c.margin is None or c.chosen else f" (+{c.margin:.3g})")
@@ -313,8 +314,8 @@ def step_markdown(story: StepStory, n_steps: int) -> str:
         False: "  \nrecomputed: **differs** from the record",
     }
     return (
-        f"**step {story.step} of {n_steps}** ({stages}): chose **{story.chosen}**{kind}{chosen_stage}{line} of "
-        f"{story.n_candidates} ({story.transfer}, {story.registration}), registration cost {story.reg_cost:.4g}, "
+        f"**step {story.step} of {n_steps}** ({stages}): chose **{story.chosen}**{details} of {story.n_candidates} "
+        f"candidates; {story.transfer} transfer, {story.registration} registration cost {story.reg_cost:.4g}, "
         f"bending {story.bending_f:.3g} / {story.bending_g:.3g}; outcome: {outcome}{flag}  \n"
         f"events (simulator clock): {events or 'none'}  \n"
         f"top {len(story.candidates)} by selection cost (margin over the winner):\n\n{top}"
@@ -324,8 +325,7 @@ def step_markdown(story: StepStory, n_steps: int) -> str:
 
 def attempt_markdown(story: AttemptStory) -> str:
     """The whole attempt: a header line, then each step (`step_markdown`)."""
-    verdict = "knot" if story.knot else "no knot"
-    head = f"**{story.key}**: {story.outcome} ({verdict}); {story.policy}; library of {story.library_size} entries"
+    head = f"**{story.key}**: {story.outcome}; {story.policy}; library of {story.library_size} entries"
     return "\n\n".join([head, *(step_markdown(s, len(story.steps)) for s in story.steps)])
 
 
