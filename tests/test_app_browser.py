@@ -192,7 +192,7 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     from ttviz.tasks import load_tasks
 
     lib, tasks = load_library(data["library"]), load_tasks(data["tasks"])
-    test = compute.task_scene(RopeWorld(), tasks, 0)
+    test = compute.task_scene(RopeWorld(), tasks, 0, run_seed=0)
     entry = lib.get("d0-s0")
     known = compute.registration_view(lib, entry, test, "known")
     # True correspondences: the warped demo cloud lands on the test rope (within its radius plus the fit's slack).
@@ -483,8 +483,9 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             seen = rep.record.payload[0].cloud  # the cloud the attempt observed, with its own noise
             drawn = np.asarray(app.registration_view.handles["/reg/tps_rpm/test"].points)
             np.testing.assert_allclose(drawn, seen, atol=1e-3)
-            task_cloud = compute.task_scene(RopeWorld(), load_tasks(data["tasks"]), 0).cloud
-            assert task_cloud.shape != seen.shape or np.abs(task_cloud - seen).max() > 1e-4  # not the task seed's
+            # "task 0" for the run seed is what evaluation attempt 0 observed (the fixture's seed is eval_seed(0, 0)).
+            task_cloud = compute.task_scene(RopeWorld(), load_tasks(data["tasks"]), 0, run_seed=0).cloud
+            np.testing.assert_array_equal(task_cloud, seen)
             chosen = rep.record.steps[0].chosen
             assert f"**{chosen}**" in app.gui.step_info.content and "top " in app.gui.step_info.content
             assert chosen in app.registration_view.handles["/reg/tps_rpm/label"].text
@@ -600,7 +601,7 @@ def test_fig4_renders_four_panels_and_derives_a_state_when_needed(data: dict[str
 
     lib = load_library(data["library"])
     world = RopeWorld()
-    test = compute.task_scene(world, load_tasks(data["tasks"]), 0)
+    test = compute.task_scene(world, load_tasks(data["tasks"]), 0, run_seed=0)
     panels = figure.fig4_panels(world, lib, test, entry_id="d0-s0", quality="preview")
     assert panels.derived_source == "library" and panels.views[2].chain == ("d0-s0", "d0-s0+a0")
     originals = Library(lib.originals(), lib.demos)

@@ -85,7 +85,7 @@ class App:
         self._timed: tuple[int, str] = (-1, "")
         self._stop = threading.Event()
         self.loop_thread = threading.Thread(target=self._loop, name="ttviz-redraw", daemon=True)
-        start = ("scan", 0) if self.data.scan is not None else ("task", 0)
+        start = ("scan", 0) if self.data.scan is not None else ("task", 0, self.data.run_seed)
         self.state.select("start", entry_id=self.library.originals()[0].id, scene_key=start)
         self.state.set_status("ready", error=self.state.load_errors)
 

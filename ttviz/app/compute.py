@@ -2,7 +2,7 @@
 
 Run these off the event loop (the app's worker thread owns one `RopeWorld`; MuJoCo data is not shared).
 
-One module on purpose (≈ 460 lines): it is the app's only door to the engine (scenes, the warp views, the
+One module on purpose (≈ 465 lines): it is the app's only door to the engine (scenes, the warp views, the
 derived halfway state, rollouts and their verdicts), so the app's other modules import no registration or
 simulator code; each function is small and pure apart from the world it is given.
 """
@@ -33,8 +33,9 @@ if TYPE_CHECKING:
 
 Quality = Literal["preview", "execution"]
 SceneKind = Literal["task", "seed", "scan", "attempt"]
-# ("task", index in the task set) | ("seed", seed of a fresh state) | ("scan", n) | ("attempt", step of a replay)
-SceneKey = tuple[SceneKind, int]
+# ("task", index in the task set, run seed) | ("seed", seed of a fresh state) | ("scan", n) | ("attempt", step of a
+# replay)
+SceneKey = tuple[SceneKind, int] | tuple[Literal["task"], int, int]
 
 
 def settings_for(quality: Quality) -> RegistrationSettings:
@@ -103,24 +104,27 @@ class WarpView:
     quality: Quality = "execution"
 
 
-def observe_scene(world: RopeWorld, nodes: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Lay `nodes` in the world, park the grippers, observe: (settled nodes (V, 3), cloud (M, 3)).
-
-    The observation generator is `default_rng(seed)` (a task's attempt seed), as in the attempt protocol.
-    """
+def observe_scene(world: RopeWorld, nodes: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Lay `nodes` in the world, park the grippers, observe with `rng`, as an attempt's first step does:
+    (settled nodes (V, 3), cloud (M, 3))."""
     world.reset(nodes)
     world.move_grippers_away()
-    cloud = world.observe(np.random.default_rng(seed))
+    cloud = world.observe(rng)
     return world.rope_nodes(), cloud
 
 
-def task_scene(world: RopeWorld, tasks: TaskSet, index: int) -> TestScene:
-    """Test scene `index` of a `TaskSet`."""
+def task_scene(world: RopeWorld, tasks: TaskSet, index: int, *, run_seed: int) -> TestScene:
+    """Test scene `index` of the evaluation task set as evaluation attempt `index` of a run seeded `run_seed` first
+    observes it: with the observation generator of its seed `eval_seed(run_seed, index)` (`attempt_generators`)."""
+    from ttviz.engine.attempt import attempt_generators
+    from ttviz.engine.work import eval_seed
+
     if not 0 <= index < len(tasks):
         raise InvalidInputError(f"task index: expected 0..{len(tasks) - 1}, got {index}")
-    seed = int(tasks.seeds[index])
-    nodes, cloud = observe_scene(world, tasks.initial_nodes[index], seed)
-    return TestScene(f"task {index}", "task", ("task", index), nodes, cloud, seed)
+    obs_rng, _ = attempt_generators(eval_seed(run_seed, index))
+    nodes, cloud = observe_scene(world, tasks.initial_nodes[index], obs_rng)
+    label = f"task {index} (run seed {run_seed})"
+    return TestScene(label, "task", ("task", index, run_seed), nodes, cloud, run_seed)
 
 
 def seed_scene(world: RopeWorld, library: Library, seed: int) -> TestScene:
@@ -129,7 +133,7 @@ def seed_scene(world: RopeWorld, library: Library, seed: int) -> TestScene:
 
     ts = generate_tasks(library, 1, np.random.default_rng(seed), workers=1, command=f"ttviz view (seed {seed})")
     obs_seed = int(ts.seeds[0])
-    nodes, cloud = observe_scene(world, ts.initial_nodes[0], obs_seed)
+    nodes, cloud = observe_scene(world, ts.initial_nodes[0], np.random.default_rng(obs_seed))
     return TestScene(f"fresh state, seed {seed}", "seed", ("seed", seed), nodes, cloud, obs_seed)
 
 
@@ -311,7 +315,7 @@ def intermediate_entry(
 
     n = max(len(root.nodes), len(test.rope()))
     blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.rope(), n)
-    nodes, cloud = observe_scene(world, blend, test.seed + 1)
+    nodes, cloud = observe_scene(world, blend, np.random.default_rng(test.seed + 1))
     tr = transfer(library, root, cloud, mode="warp_root", settings=settings_for(quality))
     return LibraryEntry(
         id=f"{root.id}+halfway",

@@ -43,6 +43,8 @@ class FigureFig4Config:
     """task-set file (default: the shipped tasks/eval.*)"""
     index: int = 0
     """task index of the test state"""
+    run_seed: int = 0
+    """observe the test state as evaluation attempt INDEX of a run with this seed does"""
     entry: str | None = None
     """library entry to warp from (default: the original entry cheapest to register to the test state)"""
     preview: bool = False

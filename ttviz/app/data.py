@@ -35,6 +35,12 @@ class AppData:
     def failures(self) -> tuple[FailedAttempt, ...]:
         return self.run.failures if self.run is not None else ()
 
+    @property
+    def run_seed(self) -> int:
+        """The `--run`'s seed (config.json), else 0: "task i" is observed as its evaluation attempt i was."""
+        seed = self.run.reader.config.get("seed") if self.run is not None else None
+        return seed if isinstance(seed, int) else 0
+
 
 def load_data(
     *, library: Path | None, tasks: Path | None, run: Path | None, cloud: Path | None = None, units: Units = "m"

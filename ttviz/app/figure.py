@@ -168,7 +168,7 @@ def main(config: FigureFig4Config) -> int:
     library = load_library(config.library if config.library is not None else assets.default_library())
     tasks = load_tasks(config.tasks if config.tasks is not None else assets.default_eval_tasks())
     world = RopeWorld()
-    test = compute.task_scene(world, tasks, config.index)
+    test = compute.task_scene(world, tasks, config.index, run_seed=config.run_seed)
     panels = fig4_panels(
         world, library, test, entry_id=config.entry, quality="preview" if config.preview else "execution"
     )

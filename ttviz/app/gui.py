@@ -119,7 +119,14 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
         )
         n_tasks = len(tasks) if tasks is not None else 1
         task_index = g.add_slider("Task index", 0, max(n_tasks - 1, 1), 1, 0, disabled=tasks is None)
-        seed = g.add_number("Seed", 0, min=0, step=1)
+        run_seed = g.add_number(
+            "Run seed",
+            data.run_seed,
+            min=0,
+            step=1,
+            hint="task i as evaluation attempt i of a run with this seed saw it",
+        )
+        seed = g.add_number("Seed", 0, min=0, step=1, hint="a fresh state's seed")
 
         scan_keys: dict[str, SceneKey] = {}  # the dropdown's scan options
         scans.add_scan_controls(g, st, source, scan_keys)
@@ -130,10 +137,10 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
             if source.value in scan_keys:
                 return scan_keys[source.value]
             if source.value == SCENE_TASK and tasks is not None:
-                return ("task", int(task_index.value))
+                return ("task", int(task_index.value), int(run_seed.value))
             return ("seed", int(seed.value))
 
-        for control in (source, task_index, seed):
+        for control in (source, task_index, run_seed, seed):
             control.on_update(lambda _: st.select("scene", scene_key=scene_key()))
 
     with g.add_folder("Warp"):

@@ -118,11 +118,11 @@ class Jobs:
             )
 
     def _scene(self, key: SceneJob) -> TestScene:
-        kind, value = key.scene
+        kind, value = key.scene[:2]
         if kind == "task":
             if self.tasks is None:
                 raise TtvizError("test scene: no task set is loaded")
-            made = compute.task_scene(self.world(), self.tasks, value)
+            made = compute.task_scene(self.world(), self.tasks, value, run_seed=key.scene[-1])
         elif kind == "scan":
             made = scans.scan_test_scene(self._library(), value, self.state.scans[value])
         else:

@@ -172,7 +172,7 @@ class Selection:
     """Everything the registration view depends on. derived_id None = the nearest derived entry."""
 
     entry_id: str | None = None
-    scene_key: SceneKey = ("task", 0)
+    scene_key: SceneKey = ("task", 0, 0)
     method: WarpMethod = "tps_rpm"
     side_by_side: bool = False
     derived_id: str | None = None

@@ -67,7 +67,7 @@ def measure(app: App, *, timeout: float = 120.0) -> dict[str, object]:
     plan += [("threshold", {"corr_threshold": 0.5}), ("correspondences", {"show_corr": False})]
     plan += [("side by side", {"side_by_side": True}), ("side by side", {"side_by_side": False})]
     n_tasks = len(app.tasks) if app.tasks is not None else 0
-    plan += [("scene", {"scene_key": ("task", i)}) for i in range(1, min(n_tasks, 3))]
+    plan += [("scene", {"scene_key": ("task", i, 0)}) for i in range(1, min(n_tasks, 3))]
     _wait(app, "the first view", timeout)
     changes = []
     for what, change in plan:
