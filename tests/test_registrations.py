@@ -51,13 +51,14 @@ def test_every_policy_registration_has_one_method() -> None:
 def test_the_methods_are_the_registrations_they_name(scene) -> None:
     library, cloud, nodes = scene
     entry = library.entries[0]
-    direct = {
-        "tps_rpm": tps_rpm_bij(entry.cloud, cloud, settings=EXECUTION),
-        "rope": rope_registration(
-            entry.cloud, cloud, settings=EXECUTION, x_order=order_from_nodes(entry.cloud, entry.nodes)
-        ),
-        "known": known_registration(entry.cloud, entry.nodes, cloud, nodes, settings=EXECUTION),
-    }
+    with threadpool_limits(limits=1, user_api="blas"):  # as transfer() runs
+        direct = {
+            "tps_rpm": tps_rpm_bij(entry.cloud, cloud, settings=EXECUTION),
+            "rope": rope_registration(
+                entry.cloud, cloud, settings=EXECUTION, x_order=order_from_nodes(entry.cloud, entry.nodes)
+            ),
+            "known": known_registration(entry.cloud, entry.nodes, cloud, nodes, settings=EXECUTION),
+        }
     for name, want in direct.items():
         got = transfer(library, entry, cloud, mode="iterated", registration=name, test_nodes=nodes)
         probe = entry.trajectory.left.positions

@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ttviz.engine.presets import RegistrationMethod, TransferMode
 from ttviz.engine.registrations import method_named
@@ -103,6 +104,7 @@ def register(
     )
 
 
+@threadpool_limits.wrap(limits=1, user_api="blas")
 def transfer(
     library: Library,
     chosen: LibraryEntry,
@@ -115,7 +117,10 @@ def transfer(
     test_nodes: np.ndarray | None = None,
 ) -> Transfer:
     """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method,
-    run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known")."""
+    run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known").
+
+    BLAS runs single-threaded, as in an attempt (`run_attempt`): threaded sums differ in the last bits, so the app,
+    `ttviz explain` and `ttviz transfer` get the attempt's result bit for bit wherever they call this."""
     if mode not in ("iterated", "warp_root", "selection_only"):
         raise InvalidInputError(f'mode: expected "iterated", "warp_root" or "selection_only", got {mode!r}')
     if mode == "warp_root" and not chosen.is_original:
