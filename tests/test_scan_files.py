@@ -11,7 +11,7 @@ import pytest
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.geometry import make_pose, rot_z, voxel_downsample
 from ttviz.scan.clouds import _lzf_decompress, read_cloud, save_cloud
-from ttviz.scan.prepare import CropBox, ObservationDensity, load_test_cloud, prepare_cloud
+from ttviz.scan.prepare import CropBox, ObservationDensity, load_test_cloud, prepare_scan_cloud
 from ttviz.scan.trajectory_file import (
     Simulation,
     TrajectoryDocument,
@@ -97,7 +97,7 @@ def test_units_are_detected_and_converted(tmp_path):
     with pytest.raises(FileFormatError, match=r"mm\.ply: the cloud spans .* millimetres; pass --units mm"):
         load_test_cloud(tmp_path / "mm.ply", DENSITY)
     in_mm = load_test_cloud(tmp_path / "mm.ply", DENSITY, units="mm")
-    in_m = prepare_cloud(pts, DENSITY, source="m")
+    in_m = prepare_scan_cloud(pts, DENSITY, source="m")
     assert np.allclose(in_mm.points, in_m.points, atol=1e-12)
 
 
@@ -106,14 +106,14 @@ def test_preparation_matches_the_simulator_voxel_grid_and_filters():
     rope = _rope_points(rng)
     table = rng.uniform([-0.8, -0.6, -0.002], [0.8, 0.6, 0.002], (3000, 3))
     stray = np.array([[0.7, 0.5, 0.3]])
-    prepared = prepare_cloud(np.concatenate([rope, table, stray]), DENSITY, source="scan", min_height=0.004)
+    prepared = prepare_scan_cloud(np.concatenate([rope, table, stray]), DENSITY, source="scan", min_height=0.004)
     assert prepared.n_read == 3401 and prepared.n_cropped == 401
     crop = CropBox((-0.5, -0.5, -0.1), (0.5, 0.5, 0.1))
-    both = prepare_cloud(np.concatenate([rope, table, stray]), DENSITY, source="scan", min_height=0.004, crop=crop)
+    both = prepare_scan_cloud(np.concatenate([rope, table, stray]), DENSITY, source="scan", min_height=0.004, crop=crop)
     assert both.n_cropped == 400
     assert np.array_equal(both.points, voxel_downsample(rope, 0.025, 150))
     # Downsampled once, a cloud is a fixed point: each centroid lies inside its own cell.
-    assert np.array_equal(prepare_cloud(both.points, DENSITY, source="again").points, both.points)
+    assert np.array_equal(prepare_scan_cloud(both.points, DENSITY, source="again").points, both.points)
 
 
 @pytest.mark.parametrize(
@@ -158,12 +158,12 @@ def test_bad_arrays_and_clouds_are_rejected(tmp_path):
     pts = _rope_points(np.random.default_rng(3))
     pts[[5, 9]] = np.nan
     with pytest.raises(FileFormatError, match=r"scan: 2 of 400 points are NaN or inf .*--drop-nonfinite"):
-        prepare_cloud(pts, DENSITY, source="scan")
-    assert prepare_cloud(pts, DENSITY, source="scan", drop_nonfinite=True).n_finite == 398
+        prepare_scan_cloud(pts, DENSITY, source="scan")
+    assert prepare_scan_cloud(pts, DENSITY, source="scan", drop_nonfinite=True).n_finite == 398
     with pytest.raises(FileFormatError, match="no points left after the crop box"):
-        prepare_cloud(pts, DENSITY, source="scan", drop_nonfinite=True, min_height=0.5)
+        prepare_scan_cloud(pts, DENSITY, source="scan", drop_nonfinite=True, min_height=0.5)
     with pytest.raises(FileFormatError, match="only 1 voxels"):
-        prepare_cloud(np.zeros((20, 3)), DENSITY, source="scan")
+        prepare_scan_cloud(np.zeros((20, 3)), DENSITY, source="scan")
     with pytest.raises(InvalidInputError, match="crop: expected finite corners lo < hi"):
         CropBox((0, 0, 0), (1, -1, 1))
 

@@ -40,7 +40,7 @@ def scan_test_scene(library: Library, index: int, scan: ScanFile) -> TestScene:
 def trajectory_file(library: Library, test: TestScene, scan: ScanFile | None) -> tuple[str, bytes]:
     """(file name, bytes) of the trajectory file for `test`: a scan's exactly as `ttviz transfer` writes it for
     the same file; a simulated scene's for its observed cloud."""
-    from ttviz.scan.prepare import PreparedCloud
+    from ttviz.scan.prepare import ScanCloud
     from ttviz.scan.upload import scan_cloud, trajectory_download
 
     info = {"path": None, "command": library.meta.get("command")}
@@ -49,7 +49,7 @@ def trajectory_file(library: Library, test: TestScene, scan: ScanFile | None) ->
         return trajectory_download(library, cloud, units=scan.units, library_info=info)
     n = len(test.cloud)
     name = test.label.replace(",", "").replace(" ", "_")
-    cloud = PreparedCloud(np.asarray(test.cloud), n, n, n, name)
+    cloud = ScanCloud(np.asarray(test.cloud), n, n, n, name)
     return trajectory_download(library, cloud, units="m", library_info=info)
 
 

@@ -1,4 +1,4 @@
-"""A cloud prepared as a test cloud like the simulator's observation (`prepare_cloud`), in this order: units to
+"""A cloud prepared as a test cloud like the simulator's observation (`prepare_scan_cloud`), in this order: units to
 metres, the non-finite check, an optional crop box, an optional height-above-table filter, then the voxel grid and
 point cap of the library's own observations (the same `voxel_downsample` the rope world observes with), so a scan
 is registered at the density the library was recorded at.
@@ -57,7 +57,7 @@ class ObservationDensity:
 
 
 @dataclass(frozen=True)
-class PreparedCloud:
+class ScanCloud:
     """points: (M, 3) metres, downsampled, the test cloud. n_read, n_finite, n_cropped: points in the file,
     finite, inside the crop box and above the table (all equal when no filter applies)."""
 
@@ -68,7 +68,7 @@ class PreparedCloud:
     source: str
 
 
-def prepare_cloud(
+def prepare_scan_cloud(
     points: np.ndarray,
     density: ObservationDensity,
     *,
@@ -77,7 +77,7 @@ def prepare_cloud(
     crop: CropBox | None = None,
     min_height: float | None = None,
     drop_nonfinite: bool = False,
-) -> PreparedCloud:
+) -> ScanCloud:
     """Turn read points into a test cloud. source: the file name, for messages. min_height: keep only points
     higher than this above the table top (removes a scanned table). drop_nonfinite: drop NaN/inf rows (organised
     depth clouds mark missing pixels so) instead of rejecting the file."""
@@ -119,7 +119,7 @@ def prepare_cloud(
             f"{source}: only {len(down)} voxels of {density.voxel_size} m are occupied; expected at least "
             f"{MIN_POINTS} for a registration (is the cloud a rope, in metres?)"
         )
-    return PreparedCloud(down, n_read, n_finite, len(pts), source)
+    return ScanCloud(down, n_read, n_finite, len(pts), source)
 
 
 def load_test_cloud(
@@ -130,9 +130,9 @@ def load_test_cloud(
     crop: CropBox | None = None,
     min_height: float | None = None,
     drop_nonfinite: bool = False,
-) -> PreparedCloud:
-    """`read_cloud` then `prepare_cloud`: a cloud file as a test cloud at the library's density."""
-    return prepare_cloud(
+) -> ScanCloud:
+    """`read_cloud` then `prepare_scan_cloud`: a cloud file as a test cloud at the library's density."""
+    return prepare_scan_cloud(
         read_cloud(path),
         density,
         source=str(path),

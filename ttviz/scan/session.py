@@ -21,7 +21,7 @@ from ttviz.scan.pipeline import (
     library_rope_config,
     transfer_to_cloud,
 )
-from ttviz.scan.prepare import PreparedCloud
+from ttviz.scan.prepare import ScanCloud
 from ttviz.scan.rope_fit import RopeFit
 from ttviz.scan.trajectory_file import TrajectoryDocument
 
@@ -40,7 +40,7 @@ class ScanOutcome:
 
 def make_document(
     library: Library,
-    cloud: PreparedCloud,
+    cloud: ScanCloud,
     policy: Policy,
     result: CloudTransfer,
     *,
@@ -77,7 +77,7 @@ def make_document(
 
 def run_scan_transfer(
     library: Library,
-    cloud: PreparedCloud,
+    cloud: ScanCloud,
     policy: Policy,
     *,
     library_info: dict[str, Any],

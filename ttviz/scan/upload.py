@@ -21,7 +21,7 @@ from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION
 from ttviz.scan.clouds import parse_cloud
 from ttviz.scan.pipeline import fit_rope_to_cloud, library_rope_config, transfer_to_cloud
-from ttviz.scan.prepare import ObservationDensity, PreparedCloud, Units, prepare_cloud
+from ttviz.scan.prepare import ObservationDensity, ScanCloud, Units, prepare_scan_cloud
 from ttviz.scan.session import make_document
 from ttviz.scan.trajectory_file import document_json
 
@@ -31,15 +31,15 @@ class ScanScene:
     """cloud: prepared at the library's density. nodes: (V, 3) rope fitted to the cloud, None when the fit
     failed (fit_error says why)."""
 
-    cloud: PreparedCloud
+    cloud: ScanCloud
     nodes: np.ndarray | None
     fit_error: str | None
 
 
-def scan_cloud(name: str, data: bytes, library: Library, *, units: Units = "m") -> PreparedCloud:
+def scan_cloud(name: str, data: bytes, library: Library, *, units: Units = "m") -> ScanCloud:
     """A cloud file's bytes (an upload, or the file of `ttviz view --cloud`) prepared at the library's density."""
     density = ObservationDensity.of(library_rope_config(library))
-    return prepare_cloud(parse_cloud(name, data), density, source=os.path.basename(name), units=units)
+    return prepare_scan_cloud(parse_cloud(name, data), density, source=os.path.basename(name), units=units)
 
 
 def scan_scene(name: str, data: bytes, library: Library, *, units: Units = "m") -> ScanScene:
@@ -52,7 +52,7 @@ def scan_scene(name: str, data: bytes, library: Library, *, units: Units = "m") 
 
 
 def trajectory_download(
-    library: Library, cloud: PreparedCloud, *, units: Units, library_info: dict[str, Any]
+    library: Library, cloud: ScanCloud, *, units: Units, library_info: dict[str, Any]
 ) -> tuple[str, bytes]:
     """(file name, bytes) of the trajectory file `ttviz transfer` writes for this cloud (default policy)."""
     policy = Policy()
