@@ -45,7 +45,7 @@ from ttviz.expert.plan import (
     tool_down,
     xy_crossings,
 )
-from ttviz.expert.steps import ExpertRun, Replay, StepContext, StepRecord, replay, tie_overhand
+from ttviz.expert.steps import DemoReplay, ExpertRun, ExpertStep, StepContext, replay, tie_overhand
 
 __all__ = [
     "INITIAL_KINDS",
@@ -53,15 +53,15 @@ __all__ = [
     "STEP_NAMES",
     "Candidate",
     "DemoCheck",
+    "DemoReplay",
     "ExpertFailure",
     "ExpertRun",
     "ExpertSettings",
+    "ExpertStep",
     "GenerationReport",
     "InitialKind",
     "LoopPlan",
-    "Replay",
     "StepContext",
-    "StepRecord",
     "XYCrossing",
     "generate_library",
     "initial_rope",

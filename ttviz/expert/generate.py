@@ -12,7 +12,7 @@ import numpy as np
 
 from ttviz.errors import InvalidInputError
 from ttviz.expert.plan import DEFAULT_SETTINGS, N_STEPS, ExpertSettings
-from ttviz.expert.steps import ExpertRun, Replay, replay, tie_overhand
+from ttviz.expert.steps import DemoReplay, ExpertRun, replay, tie_overhand
 
 if TYPE_CHECKING:
     from ttviz.library import Library
@@ -101,7 +101,7 @@ class Candidate:
     detail: str | None
     initial_nodes: np.ndarray
     run: ExpertRun
-    replay: Replay | None
+    replay: DemoReplay | None
     identical: bool
 
 
@@ -286,7 +286,7 @@ class DemoCheck:
     step start equal the stored entry nodes bit for bit."""
 
     demo_id: str
-    replay: Replay
+    replay: DemoReplay
     identical: bool
 
     @property

@@ -176,7 +176,7 @@ _STEPS = (_step_loop, _step_tuck, _step_tighten)
 
 
 @dataclass(frozen=True)
-class StepRecord:
+class ExpertStep:
     """One executed step: cloud (N, 3) and nodes (V, 3) at its start, the trajectory executed, and the knot
     determinant after it settled (1 unknot, 3 overhand)."""
 
@@ -191,7 +191,7 @@ class ExpertRun:
     """The expert's attempt: the steps it completed and, if it stopped early, why."""
 
     plan: LoopPlan | None
-    steps: tuple[StepRecord, ...]
+    steps: tuple[ExpertStep, ...]
     final_nodes: np.ndarray
     failure: str | None
 
@@ -217,7 +217,7 @@ def tie_overhand(
     if not isinstance(rng, np.random.Generator):
         raise InvalidInputError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
     world.reset(initial_nodes)
-    steps: list[StepRecord] = []
+    steps: list[ExpertStep] = []
     plan = None
     try:
         plan = plan_loop(world.rope_nodes(), half_table(world), settings)
@@ -232,14 +232,14 @@ def tie_overhand(
             settled = world.settle()
             if settled.fault is not None:
                 raise ExpertFailure(f"step {name}: simulator fault while settling: {settled.fault.message}")
-            steps.append(StepRecord(cloud, nodes, traj, _determinant(world.rope_nodes())))
+            steps.append(ExpertStep(cloud, nodes, traj, _determinant(world.rope_nodes())))
     except ExpertFailure as exc:
         return ExpertRun(plan, tuple(steps), world.rope_nodes(), str(exc))
     return ExpertRun(plan, tuple(steps), world.rope_nodes(), None)
 
 
 @dataclass(frozen=True)
-class Replay:
+class DemoReplay:
     """An open-loop replay: per step the cloud (N, 3) and nodes (V, 3) at its start, the determinant after it;
     sim_error: the fault's message if a step faulted (then the later steps were not run)."""
 
@@ -256,7 +256,7 @@ class Replay:
 
 def replay(
     world: RopeWorld, initial_nodes: np.ndarray, trajectories: list[Trajectory], rng: np.random.Generator
-) -> Replay:
+) -> DemoReplay:
     """Replay step trajectories open-loop from `initial_nodes` with the shared step protocol."""
     world.reset(initial_nodes)
     clouds, nodes, dets = [], [], []
@@ -266,9 +266,9 @@ def replay(
         nodes.append(world.rope_nodes())
         result = world.execute(traj)
         if result.fault is not None:
-            return Replay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), result.fault.message)
+            return DemoReplay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), result.fault.message)
         settled = world.settle()
         if settled.fault is not None:
-            return Replay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), settled.fault.message)
+            return DemoReplay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), settled.fault.message)
         dets.append(_determinant(world.rope_nodes()))
-    return Replay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), None)
+    return DemoReplay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), None)
