@@ -240,8 +240,8 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     probe = entry.cloud[:10]
     last = tps_rpm_bij(derived.cloud, test.cloud, settings=compute.settings_for("preview")).f
     np.testing.assert_allclose(boot_iterated.warp.transform(probe), last.transform(link.transform(probe)), atol=1e-9)
-    assert compute.chain_of(lib, "d0-s0+a0") == ("d0-s0", "d0-s0+a0")
-    assert [e.id for e in compute.derived_entries(lib, "d0-s0")] == ["d0-s0+a0"]
+    assert lib.chain("d0-s0+a0") == ("d0-s0", "d0-s0+a0")
+    assert [e.id for e in lib.derived_of("d0-s0")] == ["d0-s0+a0"]
 
 
 @pytest.mark.parametrize("option", ["--library", "--tasks", "--run"])

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ttviz import warp_grid
 from ttviz.app import scene
 from ttviz.errors import InvalidInputError
-from ttviz.geometry import make_pose, resample_polyline, rot_z
+from ttviz.geometry import make_pose, resample_polyline, rot_z, wxyz_to_rotation
 
 
 class Affine:
@@ -41,7 +42,7 @@ class Bend:
 
 
 def test_make_grid_lines_lie_on_the_lattice() -> None:
-    grid = scene.make_grid(np.zeros(3), np.array([2.0, 1.0, 0.5]), cells=(4, 2, 1), samples=5)
+    grid = warp_grid.make_grid(np.zeros(3), np.array([2.0, 1.0, 0.5]), cells=(4, 2, 1), samples=5)
     # lines along x: (2+1)*(1+1), along y: (4+1)*(1+1), along z: (4+1)*(2+1)
     assert grid.polylines.shape == (6 + 10 + 15, 5, 3)
     along_x = grid.polylines[:6]
@@ -52,9 +53,9 @@ def test_make_grid_lines_lie_on_the_lattice() -> None:
 
 
 def test_warp_grid_equals_transform_of_grid_points() -> None:
-    grid = scene.make_grid(np.array([-0.3, -0.2, 0.0]), np.array([0.3, 0.2, 0.1]), cells=(3, 2, 1), samples=4)
+    grid = warp_grid.make_grid(np.array([-0.3, -0.2, 0.0]), np.array([0.3, 0.2, 0.1]), cells=(3, 2, 1), samples=4)
     warp = Bend(2.0)
-    warped = scene.warp_grid(warp, grid)
+    warped = warp_grid.warp_grid(warp, grid)
     np.testing.assert_allclose(warped.polylines.reshape(-1, 3), warp.transform(grid.polylines.reshape(-1, 3)))
     segs = warped.segments()
     np.testing.assert_allclose(segs[:, 0], warped.polylines[:, :-1].reshape(-1, 3))
@@ -63,10 +64,10 @@ def test_warp_grid_equals_transform_of_grid_points() -> None:
 
 def test_identity_warp_leaves_grid_and_reads_rigid() -> None:
     cloud = np.random.default_rng(0).uniform([-0.4, -0.3, 0.0], [0.4, 0.3, 0.02], size=(80, 3))
-    grid = scene.grid_around(cloud)
+    grid = warp_grid.grid_around(cloud)
     identity = Affine(np.eye(3), np.zeros(3))
-    np.testing.assert_array_equal(scene.warp_grid(identity, grid).polylines, grid.polylines)
-    segs, colors = scene.warped_grid_segments(identity, grid)
+    np.testing.assert_array_equal(warp_grid.warp_grid(identity, grid).polylines, grid.polylines)
+    segs, colors = warp_grid.warped_grid_segments(identity, grid)
     assert np.all(colors == np.asarray(scene.GRID_RGB, dtype=np.uint8))
     assert segs.shape == colors.shape
     lo, hi = grid.polylines.reshape(-1, 3).min(0), grid.polylines.reshape(-1, 3).max(0)
@@ -77,10 +78,10 @@ def test_identity_warp_leaves_grid_and_reads_rigid() -> None:
 def test_nonrigidity_zero_for_rotation_positive_for_stretch() -> None:
     pts = np.random.default_rng(1).normal(size=(20, 3))
     rigid = Affine(rot_z(0.7), np.array([1.0, 2.0, 3.0]))
-    np.testing.assert_allclose(scene.nonrigidity(rigid, pts), 0.0, atol=1e-12)
+    np.testing.assert_allclose(warp_grid.nonrigidity(rigid, pts), 0.0, atol=1e-12)
     stretch = Affine(np.diag([1.0, 1.0, 2.0]), np.zeros(3))
-    np.testing.assert_allclose(scene.nonrigidity(stretch, pts), np.log(2.0))
-    colors = scene.nonrigidity_colors(np.array([0.0, 0.25, 0.5, 3.0]), full_scale=0.5)
+    np.testing.assert_allclose(warp_grid.nonrigidity(stretch, pts), np.log(2.0))
+    colors = warp_grid.nonrigidity_colors(np.array([0.0, 0.25, 0.5, 3.0]), full_scale=0.5)
     assert colors.dtype == np.uint8
     assert tuple(colors[0]) == scene.GRID_RGB and tuple(colors[2]) == tuple(colors[3]) == (230, 30, 30)
     assert colors[1, 0] > colors[0, 0] and colors[1, 2] < colors[0, 2]
@@ -135,7 +136,7 @@ def test_capsule_instances_map_mesh_ends_onto_nodes() -> None:
     nodes = np.vstack([nodes, nodes[-1] - [0, 0, 0.02]])  # an exactly -z segment
     L0 = 0.02
     inst = scene.capsule_instances(nodes, mesh_length=L0)
-    R = scene.wxyz_rotation(inst.wxyzs)
+    R = wxyz_to_rotation(inst.wxyzs)
     ends = np.array([[0, 0, -L0 / 2], [0, 0, L0 / 2]])
     local_to_world = np.einsum("kab,eb->kea", R * inst.scales[:, None, :], ends) + inst.positions[:, None]
     np.testing.assert_allclose(local_to_world[:, 0], nodes[:-1], atol=1e-12)
@@ -151,7 +152,7 @@ def test_quaternion_round_trip_and_pose_split() -> None:
     R = U @ Vt * np.sign(np.linalg.det(U @ Vt))[:, None, None]
     q = scene.rotation_wxyz(R)
     assert np.all(q[:, 0] >= 0)
-    np.testing.assert_allclose(scene.wxyz_rotation(q), R, atol=1e-12)
+    np.testing.assert_allclose(wxyz_to_rotation(q), R, atol=1e-12)
     T = make_pose(rot_z(0.5), np.array([0.1, 0.2, 0.3]))
     wxyz, pos = scene.pose_wxyz_position(np.stack([T, T]))
     np.testing.assert_allclose(wxyz[0], [np.cos(0.25), 0, 0, np.sin(0.25)])

@@ -1,4 +1,6 @@
-"""Small numpy-only geometry helpers shared by every layer (polylines, arc length, rotations)."""
+"""Small numpy-only geometry helpers shared by every layer (polylines, arc length, rotations; the quaternion
+conversions are scipy's `Rotation`, imported when called, the one definition the simulator, the records and the
+app share)."""
 
 from __future__ import annotations
 
@@ -90,6 +92,23 @@ def make_pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = p
     return T
+
+
+def rotation_to_wxyz(R: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternions (w, x, y, z) of (..., 3, 3) rotation matrices (MuJoCo's order; the sign scipy's
+    `Rotation.as_quat` gives)."""
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, dtype=np.float64)
+    return np.roll(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat(), 1, axis=-1).reshape(*R.shape[:-2], 4)
+
+
+def wxyz_to_rotation(q: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices of (..., 4) quaternions (w, x, y, z) (normalised first)."""
+    from scipy.spatial.transform import Rotation
+
+    q = np.asarray(q, dtype=np.float64)
+    return Rotation.from_quat(np.roll(q.reshape(-1, 4), -1, axis=-1)).as_matrix().reshape(*q.shape[:-1], 3, 3)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, max_points: int) -> np.ndarray:

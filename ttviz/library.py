@@ -211,6 +211,19 @@ class Library:
     def originals(self) -> tuple[LibraryEntry, ...]:
         return tuple(e for e in self.entries if e.is_original)
 
+    def derived_of(self, root: str) -> tuple[LibraryEntry, ...]:
+        """The derived (bootstrapped) entries whose root is `root`."""
+        return tuple(e for e in self.entries if not e.is_original and e.root == root)
+
+    def chain(self, entry_id: str) -> tuple[str, ...]:
+        """Entry ids from the root down to `entry_id`, following parent links (its lineage)."""
+        chain = [entry_id]
+        while (parent := self.get(chain[-1]).parent) is not None:
+            if parent in chain:
+                raise InvalidInputError(f"library: entry {entry_id!r} has a cyclic parent chain")
+            chain.append(parent)
+        return tuple(reversed(chain))
+
     def with_entries(self, new_entries: Iterable[LibraryEntry]) -> Library:
         """A new library with `new_entries` appended (ids must be new; parents/roots must exist)."""
         return Library(self.entries + tuple(new_entries), self.demos, self.meta)

@@ -1,10 +1,11 @@
-"""The heavy work behind the app's views and Fig. 4: test scenes, the three warps, rollouts (no viser).
+"""The heavy work behind the app's views and Fig. 4: test scenes, the warps, rollouts (no viser).
 
 Run these off the event loop (the app's worker thread owns one `RopeWorld`; MuJoCo data is not shared).
 
-One module on purpose (≈ 465 lines): it is the app's only door to the engine (scenes, the warp views, the
-derived halfway state, rollouts and their verdicts), so the app's other modules import no registration or
-simulator code; each function is small and pure apart from the world it is given.
+It is the app's only door to the engine (scenes, the warp views, the derived halfway state, rollouts and their
+verdicts), so the app's other modules import no registration or simulator code. Every warp drawn is the engine's
+own step (`ttviz.engine.transfer.transfer` through `ttviz.engine.registrations`), so what is drawn is what an
+attempt would run, and a recorded step's view is what it ran.
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 
+from ttviz import warp_grid
 from ttviz.app import scene
-from ttviz.app.scene import Grid, WarpMethod
+from ttviz.app.scene import WarpMethod
 from ttviz.errors import InvalidInputError
 from ttviz.trajectory import GRIPPERS, Trajectory
 
@@ -95,7 +97,7 @@ class WarpView:
     warped_cloud: np.ndarray
     corr: np.ndarray
     corr_targets: np.ndarray
-    grid: Grid
+    grid: warp_grid.Grid
     grid_segments: np.ndarray
     grid_colors: np.ndarray
     trajectory: Trajectory
@@ -137,23 +139,6 @@ def seed_scene(world: RopeWorld, library: Library, seed: int) -> TestScene:
     return TestScene(f"fresh state, seed {seed}", "seed", ("seed", seed), nodes, cloud, obs_seed)
 
 
-def chain_of(library: Library, entry_id: str) -> tuple[str, ...]:
-    """Entry ids from the root down to `entry_id` following parent links."""
-    chain = [entry_id]
-    seen = {entry_id}
-    while (parent := library.get(chain[-1]).parent) is not None:
-        if parent in seen:
-            raise InvalidInputError(f"library: entry {entry_id!r} has a cyclic parent chain")
-        chain.append(parent)
-        seen.add(parent)
-    return tuple(reversed(chain))
-
-
-def derived_entries(library: Library, root: str) -> tuple[LibraryEntry, ...]:
-    """Bootstrapped (derived) entries whose root is `root`."""
-    return tuple(e for e in library.entries if not e.is_original and e.root == root)
-
-
 def selection_costs(entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:
     """(L,) selection-setting registration cost of each entry's cloud to `cloud` (the cost NN selection ranks)."""
     from ttviz.registration import SELECTION, registration_costs
@@ -173,8 +158,8 @@ def _grid_and_view(
     t0: float,
     quality: Quality,
 ) -> WarpView:
-    grid = scene.grid_around(source_cloud)
-    segs, colors = scene.warped_grid_segments(warp, grid)
+    grid = warp_grid.grid_around(source_cloud)
+    segs, colors = warp_grid.warped_grid_segments(warp, grid)
     return WarpView(
         method=method,
         chain=chain,
@@ -256,7 +241,7 @@ def bootstrapped_view(
     corr = normalise_rows(pad_empty_rows(corr_root @ tr.registration.corr))  # as warp_root composes it
     return _grid_and_view(
         "bootstrapped",
-        chain_of(library, derived.id),
+        library.chain(derived.id),
         compose(f_root, tr.warp),
         root.cloud,
         corr,
@@ -285,7 +270,7 @@ def _root_to_derived(library: Library, derived: LibraryEntry) -> tuple[Warp, np.
         return warp, derived.corr_to_root
     links = [
         register(library.get(a), library.get(b).cloud, settings=EXECUTION, method="tps_rpm")
-        for a, b in itertools.pairwise(chain_of(library, derived.id))
+        for a, b in itertools.pairwise(library.chain(derived.id))
     ]
     warp, corr = links[0].f, normalise_rows(links[0].corr)
     for reg in links[1:]:
@@ -378,7 +363,7 @@ class Rollout:
 
 def verdict_of(final_nodes: np.ndarray) -> tuple[bool, int, np.ndarray]:
     """(overhand knot?, number of crossings, crossing diagram) of a settled final rope (V, 3)."""
-    from ttviz.app.figure import crossing_diagram
+    from ttviz.app.diagram import crossing_diagram
     from ttviz.knots import crossings, is_overhand
 
     knot, n = bool(is_overhand(final_nodes)), len(crossings(final_nodes))

@@ -12,7 +12,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
-from ttviz.app import compute, scene
+from ttviz import warp_grid
+from ttviz.app import scene
 from ttviz.app.gui import NEAREST, Gui
 from ttviz.app.handles import Camera, HandleSet
 from ttviz.app.plan import Panel, methods
@@ -66,7 +67,7 @@ class RegistrationDrawing:
                 new[root + "/cloud"] = sc.add_point_cloud(
                     root + "/cloud", entry.cloud, scene.DEMO_RGB, point_size=0.008, position=pos
                 )
-                grid = scene.grid_around(entry.cloud)
+                grid = warp_grid.grid_around(entry.cloud)
                 new[root + "/grid"] = sc.add_line_segments(
                     root + "/grid", grid.segments(), scene.GRID_RGB, thickness=0.0015, position=pos
                 )
@@ -137,7 +138,7 @@ class RegistrationDrawing:
             gt = traj.gripper(g)
             name = f"{root}/traj_{g}"
             new[name] = sc.add_line_segments(
-                name, scene.polyline_segments(gt.positions), scene.GRIPPER_RGB[g], thickness=0.003, position=pos
+                name, warp_grid.polyline_segments(gt.positions), scene.GRIPPER_RGB[g], thickness=0.003, position=pos
             )
             closed = gt.closed.astype(int)
             grasp = np.flatnonzero(np.diff(closed) == 1) + 1
@@ -176,7 +177,7 @@ def write_panel_text(
     costs: dict[str, float] | None,
 ) -> None:
     """The chain, each warp's cost and fit time, the entry's selection cost and rank; the derived-entry choices."""
-    chain = compute.chain_of(library, entry.id)
+    chain = library.chain(entry.id)
     gui.chain.content = "chain: " + " → ".join(chain) + f"  \ntest: {test.label}, {len(test.cloud)} points"
     lines = []
     for v in panels:
@@ -190,6 +191,6 @@ def write_panel_text(
         rank = 1 + sum(c < costs[entry.id] for c in costs.values())
         lines.append(f"- selection cost of {entry.id}: {costs[entry.id]:.4g} (rank {rank} of {len(costs)})")
     gui.cost.content = "\n".join(lines)
-    options = (NEAREST, *[e.id for e in compute.derived_entries(library, entry.root)])
+    options = (NEAREST, *[e.id for e in library.derived_of(entry.root)])
     if tuple(gui.derived.options) != options:
         gui.derived.options = options

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
+from ttviz import warp_grid
 from ttviz.app import scene
 from ttviz.app.gui import Gui
 from ttviz.app.handles import Camera, HandleSet
@@ -222,7 +223,7 @@ class _Actors:
             receive_shadow=False,
         )
         new[root + "/start"] = sc.add_line_segments(
-            root + "/start", scene.polyline_segments(nodes + shift), (180, 180, 180), thickness=0.002
+            root + "/start", warp_grid.polyline_segments(nodes + shift), (180, 180, 180), thickness=0.002
         )
         self.meshes: dict[tuple[str, str], viser.MeshHandle] = {}
         for g in GRIPPERS:
@@ -236,7 +237,7 @@ class _Actors:
                 )
             path = rollout.T_world_tool[g][:, :3, 3] + shift
             new[f"{root}/{g}_path"] = sc.add_line_segments(
-                f"{root}/{g}_path", scene.polyline_segments(path), scene.GRIPPER_RGB[g], thickness=0.0015
+                f"{root}/{g}_path", warp_grid.polyline_segments(path), scene.GRIPPER_RGB[g], thickness=0.0015
             )
         self.shown: dict[str, str] = {}  # gripper -> which mesh ("open"/"closed") is visible
 

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from ttviz import assets
+from ttviz import assets, warp_grid
 from ttviz.app import compute, scene
 from ttviz.app.config import FigureFig4Config
 from ttviz.errors import InvalidInputError
@@ -58,7 +58,7 @@ def fig4_panels(
     root = library.get(entry.root)
     tps = compute.registration_view(library, root, test, "tps_rpm", quality=quality)
     known = compute.registration_view(library, root, test, "known")
-    candidates = compute.derived_entries(library, root.id)
+    candidates = library.derived_of(root.id)
     if not entry.is_original:
         derived, source = entry, "library"
     elif candidates:
@@ -115,7 +115,7 @@ def render_fig4(panels: Fig4Panels, out: Path) -> None:
     entry, test = panels.entry, panels.test
     tps, known, boot = panels.views
     fig = plt.figure(figsize=(14, 10.5), dpi=110)
-    grid = scene.grid_around(entry.cloud)
+    grid = warp_grid.grid_around(entry.cloud)
     pts = np.concatenate([grid.polylines.reshape(-1, 3), *(v.grid_segments.reshape(-1, 3) for v in panels.views)])
     lo, hi = pts.min(0) - 0.02, pts.max(0) + 0.02
     lo[2], hi[2] = min(lo[2], -0.02), max(hi[2], 0.2)
@@ -177,45 +177,3 @@ def main(config: FigureFig4Config) -> int:
         f"wrote {out} ({panels.entry.id} → {test.label}; (d) from {panels.views[2].chain[-1]}, {panels.derived_source})"
     )
     return 0
-
-
-def crossing_diagram(nodes: np.ndarray, *, title: str, size_px: tuple[int, int] = (320, 260)) -> np.ndarray:
-    """(H, W, 3) uint8 image of the rope (V, 3) seen from above with its crossings (`ttviz.knots.crossings`)
-    numbered in the order the rope reaches them; green: positive, red: negative; the under strand is broken."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ttviz.knots import crossings
-
-    found = crossings(nodes)
-    dpi = 100
-    fig, ax = plt.subplots(figsize=(size_px[0] / dpi, size_px[1] / dpi), dpi=dpi)
-    try:
-        xy = np.asarray(nodes)[:, :2]
-        ax.plot(xy[:, 0], xy[:, 1], color=np.asarray(scene.ROPE_RGB) / 255, lw=2.5, solid_capstyle="round")
-        ax.plot(*xy[0], "o", color="k", ms=4)
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-        arc /= max(arc[-1], 1e-12)
-        for n, c in enumerate(found, start=1):
-            # The under strand is drawn broken: a white gap around the crossing, then the over strand on top.
-            for frac, colour, lw in ((c.under_arc, "white", 6.0), (c.over_arc, np.asarray(scene.ROPE_RGB) / 255, 2.5)):
-                near = np.abs(arc - frac) < 0.025
-                ax.plot(xy[near, 0], xy[near, 1], color=colour, lw=lw, solid_capstyle="butt")
-            ax.annotate(
-                str(n),
-                c.position[:2],
-                color="green" if c.sign > 0 else "red",
-                fontsize=8,
-                xytext=(4, 4),
-                textcoords="offset points",
-            )
-        ax.set_title(title, fontsize=8)
-        ax.set_aspect("equal")
-        ax.axis("off")
-        fig.tight_layout(pad=0.2)
-        fig.canvas.draw()
-        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-    finally:
-        plt.close(fig)

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
-from ttviz.app import compute, scans, scene
+from ttviz.app import scans, scene
 from ttviz.app.data import AppData
 from ttviz.app.state import AppState, Execute, OpenRecording, PlayStep, Replay, SceneKey, ViewName
 
@@ -66,7 +66,7 @@ def entry_label(library: Library, entry: LibraryEntry) -> str:
     if entry.is_original:
         kind = "original"
     else:
-        kind = "derived ← " + " ← ".join(reversed(compute.chain_of(library, entry.id)[:-1]))
+        kind = "derived ← " + " ← ".join(reversed(library.chain(entry.id)[:-1]))
     return f"{entry.id} · step {entry.step} · {kind}"
 
 

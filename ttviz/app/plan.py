@@ -62,7 +62,7 @@ def selected_entry(sel: Selection, library: Library) -> LibraryEntry:
 def derived_for(sel: Selection, library: Library, caches: Caches) -> LibraryEntry | None:
     """The bootstrapped method's derived entry, or None while unknown (costs or the made state pending)."""
     entry = selected_entry(sel, library)
-    candidates = compute.derived_entries(library, entry.root)
+    candidates = library.derived_of(entry.root)
     if not candidates:
         made = caches.made.get(HalfwayJob(entry.root, sel.scene_key))
         return made.entry if made is not None else None
@@ -92,7 +92,7 @@ def plan_registration(sel: Selection, library: Library, caches: Caches) -> Regis
             derived = derived_for(sel, library, caches)
             if derived is None:
                 halfway = HalfwayJob(entry.root, key)
-                if compute.derived_entries(library, entry.root):
+                if library.derived_of(entry.root):
                     panels.append(None)  # the nearest one is known once the selection costs are in
                 elif halfway in caches.failed:
                     panels.append(f"no derived entry with root {entry.root}: {caches.failed[halfway]}")

@@ -169,18 +169,6 @@ def _finite(x: float | None) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
 
-def lineage(library: Library, entry_id: str) -> tuple[str, ...]:
-    """entry -> parent -> ... -> root, following parent links."""
-    chain = [entry_id]
-    while (parent := library.get(chain[-1]).parent) is not None:
-        if parent in chain:
-            from ttviz.errors import FileFormatError
-
-            raise FileFormatError(f"library: entry {entry_id!r} has a cyclic parent chain")
-        chain.append(parent)
-    return tuple(chain)
-
-
 def explain_step(
     record: AttemptRecord, k: int, *, library: Library | None = None, recomputed: Trajectory | None = None
 ) -> StepStory:
@@ -196,7 +184,7 @@ def explain_step(
         stage_after=s.stage_after,
         chosen=s.chosen,
         chosen_stage=s.chosen_stage,
-        lineage=None if library is None else lineage(library, s.chosen),
+        lineage=None if library is None else tuple(reversed(library.chain(s.chosen))),
         witness=s.witness,
         probability=s.probability,
         n_candidates=s.n_candidates,

@@ -25,10 +25,10 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, get_args, get_type_hints
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ttviz.engine.presets import Policy
 from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.geometry import rotation_to_wxyz, wxyz_to_rotation
 from ttviz.jsonfields import Fields
 from ttviz.knots import ROPE_STAGES, RopeStage
 from ttviz.sim.types import FAULT_KINDS, FaultKind, GraspEvent, SlipEvent
@@ -72,7 +72,7 @@ def encode_trajectory(traj: Trajectory) -> dict[str, Any]:
     out: dict[str, Any] = {"n": len(traj)}
     for name in GRIPPERS:
         g = traj.gripper(name)
-        quat = Rotation.from_matrix(g.T_world_tool[:, :3, :3]).as_quat()
+        quat = np.roll(rotation_to_wxyz(g.T_world_tool[:, :3, :3]), -1, axis=-1)  # stored x, y, z, w
         out[name] = _pack(np.concatenate([g.positions, quat, g.opening[:, None]], axis=1))
     out["speed"] = None if traj.speed is None else _pack(traj.speed)
     return out
@@ -89,7 +89,7 @@ def decode_trajectory(data: Any, where: str) -> Trajectory:
             raise FileFormatError(f"{where}: field {name!r}: expected a packed string")
         arr = _unpack(data[name], (n, 8), f"{where}.{name}")
         T = np.tile(np.eye(4), (n, 1, 1))
-        T[:, :3, :3] = Rotation.from_quat(arr[:, 3:7]).as_matrix()
+        T[:, :3, :3] = wxyz_to_rotation(np.roll(arr[:, 3:7], 1, axis=-1))
         T[:, :3, 3] = arr[:, :3]
         parts[name] = GripperTrajectory(T, np.clip(arr[:, 7], 0.0, 1.0))
     speed = None if data.get("speed") is None else _unpack(data["speed"], (n,), f"{where}.speed")

@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from ttviz.app.scene import grid_around, warped_grid_segments
 from ttviz.engine.rerun_log import new_recording
 from ttviz.palette import CORR_RGB, DEMO_RGB, GRIPPER_RGB, ROPE_RGB, TEST_RGB, WARPED_RGB
 from ttviz.registration.transfer import Warp
 from ttviz.scan.trajectory_file import TrajectoryDocument
 from ttviz.trajectory import GRIPPERS
+from ttviz.warp_grid import grid_around, warped_grid_segments
 
 
 def log_transfer(

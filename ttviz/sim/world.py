@@ -23,10 +23,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering without a displ
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ttviz.errors import InvalidInputError
-from ttviz.geometry import check_points, point_at_fraction, polyline_length, resample_polyline
+from ttviz.geometry import (
+    check_points,
+    point_at_fraction,
+    polyline_length,
+    resample_polyline,
+    rotation_to_wxyz,
+    wxyz_to_rotation,
+)
 from ttviz.sim import observe as _observe
 from ttviz.sim.config import RopeConfig
 from ttviz.sim.model import CAMERA, ROPE, build_mjcf, grasp_eq_names
@@ -48,16 +54,6 @@ if mujoco.get_mju_user_warning() is None:
 
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)  # an int: comparing an array with the enum is 200x slower
 _R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool +z pointing down, fingers opening along world x
-
-
-def _mat_to_quat(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations -> (..., 4) MuJoCo quaternions (w, x, y, z)."""
-    return np.roll(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat(), 1, axis=-1).reshape(*R.shape[:-2], 4)
-
-
-def _quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """(..., 4) (w, x, y, z) -> (..., 3, 3)."""
-    return Rotation.from_quat(np.roll(q.reshape(-1, 4), -1, axis=-1)).as_matrix().reshape(*q.shape[:-1], 3, 3)
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -151,7 +147,7 @@ class RopeWorld:
     def _tool_pose(self, g: str) -> np.ndarray:
         mid = self._mocap[g][0]
         T = np.eye(4)
-        T[:3, :3] = _quat_to_mat(self.data.mocap_quat[mid])
+        T[:3, :3] = wxyz_to_rotation(self.data.mocap_quat[mid])
         T[:3, 3] = self.data.mocap_pos[mid]
         return T
 
@@ -273,7 +269,7 @@ class RopeWorld:
         for g in GRIPPERS:
             self._release(g)
             self._opening[g] = 1.0
-            self._set_mocap(g, self._park[g], _mat_to_quat(_R_DOWN), 1.0)
+            self._set_mocap(g, self._park[g], rotation_to_wxyz(_R_DOWN), 1.0)
 
     def _finger_offsets(self, opening: np.ndarray) -> np.ndarray:
         """(n,) opening -> (n,) half gap between the fingertips: closed fingers rest on the rope's surface."""
@@ -281,9 +277,9 @@ class RopeWorld:
         return 0.5 * (2 * r + np.asarray(opening) * (gmax - 2 * r))
 
     def _set_mocap(self, g: str, p: np.ndarray, q: np.ndarray, opening: float, R: np.ndarray | None = None) -> None:
-        """Tool pose (p, quaternion q) and finger opening of gripper g; R: `_quat_to_mat(q)` when known."""
+        """Tool pose (p, quaternion q) and finger opening of gripper g; R: `wxyz_to_rotation(q)` when known."""
         tool, fa, fb = self._mocap[g]
-        x_axis = (_quat_to_mat(q) if R is None else R)[:, 0]
+        x_axis = (wxyz_to_rotation(q) if R is None else R)[:, 0]
         half = float(self._finger_offsets(np.array(opening)))
         d = self.data
         d.mocap_pos[tool], d.mocap_pos[fa], d.mocap_pos[fb] = p, p - half * x_axis, p + half * x_axis
@@ -466,24 +462,24 @@ class RopeWorld:
         speed = np.full(n_way, c.max_speed) if trajectory.speed is None else np.minimum(trajectory.speed, c.max_speed)
         targets = {}
         # The tool rotation once waypoint t is set, and the quaternion the move after it starts from, as
-        # `_tool_pose` and `_mat_to_quat` would give them then (batched: one conversion per waypoint costs more
+        # `_tool_pose` and `rotation_to_wxyz` would give them then (batched: one conversion per waypoint costs more
         # than a physics step, and batched conversions are the same bit for bit).
         settled_rot, start_quat = {}, {}
         for g in GRIPPERS:
-            quat = _mat_to_quat(trajectory.gripper(g).T_world_tool[:, :3, :3])
+            quat = rotation_to_wxyz(trajectory.gripper(g).T_world_tool[:, :3, :3])
             targets[g] = (
                 positions[g],
                 trajectory.gripper(g).T_world_tool[:, :3, :3],
                 quat,
                 trajectory.gripper(g).opening,
             )
-            settled_rot[g] = _quat_to_mat(quat)
-            start_quat[g] = _mat_to_quat(settled_rot[g])
+            settled_rot[g] = wxyz_to_rotation(quat)
+            start_quat[g] = rotation_to_wxyz(settled_rot[g])
         events: list[GraspEvent] = []
         slips: list[SlipEvent] = []
         fault: SimFault | None = None
         cur = {g: self._tool_pose(g) for g in GRIPPERS}
-        cur_quat = {g: _mat_to_quat(cur[g][:3, :3]) for g in GRIPPERS}
+        cur_quat = {g: rotation_to_wxyz(cur[g][:3, :3]) for g in GRIPPERS}
         for j in range(n_way):
             if j > 0:  # the tools are where `_set_mocap` put them at waypoint j - 1
                 for g in GRIPPERS:
@@ -556,7 +552,7 @@ class RopeWorld:
             p0, p1 = cur[g][:3, 3], targets[g][0][j]
             pos = p0[None] + s[:, None] * (p1 - p0)[None]
             quat = _slerp(cur_quat[g], targets[g][2][j], s)
-            x_axis = _quat_to_mat(quat)[:, :, 0]
+            x_axis = wxyz_to_rotation(quat)[:, :, 0]
             half = self._finger_offsets(self._opening[g] + s * (targets[g][3][j] - self._opening[g]))
             tool, fa, fb = self._mocap[g]
             mpos[:, tool], mpos[:, fa], mpos[:, fb] = pos, pos - half[:, None] * x_axis, pos + half[:, None] * x_axis
