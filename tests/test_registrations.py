@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
+from ttviz import cli
 from ttviz.assets import default_eval_tasks, default_library
 from ttviz.engine.presets import Policy, RegistrationMethod
 from ttviz.engine.registrations import METHODS, method_named
 from ttviz.engine.transfer import fit_composed, pad_empty_rows, transfer
 from ttviz.errors import InvalidInputError
-from ttviz.library import Library, load_library
+from ttviz.library import Library, load_library, save_library
 from ttviz.registration import (
     EXECUTION,
     fit_from_correspondence,
@@ -23,7 +24,9 @@ from ttviz.registration import (
     rope_registration,
     tps_rpm_bij,
 )
+from ttviz.scan.clouds import save_cloud
 from ttviz.scan.pipeline import transfer_to_cloud
+from ttviz.scan.trajectory_file import load_trajectory_file
 from ttviz.sim import RopeWorld
 from ttviz.tasks import load_tasks
 
@@ -94,3 +97,15 @@ def test_a_scan_transfer_runs_the_policys_registration(scene) -> None:
     assert not np.allclose(plain.trajectory.left.T_world_tool, want.trajectory.left.T_world_tool, atol=1e-4)
     with pytest.raises(InvalidInputError, match="only a simulated rope has"):
         transfer_to_cloud(library, cloud, Policy(registration="known"))
+
+
+def test_the_transfer_command_takes_the_registration(scene, tmp_path, capsys) -> None:
+    library, cloud, _ = scene
+    save_library(library, tmp_path / "lib")
+    save_cloud(tmp_path / "scan.npy", cloud)
+    args = ["transfer", "--cloud", str(tmp_path / "scan.npy"), "--library", str(tmp_path / "lib")]
+    assert cli.main([*args, "--registration", "rope", "--out", str(tmp_path / "t.json")]) == 0
+    doc = load_trajectory_file(tmp_path / "t.json")
+    assert doc.settings["policy"]["registration"] == "rope"
+    assert cli.main([*args, "--registration", "known"]) == 2
+    assert 'registration "known": needs the test rope\'s nodes' in capsys.readouterr().err

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from ttviz.engine.presets import TransferMode
+from ttviz.engine.presets import RegistrationMethod, TransferMode
 
 Units = Literal["m", "mm"]
 
@@ -33,6 +33,9 @@ class TransferConfig:
     """execute the trajectory in the rope world on a rope fitted to the cloud and report the knot verdict"""
     mode: TransferMode = "iterated"
     """which trajectory is warped (as `ttviz run`'s variants): iterated, warp_root, selection_only"""
+    registration: RegistrationMethod = "tps_rpm"
+    """the execution registration: tps_rpm (the paper's) or rope (arc-length correspondences); known needs the
+    rope's true nodes, which a scan does not have"""
     top_k: int = 5
     """how many of the cheapest entries to list"""
     units: Units = "m"
@@ -81,7 +84,7 @@ def main(config: TransferConfig) -> int:
     outcome = run_scan_transfer(
         library,
         cloud,
-        Policy(transfer=config.mode),
+        Policy(transfer=config.mode, registration=config.registration),
         library_info={"path": str(library_dir), "command": library.meta.get("command")},
         filters=filters,
         k=config.top_k,
