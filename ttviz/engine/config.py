@@ -78,7 +78,7 @@ class ExplainConfig:
 
     run: Path
     """run directory of `ttviz run`"""
-    key: Annotated[str, tyro.conf.Positional]
+    key: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="KEY")]
     """attempt key, e.g. eval/baseline/e0000 (as in results.jsonl)"""
     json: bool = False
     """print one JSON object instead of text (each step says whether it matches the record: "matches_record")"""
