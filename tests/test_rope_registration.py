@@ -353,26 +353,26 @@ def kernels():
 
 
 def _plain_order(cloud: np.ndarray, monkeypatch: pytest.MonkeyPatch):
-    from ttviz.registration import rope
+    from ttviz.registration import rope_order
 
     with monkeypatch.context() as m:
-        m.setattr(rope, "rope_kernels", lambda: None)
+        m.setattr(rope_order, "rope_kernels", lambda: None)
         return order_rope(cloud)
 
 
 def _assert_same_order(cloud: np.ndarray, monkeypatch: pytest.MonkeyPatch, kernels) -> None:
     """The compiled path reads the cloud exactly as the plain Python path: same beads, path, fractions, bit for bit."""
-    from ttviz.registration import rope
+    from ttviz.registration import rope_order
 
     pts = np.asarray(cloud, dtype=np.float64)
-    spacing = float(np.median(rope.cKDTree(pts).query(pts, k=2)[0][:, 1]))
-    beads, label = rope._beads(pts, rope._BEAD_RADIUS * spacing, None)
-    fast_beads, fast_label = rope._beads(pts, rope._BEAD_RADIUS * spacing, kernels)
+    spacing = float(np.median(rope_order.cKDTree(pts).query(pts, k=2)[0][:, 1]))
+    beads, label = rope_order._beads(pts, rope_order._BEAD_RADIUS * spacing, None)
+    fast_beads, fast_label = rope_order._beads(pts, rope_order._BEAD_RADIUS * spacing, kernels)
     np.testing.assert_array_equal(fast_beads, beads)
     np.testing.assert_array_equal(fast_label, label)
     if len(beads) >= 3:
         dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
-        assert kernels._starts(dist, rope._STARTS).tolist() == rope._starts(dist)
+        assert kernels._starts(dist, rope_order._STARTS).tolist() == rope_order._starts(dist)
     try:
         plain = _plain_order(cloud, monkeypatch)
     except RopeShapeError as exc:
@@ -431,7 +431,7 @@ def test_compiled_kernels_read_the_shipped_library_exactly_as_the_plain_path(mon
 
 
 def test_compiled_starts_break_ties_as_scipy(kernels):
-    from ttviz.registration import rope
+    from ttviz.registration import rope_order
 
     rng = np.random.default_rng(12)
     for k in range(3, 12):
@@ -439,7 +439,7 @@ def test_compiled_starts_break_ties_as_scipy(kernels):
             # Integer coordinates: many distances tie exactly, and which tied edge joins the tree decides the starts.
             beads = rng.integers(0, 4, (k, 3)).astype(float) if rng.random() < 0.5 else rng.normal(size=(k, 3))
             dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
-            assert kernels._starts(dist, rope._STARTS).tolist() == rope._starts(dist)
+            assert kernels._starts(dist, rope_order._STARTS).tolist() == rope_order._starts(dist)
 
 
 def test_default_order_is_the_compiled_one_and_without_numba_the_plain_one_with_one_warning(monkeypatch, kernels):
@@ -465,7 +465,7 @@ def test_default_order_is_the_compiled_one_and_without_numba_the_plain_one_with_
 def test_compiled_beam_search_and_2opt_break_ties_as_the_plain_code(kernels):
     """Beads on an integer lattice: links, turns and prices tie exactly, so only the same tie-breaking (stable
     sorts, the first state per head bead) gives the same paths."""
-    from ttviz.registration import rope
+    from ttviz.registration import rope_order
 
     rng = np.random.default_rng(14)
     values = rng.integers(0, 3, 40).astype(float)
@@ -482,10 +482,10 @@ def test_compiled_beam_search_and_2opt_break_ties_as_the_plain_code(kernels):
         beads = beads.astype(float)
         dist = np.linalg.norm(beads[:, None] - beads[None], axis=2)
         spacing = float(np.median(np.partition(dist + np.diag(np.full(len(beads), np.inf)), 1, axis=1)[:, 0]))
-        assert list(rope._trace(beads, dist, spacing, kernels)) == rope._trace(beads, dist, spacing, None)
+        assert list(rope_order._trace(beads, dist, spacing, kernels)) == rope_order._trace(beads, dist, spacing, None)
         path, sparse = rng.permutation(len(beads)), rng.random(len(beads)) < 0.5
-        fast = rope._untangle(dist, path, spacing, sparse, kernels)
-        assert list(fast) == rope._untangle(dist, list(path), spacing, sparse, None)
+        fast = rope_order._untangle(dist, path, spacing, sparse, kernels)
+        assert list(fast) == rope_order._untangle(dist, list(path), spacing, sparse, None)
 
 
 def test_inside_a_knot_the_warp_reading_overrides_a_slid_stretch_of_y_order(monkeypatch) -> None:
@@ -555,7 +555,7 @@ def test_a_flat_rope_against_a_knotted_one_reads_y_by_its_own_order(monkeypatch)
 def test_smoothing_spline_is_scipys_make_smoothing_spline() -> None:
     from scipy.interpolate import make_smoothing_spline
 
-    from ttviz.registration.rope import smoothing_spline
+    from ttviz.registration.spline import smoothing_spline
 
     rng = np.random.default_rng(5)
     for n, lam in ((5, 1e-3), (12, 1e-6), (130, 1e-5), (130, 1e-2)):

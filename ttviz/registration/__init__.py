@@ -2,14 +2,8 @@
 
 from ttviz.registration.batch import PreparedLibrary, prepare_library, registration_costs
 from ttviz.registration.known import known_registration, known_targets, nearer_order
-from ttviz.registration.rope import (
-    RopeOrder,
-    RopeRegistration,
-    RopeShapeError,
-    order_from_nodes,
-    order_rope,
-    rope_registration,
-)
+from ttviz.registration.rope import RopeRegistration, rope_registration
+from ttviz.registration.rope_order import RopeOrder, RopeShapeError, order_from_nodes, order_rope
 from ttviz.registration.rpm import IterationInfo, Registration, RegistrationTrace, tps_rpm_bij
 from ttviz.registration.settings import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.registration.tps import ThinPlateSpline, fit_from_correspondence, fit_tps

@@ -1,7 +1,7 @@
-"""Compiled (numba) kernels of `ttviz.registration.rope`'s curve reading; rope.py loads them, with a fallback.
+"""Compiled (numba) kernels of `ttviz.registration.rope_order`'s curve reading, loaded there with a fallback.
 
-Each kernel reproduces its plain Python counterpart in rope.py bit for bit: the same float64 operations in the same
-order (no fast-math, no BLAS) and the same tie-breaking (stable sorts, first maximum, first state per head bead).
+Each kernel reproduces its plain Python counterpart in rope_order.py bit for bit: the same float64 operations in the
+same order (no fast-math, no BLAS) and the same tie-breaking (stable sorts, first maximum, first state per head bead).
 `trace` also reproduces the scipy calls that pick the beam search's starts. scipy's Kruskal takes the dense graph's
 entries (those > 1e-8) in row-major order, stably sorted by weight, so among equal weights edge {i, j}, i < j, ranks
 by (i, j); under that strict order the minimum spanning forest is unique, and Prim's algorithm comparing edges by
