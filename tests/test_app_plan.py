@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ttviz.app.plan import Caches, derived_for, plan_registration
-from ttviz.app.state import CostsJob, HalfwayJob, MadeState, SceneJob, Selection, ViewJob
+from ttviz.app.state import CostsJob, HalfwayJob, JobFailure, MadeState, SceneJob, Selection, ViewJob
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
 from ttviz.trajectory import GripperTrajectory, Trajectory
@@ -67,9 +67,9 @@ def test_known_correspondences_have_no_preview_and_failures_are_shown() -> None:
     planned = plan_registration(Selection("a", SCENE, method="known"), LIB, _caches(costs={SCENE: {}}))
     assert planned.jobs == (known,) and planned.wanted == {known}
     planned = plan_registration(
-        Selection("a", SCENE, method="known"), LIB, _caches(costs={SCENE: {}}, failed={known: "singular"})
+        Selection("a", SCENE, method="known"), LIB, _caches(costs={SCENE: {}}, failed={known: JobFailure("singular")})
     )
-    assert planned.panels == ("singular",) and planned.jobs == ()
+    assert planned.panels == (JobFailure("singular"),) and planned.jobs == ()
 
 
 def test_bootstrapped_warps_from_the_nearest_derived_entry_once_costs_are_known() -> None:
@@ -97,8 +97,9 @@ def test_a_root_without_derived_entries_gets_a_state_made_halfway() -> None:
         sel, LIB, _caches(costs={SCENE: {}}, made={halfway: MadeState(made, LIB.with_entries([made]))})
     )
     assert ViewJob("b", SCENE, "bootstrapped", "b+halfway", "execution") in planned.jobs
-    planned = plan_registration(sel, LIB, _caches(costs={SCENE: {}}, failed={halfway: "rope fell off"}))
-    assert planned.panels[2] == "no derived entry with root b: rope fell off" and halfway not in planned.jobs
+    planned = plan_registration(sel, LIB, _caches(costs={SCENE: {}}, failed={halfway: JobFailure("rope fell off")}))
+    assert planned.panels[2] == JobFailure("no derived entry with root b: rope fell off")
+    assert halfway not in planned.jobs
 
 
 def test_no_selected_entry_is_refused() -> None:

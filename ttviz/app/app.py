@@ -39,6 +39,7 @@ from ttviz.app.state import (
     DemoJob,
     Download,
     Execute,
+    JobFailure,
     OpenRecording,
     PlayStep,
     RedrawTiming,
@@ -186,7 +187,7 @@ class App:
         self._drawn_signature = signature
 
     def _record_timing(self, version: int, panels: tuple[Panel, ...], t0: float, t1: float) -> None:
-        fits = [p for p in panels if p is not None and not isinstance(p, str)]
+        fits = [p for p in panels if p is not None and not isinstance(p, JobFailure)]
         quality = "preview" if any(v.quality == "preview" for v in fits) else "execution"
         st = self.state
         with st.lock:
@@ -227,11 +228,11 @@ class App:
         with self.server.atomic():
             self.rollout_view.set_visible(False)
             self.registration_view.handles.set_visible(True)
-            drawn = replace(sel, side_by_side=False, method=sel.method if isinstance(view, str) else view.method)
+            drawn = replace(sel, side_by_side=False, method=sel.method if isinstance(view, JobFailure) else view.method)
             self.registration_view.draw(drawn, entry, test, (view,))
-            recomputed = None if isinstance(view, str) else view.trajectory
+            recomputed = None if isinstance(view, JobFailure) else view.trajectory
             self.gui.step_info.content = step_text(rep.attempt.record, step, library=rep.library, recomputed=recomputed)
-        self._record_timing(version, (view,) if not isinstance(view, str) else (), t0, time.perf_counter())
+        self._record_timing(version, (view,) if not isinstance(view, JobFailure) else (), t0, time.perf_counter())
         self._drawn_signature = signature
 
     # ---- requests (execute, replay, play a step, open a recording)
@@ -305,8 +306,8 @@ class App:
         planned = self._plan(replace(sel, side_by_side=False), library)
         self.jobs.wanted = drawn | planned.wanted  # keep the side-by-side fits alive
         view = planned.panels[0] if planned.panels else None
-        if isinstance(view, str):
-            self.state.set_status("ready", error=f"execute: {view}")
+        if isinstance(view, JobFailure):
+            self.state.set_status("ready", error=f"execute: {view.reason}")
             return True
         if planned.test is None or view is None or view.quality != "execution":
             self.state.set_status("execute: waiting for the execution fit …")

@@ -17,7 +17,7 @@ from ttviz.app import scene
 from ttviz.app.gui import NEAREST, Gui
 from ttviz.app.handles import Camera, HandleSet
 from ttviz.app.plan import Panel, methods
-from ttviz.app.state import Selection
+from ttviz.app.state import JobFailure, Selection
 from ttviz.trajectory import GRIPPERS
 
 if TYPE_CHECKING:
@@ -78,8 +78,8 @@ class RegistrationDrawing:
                 new[root + "/test"] = sc.add_point_cloud(
                     root + "/test", test.cloud, scene.TEST_RGB, point_size=0.008, position=pos
                 )
-                if isinstance(view, str):
-                    subtitle = view
+                if isinstance(view, JobFailure):
+                    subtitle = view.reason
                 elif view is not None:
                     subtitle = " → ".join(view.chain) + " → test"
                     if view.chain[-1].endswith("+halfway"):
@@ -181,8 +181,8 @@ def write_panel_text(
     gui.chain.content = "chain: " + " → ".join(chain) + f"  \ntest: {test.label}, {len(test.cloud)} points"
     lines = []
     for v in panels:
-        if isinstance(v, str):
-            lines.append(f"- {v}")
+        if isinstance(v, JobFailure):
+            lines.append(f"- {v.reason}")
         elif v is not None:
             lines.append(
                 f"- {scene.WARP_LABELS[v.method]}: registration cost {v.cost:.4g}, fit {v.compute_s * 1e3:.0f} ms"

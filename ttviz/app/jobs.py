@@ -24,6 +24,7 @@ from ttviz.app.state import (
     DownloadJob,
     ExecuteJob,
     HalfwayJob,
+    JobFailure,
     JobKey,
     MadeState,
     ReplayJob,
@@ -260,6 +261,6 @@ class Jobs:
 
     def _failed(self, key: JobKey, reason: str, message: str) -> None:
         with self.state.lock:
-            self.state.failed[key] = reason
+            self.state.failed[key] = JobFailure(reason)
             self.state.pending.discard(key)
         self.state.set_status("ready", error=message)

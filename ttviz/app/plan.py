@@ -15,14 +15,24 @@ from typing import TYPE_CHECKING, Union
 
 from ttviz.app import compute, scene
 from ttviz.app.scene import WarpMethod
-from ttviz.app.state import CostsJob, HalfwayJob, JobKey, MadeState, SceneJob, SceneKey, Selection, ViewJob
+from ttviz.app.state import (
+    CostsJob,
+    HalfwayJob,
+    JobFailure,
+    JobKey,
+    MadeState,
+    SceneJob,
+    SceneKey,
+    Selection,
+    ViewJob,
+)
 from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
     from ttviz.app.compute import Quality, TestScene, WarpView
     from ttviz.library import Library, LibraryEntry
 
-Panel = Union["WarpView", str, None]  # a fit to draw, why there is none (an error), or not known yet
+Panel = Union["WarpView", JobFailure, None]  # a fit to draw, why there is none, or not known yet
 
 
 @dataclass(frozen=True)
@@ -33,7 +43,7 @@ class Caches:
     costs: dict[SceneKey, dict[str, float]]
     views: dict[ViewJob, WarpView]
     made: dict[HalfwayJob, MadeState]
-    failed: dict[JobKey, str]
+    failed: dict[JobKey, JobFailure]
 
 
 @dataclass(frozen=True)
@@ -95,7 +105,8 @@ def plan_registration(sel: Selection, library: Library, caches: Caches) -> Regis
                 if library.derived_of(entry.root):
                     panels.append(None)  # the nearest one is known once the selection costs are in
                 elif halfway in caches.failed:
-                    panels.append(f"no derived entry with root {entry.root}: {caches.failed[halfway]}")
+                    why = caches.failed[halfway].reason
+                    panels.append(JobFailure(f"no derived entry with root {entry.root}: {why}"))
                 else:
                     jobs.append(halfway)
                     panels.append(None)

@@ -102,6 +102,13 @@ JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob | S
 
 
 @dataclass(frozen=True)
+class JobFailure:
+    """Why a job produced nothing: its one-line reason, drawn where its result would be."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
 class MadeState:
     """A derived entry made in simulation halfway to a test scene, and the library extended with it."""
 
@@ -211,7 +218,7 @@ class AppState:
     made: dict[HalfwayJob, MadeState] = field(default_factory=dict)
     scans: list[ScanFile] = field(default_factory=list)  # ("scan", i) is scans[i]
     pending: set[JobKey] = field(default_factory=set)
-    failed: dict[JobKey, str] = field(default_factory=dict)
+    failed: dict[JobKey, JobFailure] = field(default_factory=dict)
     requests: list[Request] = field(default_factory=list)
     # Failed attempts: the list's filter, and what their replays computed.
     failure_filter: FailureFilter = field(default_factory=FailureFilter)
