@@ -186,13 +186,13 @@ def _start(**kwargs: object):
 
 
 def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
-    from ttviz.app import compute
+    from ttviz.app import compute, scenes
     from ttviz.library import load_library
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
     lib, tasks = load_library(data["library"]), load_tasks(data["tasks"])
-    test = compute.task_scene(RopeWorld(), tasks, 0, run_seed=0)
+    test = scenes.task_scene(RopeWorld(), tasks, 0, run_seed=0)
     entry = lib.get("d0-s0")
     known = compute.registration_view(lib, entry, test, "known")
     # True correspondences: the warped demo cloud lands on the test rope (within its radius plus the fit's slack).
@@ -348,7 +348,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
         pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
     from playwright.sync_api import sync_playwright
 
-    from ttviz.app import compute, scene
+    from ttviz.app import scene, scenes
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
@@ -484,7 +484,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             drawn = np.asarray(app.registration_view.handles["/reg/tps_rpm/test"].points)
             np.testing.assert_allclose(drawn, seen, atol=1e-3)
             # "task 0" for the run seed is what evaluation attempt 0 observed (the fixture's seed is eval_seed(0, 0)).
-            task_cloud = compute.task_scene(RopeWorld(), load_tasks(data["tasks"]), 0, run_seed=0).cloud
+            task_cloud = scenes.task_scene(RopeWorld(), load_tasks(data["tasks"]), 0, run_seed=0).cloud
             np.testing.assert_array_equal(task_cloud, seen)
             chosen = rep.record.steps[0].chosen
             assert f"**{chosen}**" in app.gui.step_info.content and "top " in app.gui.step_info.content
@@ -593,7 +593,7 @@ def _serves(port: int) -> bool:
 def test_fig4_renders_four_panels_and_derives_a_state_when_needed(data: dict[str, Path], tmp_path: Path) -> None:
     from PIL import Image
 
-    from ttviz.app import compute, figure, scene
+    from ttviz.app import figure, scene, scenes
     from ttviz.cli import main as cli_main
     from ttviz.library import Library, load_library
     from ttviz.sim import RopeWorld
@@ -601,7 +601,7 @@ def test_fig4_renders_four_panels_and_derives_a_state_when_needed(data: dict[str
 
     lib = load_library(data["library"])
     world = RopeWorld()
-    test = compute.task_scene(world, load_tasks(data["tasks"]), 0, run_seed=0)
+    test = scenes.task_scene(world, load_tasks(data["tasks"]), 0, run_seed=0)
     panels = figure.fig4_panels(world, lib, test, entry_id="d0-s0", quality="preview")
     assert panels.derived_source == "library" and panels.views[2].chain == ("d0-s0", "d0-s0+a0")
     originals = Library(lib.originals(), lib.demos)

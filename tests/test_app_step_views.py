@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from ttviz.app import compute, failures
+from ttviz.app import compute, failures, scenes
 from ttviz.assets import default_eval_tasks, default_library
 from ttviz.engine.attempt import AttemptIdentity, attempt_generators, replay_attempt, run_attempt
 from ttviz.engine.explain import explain_step, same_as_stored
@@ -87,11 +87,11 @@ def test_a_recorded_steps_view_draws_what_ran(setup, registration: str, mode: st
 def test_task_i_is_evaluation_attempt_is_observation() -> None:
     tasks = load_tasks(default_eval_tasks())
     world = RopeWorld()
-    scene = compute.task_scene(world, tasks, TASK, run_seed=7)
+    scene = scenes.task_scene(world, tasks, TASK, run_seed=7)
     obs_rng, _ = attempt_generators(eval_seed(7, TASK))
     world.reset(tasks.initial_nodes[TASK])
     world.move_grippers_away()
     assert np.array_equal(scene.cloud, world.observe(obs_rng))
-    other = compute.task_scene(world, tasks, TASK, run_seed=8)
+    other = scenes.task_scene(world, tasks, TASK, run_seed=8)
     assert not np.array_equal(other.cloud, scene.cloud) and other.label == f"task {TASK} (run seed 8)"
     world.close()

@@ -7,7 +7,8 @@ Where things are:
   plan.py              pure view planning: what the registration view draws and which jobs it needs
   jobs.py              the background workers (sim, fit, fast, score) that fill the caches
   draw_registration.py, draw_rollout.py   drawing by view (viser only)
-  compute.py, scene.py the work and geometry behind the views (no viser)
+  scenes.py, compute.py, rollouts.py   the test scenes, the warp views (the engine's step), the executions (no viser)
+  scene.py, failures.py                the geometry behind the drawings; a run's failed attempts, replayed
   ttviz/bench/app.py   `ttviz bench app`: the measuring harness
 
 Threads: viser's own (GUI callbacks), one redraw loop (reads the state, starts jobs, redraws inside

@@ -1,11 +1,8 @@
-"""The heavy work behind the app's views and Fig. 4: test scenes, the warps, rollouts (no viser).
+"""The warps the app draws (no viser): every view is the engine's own attempt step (`ttviz.engine.transfer.transfer`
+through `ttviz.engine.registrations`), so what is drawn is what an attempt would run, and a recorded step's view
+(`attempt_step_view`) is what it ran. Test scenes are `ttviz.app.scenes`, rollouts `ttviz.app.rollouts`.
 
 Run these off the event loop (the app's worker thread owns one `RopeWorld`; MuJoCo data is not shared).
-
-It is the app's only door to the engine (scenes, the warp views, the derived halfway state, rollouts and their
-verdicts), so the app's other modules import no registration or simulator code. Every warp drawn is the engine's
-own step (`ttviz.engine.transfer.transfer` through `ttviz.engine.registrations`), so what is drawn is what an
-attempt would run, and a recorded step's view is what it ran.
 """
 
 from __future__ import annotations
@@ -13,31 +10,26 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from ttviz import warp_grid
-from ttviz.app import scene
 from ttviz.app.scene import WarpMethod
+from ttviz.app.scenes import observe_scene
 from ttviz.errors import InvalidInputError
-from ttviz.trajectory import GRIPPERS, Trajectory
+from ttviz.trajectory import Trajectory
 
 if TYPE_CHECKING:
+    from ttviz.app.scenes import TestScene
     from ttviz.engine.presets import Policy, RegistrationMethod
     from ttviz.engine.records import StepRecord
     from ttviz.library import Library, LibraryEntry
     from ttviz.registration import RegistrationSettings, Warp
     from ttviz.sim import RopeWorld
-    from ttviz.sim.types import Frames
-    from ttviz.tasks import TaskSet
 
 
 Quality = Literal["preview", "execution"]
-SceneKind = Literal["task", "seed", "scan", "attempt"]
-# ("task", index in the task set, run seed) | ("seed", seed of a fresh state) | ("scan", n) | ("attempt", step of a
-# replay)
-SceneKey = tuple[SceneKind, int] | tuple[Literal["task"], int, int]
 
 
 def settings_for(quality: Quality) -> RegistrationSettings:
@@ -58,26 +50,6 @@ def single_thread_blas() -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1, user_api="blas")
-
-
-@dataclass(frozen=True)
-class TestScene:
-    """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation. A scan's nodes
-    are the rope fitted to its cloud, None when none fits (rope_error says why; the views needing a rope fail)."""
-
-    label: str
-    source: SceneKind
-    key: SceneKey
-    nodes: np.ndarray | None
-    cloud: np.ndarray
-    seed: int
-    rope_error: str | None = None
-
-    def rope(self) -> np.ndarray:
-        """(V, 3) the rope, or the one-line reason there is none."""
-        if self.nodes is None:
-            raise InvalidInputError(f"{self.label}: no rope fitted to the scan: {self.rope_error}")
-        return self.nodes
 
 
 @dataclass(frozen=True)
@@ -104,46 +76,6 @@ class WarpView:
     cost: float
     compute_s: float
     quality: Quality = "execution"
-
-
-def observe_scene(world: RopeWorld, nodes: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Lay `nodes` in the world, park the grippers, observe with `rng`, as an attempt's first step does:
-    (settled nodes (V, 3), cloud (M, 3))."""
-    world.reset(nodes)
-    world.move_grippers_away()
-    cloud = world.observe(rng)
-    return world.rope_nodes(), cloud
-
-
-def task_scene(world: RopeWorld, tasks: TaskSet, index: int, *, run_seed: int) -> TestScene:
-    """Test scene `index` of the evaluation task set as evaluation attempt `index` of a run seeded `run_seed` first
-    observes it: with the observation generator of its seed `eval_seed(run_seed, index)` (`attempt_generators`)."""
-    from ttviz.engine.attempt import attempt_generators
-    from ttviz.engine.work import eval_seed
-
-    if not 0 <= index < len(tasks):
-        raise InvalidInputError(f"task index: expected 0..{len(tasks) - 1}, got {index}")
-    obs_rng, _ = attempt_generators(eval_seed(run_seed, index))
-    nodes, cloud = observe_scene(world, tasks.initial_nodes[index], obs_rng)
-    label = f"task {index} (run seed {run_seed})"
-    return TestScene(label, "task", ("task", index, run_seed), nodes, cloud, run_seed)
-
-
-def seed_scene(world: RopeWorld, library: Library, seed: int) -> TestScene:
-    """A fresh initial state from the SPEC §6 distribution (`ttviz.tasks`), drawn with `default_rng(seed)`."""
-    from ttviz.tasks import generate_tasks
-
-    ts = generate_tasks(library, 1, np.random.default_rng(seed), workers=1, command=f"ttviz view (seed {seed})")
-    obs_seed = int(ts.seeds[0])
-    nodes, cloud = observe_scene(world, ts.initial_nodes[0], np.random.default_rng(obs_seed))
-    return TestScene(f"fresh state, seed {seed}", "seed", ("seed", seed), nodes, cloud, obs_seed)
-
-
-def selection_costs(entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:
-    """(L,) selection-setting registration cost of each entry's cloud to `cloud` (the cost NN selection ranks)."""
-    from ttviz.registration import SELECTION, registration_costs
-
-    return np.asarray(registration_costs([e.cloud for e in entries], cloud, SELECTION), dtype=np.float64)
 
 
 def _grid_and_view(
@@ -331,81 +263,6 @@ def warp_view(
     return bootstrapped_view(library, derived, test, quality=quality)
 
 
-class TimelineEvent(Protocol):
-    """A grasp event on a rollout's timeline (a simulator `GraspEvent`, or a replay's steps laid end to end)."""
-
-    @property
-    def gripper(self) -> str: ...
-    @property
-    def time(self) -> float: ...
-    @property
-    def kind(self) -> str: ...
-
-
-@dataclass(frozen=True)
-class Rollout:
-    """A recorded execution: frames (times (F,), rope_nodes (F, V, 3), T_world_tool/opening per gripper),
-    grasp events, status, and the knot verdict on the settled final rope."""
-
-    label: str
-    times: np.ndarray
-    rope_nodes: np.ndarray
-    T_world_tool: dict[str, np.ndarray]
-    opening: dict[str, np.ndarray]
-    events: tuple[TimelineEvent, ...]
-    status: str
-    knot: bool
-    crossings: int
-    wall_s: float
-    diagram: np.ndarray | None = None  # (H, W, 3) uint8: the final rope's crossing diagram
-    beside: Rollout | None = None  # played beside this one (the demonstration's own execution of a step)
-
-
-def verdict_of(final_nodes: np.ndarray) -> tuple[bool, int, np.ndarray]:
-    """(overhand knot?, number of crossings, crossing diagram) of a settled final rope (V, 3)."""
-    from ttviz.app.diagram import crossing_diagram
-    from ttviz.knots import crossings, is_overhand
-
-    knot, n = bool(is_overhand(final_nodes)), len(crossings(final_nodes))
-    title = "overhand knot" if knot else f"no knot ({n} crossings)"
-    return knot, n, crossing_diagram(final_nodes, title=title)
-
-
-def rollout_from_frames(
-    label: str,
-    frames: Frames,
-    events: tuple[TimelineEvent, ...],
-    status: str,
-    final_nodes: np.ndarray,
-    wall_s: float,
-) -> Rollout:
-    knot, n_crossings, diagram = verdict_of(final_nodes)
-    return Rollout(
-        label=label,
-        times=np.asarray(frames.times),
-        rope_nodes=np.asarray(frames.rope_nodes),
-        T_world_tool={g: np.asarray(frames.T_world_tool[g]) for g in GRIPPERS},
-        opening={g: np.asarray(frames.opening[g]) for g in GRIPPERS},
-        events=tuple(events),
-        status=status,
-        knot=knot,
-        crossings=n_crossings,
-        wall_s=wall_s,
-        diagram=diagram,
-    )
-
-
-def execute_view(world: RopeWorld, test: TestScene, view: WarpView, *, record_fps: float = 30.0) -> Rollout:
-    """Execute the view's warped trajectory from the test state in MuJoCo, recording frames."""
-    label = f"{scene.WARP_LABELS[view.method]} from {view.chain[-1]} to {test.label}"
-    return _execute(world, test.rope(), view.trajectory, label, record_fps=record_fps)
-
-
-def demonstration_rollout(world: RopeWorld, entry: LibraryEntry, *, record_fps: float = 30.0) -> Rollout:
-    """The entry's own trajectory executed from its own rope state: what the demonstration did."""
-    return _execute(world, entry.nodes, entry.trajectory, f"demonstration {entry.id}", record_fps=record_fps)
-
-
 def attempt_step_view(library: Library, step: StepRecord, policy: Policy, test: TestScene) -> WarpView:
     """The transfer of an attempt's step as it ran: the attempt's own step (`ttviz.engine.transfer.transfer` with
     the record's policy: its registration and transfer mode) from the chosen entry onto the cloud the attempt
@@ -431,20 +288,3 @@ def attempt_step_view(library: Library, step: StepRecord, policy: Policy, test: 
     return _grid_and_view(
         policy.registration, chain, tr.warp, source, corr, test.cloud, tr.trajectory, tr.reg_cost, t0, "execution"
     )
-
-
-def _execute(world: RopeWorld, nodes: np.ndarray, trajectory: Trajectory, label: str, *, record_fps: float) -> Rollout:
-    t0 = time.perf_counter()
-    world.reset(nodes)
-    world.move_grippers_away()
-    result = world.execute(trajectory, record_fps=record_fps)
-    world.settle()
-    if result.frames is None:
-        raise InvalidInputError("rollout: the simulator recorded no frames")
-    status = "misgrasp" if result.misgrasp else "ok"
-    if result.fault is not None:
-        status = f"sim_fault ({result.fault.kind}): {result.fault.message}"
-    if result.slips:
-        status += f", {len(result.slips)} slip(s)"
-    events = tuple(sorted(result.grasps + result.slips, key=lambda e: e.time))
-    return rollout_from_frames(label, result.frames, events, status, world.rope_nodes(), time.perf_counter() - t0)

@@ -21,7 +21,7 @@ from ttviz.app.state import JobFailure, Selection
 from ttviz.trajectory import GRIPPERS
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import TestScene
+    from ttviz.app.scenes import TestScene
     from ttviz.library import Library, LibraryEntry
     from ttviz.trajectory import Trajectory
 

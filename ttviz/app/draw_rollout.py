@@ -22,7 +22,7 @@ from ttviz.app.state import AppState
 from ttviz.trajectory import GRIPPERS
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Rollout, TimelineEvent
+    from ttviz.app.rollouts import Rollout, TimelineEvent
 
 
 class RolloutDrawing:

@@ -22,7 +22,8 @@ from ttviz.engine.explain import failure_kind, step_events
 from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Rollout, TestScene
+    from ttviz.app.rollouts import Rollout
+    from ttviz.app.scenes import TestScene
     from ttviz.engine.context import RunReader
     from ttviz.engine.records import AttemptRecord
     from ttviz.library import Library
@@ -119,8 +120,8 @@ class AttemptReplay:
 
 
 def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> AttemptReplay:
-    """Re-run a failed attempt exactly; its steps laid end to end as one `ttviz.app.compute.Rollout`."""
-    from ttviz.app.compute import Rollout, verdict_of
+    """Re-run a failed attempt exactly; its steps laid end to end as one `ttviz.app.rollouts.Rollout`."""
+    from ttviz.app.rollouts import Rollout, verdict_of
     from ttviz.engine.attempt import replay_attempt
     from ttviz.engine.context import attempt_context
     from ttviz.sim import RopeWorld
@@ -173,9 +174,9 @@ def step_scene(rep: AttemptReplay, k: int) -> TestScene:
 
 
 def observed_scene(record: AttemptRecord, k: int, *, label: str) -> TestScene:
-    """Step `k` of a freshly run or replayed attempt (its payload) as a `ttviz.app.compute.TestScene`: the true
+    """Step `k` of a freshly run or replayed attempt (its payload) as a `ttviz.app.scenes.TestScene`: the true
     rope at the step's start and the cloud observed with the attempt's own noise."""
-    from ttviz.app.compute import TestScene
+    from ttviz.app.scenes import TestScene
 
     payload = (record.payload or ())[k]
     return TestScene(label, "attempt", ("attempt", k), np.asarray(payload.nodes), np.asarray(payload.cloud), -1)
@@ -183,7 +184,7 @@ def observed_scene(record: AttemptRecord, k: int, *, label: str) -> TestScene:
 
 def step_rollout(rep: AttemptReplay, k: int, *, beside: Rollout | None = None) -> Rollout:
     """Step `k`'s recorded execution as a rollout (verdict on its last frame); `beside`: played next to it."""
-    from ttviz.app.compute import rollout_from_frames
+    from ttviz.app.rollouts import rollout_from_frames
 
     step, frames = rep.record.steps[k], _payload(rep, k).frames
     if frames is None or not len(frames.times):

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from ttviz import assets, warp_grid
-from ttviz.app import compute, scene
+from ttviz.app import compute, scene, scenes
 from ttviz.app.config import FigureFig4Config
 from ttviz.errors import InvalidInputError
 from ttviz.trajectory import GRIPPERS, Trajectory
@@ -34,7 +34,7 @@ class Fig4Panels:
     derived entry was obtained ("library" or "made in simulation")."""
 
     entry: LibraryEntry
-    test: compute.TestScene
+    test: scenes.TestScene
     views: tuple[compute.WarpView, compute.WarpView, compute.WarpView]
     derived_source: Literal["library", "made in simulation"]
 
@@ -42,13 +42,13 @@ class Fig4Panels:
 def nearest_original(library: Library, cloud: np.ndarray) -> LibraryEntry:
     """The original entry with the lowest selection cost to `cloud` (what the NN baseline would pick)."""
     originals = library.originals()
-    return originals[int(np.argmin(compute.selection_costs(originals, cloud)))]
+    return originals[int(np.argmin(scenes.selection_costs(originals, cloud)))]
 
 
 def fig4_panels(
     world: RopeWorld,
     library: Library,
-    test: compute.TestScene,
+    test: scenes.TestScene,
     *,
     entry_id: str | None = None,
     quality: compute.Quality,
@@ -62,7 +62,7 @@ def fig4_panels(
     if not entry.is_original:
         derived, source = entry, "library"
     elif candidates:
-        costs = compute.selection_costs(candidates, test.cloud)
+        costs = scenes.selection_costs(candidates, test.cloud)
         derived, source = candidates[int(np.argmin(costs))], "library"
     else:
         derived = compute.intermediate_entry(world, library, root, test, quality=quality)
@@ -168,7 +168,7 @@ def main(config: FigureFig4Config) -> int:
     library = load_library(config.library if config.library is not None else assets.default_library())
     tasks = load_tasks(config.tasks if config.tasks is not None else assets.default_eval_tasks())
     world = RopeWorld()
-    test = compute.task_scene(world, tasks, config.index, run_seed=config.run_seed)
+    test = scenes.task_scene(world, tasks, config.index, run_seed=config.run_seed)
     panels = fig4_panels(
         world, library, test, entry_id=config.entry, quality="preview" if config.preview else "execution"
     )

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
 
-from ttviz.app import compute, plan, scans, scene
+from ttviz.app import compute, plan, rollouts, scans, scene, scenes
 from ttviz.app.state import (
     AppState,
     CostsJob,
@@ -35,8 +35,10 @@ from ttviz.app.state import (
 from ttviz.errors import TtvizError
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.app.compute import WarpView
     from ttviz.app.failures import AttemptReplay, RunContext
+    from ttviz.app.rollouts import Rollout
+    from ttviz.app.scenes import TestScene
     from ttviz.library import Library
     from ttviz.sim import RopeWorld
     from ttviz.tasks import TaskSet
@@ -123,18 +125,18 @@ class Jobs:
         if kind == "task":
             if self.tasks is None:
                 raise TtvizError("test scene: no task set is loaded")
-            made = compute.task_scene(self.world(), self.tasks, value, run_seed=key.scene[-1])
+            made = scenes.task_scene(self.world(), self.tasks, value, run_seed=key.scene[-1])
         elif kind == "scan":
             made = scans.scan_test_scene(self._library(), value, self.state.scans[value])
         else:
-            made = compute.seed_scene(self.world(), self._library(), value)
+            made = scenes.seed_scene(self.world(), self._library(), value)
         with self.state.lock:
             self.state.scenes[key.scene] = made
         return made
 
     @staticmethod
     def _costs(library: Library, test: TestScene) -> dict[str, float]:
-        c = compute.selection_costs(library.entries, test.cloud)
+        c = scenes.selection_costs(library.entries, test.cloud)
         return {e.id: float(v) for e, v in zip(library.entries, c, strict=True)}
 
     def _view(self, key: ViewJob, test: TestScene) -> WarpView:
@@ -155,7 +157,7 @@ class Jobs:
         self._submit(
             ExecuteJob(view.method, view.chain, test.key, time.monotonic()),
             f"executing {scene.WARP_LABELS[view.method]} transfer in MuJoCo",
-            lambda: compute.execute_view(self.world(), test, view, record_fps=RECORD_FPS),
+            lambda: rollouts.execute_view(self.world(), test, view, record_fps=RECORD_FPS),
             lambda rollout: self._show(rollout, "rollout ready"),
         )
 
@@ -191,7 +193,7 @@ class Jobs:
         self._submit(
             key,
             f"executing demonstration {entry.id}",
-            lambda: compute.demonstration_rollout(self.world(), entry, record_fps=RECORD_FPS),
+            lambda: rollouts.demonstration_rollout(self.world(), entry, record_fps=RECORD_FPS),
             lambda rollout: self.state.demos.__setitem__(key, rollout),
         )
 

@@ -29,7 +29,8 @@ from ttviz.app.state import (
 from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Quality, TestScene, WarpView
+    from ttviz.app.compute import Quality, WarpView
+    from ttviz.app.scenes import TestScene
     from ttviz.library import Library, LibraryEntry
 
 Panel = Union["WarpView", JobFailure, None]  # a fit to draw, why there is none, or not known yet

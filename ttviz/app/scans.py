@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ttviz.app.compute import TestScene
+from ttviz.app.scenes import TestScene
 from ttviz.app.state import AppState, Download, ScanFile, SceneKey
 
 if TYPE_CHECKING:

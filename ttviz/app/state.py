@@ -12,12 +12,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal
 
-from ttviz.app.compute import Quality, SceneKey
+from ttviz.app.compute import Quality
 from ttviz.app.scene import CameraPreset, WarpMethod
+from ttviz.app.scenes import SceneKey
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.app.compute import WarpView
     from ttviz.app.failures import AttemptReplay
+    from ttviz.app.rollouts import Rollout
+    from ttviz.app.scenes import TestScene
     from ttviz.library import Library, LibraryEntry
 
 ViewName = Literal["registration", "rollout", "step"]  # step: a failed attempt's step as the attempt saw it

@@ -1,0 +1,83 @@
+"""The app's test scenes (no viser): a task of the evaluation set as its evaluation attempt observed it, a fresh
+state, an attempt's step (`ttviz.app.failures`) or a scan (`ttviz.app.scans`), each a `TestScene`; and the
+selection costs of the library on one."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from ttviz.errors import InvalidInputError
+
+if TYPE_CHECKING:
+    from ttviz.library import Library, LibraryEntry
+    from ttviz.sim import RopeWorld
+    from ttviz.tasks import TaskSet
+
+
+SceneKind = Literal["task", "seed", "scan", "attempt"]
+# ("task", index in the task set, run seed) | ("seed", seed of a fresh state) | ("scan", n) | ("attempt", step of a
+# replay)
+SceneKey = tuple[SceneKind, int] | tuple[Literal["task"], int, int]
+
+
+@dataclass(frozen=True)
+class TestScene:
+    """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation. A scan's nodes
+    are the rope fitted to its cloud, None when none fits (rope_error says why; the views needing a rope fail)."""
+
+    label: str
+    source: SceneKind
+    key: SceneKey
+    nodes: np.ndarray | None
+    cloud: np.ndarray
+    seed: int
+    rope_error: str | None = None
+
+    def rope(self) -> np.ndarray:
+        """(V, 3) the rope, or the one-line reason there is none."""
+        if self.nodes is None:
+            raise InvalidInputError(f"{self.label}: no rope fitted to the scan: {self.rope_error}")
+        return self.nodes
+
+
+def observe_scene(world: RopeWorld, nodes: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Lay `nodes` in the world, park the grippers, observe with `rng`, as an attempt's first step does:
+    (settled nodes (V, 3), cloud (M, 3))."""
+    world.reset(nodes)
+    world.move_grippers_away()
+    cloud = world.observe(rng)
+    return world.rope_nodes(), cloud
+
+
+def task_scene(world: RopeWorld, tasks: TaskSet, index: int, *, run_seed: int) -> TestScene:
+    """Test scene `index` of the evaluation task set as evaluation attempt `index` of a run seeded `run_seed` first
+    observes it: with the observation generator of its seed `eval_seed(run_seed, index)` (`attempt_generators`)."""
+    from ttviz.engine.attempt import attempt_generators
+    from ttviz.engine.work import eval_seed
+
+    if not 0 <= index < len(tasks):
+        raise InvalidInputError(f"task index: expected 0..{len(tasks) - 1}, got {index}")
+    obs_rng, _ = attempt_generators(eval_seed(run_seed, index))
+    nodes, cloud = observe_scene(world, tasks.initial_nodes[index], obs_rng)
+    label = f"task {index} (run seed {run_seed})"
+    return TestScene(label, "task", ("task", index, run_seed), nodes, cloud, run_seed)
+
+
+def seed_scene(world: RopeWorld, library: Library, seed: int) -> TestScene:
+    """A fresh initial state from the SPEC §6 distribution (`ttviz.tasks`), drawn with `default_rng(seed)`."""
+    from ttviz.tasks import generate_tasks
+
+    ts = generate_tasks(library, 1, np.random.default_rng(seed), workers=1, command=f"ttviz view (seed {seed})")
+    obs_seed = int(ts.seeds[0])
+    nodes, cloud = observe_scene(world, ts.initial_nodes[0], np.random.default_rng(obs_seed))
+    return TestScene(f"fresh state, seed {seed}", "seed", ("seed", seed), nodes, cloud, obs_seed)
+
+
+def selection_costs(entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:
+    """(L,) selection-setting registration cost of each entry's cloud to `cloud` (the cost NN selection ranks)."""
+    from ttviz.registration import SELECTION, registration_costs
+
+    return np.asarray(registration_costs([e.cloud for e in entries], cloud, SELECTION), dtype=np.float64)
