@@ -186,22 +186,22 @@ def _start(**kwargs: object):
 
 
 def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
-    from ttviz.app import compute
+    from ttviz.app import compute, scenes
     from ttviz.library import load_library
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
     lib, tasks = load_library(data["library"]), load_tasks(data["tasks"])
-    test = compute.task_scene(RopeWorld(), tasks, 0)
+    test = scenes.task_scene(RopeWorld(), tasks, 0, run_seed=0)
     entry = lib.get("d0-s0")
-    known = compute.known_view(entry, test)
+    known = compute.registration_view(lib, entry, test, "known")
     # True correspondences: the warped demo cloud lands on the test rope (within its radius plus the fit's slack).
     from ttviz.geometry import arc_fractions, point_at_fraction
 
     on_rope = point_at_fraction(test.nodes, arc_fractions(known.warped_cloud, test.nodes))
     assert np.median(np.linalg.norm(known.warped_cloud - on_rope, axis=1)) < 0.01
-    assert known.cost is None and known.chain == ("d0-s0",)
-    preview = compute.tps_rpm_view(entry, test, quality="preview")
+    assert known.quality == "execution" and known.chain == ("d0-s0",)
+    preview = compute.registration_view(lib, entry, test, "tps_rpm", quality="preview")
     assert (
         preview.quality == "preview"
         and preview.cost is not None
@@ -219,9 +219,10 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
         boot.grid_segments[:, 0], boot.warp.transform(boot.grid.polylines[:, :-1].reshape(-1, 3)), atol=1e-12
     )
     # Rope-aware: correspondences by arc length, so the warped demo cloud lands on the test rope too.
-    rope = compute.rope_view(entry, test)
+    rope = compute.registration_view(lib, entry, test, "rope", quality="preview")
     on_rope = point_at_fraction(test.nodes, arc_fractions(rope.warped_cloud, test.nodes))
-    assert rope.method == "rope" and np.median(np.linalg.norm(rope.warped_cloud - on_rope, axis=1)) < 0.01
+    assert rope.method == "rope" and rope.quality == "execution"  # one fit: no preview
+    assert np.median(np.linalg.norm(rope.warped_cloud - on_rope, axis=1)) < 0.01
     with pytest.raises(InvalidInputError, match="'d0-s0' is an original entry"):
         compute.bootstrapped_view(lib, entry, test)
     # An entry grown by iterated transfer stores no correspondence: the root -> derived link is the execution
@@ -239,8 +240,8 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     probe = entry.cloud[:10]
     last = tps_rpm_bij(derived.cloud, test.cloud, settings=compute.settings_for("preview")).f
     np.testing.assert_allclose(boot_iterated.warp.transform(probe), last.transform(link.transform(probe)), atol=1e-9)
-    assert compute.chain_of(lib, "d0-s0+a0") == ("d0-s0", "d0-s0+a0")
-    assert [e.id for e in compute.derived_entries(lib, "d0-s0")] == ["d0-s0+a0"]
+    assert lib.chain("d0-s0+a0") == ("d0-s0", "d0-s0+a0")
+    assert [e.id for e in lib.derived_of("d0-s0")] == ["d0-s0+a0"]
 
 
 @pytest.mark.parametrize("option", ["--library", "--tasks", "--run"])
@@ -347,7 +348,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
         pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
     from playwright.sync_api import sync_playwright
 
-    from ttviz.app import compute, scene
+    from ttviz.app import scene, scenes
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
@@ -482,8 +483,9 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             seen = rep.record.payload[0].cloud  # the cloud the attempt observed, with its own noise
             drawn = np.asarray(app.registration_view.handles["/reg/tps_rpm/test"].points)
             np.testing.assert_allclose(drawn, seen, atol=1e-3)
-            task_cloud = compute.task_scene(RopeWorld(), load_tasks(data["tasks"]), 0).cloud
-            assert task_cloud.shape != seen.shape or np.abs(task_cloud - seen).max() > 1e-4  # not the task seed's
+            # "task 0" for the run seed is what evaluation attempt 0 observed (the fixture's seed is eval_seed(0, 0)).
+            task_cloud = scenes.task_scene(RopeWorld(), load_tasks(data["tasks"]), 0, run_seed=0).cloud
+            np.testing.assert_array_equal(task_cloud, seen)
             chosen = rep.record.steps[0].chosen
             assert f"**{chosen}**" in app.gui.step_info.content and "top " in app.gui.step_info.content
             assert chosen in app.registration_view.handles["/reg/tps_rpm/label"].text
@@ -591,7 +593,7 @@ def _serves(port: int) -> bool:
 def test_fig4_renders_four_panels_and_derives_a_state_when_needed(data: dict[str, Path], tmp_path: Path) -> None:
     from PIL import Image
 
-    from ttviz.app import compute, figure, scene
+    from ttviz.app import figure, scene, scenes
     from ttviz.cli import main as cli_main
     from ttviz.library import Library, load_library
     from ttviz.sim import RopeWorld
@@ -599,7 +601,7 @@ def test_fig4_renders_four_panels_and_derives_a_state_when_needed(data: dict[str
 
     lib = load_library(data["library"])
     world = RopeWorld()
-    test = compute.task_scene(world, load_tasks(data["tasks"]), 0)
+    test = scenes.task_scene(world, load_tasks(data["tasks"]), 0, run_seed=0)
     panels = figure.fig4_panels(world, lib, test, entry_id="d0-s0", quality="preview")
     assert panels.derived_source == "library" and panels.views[2].chain == ("d0-s0", "d0-s0+a0")
     originals = Library(lib.originals(), lib.demos)

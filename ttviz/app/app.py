@@ -7,7 +7,8 @@ Where things are:
   plan.py              pure view planning: what the registration view draws and which jobs it needs
   jobs.py              the background workers (sim, fit, fast, score) that fill the caches
   draw_registration.py, draw_rollout.py   drawing by view (viser only)
-  compute.py, scene.py the work and geometry behind the views (no viser)
+  scenes.py, compute.py, rollouts.py   the test scenes, the warp views (the engine's step), the executions (no viser)
+  scene.py, failures.py                the geometry behind the drawings; a run's failed attempts, replayed
   ttviz/bench/app.py   `ttviz bench app`: the measuring harness
 
 Threads: viser's own (GUI callbacks), one redraw loop (reads the state, starts jobs, redraws inside
@@ -39,6 +40,7 @@ from ttviz.app.state import (
     DemoJob,
     Download,
     Execute,
+    JobFailure,
     OpenRecording,
     PlayStep,
     RedrawTiming,
@@ -85,7 +87,7 @@ class App:
         self._timed: tuple[int, str] = (-1, "")
         self._stop = threading.Event()
         self.loop_thread = threading.Thread(target=self._loop, name="ttviz-redraw", daemon=True)
-        start = ("scan", 0) if self.data.scan is not None else ("task", 0)
+        start = ("scan", 0) if self.data.scan is not None else ("task", 0, self.data.run_seed)
         self.state.select("start", entry_id=self.library.originals()[0].id, scene_key=start)
         self.state.set_status("ready", error=self.state.load_errors)
 
@@ -186,7 +188,7 @@ class App:
         self._drawn_signature = signature
 
     def _record_timing(self, version: int, panels: tuple[Panel, ...], t0: float, t1: float) -> None:
-        fits = [p for p in panels if p is not None and not isinstance(p, str)]
+        fits = [p for p in panels if p is not None and not isinstance(p, JobFailure)]
         quality = "preview" if any(v.quality == "preview" for v in fits) else "execution"
         st = self.state
         with st.lock:
@@ -227,9 +229,11 @@ class App:
         with self.server.atomic():
             self.rollout_view.set_visible(False)
             self.registration_view.handles.set_visible(True)
-            self.registration_view.draw(replace(sel, side_by_side=False, method="tps_rpm"), entry, test, (view,))
-            self.gui.step_info.content = step_text(rep.attempt.record, step, replayed=True)
-        self._record_timing(version, (view,) if not isinstance(view, str) else (), t0, time.perf_counter())
+            drawn = replace(sel, side_by_side=False, method=sel.method if isinstance(view, JobFailure) else view.method)
+            self.registration_view.draw(drawn, entry, test, (view,))
+            recomputed = None if isinstance(view, JobFailure) else view.trajectory
+            self.gui.step_info.content = step_text(rep.attempt.record, step, library=rep.library, recomputed=recomputed)
+        self._record_timing(version, (view,) if not isinstance(view, JobFailure) else (), t0, time.perf_counter())
         self._drawn_signature = signature
 
     # ---- requests (execute, replay, play a step, open a recording)
@@ -303,8 +307,8 @@ class App:
         planned = self._plan(replace(sel, side_by_side=False), library)
         self.jobs.wanted = drawn | planned.wanted  # keep the side-by-side fits alive
         view = planned.panels[0] if planned.panels else None
-        if isinstance(view, str):
-            self.state.set_status("ready", error=f"execute: {view}")
+        if isinstance(view, JobFailure):
+            self.state.set_status("ready", error=f"execute: {view.reason}")
             return True
         if planned.test is None or view is None or view.quality != "execution":
             self.state.set_status("execute: waiting for the execution fit …")

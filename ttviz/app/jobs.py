@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
 
-from ttviz.app import compute, plan, scans, scene
+from ttviz.app import compute, plan, rollouts, scans, scene, scenes
 from ttviz.app.state import (
     AppState,
     CostsJob,
@@ -24,6 +24,7 @@ from ttviz.app.state import (
     DownloadJob,
     ExecuteJob,
     HalfwayJob,
+    JobFailure,
     JobKey,
     MadeState,
     ReplayJob,
@@ -34,8 +35,10 @@ from ttviz.app.state import (
 from ttviz.errors import TtvizError
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.app.compute import WarpView
     from ttviz.app.failures import AttemptReplay, RunContext
+    from ttviz.app.rollouts import Rollout
+    from ttviz.app.scenes import TestScene
     from ttviz.library import Library
     from ttviz.sim import RopeWorld
     from ttviz.tasks import TaskSet
@@ -50,7 +53,7 @@ def pool_for(key: JobKey) -> Pool:
     if isinstance(key, CostsJob | DownloadJob):
         return "score"
     if isinstance(key, ViewJob):
-        return "fit" if key.quality == "execution" and key.method not in ("known", "rope") else "fast"
+        return "fit" if key.quality == "execution" and compute.previewed(key.method) else "fast"
     if isinstance(key, StepViewJob):
         return "fit"
     return "sim"
@@ -105,7 +108,7 @@ class Jobs:
             self._submit(
                 key,
                 f"making a derived state of {root.id} halfway to {test.label}",
-                lambda: compute.intermediate_entry(self.world(), root, test),
+                lambda: compute.intermediate_entry(self.world(), library, root, test),
                 lambda d: st.made.__setitem__(key, MadeState(d, library.with_entries([d]))),
             )
         else:
@@ -118,22 +121,22 @@ class Jobs:
             )
 
     def _scene(self, key: SceneJob) -> TestScene:
-        kind, value = key.scene
+        kind, value = key.scene[:2]
         if kind == "task":
             if self.tasks is None:
                 raise TtvizError("test scene: no task set is loaded")
-            made = compute.task_scene(self.world(), self.tasks, value)
+            made = scenes.task_scene(self.world(), self.tasks, value, run_seed=key.scene[-1])
         elif kind == "scan":
             made = scans.scan_test_scene(self._library(), value, self.state.scans[value])
         else:
-            made = compute.seed_scene(self.world(), self._library(), value)
+            made = scenes.seed_scene(self.world(), self._library(), value)
         with self.state.lock:
             self.state.scenes[key.scene] = made
         return made
 
     @staticmethod
     def _costs(library: Library, test: TestScene) -> dict[str, float]:
-        c = compute.selection_costs(library.entries, test.cloud)
+        c = scenes.selection_costs(library.entries, test.cloud)
         return {e.id: float(v) for e, v in zip(library.entries, c, strict=True)}
 
     def _view(self, key: ViewJob, test: TestScene) -> WarpView:
@@ -154,7 +157,7 @@ class Jobs:
         self._submit(
             ExecuteJob(view.method, view.chain, test.key, time.monotonic()),
             f"executing {scene.WARP_LABELS[view.method]} transfer in MuJoCo",
-            lambda: compute.execute_view(self.world(), test, view, record_fps=RECORD_FPS),
+            lambda: rollouts.execute_view(self.world(), test, view, record_fps=RECORD_FPS),
             lambda rollout: self._show(rollout, "rollout ready"),
         )
 
@@ -180,9 +183,7 @@ class Jobs:
         self._submit(
             key,
             f"fitting step {key.step} of failed attempt #{key.index}",
-            lambda: compute.attempt_step_view(
-                rep.library.get(step.chosen), failures.step_scene(rep, key.step), step.trajectory, step.reg_cost
-            ),
+            lambda: compute.attempt_step_view(rep.library, step, rep.record.policy, failures.step_scene(rep, key.step)),
             lambda view: self.state.step_views.__setitem__(key, view),
         )
 
@@ -192,7 +193,7 @@ class Jobs:
         self._submit(
             key,
             f"executing demonstration {entry.id}",
-            lambda: compute.demonstration_rollout(self.world(), entry, record_fps=RECORD_FPS),
+            lambda: rollouts.demonstration_rollout(self.world(), entry, record_fps=RECORD_FPS),
             lambda rollout: self.state.demos.__setitem__(key, rollout),
         )
 
@@ -262,6 +263,6 @@ class Jobs:
 
     def _failed(self, key: JobKey, reason: str, message: str) -> None:
         with self.state.lock:
-            self.state.failed[key] = reason
+            self.state.failed[key] = JobFailure(reason)
             self.state.pending.discard(key)
         self.state.set_status("ready", error=message)

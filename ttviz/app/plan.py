@@ -15,14 +15,25 @@ from typing import TYPE_CHECKING, Union
 
 from ttviz.app import compute, scene
 from ttviz.app.scene import WarpMethod
-from ttviz.app.state import CostsJob, HalfwayJob, JobKey, MadeState, SceneJob, SceneKey, Selection, ViewJob
+from ttviz.app.state import (
+    CostsJob,
+    HalfwayJob,
+    JobFailure,
+    JobKey,
+    MadeState,
+    SceneJob,
+    SceneKey,
+    Selection,
+    ViewJob,
+)
 from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Quality, TestScene, WarpView
+    from ttviz.app.compute import Quality, WarpView
+    from ttviz.app.scenes import TestScene
     from ttviz.library import Library, LibraryEntry
 
-Panel = Union["WarpView", str, None]  # a fit to draw, why there is none (an error), or not known yet
+Panel = Union["WarpView", JobFailure, None]  # a fit to draw, why there is none, or not known yet
 
 
 @dataclass(frozen=True)
@@ -33,7 +44,7 @@ class Caches:
     costs: dict[SceneKey, dict[str, float]]
     views: dict[ViewJob, WarpView]
     made: dict[HalfwayJob, MadeState]
-    failed: dict[JobKey, str]
+    failed: dict[JobKey, JobFailure]
 
 
 @dataclass(frozen=True)
@@ -62,7 +73,7 @@ def selected_entry(sel: Selection, library: Library) -> LibraryEntry:
 def derived_for(sel: Selection, library: Library, caches: Caches) -> LibraryEntry | None:
     """The bootstrapped method's derived entry, or None while unknown (costs or the made state pending)."""
     entry = selected_entry(sel, library)
-    candidates = compute.derived_entries(library, entry.root)
+    candidates = library.derived_of(entry.root)
     if not candidates:
         made = caches.made.get(HalfwayJob(entry.root, sel.scene_key))
         return made.entry if made is not None else None
@@ -92,19 +103,18 @@ def plan_registration(sel: Selection, library: Library, caches: Caches) -> Regis
             derived = derived_for(sel, library, caches)
             if derived is None:
                 halfway = HalfwayJob(entry.root, key)
-                if compute.derived_entries(library, entry.root):
+                if library.derived_of(entry.root):
                     panels.append(None)  # the nearest one is known once the selection costs are in
                 elif halfway in caches.failed:
-                    panels.append(f"no derived entry with root {entry.root}: {caches.failed[halfway]}")
+                    why = caches.failed[halfway].reason
+                    panels.append(JobFailure(f"no derived entry with root {entry.root}: {why}"))
                 else:
                     jobs.append(halfway)
                     panels.append(None)
                 continue
             derived_id = derived.id
         best: Panel = None
-        # The known-correspondence and rope-aware warps are one fit each: no preview of them.
-        one_fit = method in ("known", "rope")
-        qualities: tuple[Quality, ...] = ("execution",) if one_fit else ("execution", "preview")
+        qualities: tuple[Quality, ...] = ("execution", "preview") if compute.previewed(method) else ("execution",)
         for quality in qualities:
             vkey = ViewJob(entry.id, key, method, derived_id, quality)
             wanted.add(vkey)

@@ -12,12 +12,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal
 
-from ttviz.app.compute import Quality, SceneKey
+from ttviz.app.compute import Quality
 from ttviz.app.scene import CameraPreset, WarpMethod
+from ttviz.app.scenes import SceneKey
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import Rollout, TestScene, WarpView
+    from ttviz.app.compute import WarpView
     from ttviz.app.failures import AttemptReplay
+    from ttviz.app.rollouts import Rollout
+    from ttviz.app.scenes import TestScene
     from ttviz.library import Library, LibraryEntry
 
 ViewName = Literal["registration", "rollout", "step"]  # step: a failed attempt's step as the attempt saw it
@@ -102,6 +105,13 @@ JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob | S
 
 
 @dataclass(frozen=True)
+class JobFailure:
+    """Why a job produced nothing: its one-line reason, drawn where its result would be."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
 class MadeState:
     """A derived entry made in simulation halfway to a test scene, and the library extended with it."""
 
@@ -172,7 +182,7 @@ class Selection:
     """Everything the registration view depends on. derived_id None = the nearest derived entry."""
 
     entry_id: str | None = None
-    scene_key: SceneKey = ("task", 0)
+    scene_key: SceneKey = ("task", 0, 0)
     method: WarpMethod = "tps_rpm"
     side_by_side: bool = False
     derived_id: str | None = None
@@ -211,7 +221,7 @@ class AppState:
     made: dict[HalfwayJob, MadeState] = field(default_factory=dict)
     scans: list[ScanFile] = field(default_factory=list)  # ("scan", i) is scans[i]
     pending: set[JobKey] = field(default_factory=set)
-    failed: dict[JobKey, str] = field(default_factory=dict)
+    failed: dict[JobKey, JobFailure] = field(default_factory=dict)
     requests: list[Request] = field(default_factory=list)
     # Failed attempts: the list's filter, and what their replays computed.
     failure_filter: FailureFilter = field(default_factory=FailureFilter)

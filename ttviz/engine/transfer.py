@@ -1,16 +1,15 @@
-"""Trajectory transfer from a chosen library entry onto a test cloud (SPEC §4), in the three variants.
+"""Trajectory transfer from a chosen library entry onto a test cloud (SPEC §4), in the three modes: the one attempt
+step (register, warp) that the engine, the app, `ttviz transfer` and the benches all run.
 
-- iterated: fresh TPS-RPM entry -> test (execution settings), applied to the entry's stored (possibly already
-  warped) trajectory: f_{2->3}(f_{1->2}(t)).
+- iterated: fresh registration entry -> test (execution settings), applied to the entry's stored (possibly
+  already warped) trajectory: f_{2->3}(f_{1->2}(t)).
 - warp_root: C_root->test = C_root->entry · C_entry->test, rows renormalised (row mass kept as the fit weight),
-  then one TPS root -> test fitted on those correspondences (`fit_from_correspondence`, execution λ_final and
-  ρ), applied to the root's trajectory.
-- selection_only: fresh TPS-RPM root -> test applied to the root's trajectory.
-Every "TPS-RPM" above is `tps_rpm_bij`, or with registration="rope" `rope_registration` (arc-length
-correspondences; the source entry's rope nodes give its cloud's order, so only the test cloud is read as a curve),
-or with registration="known" `known_registration` (the true correspondences: needs the test rope's nodes, which
-only the simulator has).
-Positions and orientations go through `warp_poses`; the opening sequence (root timing) and speed caps are kept.
+  then one TPS root -> test fitted on those correspondences (`fit_composed`, execution λ_final and ρ), applied to
+  the root's trajectory.
+- selection_only: fresh registration root -> test applied to the root's trajectory.
+The registration is the policy's method (`ttviz.engine.registrations`: tps_rpm, rope, known); `transfer` is the
+only place a transfer mode becomes code. Positions and orientations go through `warp_poses`; the opening sequence
+(root timing) and speed caps are kept.
 """
 
 from __future__ import annotations
@@ -19,8 +18,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ttviz.engine.presets import RegistrationMethod, TransferMode
+from ttviz.engine.registrations import method_named
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
 from ttviz.registration import (
@@ -28,23 +29,23 @@ from ttviz.registration import (
     AveragedWarp,
     Registration,
     RegistrationSettings,
+    ThinPlateSpline,
     Warp,
     fit_from_correspondence,
-    known_registration,
-    order_from_nodes,
-    rope_registration,
-    tps_rpm_bij,
     warp_poses,
 )
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Transfer:
     """trajectory: the warped trajectory to execute. source: id of the entry whose trajectory was warped.
     reg_cost, bending_f, bending_g: the execution registration's cost and the bending energies of the applied
-    warp and of the reverse warp. corr_to_root: (N_root, M) row-normalised composed correspondence root -> test
-    (warp_root only, else None)."""
+    warp and of the reverse warp (means over the voxel grids, see `transfer`). corr_to_root: (N_root, M)
+    row-normalised composed correspondence root -> test (warp_root only, else None). warp: the warp applied to
+    the source's trajectory (source cloud -> test). registration: the registration fitted onto the first grid's
+    cloud (entry or root -> test; under warp_root from a derived entry, the derived entry's, whose correspondence
+    was composed)."""
 
     trajectory: Trajectory
     source: str
@@ -52,6 +53,8 @@ class Transfer:
     bending_f: float
     bending_g: float
     corr_to_root: np.ndarray | None
+    warp: Warp
+    registration: Registration
 
 
 def normalise_rows(corr: np.ndarray) -> np.ndarray:
@@ -68,6 +71,26 @@ def warp_trajectory(warp: object, trajectory: Trajectory) -> Trajectory:
     return Trajectory(parts[0], parts[1], trajectory.speed)
 
 
+def pad_empty_rows(corr: np.ndarray) -> np.ndarray:
+    """A copy of `corr` (N, M) in which a row whose mass underflowed (a point every registration called an outlier)
+    has a negligible uniform mass instead: `fit_from_correspondence` weights each point by its row mass and would
+    fail on a zero row."""
+    padded = np.array(corr, dtype=np.float64)
+    padded[padded.sum(axis=1) <= 0] = 1e-12 / padded.shape[1]
+    return padded
+
+
+def fit_composed(
+    root_cloud: np.ndarray, target_cloud: np.ndarray, composed: np.ndarray, *, settings: RegistrationSettings
+) -> ThinPlateSpline:
+    """The TPS root (N, 3) -> target (M, 3) on a composed correspondence (N, M) (SPEC §4 (b); rows renormalised
+    inside, each root point weighted by its row mass, empty rows padded by `pad_empty_rows`), at the settings'
+    λ_final and ρ."""
+    return fit_from_correspondence(
+        root_cloud, target_cloud, pad_empty_rows(composed), bend_coef=settings.bend_final, rot_coef=settings.rot_coef
+    )
+
+
 def register(
     source: LibraryEntry,
     test_cloud: np.ndarray,
@@ -79,26 +102,20 @@ def register(
 ) -> Registration:
     """The execution registration source.cloud -> test_cloud by `method`, with `workers` threads (test_nodes: the
     test rope's (V, 3) nodes, which "known" needs)."""
-    if method == "known":
-        if test_nodes is None:
-            raise InvalidInputError('registration "known": needs the test rope\'s nodes (test_nodes)')
-        return known_registration(source.cloud, source.nodes, test_cloud, test_nodes, settings=settings)
-    if method == "rope":
-        x_order = order_from_nodes(source.cloud, source.nodes)
-        return rope_registration(source.cloud, test_cloud, settings=settings, x_order=x_order, workers=workers)
-    return tps_rpm_bij(source.cloud, test_cloud, settings=settings, workers=workers)
+    return method_named(method).register(
+        source.cloud, source.nodes, test_cloud, settings=settings, y_nodes=test_nodes, workers=workers
+    )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class _Fit:
-    """One cloud's warp for `transfer`: the warp, the entry whose trajectory it moves, the registration's cost and
-    bending energies, and the row-normalised correspondence root -> cloud (warp_root only)."""
+    """One cloud's part of `transfer`: the warp, the registration fitted, the entry whose trajectory the warp moves,
+    the bending energy of the warp and the row-normalised correspondence root -> cloud (warp_root only)."""
 
     warp: Warp
+    registration: Registration
     source: LibraryEntry
-    reg_cost: float
     bending_f: float
-    bending_g: float
     corr_to_root: np.ndarray | None
 
 
@@ -122,24 +139,16 @@ def _fit(
             chosen, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes
         )
         root = library.get(chosen.root)
-        composed = chosen.corr_to_root @ reg.corr
-        # fit_from_correspondence renormalises rows (targets) and weights each root point by its row mass; a row
-        # whose mass underflowed gets a negligible uniform one instead of failing the fit.
-        empty = composed.sum(axis=1) <= 0
-        composed[empty] = 1e-12 / composed.shape[1]
-        warp = fit_from_correspondence(
-            root.cloud, test_cloud, composed, bend_coef=settings.bend_final, rot_coef=settings.rot_coef
-        )
-        return _Fit(
-            warp, root, float(reg.cost), float(warp.bending_energy()), float(reg.g.bending_energy()),
-            normalise_rows(composed),
-        )  # fmt: skip
+        composed = pad_empty_rows(chosen.corr_to_root @ reg.corr)
+        warp = fit_composed(root.cloud, test_cloud, composed, settings=settings)
+        return _Fit(warp, reg, root, float(warp.bending_energy()), normalise_rows(composed))
     source = library.get(chosen.root) if mode == "selection_only" else chosen
     reg = register(source, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes)
     corr = normalise_rows(reg.corr) if mode == "warp_root" else None
-    return _Fit(reg.f, source, float(reg.cost), float(reg.f.bending_energy()), float(reg.g.bending_energy()), corr)
+    return _Fit(reg.f, reg, source, float(reg.f.bending_energy()), corr)
 
 
+@threadpool_limits.wrap(limits=1, user_api="blas")
 def transfer(
     library: Library,
     chosen: LibraryEntry,
@@ -156,10 +165,15 @@ def transfer(
     run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known").
 
     grid_clouds: the same observation downsampled on other voxel-grid offsets (`RopeWorld.observe_grids`, after
-    `test_cloud`). The trajectory is then moved by the mean of the warps onto every one of them
+    `test_cloud`; `Policy.grids`). The trajectory is then moved by the mean of the warps onto every one of them
     (`AveragedWarp`): which cells the sensor's random sampling happens to fill, a partly filled cell counting as a
     whole point, is evened out (method §10). reg_cost and the bending energies are then the means over the
-    grids; corr_to_root stays that of `test_cloud`, the cloud a grown library keeps."""
+    grids; corr_to_root and registration stay those of `test_cloud`, the cloud a grown library keeps.
+
+    BLAS runs single-threaded, as in an attempt (`run_attempt`): threaded sums differ in the last bits, so the app,
+    `ttviz explain` and `ttviz transfer` get the attempt's result bit for bit wherever they call this."""
+    if mode not in ("iterated", "warp_root", "selection_only"):
+        raise InvalidInputError(f'mode: expected "iterated", "warp_root" or "selection_only", got {mode!r}')
     options = dict(mode=mode, settings=settings, registration=registration, workers=workers, test_nodes=test_nodes)
     fits = [_fit(library, chosen, cloud, **options) for cloud in (test_cloud, *grid_clouds)]  # type: ignore[arg-type]
     first = fits[0]
@@ -167,8 +181,10 @@ def transfer(
     return Transfer(
         warp_trajectory(warp, first.source.trajectory),
         first.source.id,
-        float(np.mean([f.reg_cost for f in fits])),
+        float(np.mean([f.registration.cost for f in fits])),
         float(np.mean([f.bending_f for f in fits])),
-        float(np.mean([f.bending_g for f in fits])),
+        float(np.mean([f.registration.g.bending_energy() for f in fits])),
         first.corr_to_root,
+        warp,
+        first.registration,
     )

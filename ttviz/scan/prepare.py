@@ -1,4 +1,4 @@
-"""A cloud prepared as a test cloud like the simulator's observation (`prepare_cloud`), in this order: units to
+"""A cloud prepared as a test cloud like the simulator's observation (`prepare_scan_cloud`), in this order: units to
 metres, the non-finite check, an optional crop box, an optional height-above-table filter, then the voxel grid and
 point cap of the library's own observations (the same `voxel_downsample` the rope world observes with), so a scan
 is registered at the density the library was recorded at.
@@ -13,7 +13,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ttviz.errors import FileFormatError, InvalidInputError
-from ttviz.geometry import voxel_downsample
+from ttviz.geometry import voxel_downsample_grids
 from ttviz.scan.clouds import read_cloud
 
 Units = Literal["m", "mm"]
@@ -57,18 +57,20 @@ class ObservationDensity:
 
 
 @dataclass(frozen=True)
-class PreparedCloud:
+class ScanCloud:
     """points: (M, 3) metres, downsampled, the test cloud. n_read, n_finite, n_cropped: points in the file,
-    finite, inside the crop box and above the table (all equal when no filter applies)."""
+    finite, inside the crop box and above the table (all equal when no filter applies). grid_clouds: the same
+    points on the execution warp's other voxel grids (`Policy.grids`, as an attempt observes)."""
 
     points: np.ndarray
     n_read: int
     n_finite: int
     n_cropped: int
     source: str
+    grid_clouds: tuple[np.ndarray, ...] = ()
 
 
-def prepare_cloud(
+def prepare_scan_cloud(
     points: np.ndarray,
     density: ObservationDensity,
     *,
@@ -77,10 +79,12 @@ def prepare_cloud(
     crop: CropBox | None = None,
     min_height: float | None = None,
     drop_nonfinite: bool = False,
-) -> PreparedCloud:
+    grids: int = 1,
+) -> ScanCloud:
     """Turn read points into a test cloud. source: the file name, for messages. min_height: keep only points
     higher than this above the table top (removes a scanned table). drop_nonfinite: drop NaN/inf rows (organised
-    depth clouds mark missing pixels so) instead of rejecting the file."""
+    depth clouds mark missing pixels so) instead of rejecting the file. grids: voxel grids per axis of the
+    execution warp (`Policy.grids`; the first is the test cloud)."""
     if units not in _UNIT_SCALE:
         raise InvalidInputError(f"units: expected one of {', '.join(_UNIT_SCALE)}, got {units!r}")
     pts = np.asarray(points, dtype=np.float64)
@@ -113,13 +117,13 @@ def prepare_cloud(
     pts = pts[keep]
     if len(pts) == 0:
         raise FileFormatError(f"{source}: no points left after the crop box / height filter (of {n_finite})")
-    down = voxel_downsample(pts, density.voxel_size, density.max_points)
+    down, *others = voxel_downsample_grids(pts, density.voxel_size, density.max_points, grids)
     if len(down) < MIN_POINTS:
         raise FileFormatError(
             f"{source}: only {len(down)} voxels of {density.voxel_size} m are occupied; expected at least "
             f"{MIN_POINTS} for a registration (is the cloud a rope, in metres?)"
         )
-    return PreparedCloud(down, n_read, n_finite, len(pts), source)
+    return ScanCloud(down, n_read, n_finite, len(pts), source, tuple(others))
 
 
 def load_test_cloud(
@@ -130,9 +134,10 @@ def load_test_cloud(
     crop: CropBox | None = None,
     min_height: float | None = None,
     drop_nonfinite: bool = False,
-) -> PreparedCloud:
-    """`read_cloud` then `prepare_cloud`: a cloud file as a test cloud at the library's density."""
-    return prepare_cloud(
+    grids: int = 1,
+) -> ScanCloud:
+    """`read_cloud` then `prepare_scan_cloud`: a cloud file as a test cloud at the library's density."""
+    return prepare_scan_cloud(
         read_cloud(path),
         density,
         source=str(path),
@@ -140,4 +145,5 @@ def load_test_cloud(
         crop=crop,
         min_height=min_height,
         drop_nonfinite=drop_nonfinite,
+        grids=grids,
     )

@@ -16,13 +16,12 @@ from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.scan.pipeline import (
     CloudTransfer,
-    display_warp,
     execute_on_rope,
     fit_rope_to_cloud,
     library_rope_config,
     transfer_to_cloud,
 )
-from ttviz.scan.prepare import PreparedCloud
+from ttviz.scan.prepare import ScanCloud
 from ttviz.scan.rope_fit import RopeFit
 from ttviz.scan.trajectory_file import TrajectoryDocument
 
@@ -41,7 +40,7 @@ class ScanOutcome:
 
 def make_document(
     library: Library,
-    cloud: PreparedCloud,
+    cloud: ScanCloud,
     policy: Policy,
     result: CloudTransfer,
     *,
@@ -78,7 +77,7 @@ def make_document(
 
 def run_scan_transfer(
     library: Library,
-    cloud: PreparedCloud,
+    cloud: ScanCloud,
     policy: Policy,
     *,
     library_info: dict[str, Any],
@@ -96,7 +95,10 @@ def run_scan_transfer(
 
     stages = 1 + int(simulate) + int(rrd is not None)
     with tqdm(total=stages, desc="transfer", unit="stage", disable=not progress) as bar:
-        result = transfer_to_cloud(library, cloud.points, policy, selection=selection, execution=execution, k=k)
+        result = transfer_to_cloud(
+            library, cloud.points, policy, selection=selection, execution=execution, k=k,
+            grid_clouds=cloud.grid_clouds,
+        )  # fmt: skip
         bar.update()
         fit = frames = verdict = not_simulated = None
         if simulate:
@@ -133,7 +135,7 @@ def run_scan_transfer(
                 doc,
                 entry_cloud=library.get(result.chosen).cloud,
                 source_cloud=source,
-                warp=display_warp(library, result, cloud.points, execution),
+                warp=result.transfer.warp,
                 fitted_rope=None if fit is None else fit.nodes,
                 frames=frames,
             )
