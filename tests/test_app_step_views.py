@@ -78,7 +78,11 @@ def test_a_recorded_steps_view_draws_what_ran(setup, registration: str, mode: st
     assert np.array_equal(view.source_cloud, source.cloud)
     assert view.chain == ((derived.id,) if mode == "iterated" else (derived.root, derived.id))
     probe = source.cloud[:5]
-    want = transfer(library, derived, scene.cloud, mode=mode, registration=registration, test_nodes=scene.nodes)
+    assert len(scene.grid_clouds) == policy.grids**2 - 1  # the other voxel grids of the execution warp
+    want = transfer(
+        library, derived, scene.cloud, mode=mode, registration=registration, test_nodes=scene.nodes,
+        grid_clouds=scene.grid_clouds,
+    )  # fmt: skip
     assert np.array_equal(view.warp.transform(probe), want.warp.transform(probe))  # the warp applied
     # `ttviz explain` and the failure panel check the same thing.
     assert explain_step(kept, 0, library=library, recomputed=view.trajectory).matches_record is True

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -55,7 +56,9 @@ def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path,
     rope_config = library_rope_config(small_library)
     world = RopeWorld(rope_config)
     nodes = load_tasks(default_eval_tasks()).initial_nodes[3]
-    policy = VARIANTS["iterated"]
+    # A saved observation is the downsampled cloud, not the sensed points: only a one-grid attempt is reproducible
+    # from it (a scan file holds the sensed points, which `grids` downsamples again; checked below).
+    policy = dataclasses.replace(VARIANTS["iterated"], grids=1)
     identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
     record = run_attempt(_ObserveOnly(world), small_library, nodes, policy, (7, 3), identity=identity, max_steps=1)
     step = record.steps[0]
@@ -73,6 +76,8 @@ def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path,
         ours, theirs = result.transfer.trajectory.gripper(g), step.trajectory.gripper(g)
         assert np.array_equal(ours.T_world_tool, theirs.T_world_tool)
         assert np.array_equal(ours.opening, theirs.opening)
+    two = load_test_cloud(path, ObservationDensity.of(rope_config), grids=2)
+    assert np.array_equal(two.points, cloud.points) and len(two.grid_clouds) == 3
 
 
 def _loop_curve(n: int = 600) -> tuple[np.ndarray, int, int]:
