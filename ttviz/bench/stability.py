@@ -33,7 +33,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ttviz import assets
 from ttviz.engine.report import stage_table
 
 ProbeKind = Literal["attempt", "step"]
@@ -362,10 +361,10 @@ def main(config: BenchStabilityConfig) -> int:
     import multiprocessing as mp
     import os
 
+    from ttviz.bench.transfer import evaluation_inputs
     from ttviz.engine.backend import _SINGLE_THREAD_ENV
     from ttviz.engine.presets import VARIANTS
     from ttviz.errors import InvalidInputError
-    from ttviz.tasks import load_tasks
 
     if config.start < 0 or config.n < 1 or config.workers < 1 or config.max_steps < 1:
         raise InvalidInputError("start, n, workers, max_steps: expected start >= 0 and n, workers, max_steps >= 1")
@@ -377,14 +376,7 @@ def main(config: BenchStabilityConfig) -> int:
         raise InvalidInputError(f"grids: expected an integer from 1 to 4, got {config.grids}")
     if config.variant != "baseline" and config.variant not in VARIANTS:
         raise InvalidInputError(f'variant: expected "baseline" or one of {", ".join(VARIANTS)}, got {config.variant!r}')
-    library = config.library if config.library is not None else assets.default_library()
-    tasks_dir = config.tasks if config.tasks is not None else assets.default_tasks_dir()
-    eval_file = assets.task_file(tasks_dir, "eval")
-    available = len(load_tasks(eval_file))
-    if config.start + config.n > available:
-        raise InvalidInputError(
-            f"n: states {config.start} .. {config.start + config.n - 1} requested, {eval_file} has {available}"
-        )
+    library, eval_file = evaluation_inputs(config.library, config.tasks, config.start, config.n)
     for name in _SINGLE_THREAD_ENV:  # as in the run's workers: exact, scheduling-independent sums
         os.environ[name] = "1"
     states = range(config.start, config.start + config.n)

@@ -43,6 +43,20 @@ class BenchTransferConfig:
     """Task-set directory (default: the shipped tasks/)."""
 
 
+def evaluation_inputs(library: Path | None, tasks: Path | None, start: int, n: int) -> tuple[Path, Path]:
+    """(library directory, evaluation task file): the shipped ones where None, the file checked to hold states
+    start .. start + n - 1."""
+    from ttviz.errors import InvalidInputError
+    from ttviz.tasks import load_tasks
+
+    library = library if library is not None else assets.default_library()
+    eval_file = assets.task_file(tasks if tasks is not None else assets.default_tasks_dir(), "eval")
+    available = len(load_tasks(eval_file))
+    if start + n > available:
+        raise InvalidInputError(f"n: states {start} .. {start + n - 1} requested, {eval_file} has {available}")
+    return Path(library), Path(eval_file)
+
+
 def main(config: BenchTransferConfig) -> int:
     from tqdm import tqdm
 
@@ -50,18 +64,10 @@ def main(config: BenchTransferConfig) -> int:
     from ttviz.engine.summary import outcome_stats
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
-    from ttviz.tasks import load_tasks
 
     if config.start < 0 or config.n < 1 or config.workers < 1 or config.max_steps < 1:
         raise InvalidInputError("start, n, workers, max_steps: expected start >= 0 and n, workers, max_steps >= 1")
-    library = config.library if config.library is not None else assets.default_library()
-    tasks_dir = config.tasks if config.tasks is not None else assets.default_tasks_dir()
-    eval_file = assets.task_file(tasks_dir, "eval")
-    available = len(load_tasks(eval_file))
-    if config.start + config.n > available:
-        raise InvalidInputError(
-            f"n: states {config.start} .. {config.start + config.n - 1} requested, {eval_file} has {available}"
-        )
+    library, eval_file = evaluation_inputs(config.library, config.tasks, config.start, config.n)
     library_size = len(load_library(library))
     indices = list(range(config.start, config.start + config.n))
     records = []
