@@ -45,7 +45,7 @@ from ttviz.engine.library_growth import (
     snapshot_after,
     update_stats,
 )
-from ttviz.engine.presets import Preset
+from ttviz.engine.presets import BASELINE, VARIANTS, Preset
 from ttviz.engine.records import RECORD_VERSION, AttemptRecord, eval_key, train_key
 from ttviz.engine.rerun_log import AttemptRecorder, unit_recording_path
 from ttviz.engine.rundir import (
@@ -211,6 +211,11 @@ class _Driver:
             "preset": preset,
             "seed": self.seed,
             "record_version": RECORD_VERSION,
+            # The policies themselves: a run started under other defaults (one voxel grid, say) is not resumed.
+            "policies": {
+                name: asdict(policy)
+                for name, policy in [("baseline", BASELINE), *((v, VARIANTS[v]) for v in self.preset.variants)]
+            },
             "library_digest": file_digest(self.library_path),
             "tasks": {p.name: file_digest(p) for p in [self.eval_file, *self.train_files]},
         }
