@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import ObserveOnly
 
 from ttviz.app import compute, failures, scenes
 from ttviz.assets import default_eval_tasks, default_library
@@ -17,7 +18,6 @@ from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptRecord
 from ttviz.engine.transfer import transfer
 from ttviz.engine.work import eval_seed
-from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry, load_library
 from ttviz.registration import SELECTION, registration_costs
 from ttviz.sim import RopeWorld
@@ -25,19 +25,6 @@ from ttviz.tasks import load_tasks
 
 TASK = 3
 SEED = (5, TASK)
-
-
-class _ObserveOnly:
-    """A rope world whose execution is refused, so an attempt stops after selection and transfer."""
-
-    def __init__(self, world: object) -> None:
-        self._world = world
-
-    def __getattr__(self, name: str) -> object:
-        return getattr(self._world, name)
-
-    def execute(self, trajectory: object, **_: object) -> object:
-        raise InvalidInputError("execution skipped by the test")
 
 
 @pytest.fixture(scope="module")
@@ -63,12 +50,12 @@ def test_a_recorded_steps_view_draws_what_ran(setup, registration: str, mode: st
     library, derived, nodes, world = setup
     policy = Policy(transfer=mode, registration=registration)  # type: ignore[arg-type]
     identity = AttemptIdentity("k", "eval", "x", None, None, TASK, "eval", TASK)
-    record = run_attempt(_ObserveOnly(world), library, nodes, policy, SEED, identity=identity, max_steps=1)
+    record = run_attempt(ObserveOnly(world), library, nodes, policy, SEED, identity=identity, max_steps=1)
     assert record.steps[0].chosen == derived.id  # the derived entry's path of each mode
     kept = AttemptRecord.from_json(json.loads(record.to_line()), "results.jsonl")  # as a run directory keeps it
     stored = kept.steps[0]
     # The app's path: the attempt replayed, the step's scene from the replay, the view from the record's policy.
-    fresh = replay_attempt(_ObserveOnly(world), library, nodes, record, record_fps=None)
+    fresh = replay_attempt(ObserveOnly(world), library, nodes, record, record_fps=None)
     scene = failures.observed_scene(fresh, 0, label="step 0")
     view = compute.attempt_step_view(library, fresh.steps[0], fresh.policy, scene)
     assert np.array_equal(scene.cloud, record.payload[0].cloud)  # the cloud the attempt observed

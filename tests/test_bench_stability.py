@@ -80,6 +80,7 @@ def test_grasp_points_are_the_closing_waypoints():
         (["--seeds", "0"], "seeds: expected at least two distinct run seeds"),
         (["--shifts", "0"], "shifts: expected non-zero shifts"),
         (["--variant", "nope"], 'variant: expected "baseline" or one of'),
+        (["--grids", "5"], "grids: expected an integer from 1 to 4"),
         (["--start", "299", "--n", "5"], "n: states 299 .. 303 requested"),
     ],
 )

@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import ObserveOnly
 
 from ttviz import cli
 from ttviz.assets import default_eval_tasks, default_library
@@ -35,19 +36,6 @@ def small_library(library: Library) -> Library:
     return Library(library.entries[:12], library.demos[:4], library.meta)
 
 
-class _ObserveOnly:
-    """A rope world whose execution is refused, so an attempt stops after selection and transfer."""
-
-    def __init__(self, world: object) -> None:
-        self._world = world
-
-    def __getattr__(self, name: str) -> object:
-        return getattr(self._world, name)
-
-    def execute(self, trajectory: object, **_: object) -> object:
-        raise InvalidInputError("execution skipped by the test")
-
-
 @pytest.mark.parametrize("suffix", [".pcd", ".ply"])
 def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path, small_library, suffix):
     from ttviz.sim import RopeWorld
@@ -60,7 +48,7 @@ def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path,
     # from it (a scan file holds the sensed points, which `grids` downsamples again; checked below).
     policy = dataclasses.replace(VARIANTS["iterated"], grids=1)
     identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
-    record = run_attempt(_ObserveOnly(world), small_library, nodes, policy, (7, 3), identity=identity, max_steps=1)
+    record = run_attempt(ObserveOnly(world), small_library, nodes, policy, (7, 3), identity=identity, max_steps=1)
     step = record.steps[0]
     assert step.status == "invalid_transfer"  # the proxy refused to execute: selection and transfer ran
     path = tmp_path / f"observed{suffix}"

@@ -360,10 +360,11 @@ def _run(pool: ProcessPoolExecutor, probes: list[Probe], desc: str) -> dict[Prob
 def main(config: BenchStabilityConfig) -> int:
     import multiprocessing as mp
     import os
+    from dataclasses import replace
 
     from ttviz.bench.transfer import evaluation_inputs
     from ttviz.engine.backend import _SINGLE_THREAD_ENV
-    from ttviz.engine.presets import VARIANTS
+    from ttviz.engine.presets import VARIANTS, Policy
     from ttviz.errors import InvalidInputError
 
     if config.start < 0 or config.n < 1 or config.workers < 1 or config.max_steps < 1:
@@ -372,8 +373,8 @@ def main(config: BenchStabilityConfig) -> int:
         raise InvalidInputError(f"seeds: expected at least two distinct run seeds, got {list(config.seeds)}")
     if any(not d for d in config.shifts):
         raise InvalidInputError(f"shifts: expected non-zero shifts (m), got {list(config.shifts)}")
-    if config.grids is not None and not 1 <= config.grids <= 4:
-        raise InvalidInputError(f"grids: expected an integer from 1 to 4, got {config.grids}")
+    if config.grids is not None:
+        replace(Policy(), grids=config.grids)  # the policy's own check, before any worker starts
     if config.variant != "baseline" and config.variant not in VARIANTS:
         raise InvalidInputError(f'variant: expected "baseline" or one of {", ".join(VARIANTS)}, got {config.variant!r}')
     library, eval_file = evaluation_inputs(config.library, config.tasks, config.start, config.n)

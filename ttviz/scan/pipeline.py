@@ -22,7 +22,6 @@ from ttviz.engine.presets import Policy
 from ttviz.engine.transfer import Transfer, transfer
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
-from ttviz.scan.rope_fit import RopeFit, fit_rope
 from ttviz.scan.trajectory_file import Simulation
 from ttviz.trajectory import Trajectory
 
@@ -81,18 +80,6 @@ def transfer_to_cloud(
     )  # fmt: skip
     top = tuple((library.entries[i].id, float(costs[i])) for i in top_k(costs, k))
     return CloudTransfer(costs, top, chosen.id, tr)
-
-
-def fit_rope_to_cloud(points: np.ndarray, rope_config: Any) -> RopeFit:
-    """A rope of the world's vertex count along (M, 3) cloud points (see `ttviz.scan.rope_fit`)."""
-    return fit_rope(
-        points,
-        n_vertices=rope_config.n_vertices,
-        length=rope_config.length,
-        radius=rope_config.radius,
-        table_height=rope_config.table_height,
-        spacing=rope_config.voxel_size,
-    )
 
 
 def execute_on_rope(

@@ -14,6 +14,7 @@ not cross itself (a knot's tangle the walk could not follow) reject the cloud ra
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -128,6 +129,19 @@ def fit_rope(
                 "itself (a knot or a tangle the ordering cannot follow)"
             )
     return RopeFit(order, nodes, dropped, n_crossings)
+
+
+def fit_rope_to_cloud(points: np.ndarray, rope_config: Any) -> RopeFit:
+    """`fit_rope` for a rope of the world's (rope_config: a RopeConfig) vertex count, length and radius along
+    (M, 3) cloud points downsampled on its voxel grid."""
+    return fit_rope(
+        points,
+        n_vertices=rope_config.n_vertices,
+        length=rope_config.length,
+        radius=rope_config.radius,
+        table_height=rope_config.table_height,
+        spacing=rope_config.voxel_size,
+    )
 
 
 def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:

@@ -17,12 +17,11 @@ from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.scan.pipeline import (
     CloudTransfer,
     execute_on_rope,
-    fit_rope_to_cloud,
     library_rope_config,
     transfer_to_cloud,
 )
 from ttviz.scan.prepare import ScanCloud
-from ttviz.scan.rope_fit import RopeFit
+from ttviz.scan.rope_fit import RopeFit, fit_rope_to_cloud
 from ttviz.scan.trajectory_file import TrajectoryDocument
 
 
