@@ -145,12 +145,12 @@ def test_bad_run_directories_are_rejected(reference_run, tmp_path):
     with pytest.raises(InvalidInputError, match="different configuration"):
         run_experiment(TINY, out=reference_run, workers=1, seed=4, library_path=LIBRARY, tasks_dir=TASKS,
                        progress=False)  # fmt: skip
-    older = tmp_path / "older"  # a run begun under other policy defaults (one voxel grid): not resumed
+    older = tmp_path / "older"  # a run begun under other policy defaults (four voxel grids): not resumed
     older.mkdir()
     config = json.loads((reference_run / "config.json").read_text())
-    config["policies"]["baseline"]["grids"] = 1
+    config["policies"]["baseline"]["grids"] = 2
     (older / "config.json").write_text(json.dumps(config))
-    with pytest.raises(InvalidInputError, match=r"field 'policies.baseline.grids': 1 there, 2 now"):
+    with pytest.raises(InvalidInputError, match=r"field 'policies.baseline.grids': 2 there, 1 now"):
         run_experiment(TINY, out=older, workers=1, seed=3, library_path=LIBRARY, tasks_dir=TASKS, progress=False)
     bad = tmp_path / "bad"
     bad.mkdir()

@@ -50,7 +50,7 @@ class Policy:
     entry's rope nodes giving its order) or "known" (`known_registration`: the true correspondences from the
     simulated test rope's nodes; an oracle for benchmarks, the paper's Fig. 4(c) in attempts). grids: the
     execution warp is the mean of the warps onto the observation downsampled on grids x grids offset voxel grids
-    (1: one grid, as the paper; 2, the default: four grids, method §10). stages: an extension beyond the paper;
+    (1, the default: one grid, as the paper; 2: four grids, method §10). stages: an extension beyond the paper;
     candidates are the entries whose state has the rope stage (`rope_stage`) read off the observed cloud
     (`cloud_stage`: a rope fitted along it), all of them when no rope fits or no entry has that stage.
     """
@@ -64,7 +64,7 @@ class Policy:
     top_k: int = 5
     originals_only: bool = False
     registration: RegistrationMethod = "tps_rpm"
-    grids: int = 2
+    grids: int = 1
     stages: bool = False
 
     def __post_init__(self) -> None:
