@@ -184,3 +184,28 @@ def test_bench_transfer_runs_the_rope_registration_on_the_same_states():
     (base,), (rope,) = runs["baseline"], runs["rope"]
     assert (base.policy.registration, rope.policy.registration) == ("tps_rpm", "rope")
     assert base.seed == rope.seed and base.steps[0].chosen == rope.steps[0].chosen  # same noise, same selection
+
+
+def test_a_variant_with_its_own_rule_is_also_evaluated_on_the_originals(tmp_path):
+    from ttviz.engine.presets import PRESETS
+    from ttviz.engine.report import load_reading, to_markdown
+
+    # Transfer modes and exploration coincide with the baseline on the originals; stages, registration, grids not.
+    assert PRESETS["local"].own_baselines == () and PRESETS["local"].n_attempts() == 3120
+    assert replace(TINY, variants=("iterated", "stage", "rope", "ucb")).own_baselines == ("stage", "rope")
+    preset = replace(TINY, variants=("iterated", "stage"), rrd="train")
+    summary = run_experiment(preset, out=tmp_path / "r", workers=1, seed=3, library_path=LIBRARY, tasks_dir=TASKS,
+                             progress=False)  # fmt: skip
+    lines = [json.loads(line) for line in (tmp_path / "r" / "results.jsonl").read_text().splitlines()]
+    assert len(lines) == preset.n_attempts() == 2 * 2 + 1 * (1 + 1 + 2)
+    own = [r for r in lines if r["key"] == "eval/stage/originals/e0000"]
+    assert len(own) == 1 and own[0]["variant"] == "stage" and own[0]["set"] is None and own[0]["policy"]["stages"]
+    assert summary["variants"]["stage"]["own_baseline"]["n"] == 1
+    assert "own_baseline" not in summary["variants"]["iterated"]
+    assert summary["baseline"]["n"] == 1  # the own baseline is not mixed into the paper's
+    reading = load_reading(tmp_path / "r")
+    assert reading.baseline_n == 1
+    stage = [g for g in reading.groups if g.variant == "stage"]
+    assert [(g.set_index, g.paired_own is None) for g in stage] == [(None, True), (0, False)]
+    text = to_markdown(reading)
+    assert "| stage | originals | 0 |" in text and "paired with own baseline" in text

@@ -74,6 +74,8 @@ def main(config: RunConfig) -> int:
     base = summary["baseline"]
     print(f"baseline: {_pct(base['rate'])} [{_pct(base['ci95'][0])}, {_pct(base['ci95'][1])}] (n={base['n']})")
     for variant, v in summary["variants"].items():
+        if (own := v.get("own_baseline")) is not None:
+            print(f"{variant} on the originals: {_pct(own['rate'])} [{_pct(own['ci95'][0])}, {_pct(own['ci95'][1])}]")
         for snap in preset.snapshots:
             s = v["snapshots"][str(snap)]
             print(

@@ -2,8 +2,9 @@
 
 One panel per variant: each training set's rate with its 95 % Wilson interval (thin, side by side), the mean over
 sets with ±1 standard deviation error bars (the paper's), the best set, all sets' evaluations pooled with their 95 %
-interval (the bar to compare with the baseline's band), the originals-only baseline with its 95 % Wilson band, and
-the paper's mean, best and baseline at the snapshots this run shares with the paper's.
+interval (the bar to compare with the baseline's band), the originals-only baseline with its 95 % Wilson band (and a
+variant's own baseline, its rule on the originals, where it has one), and the paper's mean, best and baseline at the
+snapshots this run shares with the paper's.
 """
 
 from __future__ import annotations
@@ -54,6 +55,10 @@ def plot_fig3(summary: dict[str, Any], path: str | os.PathLike[str]) -> None:
         b = _nan(base["rate"])
         ax.axhline(b, color="tab:red", lw=1.5, label=f"baseline {b:.2f} (95 % CI)")
         ax.axhspan(base["ci95"][0], base["ci95"][1], color="tab:red", alpha=0.12)
+        own = v.get("own_baseline")
+        if own is not None and own["n"]:  # the variant's own rule on the originals
+            ax.axhline(_nan(own["rate"]), color="tab:orange", lw=1.5, label=f"own baseline {_nan(own['rate']):.2f}")
+            ax.axhspan(own["ci95"][0], own["ci95"][1], color="tab:orange", alpha=0.12)
         # The paper's Fig. 3 at the snapshots it shares with this run.
         shared = [k for k in snaps if k in paper.get("snapshots", [])]
         if shared:

@@ -102,6 +102,14 @@ VARIANTS: dict[VariantName, Policy] = {
 BASELINE = Policy(originals_only=True)
 
 
+def runs_baseline_on_originals(policy: Policy) -> bool:
+    """Whether `policy`, greedy on the original demonstrations alone, makes the baseline's choices and warps: the
+    transfer modes and eq2 coincide there (each original is its own root); a registration, grids or stage rule of
+    its own does not, and such a variant gets its own baseline (its rule on the originals) to read its gain."""
+    keys = ("registration", "grids", "stages")
+    return all(getattr(policy, k) == getattr(BASELINE, k) for k in keys)
+
+
 @dataclass(frozen=True)
 class Preset:
     """Sizes of one experiment.
@@ -146,6 +154,11 @@ class Preset:
             raise InvalidInputError(f"eval_first: expected >= 0, got {self.eval_first}")
 
     @property
+    def own_baselines(self) -> tuple[VariantName, ...]:
+        """Variants also evaluated on the originals with their own rule (`runs_baseline_on_originals` is False)."""
+        return tuple(v for v in self.variants if not runs_baseline_on_originals(VARIANTS[v]))
+
+    @property
     def n_boot(self) -> int:
         return self.snapshots[-1]
 
@@ -160,9 +173,10 @@ class Preset:
         return range(self.eval_first, self.eval_first + self.n_eval)
 
     def n_attempts(self) -> int:
-        """Total attempts of the run: training, baseline and every snapshot's evaluation."""
+        """Total attempts of the run: training, the baselines and every snapshot's evaluation."""
         n_var = len(self.variants)
-        return n_var * self.n_sets * self.n_train + self.n_eval * (1 + n_var * self.n_sets * len(self.snapshots))
+        n_evals = 1 + len(self.own_baselines) + n_var * self.n_sets * len(self.snapshots)
+        return n_var * self.n_sets * self.n_train + self.n_eval * n_evals
 
 
 PRESETS: dict[PresetName, Preset] = {

@@ -49,8 +49,9 @@ def train_key(variant: str, set_index: int, index: int) -> str:
 
 
 def eval_key(variant: str, set_index: int | None, snapshot: int | None, index: int) -> str:
+    """Without a set: the baseline, or a variant's own baseline (its rule on the originals)."""
     if set_index is None or snapshot is None:
-        return f"eval/baseline/e{index:04d}"
+        return f"eval/baseline/e{index:04d}" if variant == "baseline" else f"eval/{variant}/originals/e{index:04d}"
     return f"eval/{variant}/set{set_index:02d}/after{snapshot:04d}/e{index:04d}"
 
 

@@ -2,7 +2,8 @@
 
 From the records of a run directory (read-only, so a run in progress can be read): for every evaluated variant,
 set and snapshot, the paired comparison with the baseline on the same evaluation states (both succeed, only the
-baseline, only the bootstrapped library, neither; McNemar's exact test), how often a step transferred a derived
+baseline, only the bootstrapped library, neither; McNemar's exact test; for a variant with its own baseline, its
+rule on the originals, also paired with that), how often a step transferred a derived
 (bootstrapped) entry rather than an original and how those steps ended, and per training set the entries added.
 `ttviz report RUN` prints it as Markdown.
 """
@@ -110,11 +111,12 @@ def stage_table(records: list[dict[str, Any]]) -> StageTable:
 
 @dataclass(frozen=True)
 class GroupReading:
-    """One evaluated library: a variant's set at a snapshot."""
+    """One evaluated library: a variant's set at a snapshot, or (set_index and snapshot None) a variant's own
+    baseline. paired_own: paired with the variant's own baseline, when it has one and this is a snapshot."""
 
     variant: str
-    set_index: int
-    snapshot: int
+    set_index: int | None
+    snapshot: int | None
     n: int
     successes: int
     outcomes: dict[str, int]
@@ -122,6 +124,7 @@ class GroupReading:
     origins: StepOrigins
     first_step_derived: tuple[int, int]  # (attempts whose first step used a derived entry, of them successes)
     stages: StageTable
+    paired_own: Paired | None = None
 
 
 @dataclass(frozen=True)
@@ -173,17 +176,24 @@ def _paired(baseline: dict[int, bool], variant: dict[int, bool]) -> Paired:
 
 def read_run(records: list[dict[str, Any]]) -> RunReading:
     """The reading of a run's records (slim JSON form, any order, complete or not)."""
-    baseline = [r for r in records if r["phase"] == "eval" and r["set"] is None]
+    baseline = [r for r in records if r["phase"] == "eval" and r["variant"] == "baseline"]
     base_success = {r["index"]: bool(r["success"]) for r in baseline}
-    groups: dict[tuple[str, int, int], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, int | None, int | None], list[dict[str, Any]]] = {}
     training: dict[tuple[str, int], list[dict[str, Any]]] = {}
     for r in records:
-        if r["phase"] == "eval" and r["set"] is not None:
+        if r["phase"] == "eval" and r["variant"] != "baseline":
             groups.setdefault((r["variant"], r["set"], r["snapshot"]), []).append(r)
         elif r["phase"] == "train":
             training.setdefault((r["variant"], r["set"]), []).append(r)
+    own = {v: {r["index"]: bool(r["success"]) for r in recs} for (v, s, _), recs in groups.items() if s is None}
     readings = []
-    for (variant, set_index, snapshot), recs in sorted(groups.items()):
+
+    # A variant's own baseline first, then its sets and snapshots.
+    def order(key: tuple[str, int | None, int | None]) -> tuple[str, int, int]:
+        return key[0], -1 if key[1] is None else key[1], -1 if key[2] is None else key[2]
+
+    for (variant, set_index, snapshot), recs in sorted(groups.items(), key=lambda kv: order(kv[0])):
+        success = {r["index"]: bool(r["success"]) for r in recs}
         first_derived = [r for r in recs if r["steps"] and is_derived(r["steps"][0]["chosen"])]
         readings.append(
             GroupReading(
@@ -193,10 +203,11 @@ def read_run(records: list[dict[str, Any]]) -> RunReading:
                 len(recs),
                 sum(bool(r["success"]) for r in recs),
                 dict(Counter(r["outcome"] for r in recs)),
-                _paired(base_success, {r["index"]: bool(r["success"]) for r in recs}),
+                _paired(base_success, success),
                 _origins(recs),
                 (len(first_derived), sum(bool(r["success"]) for r in first_derived)),
                 stage_table(recs),
+                _paired(own[variant], success) if variant in own and set_index is not None else None,
             )
         )
     train = tuple(
@@ -238,6 +249,14 @@ def _outcomes(counts: dict[str, int]) -> str:
     return ", ".join(f"{o} {counts.get(o, 0)}" for o in OUTCOMES)
 
 
+def _set(g: GroupReading) -> str:
+    return "originals" if g.set_index is None else str(g.set_index)
+
+
+def _after(g: GroupReading) -> str:
+    return "0" if g.snapshot is None else str(g.snapshot)
+
+
 def to_markdown(reading: RunReading) -> str:
     """The reading as Markdown tables (rates with 95 % Wilson intervals)."""
     lines = [
@@ -251,7 +270,7 @@ def to_markdown(reading: RunReading) -> str:
     for g in reading.groups:
         p = g.paired
         lines.append(
-            f"| {g.variant} | {g.set_index} | {g.snapshot} | {_pct(g.successes, g.n)} | {p.both} / {p.only_baseline}"
+            f"| {g.variant} | {_set(g)} | {_after(g)} | {_pct(g.successes, g.n)} | {p.both} / {p.only_baseline}"
             f" / {p.only_variant} / {p.neither} | {100 * p.difference:+.1f} pts | {p.p_value:.3g} | "
             f"{_outcomes(g.outcomes)} |"
         )
@@ -267,10 +286,27 @@ def to_markdown(reading: RunReading) -> str:
         d = o.statuses["derived"]
         share = f"{o.steps['derived']} of {total} ({100 * o.steps['derived'] / total:.0f} %)" if total else "0"
         lines.append(
-            f"| {g.variant} | {g.set_index} | {g.snapshot} | {share} | {d['ok']} / {d['sim_fault']} / "
+            f"| {g.variant} | {_set(g)} | {_after(g)} | {share} | {d['ok']} / {d['sim_fault']} / "
             f"{d['invalid_transfer']} | {o.knots['derived']} / {o.knots['original']} | "
             f"{_pct(g.first_step_derived[1], g.first_step_derived[0])} of {g.first_step_derived[0]} |"
         )
+    own = [g for g in reading.groups if g.paired_own is not None]
+    if own:
+        lines += [
+            "",
+            "Variants with a rule of their own on the originals (registration, grids or stages), paired with it: the "
+            "gain of bootstrapping alone.",
+            "",
+            "| variant | set | after | paired with own baseline: both / only own baseline / only boot / neither | "
+            "difference | McNemar p |",
+            "|---|---|---|---|---|---|",
+        ]
+        for g in own:
+            p = g.paired_own
+            lines.append(
+                f"| {g.variant} | {g.set_index} | {g.snapshot} | {p.both} / {p.only_baseline} / {p.only_variant} / "
+                f"{p.neither} | {100 * p.difference:+.1f} pts | {p.p_value:.3g} |"
+            )
     lines += [
         "",
         "Stages (the rope's and the chosen entry's, `rope_stage`): the commonest sequences of chosen entries' stages"
@@ -280,7 +316,7 @@ def to_markdown(reading: RunReading) -> str:
         "|---|---|---|",
     ]
     tables = [("baseline", reading.baseline_stages)]
-    tables += [(f"{g.variant} set {g.set_index} after {g.snapshot}", g.stages) for g in reading.groups]
+    tables += [(f"{g.variant} {_set(g)} after {_after(g)}", g.stages) for g in reading.groups]
     for name, t in tables:
         seqs = "; ".join(
             f"{seq or '(none)'}: " + ", ".join(f"{o} {n}" for o, n in ends.items())

@@ -315,7 +315,8 @@ class _Driver:
         for unit in self.units.values():
             if unit.done < self.preset.n_train:
                 self._submit(self._train_task(unit), unit)
-        self._submit_eval("baseline", None, None, self.library_path)
+        for variant in ("baseline", *self.preset.own_baselines):
+            self._submit_eval(variant, None, None, self.library_path)
         for (variant, s), _unit in self.units.items():
             for snap in self.preset.snapshots:
                 path = self.run.snapshot(variant, s, snap)

@@ -113,6 +113,8 @@ def summarise(records: list[dict[str, Any]], preset: Preset, *, seed: int) -> di
                     sizes[str(done)] = r["library_size"] + entries_added(r)
             sets.append({"burn_in": outcome_stats(burn), "bootstrap": outcome_stats(boot), "library_size": sizes})
         out["variants"][v] = {"snapshots": snaps, "train": sets}
+        if v in preset.own_baselines:  # its own rule on the originals
+            out["variants"][v]["own_baseline"] = outcome_stats(evals.get((v, None, None), []))
     return _finite(out)
 
 
