@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from ttviz import cli
@@ -112,3 +113,19 @@ def test_stage_table_locates_the_first_wrong_stage_choice():
     text = to_markdown(reading)
     assert "| baseline | straight loop: knot 2; straight: sim_fault 1; straight knot knot: no_knot 1 (1 records" in text
     assert "step 1: loop rope, knot entry (1); none (1) |" in text
+
+
+def test_paired_gain_is_the_mean_over_states_of_the_sets_mean_minus_the_baseline():
+    from ttviz.engine.summary import Z95, paired_gain
+
+    def recs(outcomes):
+        return [{"index": i, "success": bool(o)} for i, o in enumerate(outcomes)]
+
+    base = recs([0, 0, 1, 1])
+    sets = [recs([1, 0, 1, 0]), [*recs([1, 1, 1]), {"index": 5, "success": True}]]  # state 3 missing from set 1
+    g = paired_gain(base, sets)
+    d = np.array([1.0, 0.5, 0.0])  # states 0, 1, 2: (1+1)/2-0, (0+1)/2-0, (1+1)/2-1
+    half = Z95 * d.std(ddof=1) / np.sqrt(3)
+    assert g["n"] == 3 and g["mean"] == pytest.approx(0.5)
+    assert g["ci95"] == pytest.approx([0.5 - half, 0.5 + half])
+    assert paired_gain(base, [])["n"] == 0

@@ -55,6 +55,14 @@ def _pct(x: float | None) -> str:
     return "n/a" if x is None else f"{100 * x:.1f}%"
 
 
+def _gain(g: dict) -> str:
+    """A paired gain in points with its interval."""
+    if g["mean"] is None:
+        return "n/a"
+    lo, hi = g["ci95"]
+    return f"{100 * g['mean']:+.1f} pts" + ("" if lo is None else f" [{100 * lo:+.1f}, {100 * hi:+.1f}]")
+
+
 def main(config: RunConfig) -> int:
     preset = resolve_preset(config)
     out = config.out if config.out is not None else Path("recordings") / preset.name
@@ -80,7 +88,9 @@ def main(config: RunConfig) -> int:
             s = v["snapshots"][str(snap)]
             print(
                 f"{variant} after {snap}: mean {_pct(s['mean'])} ± {_pct(s['std'])}, best {_pct(s['best'])}, "
-                f"pooled {_pct(s['pooled']['rate'])} [{_pct(s['pooled']['ci95'][0])}, {_pct(s['pooled']['ci95'][1])}]"
+                f"pooled {_pct(s['pooled']['rate'])} [{_pct(s['pooled']['ci95'][0])}, {_pct(s['pooled']['ci95'][1])}], "
+                f"paired gain {_gain(s['gain'])}"
+                + (f", over its own baseline {_gain(s['gain_over_own'])}" if "gain_over_own" in s else "")
             )
     print(f"outputs: {out}/results.jsonl, summary.json, fig3.png")
     return 0

@@ -3,8 +3,9 @@
 For each variant and snapshot: per training set (rate, interval), the mean and standard deviation over sets (the
 paper's error bars), the best set, and the pooled rate over all sets' evaluations; plus the shared baseline,
 training success rates, library sizes, and every group's outcomes by cause (knot, no_knot, sim_fault by kind,
-invalid_transfer) with its misgrasp and slip counts. Summary version 2; version 1 (no version field) counted
-invalid transfers as simulator errors.
+invalid_transfer) with its misgrasp and slip counts. The gain is paired: per evaluation state, the mean outcome
+over the sets minus the baseline's (and, for a variant with its own rule on the originals, minus that). Summary
+version 2; version 1 (no version field) counted invalid transfers as simulator errors.
 """
 
 from __future__ import annotations
@@ -44,6 +45,18 @@ def entries_added(record: dict[str, Any]) -> int:
     """Library entries a training record (JSON form) adds (Alg. 1): each executed step of a successful attempt;
     faulted steps are not kept (`ttviz.engine.library_growth.derived_entries`)."""
     return sum(st["status"] == "ok" for st in record["steps"]) if record["success"] else 0
+
+
+def paired_gain(baseline: list[dict[str, Any]], sets: list[list[dict[str, Any]]]) -> dict[str, Any]:
+    """Mean over the states evaluated by the baseline and every set of (mean success over the sets - the
+    baseline's), with a normal 95 % interval over states (records in JSON form)."""
+    outcome = [{r["index"]: float(bool(r["success"])) for r in recs} for recs in (baseline, *sets)]
+    states = sorted(set.intersection(*(set(o) for o in outcome))) if sets else []
+    if not states:
+        return {"n": 0, "mean": float("nan"), "ci95": [float("nan"), float("nan")]}
+    d = np.array([np.mean([o[i] for o in outcome[1:]]) - outcome[0][i] for i in states])
+    half = Z95 * float(np.std(d, ddof=1)) / math.sqrt(len(d)) if len(d) > 1 else float("nan")
+    return {"n": len(d), "mean": float(d.mean()), "ci95": [float(d.mean()) - half, float(d.mean()) + half]}
 
 
 def outcome_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -93,6 +106,7 @@ def summarise(records: list[dict[str, Any]], preset: Preset, *, seed: int) -> di
             rates = np.array([p["rate"] for p in per_set])
             pooled = outcome_stats([r for s in range(preset.n_sets) for r in evals.get((v, s, snap), [])])
             best = int(np.nanargmax(rates)) if np.any(np.isfinite(rates)) else 0
+            per_set_records = [evals.get((v, s, snap), []) for s in range(preset.n_sets)]
             snaps[str(snap)] = {
                 "per_set": per_set,
                 "mean": float(np.nanmean(rates)) if np.any(np.isfinite(rates)) else float("nan"),
@@ -100,7 +114,10 @@ def summarise(records: list[dict[str, Any]], preset: Preset, *, seed: int) -> di
                 "best": float(rates[best]),
                 "best_set": best,
                 "pooled": pooled,
+                "gain": paired_gain(evals.get(("baseline", None, None), []), per_set_records),
             }
+            if v in preset.own_baselines:
+                snaps[str(snap)]["gain_over_own"] = paired_gain(evals.get((v, None, None), []), per_set_records)
         sets = []
         for s in range(preset.n_sets):
             recs = sorted(train.get((v, s), []), key=lambda r: r["index"])
