@@ -189,8 +189,8 @@ def test_record_json_round_trip_and_comparable():
     assert back.steps[0].slips == rec.steps[0].slips and back.steps[1].grasps == rec.steps[1].grasps
     assert back.steps[0].stage_before is None and "stages" not in json.loads(line)["steps"][0]  # older records
     older = json.loads(line)
-    del older["policy"]["grids"], older["policy"]["stages"]  # written before those fields: one grid, no stages
-    assert AttemptRecord.from_json(older, "old").policy == replace(Policy(), grids=1, stages=False)
+    del older["policy"]["grids"], older["policy"]["stages"], older["policy"]["cost_grids"]  # before those fields
+    assert AttemptRecord.from_json(older, "old").policy == replace(Policy(), grids=1, stages=False, cost_grids=1)
     assert (back.steps[1].stage_before, back.steps[1].stage_after, back.steps[1].chosen_stage) == (
         "loop",
         "knot",

@@ -13,7 +13,7 @@ from conftest import ObserveOnly
 from ttviz import cli
 from ttviz.assets import default_eval_tasks, default_library
 from ttviz.engine.attempt import AttemptIdentity, run_attempt
-from ttviz.engine.presets import VARIANTS
+from ttviz.engine.presets import VARIANTS, Policy
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import arc_fractions
 from ttviz.library import Library, load_library
@@ -200,3 +200,36 @@ def test_a_scan_no_rope_fits_still_gets_its_trajectory_file(tmp_path, small_libr
     assert len(err) == 1 and err[0].startswith(f"ttviz: error: {scan}: not simulated: cloud: ")
     doc = load_trajectory_file(out)
     assert doc.simulation is None and doc.chosen == "demo00.step2"
+
+
+def test_pooled_selection_costs_are_the_mean_over_the_observations_voxel_grids(small_library):
+    from ttviz.engine.attempt import attempt_generators
+    from ttviz.engine.policies import top_k
+    from ttviz.engine.presets import runs_baseline_on_originals
+    from ttviz.engine.transfer import selection_costs
+    from ttviz.registration import SELECTION, registration_costs
+    from ttviz.sim import RopeWorld
+    from ttviz.tasks import load_tasks
+
+    world = RopeWorld(library_rope_config(small_library))
+    nodes = load_tasks(default_eval_tasks()).initial_nodes[3]
+    policy = VARIANTS["pooled"]
+    identity = AttemptIdentity("k", "eval", "pooled", None, None, 0, "eval", 3)
+    record = run_attempt(ObserveOnly(world), small_library, nodes, policy, (7, 3), identity=identity, max_steps=1)
+    obs_rng, _ = attempt_generators((7, 3))
+    world.reset(nodes)
+    world.move_grippers_away()
+    observed = world.observe_grids(obs_rng, 2)  # what the attempt observed, on four grids
+    clouds = [e.cloud for e in small_library.entries]
+    each = [registration_costs(clouds, c, SELECTION) for c in observed]
+    pooled = np.mean(each, axis=0)
+    step, payload = record.steps[0], record.payload[0]
+    assert np.array_equal(payload.cloud, observed[0]) and payload.grid_clouds == ()  # one grid for the warp
+    assert step.top == tuple((small_library.entries[i].id, float(pooled[i])) for i in top_k(pooled, len(step.top)))
+    assert np.array_equal(selection_costs(clouds, observed), each[0])  # one grid: the paper's cost, bit for bit
+    with pytest.raises(InvalidInputError, match="at least 4 clouds"):
+        selection_costs(clouds, observed[:2], cost_grids=2)
+    for bad in ({"cost_grids": 0}, {"cost_grids": True}, {"grids": 2, "cost_grids": 3}):
+        with pytest.raises(InvalidInputError, match="cost_grids: expected"):
+            dataclasses.replace(Policy(), **bad)
+    assert not runs_baseline_on_originals(policy) and Policy(grids=2, cost_grids=2).observed_grids == 2

@@ -23,11 +23,11 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.policies import EntryStats, choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
-from ttviz.engine.transfer import transfer
+from ttviz.engine.transfer import selection_costs, transfer
 from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
 from ttviz.library import Library
-from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
+from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.scan.rope_fit import fit_rope_to_cloud
 
 
@@ -108,9 +108,12 @@ def run_attempt(
         t0 = time.perf_counter()
         world.move_grippers_away()
         nodes = world.rope_nodes()
-        cloud, *grid_clouds = world.observe_grids(obs_rng, policy.grids)
+        observed = world.observe_grids(obs_rng, policy.observed_grids)
+        cloud, grid_clouds = observed[0], observed[1:] if policy.grids > 1 else ()
         t_observed = time.perf_counter()
-        costs = np.asarray(registration_costs(clouds, cloud, selection, workers=registration_threads), dtype=np.float64)
+        costs = selection_costs(
+            clouds, observed, cost_grids=policy.cost_grids, settings=selection, workers=registration_threads
+        )
         read = cloud_stage(cloud, world.config) if policy.stages else None
         allowed = None if read is None else np.array([st == read for st in stages])
         choice = choose(

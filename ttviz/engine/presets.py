@@ -31,6 +31,7 @@ VARIANT_NAMES: tuple[VariantName, ...] = (
     "rope",
     "known",
     "stage",
+    "pooled",
 )
 
 
@@ -53,6 +54,9 @@ class Policy:
     (1, the default: one grid, as the paper; 2: four grids, method §10). stages: an extension beyond the paper;
     candidates are the entries whose state has the rope stage (`rope_stage`) read off the observed cloud
     (`cloud_stage`: a rope fitted along it), all of them when no rope fits or no entry has that stage.
+    cost_grids: an extension beyond the paper; the selection cost is the mean of the costs against the observation
+    downsampled on cost_grids x cost_grids offset voxel grids (1, the default: one grid, the paper's cost; with
+    grids > 1 it must be 1 or grids, the same clouds).
     """
 
     selection: SelectionRule = "nn"
@@ -66,6 +70,7 @@ class Policy:
     registration: RegistrationMethod = "tps_rpm"
     grids: int = 1
     stages: bool = False
+    cost_grids: int = 1
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -76,8 +81,17 @@ class Policy:
             raise InvalidInputError(f"top_k: expected >= 1, got {self.top_k}")
         if isinstance(self.grids, bool) or not isinstance(self.grids, int) or not 1 <= self.grids <= 4:
             raise InvalidInputError(f"grids: expected an integer from 1 to 4, got {self.grids!r}")
+        if isinstance(self.cost_grids, bool) or not isinstance(self.cost_grids, int) or not 1 <= self.cost_grids <= 4:
+            raise InvalidInputError(f"cost_grids: expected an integer from 1 to 4, got {self.cost_grids!r}")
+        if self.grids > 1 and self.cost_grids not in (1, self.grids):
+            raise InvalidInputError(f"cost_grids: expected 1 or grids ({self.grids}), got {self.cost_grids}")
         if self.registration not in ("tps_rpm", "rope", "known"):
             raise InvalidInputError(f'registration: expected "tps_rpm", "rope" or "known", got {self.registration!r}')
+
+    @property
+    def observed_grids(self) -> int:
+        """Voxel grids per axis an observation is downsampled on (the execution warp's and the cost's)."""
+        return max(self.grids, self.cost_grids)
 
     def greedy(self) -> Policy:
         """The same selection and transfer without exploration (used for evaluation)."""
@@ -98,6 +112,7 @@ VARIANTS: dict[VariantName, Policy] = {
     "rope": Policy(transfer="iterated", registration="rope"),
     "known": Policy(transfer="iterated", registration="known"),
     "stage": Policy(transfer="iterated", stages=True),
+    "pooled": Policy(transfer="iterated", cost_grids=2),
 }
 BASELINE = Policy(originals_only=True)
 
@@ -106,7 +121,7 @@ def runs_baseline_on_originals(policy: Policy) -> bool:
     """Whether `policy`, greedy on the original demonstrations alone, makes the baseline's choices and warps: the
     transfer modes and eq2 coincide there (each original is its own root); a registration, grids or stage rule of
     its own does not, and such a variant gets its own baseline (its rule on the originals) to read its gain."""
-    keys = ("registration", "grids", "stages")
+    keys = ("registration", "grids", "stages", "cost_grids")
     return all(getattr(policy, k) == getattr(BASELINE, k) for k in keys)
 
 

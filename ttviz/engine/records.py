@@ -297,7 +297,7 @@ class AttemptIdentity:
 
 
 # Policy fields newer than some records, with the value those records ran with.
-_POLICY_FIELDS_ADDED: dict[str, Any] = {"grids": 1, "stages": False}
+_POLICY_FIELDS_ADDED: dict[str, Any] = {"grids": 1, "stages": False, "cost_grids": 1}
 
 
 def _policy(r: Fields) -> Policy:

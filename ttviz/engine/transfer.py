@@ -26,12 +26,14 @@ from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
 from ttviz.registration import (
     EXECUTION,
+    SELECTION,
     AveragedWarp,
     Registration,
     RegistrationSettings,
     ThinPlateSpline,
     Warp,
     fit_from_correspondence,
+    registration_costs,
     warp_poses,
 )
 from ttviz.trajectory import GripperTrajectory, Trajectory
@@ -146,6 +148,24 @@ def _fit(
     reg = register(source, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes)
     corr = normalise_rows(reg.corr) if mode == "warp_root" else None
     return _Fit(reg.f, reg, source, float(reg.f.bending_energy()), corr)
+
+
+def selection_costs(
+    library_clouds: Sequence[np.ndarray],
+    observed: Sequence[np.ndarray],
+    *,
+    cost_grids: int = 1,
+    settings: RegistrationSettings = SELECTION,
+    workers: int = 1,
+) -> np.ndarray:
+    """(L,) selection cost of every library cloud against an observation: `observed` is the observation on its voxel
+    grids (`RopeWorld.observe_grids`, the test cloud first); the cost is the mean over the first cost_grids² of them
+    (`Policy.cost_grids`; 1: the paper's cost on the test cloud, bit for bit)."""
+    clouds = observed[: cost_grids * cost_grids]
+    if len(clouds) != cost_grids * cost_grids:
+        raise InvalidInputError(f"observed: expected at least {cost_grids * cost_grids} clouds, got {len(observed)}")
+    costs = [np.asarray(registration_costs(library_clouds, c, settings, workers=workers), np.float64) for c in clouds]
+    return costs[0] if len(costs) == 1 else np.mean(costs, axis=0)
 
 
 @threadpool_limits.wrap(limits=1, user_api="blas")

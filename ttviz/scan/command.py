@@ -76,7 +76,7 @@ def main(config: TransferConfig) -> int:
         crop=crop,
         min_height=config.min_height,
         drop_nonfinite=config.drop_nonfinite,
-        grids=policy.grids,
+        grids=policy.observed_grids,
     )
     print(
         f"{config.cloud}: {cloud.n_read} points read, {cloud.n_cropped} kept, {len(cloud.points)} after the "

@@ -19,9 +19,9 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.attempt import cloud_stage, entry_stages, library_table
 from ttviz.engine.policies import choose, top_k
 from ttviz.engine.presets import Policy
-from ttviz.engine.transfer import Transfer, transfer
+from ttviz.engine.transfer import Transfer, selection_costs, transfer
 from ttviz.library import Library
-from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
+from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.scan.trajectory_file import Simulation
 from ttviz.trajectory import Trajectory
 
@@ -61,11 +61,11 @@ def transfer_to_cloud(
     grid_clouds: Sequence[np.ndarray] = (),
 ) -> CloudTransfer:
     """Select over `library` for the (M, 3) test cloud and warp the chosen entry's trajectory onto it, as an
-    attempt's step does (grid_clouds: the scan on the execution warp's other voxel grids, `ScanCloud.grid_clouds`;
+    attempt's step does (grid_clouds: the scan on the policy's other voxel grids, `ScanCloud.grid_clouds`;
     the stage extension reads the cloud's stage as attempts do). The policy is used greedily (exploration needs a
     training history a scan does not have); its registration "known" is refused (a scan has no rope nodes)."""
     clouds, roots, is_original = library_table(library)
-    costs = np.asarray(registration_costs(clouds, cloud, selection), dtype=np.float64)
+    costs = selection_costs(clouds, (cloud, *grid_clouds), cost_grids=policy.cost_grids, settings=selection)
     read = cloud_stage(cloud, library_rope_config(library)) if policy.stages else None
     allowed = None if read is None else np.array([st == read for st in entry_stages(library)])
     # Greedy choices never draw from the generator; it is only the argument `choose` requires.
@@ -76,7 +76,7 @@ def transfer_to_cloud(
     chosen = library.entries[choice.index]
     tr = transfer(
         library, chosen, cloud, mode=policy.transfer, settings=execution, registration=policy.registration,
-        grid_clouds=grid_clouds,
+        grid_clouds=grid_clouds if policy.grids > 1 else (),
     )  # fmt: skip
     top = tuple((library.entries[i].id, float(costs[i])) for i in top_k(costs, k))
     return CloudTransfer(costs, top, chosen.id, tr)

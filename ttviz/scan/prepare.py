@@ -60,7 +60,7 @@ class ObservationDensity:
 class ScanCloud:
     """points: (M, 3) metres, downsampled, the test cloud. n_read, n_finite, n_cropped: points in the file,
     finite, inside the crop box and above the table (all equal when no filter applies). grid_clouds: the same
-    points on the execution warp's other voxel grids (`Policy.grids`, as an attempt observes)."""
+    points on the policy's other voxel grids (`Policy.observed_grids`, as an attempt observes)."""
 
     points: np.ndarray
     n_read: int
@@ -84,7 +84,7 @@ def prepare_scan_cloud(
     """Turn read points into a test cloud. source: the file name, for messages. min_height: keep only points
     higher than this above the table top (removes a scanned table). drop_nonfinite: drop NaN/inf rows (organised
     depth clouds mark missing pixels so) instead of rejecting the file. grids: voxel grids per axis of the
-    execution warp (`Policy.grids`; the first is the test cloud)."""
+    policy (`Policy.observed_grids`; the first is the test cloud)."""
     if units not in _UNIT_SCALE:
         raise InvalidInputError(f"units: expected one of {', '.join(_UNIT_SCALE)}, got {units!r}")
     pts = np.asarray(points, dtype=np.float64)

@@ -41,7 +41,7 @@ def scan_cloud(name: str, data: bytes, library: Library, *, units: Units = "m") 
     """A cloud file's bytes (an upload, or the file of `ttviz view --cloud`) prepared at the library's density."""
     density = ObservationDensity.of(library_rope_config(library))
     return prepare_scan_cloud(
-        parse_cloud(name, data), density, source=os.path.basename(name), units=units, grids=Policy().grids
+        parse_cloud(name, data), density, source=os.path.basename(name), units=units, grids=Policy().observed_grids
     )
 
 
