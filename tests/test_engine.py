@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from ttviz import assets
+from ttviz.codec import trajectory_from_packed
 from ttviz.engine import work
 from ttviz.engine.library_growth import (
     count_choices,
@@ -28,7 +29,6 @@ from ttviz.engine.records import (
     StepPayload,
     StepRecord,
     comparable,
-    decode_trajectory,
     train_key,
 )
 from ttviz.engine.rundir import ResultsWriter, RunDir, check_or_write_config, read_results
@@ -185,7 +185,7 @@ def test_record_json_round_trip_and_comparable():
     with pytest.raises(FileFormatError, match=r"steps\[0\]\.trajectory"):
         AttemptRecord.from_json(bad, "where")
     with pytest.raises(FileFormatError, match="positive 'n'"):
-        decode_trajectory({}, "x")
+        trajectory_from_packed({}, "x")
     assert back.steps[0].slips == rec.steps[0].slips and back.steps[1].grasps == rec.steps[1].grasps
     assert back.steps[0].stage_before is None and "stages" not in json.loads(line)["steps"][0]  # older records
     older = json.loads(line)

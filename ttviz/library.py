@@ -18,8 +18,8 @@ manifest's per-file sha256 catches corruption that still parses. A save writes a
 fsyncs it, and swaps it in with one `renameat2(RENAME_EXCHANGE)` (two renames where the kernel lacks it), so a
 reader sees the old complete library or the new one, never a mix.
 
-One module on purpose (≈ 410 lines): the entry types, the writer and the validating reader of this format change
-together.
+An entry's arrays, header fields and trajectory are read and written by `ttviz.codec` (shared with the library
+deltas); this module lays them out in the directory.
 """
 
 from __future__ import annotations
@@ -36,37 +36,20 @@ from typing import Any
 import numpy as np
 
 from ttviz.atomic import write_directory_atomically
+from ttviz.codec import ENTRY_ROWS, entry_arrays, entry_fields, entry_header
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.jsonfields import Fields, read_json_object
-from ttviz.trajectory import GripperTrajectory, Trajectory
+from ttviz.trajectory import Trajectory
 
 FORMAT_NAME = "ttviz-library"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
-_ARRAY_FILES = (
-    "clouds.npy",
-    "nodes.npy",
-    "left_T_world_tool.npy",
-    "left_opening.npy",
-    "right_T_world_tool.npy",
-    "right_opening.npy",
-    "speed.npy",
-    "corr_to_root.npy",
-    "demo_initial_nodes.npy",
-)
-_TRAJ_KEYS = ("left_T_world_tool", "left_opening", "right_T_world_tool", "right_opening")
+# Each entry array's file (`ttviz.codec.ENTRY_ROWS` names); the demonstrations' initial ropes have their own.
+_ENTRY_FILES = {name: f"{name}.npy" for name in ENTRY_ROWS} | {"cloud": "clouds.npy"}
+_DEMO_FILE = "demo_initial_nodes.npy"
+_ARRAY_FILES = (*_ENTRY_FILES.values(), _DEMO_FILE)
 # Trailing shape of each file's rows (the leading axis is the concatenation axis).
-_ROW_SHAPE = {
-    "clouds.npy": (3,),
-    "nodes.npy": (3,),
-    "left_T_world_tool.npy": (4, 4),
-    "left_opening.npy": (),
-    "right_T_world_tool.npy": (4, 4),
-    "right_opening.npy": (),
-    "speed.npy": (),
-    "corr_to_root.npy": (),
-    "demo_initial_nodes.npy": (3,),
-}
+_ROW_SHAPE = {_ENTRY_FILES[name]: rows for name, rows in ENTRY_ROWS.items()} | {_DEMO_FILE: (3,)}
 
 
 def _points(name: str, value: Any, *, min_points: int = 1) -> np.ndarray:
@@ -125,6 +108,15 @@ class LibraryEntry:
     @property
     def is_original(self) -> bool:
         return self.parent is None
+
+    @staticmethod
+    def read(raw: Fields, arrays: dict[str, np.ndarray]) -> LibraryEntry:
+        """The entry stored as header fields `raw` and `arrays` (`ttviz.codec.entry_fields`); a FileFormatError
+        names `raw`'s place and the field."""
+        try:
+            return LibraryEntry(**entry_fields(raw, arrays))
+        except InvalidInputError as exc:
+            raise raw.fail(f"field {exc}") from exc
 
 
 @dataclass(frozen=True, eq=False)
@@ -255,17 +247,11 @@ def _is_library_dir(path: Path) -> bool:
 def library_files(library: Library) -> dict[str, bytes]:
     """The exact bytes `save_library` writes, by file name (deterministic for a given library)."""
     entries = library.entries
+    stored = [entry_arrays(e) for e in entries]
     arrays = {
-        "clouds.npy": _concat([e.cloud for e in entries], (3,)),
-        "nodes.npy": _concat([e.nodes for e in entries], (3,)),
-        "left_T_world_tool.npy": _concat([e.trajectory.left.T_world_tool for e in entries], (4, 4)),
-        "left_opening.npy": _concat([e.trajectory.left.opening for e in entries], ()),
-        "right_T_world_tool.npy": _concat([e.trajectory.right.T_world_tool for e in entries], (4, 4)),
-        "right_opening.npy": _concat([e.trajectory.right.opening for e in entries], ()),
-        "speed.npy": _concat([e.trajectory.speed for e in entries if e.trajectory.speed is not None], ()),
-        "corr_to_root.npy": _concat([e.corr_to_root for e in entries if e.corr_to_root is not None], ()),
-        "demo_initial_nodes.npy": _concat([d.initial_nodes for d in library.demos], (3,)),
+        file: _concat([a[name] for a in stored if name in a], ENTRY_ROWS[name]) for name, file in _ENTRY_FILES.items()
     }
+    arrays[_DEMO_FILE] = _concat([d.initial_nodes for d in library.demos], (3,))
     blobs = {name: _npy_bytes(arr) for name, arr in arrays.items()}
     manifest = {
         "format": FORMAT_NAME,
@@ -276,11 +262,8 @@ def library_files(library: Library) -> dict[str, bytes]:
             for name in _ARRAY_FILES
         },
         "entries": [
-            {
-                "id": e.id,
-                "step": e.step,
-                "parent": e.parent,
-                "root": e.root,
+            entry_header(e)
+            | {
                 "n_cloud": len(e.cloud),
                 "n_nodes": len(e.nodes),
                 "n_waypoints": len(e.trajectory),
@@ -371,36 +354,20 @@ def load_library(path: str | os.PathLike[str]) -> Library:
         eid = Fields(obj, f"{mpath}: entries[{i}]").get("id", str)
         where = f"entry {eid!r}"
         raw = Fields(obj, f"{mpath}: {where}")
-        step = raw.count("step")
-        parent = raw.get("parent", (str, type(None)))
-        root_id = raw.get("root", str)
-        n_cloud = raw.count("n_cloud")
-        n_nodes = raw.count("n_nodes")
+        counts = {"cloud": raw.count("n_cloud"), "nodes": raw.count("n_nodes")}
         n_wp = raw.count("n_waypoints")
-        has_speed = raw.get("has_speed", bool)
+        counts |= {name: n_wp for name in ENTRY_ROWS if name.startswith(("left_", "right_"))}
+        if raw.get("has_speed", bool):
+            counts["speed"] = n_wp
         corr_shape = raw.get("corr_to_root_shape", (list, type(None)))
-        cloud = cursors["clouds.npy"].take(n_cloud, where, "cloud")
-        nodes = cursors["nodes.npy"].take(n_nodes, where, "nodes")
-        parts = {k: cursors[f"{k}.npy"].take(n_wp, where, k) for k in _TRAJ_KEYS}
-        speed = cursors["speed.npy"].take(n_wp, where, "speed") if has_speed else None
-        corr = None
         if corr_shape is not None:
             if len(corr_shape) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) for s in corr_shape):
                 raise raw.fail(f"field 'corr_to_root_shape': expected [rows, cols], got {corr_shape}")
-            corr = cursors["corr_to_root.npy"].take(corr_shape[0] * corr_shape[1], where, "corr_to_root")
-            corr = corr.reshape(corr_shape)
-        try:
-            left = GripperTrajectory(parts["left_T_world_tool"], parts["left_opening"])
-        except InvalidInputError as exc:
-            raise raw.fail(f"field 'trajectory.left': {exc}") from exc
-        try:
-            right = GripperTrajectory(parts["right_T_world_tool"], parts["right_opening"])
-        except InvalidInputError as exc:
-            raise raw.fail(f"field 'trajectory.right': {exc}") from exc
-        try:
-            entries.append(LibraryEntry(eid, step, parent, root_id, cloud, nodes, Trajectory(left, right, speed), corr))
-        except InvalidInputError as exc:
-            raise raw.fail(f"field {exc}") from exc
+            counts["corr_to_root"] = corr_shape[0] * corr_shape[1]
+        parts = {name: cursors[_ENTRY_FILES[name]].take(n, where, name) for name, n in counts.items()}
+        if corr_shape is not None:
+            parts["corr_to_root"] = parts["corr_to_root"].reshape(corr_shape)
+        entries.append(LibraryEntry.read(raw, parts))
 
     demos: list[Demonstration] = []
     for i, obj in enumerate(manifest.items("demos")):
@@ -409,7 +376,7 @@ def load_library(path: str | os.PathLike[str]) -> Library:
         raw = Fields(obj, f"{mpath}: {where}")
         n_nodes = raw.count("n_nodes")
         ids = raw.items("entry_ids")
-        initial = cursors["demo_initial_nodes.npy"].take(n_nodes, where, "initial_nodes")
+        initial = cursors[_DEMO_FILE].take(n_nodes, where, "initial_nodes")
         try:
             demos.append(Demonstration(did, initial, tuple(ids)))
         except InvalidInputError as exc:

@@ -227,13 +227,13 @@ def explain_attempt(
 
 def same_as_stored(recomputed: Trajectory, stored: Trajectory) -> bool:
     """Whether `recomputed` equals `stored` at the record's float32 storage precision: its stored form, decoded,
-    is `stored` exactly (`stored` as read back from results.jsonl, `decode_trajectory`)."""
-    from ttviz.engine.records import decode_trajectory, encode_trajectory
+    is `stored` exactly (`stored` as read back from results.jsonl, `trajectory_from_packed`)."""
+    from ttviz.codec import trajectory_from_packed, trajectory_to_packed
     from ttviz.trajectory import GRIPPERS
 
     if len(recomputed) != len(stored):
         return False
-    again = decode_trajectory(encode_trajectory(recomputed), "recomputed")
+    again = trajectory_from_packed(trajectory_to_packed(recomputed), "recomputed")
     same = all(
         np.array_equal(again.gripper(g).T_world_tool, stored.gripper(g).T_world_tool)
         and np.array_equal(again.gripper(g).opening, stored.gripper(g).opening)

@@ -20,11 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from ttviz.atomic import write_bytes_atomic
+from ttviz.codec import ENTRY_ROWS, entry_arrays, entry_header
 from ttviz.engine.policies import EntryStats
 from ttviz.engine.records import AttemptRecord
 from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.jsonfields import Fields
 from ttviz.library import Library, LibraryEntry
-from ttviz.trajectory import GripperTrajectory, Trajectory
 
 DELTA_FORMAT = "ttviz-library-delta"
 DELTA_VERSION = 1
@@ -86,40 +87,26 @@ def stats_array(library: Library, stats: dict[str, list[int]]) -> EntryStats:
 # Delta files
 
 
+# Array names in a delta file where they differ from `ttviz.codec.ENTRY_ROWS`' (each prefixed "{k}_", k the entry).
+_DELTA_NAMES = {"left_T_world_tool": "left_T", "right_T_world_tool": "right_T", "corr_to_root": "corr"}
+
+
 def save_delta(entries: tuple[LibraryEntry, ...], path: str | os.PathLike[str]) -> None:
     """Write one attempt's new entries to `path` atomically."""
-    target = Path(path)
     meta = []
     arrays: dict[str, np.ndarray] = {}
     for k, e in enumerate(entries):
-        meta.append(
-            {
-                "id": e.id,
-                "step": e.step,
-                "parent": e.parent,
-                "root": e.root,
-                "has_speed": e.trajectory.speed is not None,
-                "has_corr": e.corr_to_root is not None,
-            }
-        )
-        arrays[f"{k}_cloud"] = e.cloud
-        arrays[f"{k}_nodes"] = e.nodes
-        for name in ("left", "right"):
-            g = e.trajectory.gripper(name)
-            arrays[f"{k}_{name}_T"] = g.T_world_tool
-            arrays[f"{k}_{name}_opening"] = g.opening
-        if e.trajectory.speed is not None:
-            arrays[f"{k}_speed"] = e.trajectory.speed
-        if e.corr_to_root is not None:
-            arrays[f"{k}_corr"] = e.corr_to_root
+        has = {"has_speed": e.trajectory.speed is not None, "has_corr": e.corr_to_root is not None}
+        meta.append(entry_header(e) | has)
+        arrays |= {f"{k}_{_DELTA_NAMES.get(name, name)}": arr for name, arr in entry_arrays(e).items()}
     header = json.dumps({"format": DELTA_FORMAT, "version": DELTA_VERSION, "entries": meta}, sort_keys=True)
     buf = io.BytesIO()
     np.savez(buf, header=np.array(header), **arrays)
-    write_bytes_atomic(target, buf.getvalue())
+    write_bytes_atomic(Path(path), buf.getvalue())
 
 
 def load_delta(path: str | os.PathLike[str]) -> tuple[LibraryEntry, ...]:
-    """Read a delta file written by `save_delta`; FileFormatError names the file and the field."""
+    """Read a delta file written by `save_delta`; FileFormatError names the file, the entry and the field."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -133,25 +120,16 @@ def load_delta(path: str | os.PathLike[str]) -> tuple[LibraryEntry, ...]:
     if not isinstance(header, dict) or header.get("format") != DELTA_FORMAT or header.get("version") != DELTA_VERSION:
         raise FileFormatError(f"{path}: field 'header': expected format {DELTA_FORMAT!r} version {DELTA_VERSION}")
     out = []
-    for k, m in enumerate(header.get("entries", [])):
-        try:
-            traj = Trajectory(
-                GripperTrajectory(data[f"{k}_left_T"], data[f"{k}_left_opening"]),
-                GripperTrajectory(data[f"{k}_right_T"], data[f"{k}_right_opening"]),
-                data[f"{k}_speed"] if m["has_speed"] else None,
-            )
-            out.append(
-                LibraryEntry(
-                    m["id"],
-                    m["step"],
-                    m["parent"],
-                    m["root"],
-                    data[f"{k}_cloud"],
-                    data[f"{k}_nodes"],
-                    traj,
-                    data[f"{k}_corr"] if m["has_corr"] else None,
-                )
-            )
-        except (KeyError, TypeError, InvalidInputError) as exc:
-            raise FileFormatError(f"{path}: entry {k}: missing or invalid field ({exc})") from exc
+    for k, obj in enumerate(Fields(header, f"{path}: header").items("entries")):
+        raw = Fields(obj, f"{path}: entry {k}")
+        present = {"speed": raw.get("has_speed", bool), "corr_to_root": raw.get("has_corr", bool)}
+        arrays = {}
+        for name in ENTRY_ROWS:
+            if not present.get(name, True):
+                continue
+            stored = f"{k}_{_DELTA_NAMES.get(name, name)}"
+            if stored not in data:
+                raise raw.fail(f"missing array {stored!r} (field {name!r})")
+            arrays[name] = data[stored]
+        out.append(LibraryEntry.read(raw, arrays))
     return tuple(out)

@@ -2,13 +2,13 @@
 
 A record's JSON holds everything needed to identify and replay the attempt (key, task set and index, seed
 entropy, policy, library size) and what happened (per step: chosen entry, top-k costs, registration summary,
-the warped trajectory stored compactly as float32 position + quaternion + opening, grasp and slip events, status
+the warped trajectory in `ttviz.codec`'s packed float32 form, grasp and slip events, status
 with the fault kind, knot verdict), and the attempt's outcome by cause (`Outcome`) with its misgrasp and slip
 counts. Wall-clock timings live under the one top-level "timing" field so that comparisons between runs drop
 exactly that field. Large arrays needed only in memory (observed clouds, node states, exact correspondences,
 recorded frames) travel in `payload`, which is never serialised.
 
-One module on purpose (≈ 430 lines): the record types and their JSON form, written and validated field by field,
+One module on purpose: the record types and their JSON form, written and validated field by field,
 change together; splitting them would put every field in two places.
 
 Record version 2 (grasps that slip): version 1 files (from before slipping grasps changed the physics, with faults
@@ -17,22 +17,20 @@ and invalid transfers both under "sim_error") are rejected with a message naming
 
 from __future__ import annotations
 
-import base64
 import json
 import math
-import zlib
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, get_args, get_type_hints
 
 import numpy as np
 
+from ttviz.codec import trajectory_from_packed, trajectory_to_packed
 from ttviz.engine.presets import Policy
 from ttviz.errors import FileFormatError, InvalidInputError
-from ttviz.geometry import rotation_to_wxyz, wxyz_to_rotation
 from ttviz.jsonfields import Fields
 from ttviz.knots import ROPE_STAGES, RopeStage
 from ttviz.sim.types import FAULT_KINDS, FaultKind, GraspEvent, SlipEvent
-from ttviz.trajectory import GRIPPERS, GripperTrajectory, Trajectory
+from ttviz.trajectory import GRIPPERS, Trajectory
 
 Phase = Literal["train", "eval"]
 StepStatus = Literal["ok", "sim_fault", "invalid_transfer"]
@@ -53,48 +51,6 @@ def eval_key(variant: str, set_index: int | None, snapshot: int | None, index: i
     if set_index is None or snapshot is None:
         return f"eval/baseline/e{index:04d}" if variant == "baseline" else f"eval/{variant}/originals/e{index:04d}"
     return f"eval/{variant}/set{set_index:02d}/after{snapshot:04d}/e{index:04d}"
-
-
-def _pack(arr: np.ndarray) -> str:
-    return base64.b64encode(zlib.compress(np.ascontiguousarray(arr, dtype="<f4").tobytes(), 6)).decode("ascii")
-
-
-def _unpack(text: str, shape: tuple[int, ...], where: str) -> np.ndarray:
-    try:
-        raw = zlib.decompress(base64.b64decode(text.encode("ascii"), validate=True))
-        arr = np.frombuffer(raw, dtype="<f4").astype(np.float64)
-        return arr.reshape(shape)
-    except (ValueError, zlib.error) as exc:
-        raise FileFormatError(f"{where}: corrupt packed array ({exc})") from exc
-
-
-def encode_trajectory(traj: Trajectory) -> dict[str, Any]:
-    """Compact float32 form: per gripper (T, 8) = position (3), quaternion xyzw (4), opening (1)."""
-    out: dict[str, Any] = {"n": len(traj)}
-    for name in GRIPPERS:
-        g = traj.gripper(name)
-        quat = np.roll(rotation_to_wxyz(g.T_world_tool[:, :3, :3]), -1, axis=-1)  # stored x, y, z, w
-        out[name] = _pack(np.concatenate([g.positions, quat, g.opening[:, None]], axis=1))
-    out["speed"] = None if traj.speed is None else _pack(traj.speed)
-    return out
-
-
-def decode_trajectory(data: Any, where: str) -> Trajectory:
-    """Inverse of `encode_trajectory` (float32 precision; rotations are exact rotations of the stored quaternions)."""
-    if not isinstance(data, dict) or not isinstance(data.get("n"), int) or data["n"] < 1:
-        raise FileFormatError(f"{where}: expected an encoded trajectory object with a positive 'n'")
-    n = data["n"]
-    parts = {}
-    for name in GRIPPERS:
-        if not isinstance(data.get(name), str):
-            raise FileFormatError(f"{where}: field {name!r}: expected a packed string")
-        arr = _unpack(data[name], (n, 8), f"{where}.{name}")
-        T = np.tile(np.eye(4), (n, 1, 1))
-        T[:, :3, :3] = wxyz_to_rotation(np.roll(arr[:, 3:7], 1, axis=-1))
-        T[:, :3, 3] = arr[:, :3]
-        parts[name] = GripperTrajectory(T, np.clip(arr[:, 7], 0.0, 1.0))
-    speed = None if data.get("speed") is None else _unpack(data["speed"], (n,), f"{where}.speed")
-    return Trajectory(parts["left"], parts["right"], speed)
 
 
 @dataclass(frozen=True)
@@ -178,7 +134,7 @@ class StepRecord:
             "top": [[i, c if math.isfinite(c) else None] for i, c in self.top],
             "transfer": self.transfer,
             "registration": {"cost": self.reg_cost, "bending_f": self.bending_f, "bending_g": self.bending_g},
-            "trajectory": encode_trajectory(self.trajectory),
+            "trajectory": trajectory_to_packed(self.trajectory),
             "status": self.status,
             "fault": self.fault,
             "detail": self.detail,
@@ -205,7 +161,7 @@ class StepRecord:
                 reg_cost=reg.number("cost"),
                 bending_f=reg.number("bending_f"),
                 bending_g=reg.number("bending_g"),
-                trajectory=decode_trajectory(r.get("trajectory", dict), f"{where}.trajectory"),
+                trajectory=trajectory_from_packed(r.get("trajectory", dict), f"{where}.trajectory"),
                 status=r.choice("status", STEP_STATUSES),  # type: ignore[arg-type]
                 fault=None if r.get("fault", (str, type(None))) is None else r.choice("fault", FAULT_KINDS),  # type: ignore[arg-type]
                 detail=r.get("detail", (str, type(None))),

@@ -35,9 +35,10 @@ from typing import Any
 import numpy as np
 
 from ttviz.atomic import write_bytes_atomic
+from ttviz.codec import trajectory_from_json, trajectory_to_json
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.jsonfields import Fields
-from ttviz.trajectory import GRIPPERS, GripperTrajectory, Trajectory
+from ttviz.trajectory import Trajectory
 
 FORMAT_NAME = "ttviz-trajectory"
 FORMAT_VERSION = 1
@@ -78,10 +79,6 @@ class TrajectoryDocument:
     simulation: Simulation | None = None
 
 
-def _pose_list(g: GripperTrajectory) -> dict[str, Any]:
-    return {"T_world_tool": g.T_world_tool.tolist(), "opening": g.opening.tolist()}
-
-
 def document_json(doc: TrajectoryDocument) -> str:
     """The file's text (deterministic for a given document)."""
     tr = doc.trajectory
@@ -89,9 +86,7 @@ def document_json(doc: TrajectoryDocument) -> str:
     body = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
-        "n_waypoints": len(tr),
-        "grippers": {g: _pose_list(tr.gripper(g)) for g in GRIPPERS},
-        "speed": None if tr.speed is None else tr.speed.tolist(),
+        **trajectory_to_json(tr),
         "selection": {
             "chosen": doc.chosen,
             "top": [{"entry": e, "cost": _num(c)} for e, c in doc.top],
@@ -144,20 +139,7 @@ def parse_trajectory_document(text: str, *, source: str) -> TrajectoryDocument:
     version = f.get("version", int)
     if version > FORMAT_VERSION or version < 1:
         raise f.field_error("version", f"1..{FORMAT_VERSION} (written by a newer ttviz?), got {version}")
-    n = f.get("n_waypoints", int)
-    grippers = f.sub("grippers")
-    parts = []
-    for g in GRIPPERS:
-        raw = grippers.sub(g)
-        try:
-            parts.append(GripperTrajectory(raw.array("T_world_tool", (n, 4, 4)), raw.array("opening", (n,))))
-        except InvalidInputError as exc:
-            raise FileFormatError(f"{source}: field {raw.path!r}: {exc}") from exc
-    speed = None if f.obj.get("speed") is None else f.array("speed", (n,))
-    try:
-        trajectory = Trajectory(parts[0], parts[1], speed)
-    except InvalidInputError as exc:
-        raise FileFormatError(f"{source}: field 'speed': {exc}") from exc
+    trajectory = trajectory_from_json(f)
 
     sel = f.sub("selection")
     top = []
