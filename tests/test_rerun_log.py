@@ -129,3 +129,33 @@ def test_recordings_of_one_unit_merge(tmp_path):
     assert [r.recording_id for r in reader.recordings()] == ["unit"]
     entities = {c.entity_path for c in reader.stream().to_chunks()}
     assert "/world/rope" in entities
+
+
+@pytest.mark.parametrize("reuse", [True, False], ids=["0.41 shim", "public API"])
+def test_attempt_files_carry_the_layout_and_saves_start_no_threads(tmp_path, monkeypatch, reuse):
+    import os
+
+    from rerun.chunk import RrdReader
+
+    from ttviz.engine import rerun_log
+    from ttviz.engine.rerun_log import AttemptRecorder
+
+    monkeypatch.setattr(rerun_log, "_REUSE_BLUEPRINT_STREAMS", reuse)
+    recorder = AttemptRecorder(units=False)
+
+    def write(i: int) -> Path:
+        path = tmp_path / f"a{i}.rrd"
+        recorder.write(path, "run/x", _record(i, success=False), entry_cloud=lambda eid: None,
+                       running_success_rate=0.0)  # fmt: skip
+        return path
+
+    write(0)
+    threads = len(os.listdir("/proc/self/task"))
+    paths = [write(i) for i in range(1, 6)]
+    if reuse:  # the shim's reason: the public calls start 2 threads per file that never end
+        assert len(os.listdir("/proc/self/task")) == threads
+    for path in paths:
+        (store,) = RrdReader(str(path)).blueprints()
+        assert store.application_id == "ttviz"
+        entities = {c.entity_path for c in RrdReader(str(path)).stream(store=store).to_chunks()}
+        assert any("container" in e for e in entities) and any("view" in e for e in entities), entities

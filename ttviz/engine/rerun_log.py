@@ -72,12 +72,17 @@ def blueprint(*, timeline: str) -> rrb.Blueprint:
     )
 
 
-class _Blueprints:
-    """The layouts as fresh default-blueprint storage for each saved file, from one blueprint stream per timeline.
+# rerun-sdk 0.41's public ways to give a file its layout (`RecordingStream.save(default_blueprint=...)`,
+# `RecordingStream.send_blueprint`) each build a new blueprint stream whose 2 threads are never released (measured:
+# 40 more after 20 saves), and a run saves a file per attempt. On 0.41 `_Blueprints` keeps one stream per layout,
+# made and written with the calls the SDK's own `create_in_memory_blueprint` makes (private API, nowhere else);
+# any other version takes the public call.
+_REUSE_BLUEPRINT_STREAMS = rr.__version__.startswith("0.41.")
 
-    `RecordingStream.save(default_blueprint=...)` builds a new blueprint stream on every call, and rerun-sdk 0.41
-    never releases a dropped stream's threads (2 per save, measured); these streams are made once and reused.
-    """
+
+class _Blueprints:
+    """Saves recordings with a layout as their default blueprint, from one blueprint stream per timeline (see
+    `_REUSE_BLUEPRINT_STREAMS`)."""
 
     def __init__(self) -> None:
         self._streams: dict[str, rr.RecordingStream] = {}
@@ -85,6 +90,10 @@ class _Blueprints:
     def save(self, rec: rr.RecordingStream, path: Path, *, timeline: str, footer: bool = True) -> None:
         """Start writing `rec` to `path` with the layout for `timeline` as its default blueprint; footer: end the
         file with the index for random access when it is closed."""
+        layout = blueprint(timeline=timeline)
+        if not _REUSE_BLUEPRINT_STREAMS:
+            rec.save(path, default_blueprint=layout, write_footer=footer)
+            return
         stream = self._streams.get(timeline)
         if stream is None:
             native = rr.bindings.new_blueprint(
@@ -93,7 +102,7 @@ class _Blueprints:
             stream = self._streams[timeline] = rr.RecordingStream._from_native(native)
         memory = stream.memory_recording()
         stream.set_time("blueprint", sequence=0)
-        blueprint(timeline=timeline)._log_to_stream(stream)
+        layout._log_to_stream(stream)
         rr.bindings.save(
             path=str(path), default_blueprint=memory.storage, recording=rec.to_native(), write_footer=footer
         )
