@@ -3,7 +3,9 @@ and `ttviz transfer` running the policy's registration."""
 
 from __future__ import annotations
 
-from typing import get_args
+import subprocess
+import sys
+from typing import get_args, get_type_hints
 
 import numpy as np
 import pytest
@@ -11,8 +13,8 @@ from threadpoolctl import threadpool_limits
 
 from ttviz import cli
 from ttviz.assets import default_eval_tasks, default_library
-from ttviz.engine.presets import Policy, RegistrationMethod
-from ttviz.engine.registrations import METHODS, method_named
+from ttviz.engine.presets import Policy
+from ttviz.engine.registrations import NAMES, method_named, methods
 from ttviz.engine.transfer import fit_composed, pad_empty_rows, transfer
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, load_library, save_library
@@ -45,10 +47,18 @@ def scene() -> tuple[Library, np.ndarray, np.ndarray]:
 
 
 def test_every_policy_registration_has_one_method() -> None:
-    assert tuple(METHODS) == get_args(RegistrationMethod)
-    assert all(method_named(name).name == name for name in METHODS)
-    with pytest.raises(InvalidInputError, match=r"registration: expected one of \('tps_rpm', 'rope', 'known'\)"):
-        method_named("icp")
+    assert tuple(methods()) == NAMES == get_args(get_type_hints(Policy)["registration"])
+    assert all(method_named(name).name == name for name in NAMES)
+    for unknown in (lambda: method_named("icp"), lambda: Policy(registration="icp")):
+        with pytest.raises(InvalidInputError, match=r"registration: expected one of \('tps_rpm', 'rope', 'known'\)"):
+            unknown()
+
+
+def test_naming_a_registration_imports_no_method() -> None:
+    # Policy and the CLI's configs name a method; its module (scipy) waits for the first `methods()` call.
+    code = "import sys, ttviz.engine.presets, ttviz.scan.command; print('scipy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "False"
 
 
 def test_the_methods_are_the_registrations_they_name(scene) -> None:

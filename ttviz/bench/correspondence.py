@@ -120,14 +120,14 @@ def _run_methods(pair, methods):
 
 
 def _methods():
-    from ttviz.engine.registrations import METHODS
+    from ttviz.engine.registrations import method_named
     from ttviz.engine.transfer import fit_composed
     from ttviz.registration import EXECUTION, rope_registration
 
     def registered(name):
         def fit(p):
             return (
-                METHODS[name]
+                method_named(name)
                 .register(p.source_cloud, p.source_nodes, p.test_cloud, settings=EXECUTION, y_nodes=p.test_nodes)
                 .f
             )
@@ -136,7 +136,7 @@ def _methods():
 
     def warp_root(pair):
         derived_cloud, derived_nodes, corr_to_root = pair.chain
-        reg = METHODS["tps_rpm"].register(derived_cloud, derived_nodes, pair.test_cloud, settings=EXECUTION)
+        reg = method_named("tps_rpm").register(derived_cloud, derived_nodes, pair.test_cloud, settings=EXECUTION)
         return fit_composed(pair.source_cloud, pair.test_cloud, corr_to_root @ reg.corr, settings=EXECUTION)
 
     return {
@@ -223,7 +223,7 @@ def build_pairs(config: BenchCorrespondenceConfig):
     import numpy as np
 
     from ttviz.assets import default_eval_tasks, default_library
-    from ttviz.engine.registrations import METHODS
+    from ttviz.engine.registrations import method_named
     from ttviz.engine.transfer import normalise_rows
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
@@ -257,7 +257,7 @@ def build_pairs(config: BenchCorrespondenceConfig):
             ]
             k = int(np.argmin(registration_costs(clouds, test_clouds[i], SELECTION)))
             mid = clouds[k]
-            corr = METHODS["tps_rpm"].register(root.cloud, root.nodes, mid, settings=EXECUTION).corr
+            corr = method_named("tps_rpm").register(root.cloud, root.nodes, mid, settings=EXECUTION).corr
             chain = (mid, tasks.initial_nodes[siblings[k]], normalise_rows(corr))
         pair = _Pair("perturbed", root.cloud, root.nodes, root.trajectory, test_clouds[i], test_nodes[i], False, chain)
         pairs.append(pair)

@@ -13,11 +13,12 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
 
 from ttviz import assets
+from ttviz.engine.presets import BASELINE, VARIANTS
+from ttviz.engine.registrations import RegistrationMethod
 
 
 @dataclass(frozen=True)
@@ -32,7 +33,7 @@ class BenchTransferConfig:
     """Worker processes."""
     max_steps: int = 5
     """Step limit per attempt (the paper's)."""
-    registration: Literal["tps_rpm", "rope", "known"] = "tps_rpm"
+    registration: RegistrationMethod = "tps_rpm"
     """Execution registration of the transfer: the paper's TPS-RPM (the baseline), the rope-aware one, or the true
     correspondences from the simulated rope (an oracle: what perfect correspondences would give)."""
     seed: int = 0
@@ -41,6 +42,14 @@ class BenchTransferConfig:
     """Library directory (default: the shipped demos/default)."""
     tasks: Path | None = None
     """Task-set directory (default: the shipped tasks/)."""
+
+
+def registration_variant(registration: RegistrationMethod) -> str:
+    """The variant that evaluates as the baseline does but with `registration` ("baseline" for the baseline's own)."""
+    if registration == BASELINE.registration:
+        return "baseline"
+    wanted = replace(BASELINE, originals_only=False, registration=registration)
+    return next(name for name, policy in VARIANTS.items() if policy == wanted)
 
 
 def evaluation_inputs(library: Path | None, tasks: Path | None, start: int, n: int) -> tuple[Path, Path]:
@@ -72,9 +81,8 @@ def main(config: BenchTransferConfig) -> int:
     indices = list(range(config.start, config.start + config.n))
     records = []
     t0 = time.perf_counter()
-    variant = "baseline" if config.registration == "tps_rpm" else config.registration
-    desc = {"baseline": "baseline attempts", "rope": "rope-aware attempts", "known": "known-correspondence attempts"}
-    with tqdm(total=config.n, desc=desc[variant], unit="attempt") as bar:
+    variant = registration_variant(config.registration)
+    with tqdm(total=config.n, desc=f"{variant} attempts", unit="attempt") as bar:
         for record in baseline_records(
             Path(library), eval_file, indices, workers=config.workers, seed=config.seed,
             max_steps=config.max_steps, chunk=5, variant=variant,

@@ -12,11 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+from ttviz.engine.registrations import RegistrationMethod, check_name
 from ttviz.errors import InvalidInputError
 
 SelectionRule = Literal["nn", "eq2"]
 TransferMode = Literal["iterated", "warp_root", "selection_only"]
-RegistrationMethod = Literal["tps_rpm", "rope", "known"]
 Exploration = Literal["greedy", "softmax", "ucb"]
 VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope", "known", "stage"]
 PresetName = Literal["smoke", "quick", "local", "paper"]
@@ -76,8 +76,7 @@ class Policy:
             raise InvalidInputError(f"top_k: expected >= 1, got {self.top_k}")
         if isinstance(self.grids, bool) or not isinstance(self.grids, int) or not 1 <= self.grids <= 4:
             raise InvalidInputError(f"grids: expected an integer from 1 to 4, got {self.grids!r}")
-        if self.registration not in ("tps_rpm", "rope", "known"):
-            raise InvalidInputError(f'registration: expected "tps_rpm", "rope" or "known", got {self.registration!r}')
+        check_name(self.registration)
 
     def greedy(self) -> Policy:
         """The same selection and transfer without exploration (used for evaluation)."""

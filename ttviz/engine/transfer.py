@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ttviz.engine.presets import RegistrationMethod, TransferMode
-from ttviz.engine.registrations import method_named
+from ttviz.engine.presets import TransferMode
+from ttviz.engine.registrations import RegistrationMethod, method_named
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
 from ttviz.registration import (

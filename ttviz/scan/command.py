@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from ttviz.engine.presets import RegistrationMethod, TransferMode
+from ttviz.engine.presets import TransferMode
+from ttviz.engine.registrations import RegistrationMethod
 
 Units = Literal["m", "mm"]
 

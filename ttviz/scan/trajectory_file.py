@@ -30,19 +30,20 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 
 from ttviz.atomic import write_bytes_atomic
 from ttviz.codec import trajectory_from_json, trajectory_to_json
+from ttviz.engine.presets import TransferMode
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.jsonfields import Fields
 from ttviz.trajectory import Trajectory
 
 FORMAT_NAME = "ttviz-trajectory"
 FORMAT_VERSION = 1
-TRANSFER_MODES = ("iterated", "warp_root", "selection_only")
+TRANSFER_MODES: tuple[TransferMode, ...] = get_args(TransferMode)
 
 
 @dataclass(frozen=True)

@@ -5,22 +5,24 @@ engine's transfer (`ttviz.engine.transfer`), the app's views, `ttviz transfer` a
 
 Here in the engine, not in `ttviz.registration`: a method is the policy's choice (`Policy.registration`) applied to
 a library entry's cloud and rope nodes, while `ttviz.registration` stays the numpy + scipy math each one calls.
+The names (`RegistrationMethod`, `check_name`) cost no import; the methods' modules (scipy) are imported by the
+first `methods()` call, so `Policy` and the CLI's config classes name a method and stay light.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol
+import functools
+from typing import TYPE_CHECKING, Literal, Protocol, get_args
 
-from ttviz.engine.registrations.known import Known
-from ttviz.engine.registrations.rope import RopeAware
-from ttviz.engine.registrations.tps_rpm import TpsRpm
 from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
     import numpy as np
 
-    from ttviz.engine.presets import RegistrationMethod
     from ttviz.registration import Registration, RegistrationSettings
+
+RegistrationMethod = Literal["tps_rpm", "rope", "known"]
+NAMES: tuple[RegistrationMethod, ...] = get_args(RegistrationMethod)
 
 
 class Method(Protocol):
@@ -53,15 +55,26 @@ class Method(Protocol):
         ...
 
 
-METHODS: dict[RegistrationMethod, Method] = {m.name: m for m in (TpsRpm(), RopeAware(), Known())}
+def check_name(name: object) -> RegistrationMethod:
+    """`name` if it names a registration method, else an InvalidInputError listing them."""
+    if name not in NAMES:
+        raise InvalidInputError(f"registration: expected one of {NAMES}, got {name!r}")
+    return name  # type: ignore[return-value]
+
+
+@functools.cache
+def methods() -> dict[RegistrationMethod, Method]:
+    """Every method by its name, in `NAMES` order."""
+    from ttviz.engine.registrations.known import Known
+    from ttviz.engine.registrations.rope import RopeAware
+    from ttviz.engine.registrations.tps_rpm import TpsRpm
+
+    return {m.name: m for m in (TpsRpm(), RopeAware(), Known())}
 
 
 def method_named(name: str) -> Method:
-    """The registration method `name` ("tps_rpm", "rope" or "known")."""
-    try:
-        return METHODS[name]  # type: ignore[index]
-    except KeyError:
-        raise InvalidInputError(f"registration: expected one of {tuple(METHODS)}, got {name!r}") from None
+    """The registration method `name` (one of `NAMES`)."""
+    return methods()[check_name(name)]
 
 
-__all__ = ["METHODS", "Known", "Method", "RopeAware", "TpsRpm", "method_named"]
+__all__ = ["NAMES", "Method", "RegistrationMethod", "check_name", "method_named", "methods"]
