@@ -31,6 +31,7 @@ from ttviz.engine.records import (
 )
 from ttviz.engine.rundir import RunDir, iter_results, rewrite_sorted
 from ttviz.engine.summary import summarise
+from ttviz.engine.units import EntryRef
 from ttviz.engine.work import EvalTask, TrainTask
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, load_library
@@ -139,7 +140,7 @@ def test_driver_drops_records_and_payloads_and_keeps_no_library(full_run):
     assert len(driver.done) == PRESET.n_attempts()
     for unit in driver.units.values():
         assert unit.done == PRESET.n_train and unit.successes == [0, 2, 4, 6][: len(unit.successes)]
-        assert all(isinstance(ref, runner._EntryRef) for ref in unit.lineage.derived.values())
+        assert all(isinstance(ref, EntryRef) for ref in unit.lineage.derived.values())
         assert len(unit.lineage.derived) == len(unit.successes)  # one executed step per success
     # The summary streamed from results.jsonl is the summary of every record.
     assert summary == summarise(list(iter_results(RunDir(out))), PRESET, seed=0)

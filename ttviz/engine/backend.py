@@ -29,7 +29,7 @@ from typing import Any, Protocol
 
 from ttviz.engine.records import AttemptRecord
 from ttviz.engine.work import EvalTask, TrainTask, execute_task
-from ttviz.errors import TtvizError
+from ttviz.errors import InvalidInputError, TtvizError
 
 Message = tuple[str, str, Any]
 Task = TrainTask | EvalTask
@@ -209,3 +209,15 @@ class LocalBackend:
                 worker.process.join()
             worker.conn.close()
         self._pending.clear()
+
+
+def make_backend(kind: str, workers: int, address: str | None, unit_retries: int, execute: Execute) -> Any:
+    """The backend `ttviz run --backend kind` names: "local" (`LocalBackend`) or "ray" (`RayBackend`, imported
+    only then); unit_retries: Ray's task retries."""
+    if kind == "local":
+        return LocalBackend(workers, execute=execute)
+    if kind == "ray":
+        from ttviz.engine.ray_backend import RayBackend
+
+        return RayBackend(workers=workers, address=address, max_retries=unit_retries, execute=execute)
+    raise InvalidInputError(f"backend: expected 'local' or 'ray', got {kind!r}")

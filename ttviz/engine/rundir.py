@@ -28,7 +28,7 @@ from typing import Any
 
 from ttviz.atomic import write_bytes_atomic
 from ttviz.engine.records import AttemptRecord, check_record_key
-from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.errors import FileFormatError, InvalidInputError, OutputError
 
 RESULTS = "results.jsonl"
 CONFIG = "config.json"
@@ -285,3 +285,17 @@ def rewrite_sorted(run: RunDir) -> None:
         finally:
             if tmp.exists():
                 tmp.unlink()
+
+
+@contextlib.contextmanager
+def run_directory_errors(root: Path) -> Iterator[None]:
+    """An OSError while the driver reads and writes its run directory (disk full, read-only, permissions) as one
+    `OutputError` line. Every file there is written atomically or appended whole, so nothing is left half-written."""
+    try:
+        yield
+    except OSError as exc:
+        where = exc.filename or root
+        raise OutputError(
+            f"out: cannot write the run directory {root} ({where}: {exc.strerror or exc}); make room or fix its "
+            "permissions and re-run the same command to resume"
+        ) from exc

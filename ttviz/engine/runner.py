@@ -12,20 +12,20 @@ wall-clock timings live in each line's "timing" field) and writes summary.json a
 cannot be written (disk full, read-only) stops the run with one `OutputError` line; what was written stays
 consistent, so a re-run resumes.
 
-One module on purpose (≈ 550 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
-one state machine over one run directory; the command line around it is `ttviz.engine.command`.
+One module on purpose (≈ 470 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
+one state machine over one run directory; the command line around it is `ttviz.engine.command`, its units' records
+`ttviz.engine.units`, the backends `ttviz.engine.backend.make_backend`, the directory's I/O `ttviz.engine.rundir`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import re
 import signal
 import sys
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, dataclass, field, replace
+from collections.abc import Callable
+from dataclasses import asdict, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ttviz.assets import task_file
-from ttviz.engine.backend import Execute, LocalBackend
+from ttviz.engine.backend import Execute, make_backend
 from ttviz.engine.context import training_library
 from ttviz.engine.fig3 import plot_fig3
 from ttviz.engine.library_growth import (
@@ -56,68 +56,15 @@ from ttviz.engine.rundir import (
     file_digest,
     iter_results,
     rewrite_sorted,
+    run_directory_errors,
     write_text_atomic,
 )
 from ttviz.engine.summary import summarise
+from ttviz.engine.units import Lineage, Rate, Unit, unit_id
 from ttviz.engine.work import EvalTask, RunSpec, TrainTask, execute_task
-from ttviz.errors import FileFormatError, IncompleteRunError, InvalidInputError, OutputError
-from ttviz.library import Library, LibraryEntry, load_library, save_library
+from ttviz.errors import FileFormatError, IncompleteRunError, InvalidInputError
+from ttviz.library import Library, load_library, save_library
 from ttviz.tasks import load_tasks
-
-
-@dataclass(frozen=True)
-class _EntryRef:
-    """What `derived_entries` reads of a parent entry."""
-
-    id: str
-    step: int
-    root: str
-
-
-class _Lineage:
-    """Parents by id (originals, and refs to a unit's derived entries): the driver's whole view of a growing
-    library. The entries' arrays live in the delta files; snapshots and resumed units read them from there."""
-
-    def __init__(self, originals: Library) -> None:
-        self.originals = originals
-        self.derived: dict[str, _EntryRef] = {}
-
-    def get(self, entry_id: str) -> LibraryEntry | _EntryRef:
-        ref = self.derived.get(entry_id)
-        return ref if ref is not None else self.originals.get(entry_id)
-
-    def add(self, entries: Iterable[LibraryEntry]) -> None:
-        for e in entries:
-            self.derived[e.id] = _EntryRef(e.id, e.step, e.root)
-
-
-@dataclass
-class _Unit:
-    """Driver-side state of one (variant, set) training run: counts and ids, no arrays."""
-
-    variant: str
-    set_index: int
-    lineage: _Lineage
-    stats: dict[str, list[int]] = field(default_factory=dict)
-    successes: list[int] = field(default_factory=list)  # attempts whose delta holds new entries
-    done: int = 0
-
-
-@dataclass
-class _Rate:
-    n: int = 0
-    successes: int = 0
-
-    def add(self, success: bool) -> float:
-        self.n += 1
-        self.successes += int(success)
-        return self.successes / self.n
-
-
-def _unit_id(record_key: str) -> str:
-    """Recording/unit id of an attempt key: everything but the last path element."""
-    return record_key.rsplit("/", 1)[0]
-
 
 _DERIVED_ID = re.compile(r"^train/(?P<variant>[^/]+)/set(?P<set>\d+)/a(?P<index>\d+)/s\d+$")
 # Where each part of config.json comes from on the command line (named when a resume finds a difference).
@@ -191,11 +138,11 @@ class _Driver:
         )
         self.eval_spec = replace(self.spec, record_fps=self.spec.record_fps if preset.rrd == "all" else None)
         self.done: set[str] = set()
-        self.unit_done: Counter[str] = Counter()  # attempts done per unit id (`_unit_id`)
-        self.units: dict[tuple[str, int], _Unit] = {}
-        self.rates: dict[str, _Rate] = {}
+        self.unit_done: Counter[str] = Counter()  # attempts done per unit id (`unit_id`)
+        self.units: dict[tuple[str, int], Unit] = {}
+        self.rates: dict[str, Rate] = {}
         # Submitted units by task id, with what a re-run needs: a training unit's state, an evaluation chunk's task.
-        self.outstanding: dict[str, _Unit | EvalTask] = {}
+        self.outstanding: dict[str, Unit | EvalTask] = {}
         self.reruns: Counter[str] = Counter()  # re-runs per task id since the unit last recorded a new attempt
         self.left: dict[str, int] = {}  # task id -> its attempts not recorded when it was last submitted
         self.skipped: dict[str, str] = {}  # task id -> why it was given up
@@ -203,7 +150,7 @@ class _Driver:
         self.recorder: Any = None
         self.bar: Any = None
         self.progress = progress
-        self.rate_train, self.rate_eval = _Rate(), _Rate()
+        self.rate_train, self.rate_eval = Rate(), Rate()
 
     def _config_json(self) -> dict[str, Any]:
         preset = {k: v for k, v in asdict(self.preset).items() if k != "description"}
@@ -224,14 +171,12 @@ class _Driver:
     def _restore(self) -> None:
         """One streaming pass over results.jsonl: done keys, counters, and each unit's prefix, stats, successes."""
         self.units = {
-            (v, s): _Unit(v, s, _Lineage(self.originals))
-            for v in self.preset.variants
-            for s in range(self.preset.n_sets)
+            (v, s): Unit(v, s, Lineage(self.originals)) for v in self.preset.variants for s in range(self.preset.n_sets)
         }
         trained: dict[tuple[str, int], set[int]] = {key: set() for key in self.units}
         for obj in iter_results(self.run):
             self.done.add(obj["key"])
-            self.unit_done[_unit_id(obj["key"])] += 1
+            self.unit_done[unit_id(obj["key"])] += 1
             self._rate(obj["key"]).add(bool(obj["success"]))
             (self.rate_train if obj["phase"] == "train" else self.rate_eval).add(bool(obj["success"]))
             unit = self.units.get((obj["variant"], obj["set"])) if obj["phase"] == "train" else None
@@ -255,21 +200,21 @@ class _Driver:
                 if self.preset.n_burn_in + snap <= unit.done:
                     self._write_snapshot(unit, snap)
 
-    def _delta_path(self, unit: _Unit, index: int) -> Path:
+    def _delta_path(self, unit: Unit, index: int) -> Path:
         path = self.run.delta(unit.variant, unit.set_index, index)
         if not path.exists():
             key = train_key(unit.variant, unit.set_index, index)
             raise FileFormatError(f"{path}: missing; results.jsonl says attempt {key!r} succeeded")
         return path
 
-    def _library(self, unit: _Unit, before: int) -> Library:
+    def _library(self, unit: Unit, before: int) -> Library:
         """The unit's library at the start of training attempt `before`, read from its delta files."""
         return training_library(self.originals, unit.successes, before, partial(self._delta_path, unit))
 
-    def _rate(self, key: str) -> _Rate:
-        return self.rates.setdefault(_unit_id(key), _Rate())
+    def _rate(self, key: str) -> Rate:
+        return self.rates.setdefault(unit_id(key), Rate())
 
-    def _write_snapshot(self, unit: _Unit, snap: int) -> None:
+    def _write_snapshot(self, unit: Unit, snap: int) -> None:
         path = self.run.snapshot(unit.variant, unit.set_index, snap)
         if not path.exists():
             library = self._library(unit, self.preset.n_burn_in + snap)
@@ -289,7 +234,7 @@ class _Driver:
             )
             self._submit(task, task)
 
-    def _train_task(self, unit: _Unit) -> TrainTask:
+    def _train_task(self, unit: Unit) -> TrainTask:
         """The unit's remaining attempts. A resumed or re-run unit's library is rebuilt from its deltas; a fresh one
         shares the originals."""
         library = self._library(unit, unit.done) if unit.successes else self.originals
@@ -306,7 +251,7 @@ class _Driver:
             self.spec,
         )
 
-    def _submit(self, task: TrainTask | EvalTask, unit: _Unit | EvalTask) -> None:
+    def _submit(self, task: TrainTask | EvalTask, unit: Unit | EvalTask) -> None:
         self.outstanding[task.task_id] = unit
         self.left[task.task_id] = self._unrecorded(task.task_id)
         self.backend.submit(task)
@@ -362,18 +307,18 @@ class _Driver:
         self.done.add(record.key)
         running = self._rate(record.key).add(record.success)
         (self.rate_train if record.phase == "train" else self.rate_eval).add(record.success)
-        unit_id = _unit_id(record.key)
-        self.unit_done[unit_id] += 1
+        unit_key = unit_id(record.key)
+        self.unit_done[unit_key] += 1
         if self.preset.rrd == "all" or (self.preset.rrd == "train" and record.phase == "train"):
             path = self.run.rrd(record.key)
             self.recorder.write(
                 path,
-                f"{self.run.root.name}/seed{self.seed}/{unit_id}",
+                f"{self.run.root.name}/seed{self.seed}/{unit_key}",
                 record,
                 entry_cloud=self._entry_cloud,
                 running_success_rate=running,
             )
-            if self.unit_done[unit_id] == (self.preset.n_train if record.phase == "train" else self.preset.n_eval):
+            if self.unit_done[unit_key] == (self.preset.n_train if record.phase == "train" else self.preset.n_eval):
                 self.recorder.finish_unit(unit_recording_path(path))
         if snap is not None:
             self._submit_eval(
@@ -387,7 +332,7 @@ class _Driver:
     def _unrecorded(self, task_id: str) -> int:
         """Attempts of an outstanding unit not recorded yet."""
         unit = self.outstanding[task_id]
-        if isinstance(unit, _Unit):
+        if isinstance(unit, Unit):
             return self.preset.n_train - unit.done
         return sum(eval_key(unit.variant, unit.set_index, unit.snapshot, i) not in self.done for i in unit.indices)
 
@@ -405,7 +350,7 @@ class _Driver:
             return
         self.reruns[task_id] += 1
         unit = self.outstanding[task_id]
-        if isinstance(unit, _Unit):
+        if isinstance(unit, Unit):
             self._submit(self._train_task(unit), unit)
         else:
             key = partial(eval_key, unit.variant, unit.set_index, unit.snapshot)
@@ -418,7 +363,7 @@ class _Driver:
         del self.outstanding[task_id]
 
     @staticmethod
-    def _pct(rate: _Rate) -> str:
+    def _pct(rate: Rate) -> str:
         return f"{rate.successes}/{rate.n}" if rate.n else "-"
 
     def execute(self) -> None:
@@ -463,30 +408,6 @@ class _Driver:
         return summary
 
 
-def _make_backend(kind: str, workers: int, address: str | None, unit_retries: int, execute: Execute) -> Any:
-    if kind == "local":
-        return LocalBackend(workers, execute=execute)
-    if kind == "ray":
-        from ttviz.engine.ray_backend import RayBackend
-
-        return RayBackend(workers=workers, address=address, max_retries=unit_retries, execute=execute)
-    raise InvalidInputError(f"backend: expected 'local' or 'ray', got {kind!r}")
-
-
-@contextlib.contextmanager
-def run_directory_errors(root: Path) -> Iterator[None]:
-    """An OSError while the driver reads and writes its run directory (disk full, read-only, permissions) as one
-    `OutputError` line. Every file there is written atomically or appended whole, so nothing is left half-written."""
-    try:
-        yield
-    except OSError as exc:
-        where = exc.filename or root
-        raise OutputError(
-            f"out: cannot write the run directory {root} ({where}: {exc.strerror or exc}); make room or fix its "
-            "permissions and re-run the same command to resume"
-        ) from exc
-
-
 def run_experiment(
     preset: Preset,
     *,
@@ -515,7 +436,7 @@ def run_experiment(
         raise InvalidInputError(f"cache_mb: expected >= 1, got {cache_mb}")
     if unit_retries < 0:
         raise InvalidInputError(f"unit_retries: expected >= 0, got {unit_retries}")
-    back = _make_backend(backend, workers, address, unit_retries, execute)
+    back = make_backend(backend, workers, address, unit_retries, execute)
     previous = signal.getsignal(signal.SIGTERM)
     # SIGTERM unwinds like Ctrl-C so the pool's workers are stopped; what was written stays consistent anyway.
     signal.signal(signal.SIGTERM, _raise_interrupt)

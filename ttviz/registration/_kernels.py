@@ -10,7 +10,7 @@ first iteration of the unit-weight (selection) fits of a set of library entries 
 independent, so results do not depend on how entries are split between threads.
 Kernels compile lazily on first call and are cached on disk when a cache directory is writable.
 
-One module on purpose (≈ 530 lines): numba compiles a module's kernels together and they call one another's inlined
+One module on purpose (≈ 600 lines): numba compiles a module's kernels together and they call one another's inlined
 helpers (the float32 exp, the distance and Sinkhorn passes); splitting them would duplicate those helpers or add
 cross-module compilation for no reader's benefit.
 """

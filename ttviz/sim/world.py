@@ -5,7 +5,7 @@ step), retimed to the speed caps; closes and opens happen on arrival at a waypoi
 when the rope pulls it harder than the grip force limit (`SlipEvent`). Faults are results: the world is restored to
 the state at the start of the call that faulted.
 
-One class on purpose (≈ 580 lines): grasping, sliding, releasing, the fault checks and the execution loop all read
+One class on purpose (≈ 640 lines): grasping, sliding, releasing, the fault checks and the execution loop all read
 and write the same MuJoCo model, data and equality constraints at the same physics step; split apart they would
 share that state through a second object and replays would depend on the order of its calls. The model is built
 in `ttviz.sim.model`, the observation in `ttviz.sim.observe`, the result types in `ttviz.sim.types`.
