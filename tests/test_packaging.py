@@ -121,3 +121,113 @@ def test_task_file_needs_exactly_one_match(tmp_path: Path) -> None:
     (tmp_path / "eval.json").write_text("{}")
     with pytest.raises(FileFormatError, match="exactly one task-set file named eval"):
         assets.task_file(tmp_path, "eval")
+
+
+# ------------------------------------------------------------------------------------------------ layering
+# docs/architecture.md's layers: each part (a top-level module or a subpackage of ttviz) and what it may import at
+# run time, ttviz parts and third-party packages (the standard library always; None: any). Imports under
+# `if TYPE_CHECKING:` are annotations only and not counted.
+_BASE = {"errors", "geometry", "trajectory"}
+_LOWER = _BASE | {"jsonfields", "atomic", "assets", "palette", "warp_grid", "knots", "registration", "rope_fit"}
+_LOWER |= {"codec", "library", "sim", "tasks", "expert"}
+LAYERS: dict[str, tuple[set[str], set[str] | None]] = {
+    "errors": (set(), set()),
+    "geometry": ({"errors"}, {"numpy", "scipy"}),
+    "trajectory": ({"errors"}, {"numpy"}),
+    "jsonfields": ({"errors"}, {"numpy"}),
+    "atomic": ({"errors"}, set()),
+    "assets": ({"errors"}, set()),
+    "palette": (set(), set()),
+    "warp_grid": (_BASE | {"palette"}, {"numpy"}),
+    "knots": (_BASE, {"numpy", "scipy"}),
+    "registration": (_BASE | {"knots"}, {"numpy", "scipy", "numba", "llvmlite", "threadpoolctl"}),
+    "rope_fit": (_BASE, {"numpy"}),
+    "codec": (_BASE | {"jsonfields"}, {"numpy"}),
+    "library": (_BASE | {"jsonfields", "atomic", "codec"}, {"numpy"}),
+    "sim": (_BASE | {"assets"}, {"numpy", "mujoco"}),
+    "tasks": (_BASE | {"atomic", "library", "sim"}, {"numpy", "tqdm"}),
+    "expert": (_BASE | {"knots", "library", "sim"}, {"numpy", "mujoco", "tqdm"}),
+    "engine": (_LOWER, None),
+    "scan": (_LOWER | {"engine"}, None),
+    "app": (_LOWER | {"engine", "scan"}, None),
+    "bench": (_LOWER | {"engine", "scan", "app"}, None),
+    "demos_cli": (_LOWER, None),
+    "cli": (_LOWER | {"engine", "scan", "app", "bench", "demos_cli"}, None),
+    "__main__": ({"cli"}, set()),
+}
+# Third-party packages only these modules import (the math and the engine stay free of the viewers).
+ONLY_IN = {"rerun": ("ttviz.engine.rerun_log", "ttviz.scan.recording"), "viser": ("ttviz.app.",)}
+
+
+def _imports() -> dict[str, set[str]]:
+    """Module name -> the absolute module names it imports at run time (any depth, TYPE_CHECKING blocks aside)."""
+    import ast
+
+    out: dict[str, set[str]] = {}
+    package = Path(__file__).resolve().parents[1] / "ttviz"
+    for path in sorted(package.rglob("*.py")):
+        module = ".".join(path.relative_to(package.parent).with_suffix("").parts).removesuffix(".__init__")
+        tree = ast.parse(path.read_text())
+        typing_only = {
+            id(n)
+            for node in ast.walk(tree)
+            if isinstance(node, ast.If) and ast.unparse(node.test) in ("TYPE_CHECKING", "typing.TYPE_CHECKING")
+            for n in ast.walk(node)
+        }
+        names: set[str] = set()
+        for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
+            if isinstance(node, ast.Import):
+                names |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module == "ttviz":
+                names |= {f"ttviz.{a.name}" for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module)
+        out[module] = names
+    return out
+
+
+def _part(module: str) -> str:
+    return module.split(".")[1]
+
+
+def test_every_part_imports_only_what_the_architecture_doc_allows() -> None:
+    problems = []
+    for module, names in _imports().items():
+        if module == "ttviz":
+            continue
+        part = _part(module)
+        allowed_parts, allowed_packages = LAYERS[part]
+        for name in sorted(names):
+            top = name.split(".")[0]
+            if top == "ttviz":
+                if _part(name) != part and _part(name) not in allowed_parts:
+                    problems.append(f"{module} imports {name}")
+            elif top not in sys.stdlib_module_names:
+                if allowed_packages is not None and top not in allowed_packages:
+                    problems.append(f"{module} imports {top}")
+                if top in ONLY_IN and not module.startswith(ONLY_IN[top]):
+                    problems.append(f"{module} imports {top} (only {', '.join(ONLY_IN[top])} may)")
+    assert not problems, problems
+
+
+def test_the_parts_import_each_other_without_cycles() -> None:
+    graph: dict[str, set[str]] = {}
+    for module, names in _imports().items():
+        if module != "ttviz":
+            graph.setdefault(_part(module), set()).update(
+                _part(n) for n in names if n.startswith("ttviz.") and _part(n) != _part(module)
+            )
+    done: set[str] = set()
+
+    def visit(part: str, path: tuple[str, ...]) -> None:
+        assert part not in path, f"import cycle: {' -> '.join((*path, part))}"
+        if part not in done:
+            for dep in sorted(graph.get(part, ())):
+                visit(dep, (*path, part))
+            done.add(part)
+
+    for part in sorted(graph):
+        visit(part, ())
+    assert set(graph) == set(LAYERS), set(graph) ^ set(LAYERS)  # the table names every part, no more

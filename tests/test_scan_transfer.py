@@ -20,7 +20,7 @@ from ttviz.library import Library, load_library
 from ttviz.scan.clouds import save_cloud
 from ttviz.scan.pipeline import library_rope_config, transfer_to_cloud
 from ttviz.scan.prepare import ObservationDensity, load_test_cloud
-from ttviz.scan.rope_fit import fit_rope, order_along_curve
+from ttviz.rope_fit import fit_rope, order_along_curve
 from ttviz.scan.trajectory_file import load_trajectory_file
 from ttviz.scan.upload import scan_scene, trajectory_download
 

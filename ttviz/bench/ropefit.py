@@ -1,7 +1,7 @@
 """`ttviz bench ropefit`: how often a rope fitted to an observed cloud is the rope that was observed.
 
 Every library entry's rope state (straight, looped, knotted: steps 0, 1, 2) is laid in the rope world, observed
-once per observation mode, and a rope is fitted to the cloud (`ttviz.scan.rope_fit`). The fit counts as right
+once per observation mode, and a rope is fitted to the cloud (`ttviz.rope_fit`). The fit counts as right
 when, laid and settled in the world, it has the true rope's knot determinant and crossing count; otherwise it
 was rejected (an error saying why) or is wrong. Also the median time per fit. With `--simulate`, each loop-step
 state's cloud also goes through `ttviz transfer --simulate`'s path (selection over the whole library, execution
@@ -39,7 +39,7 @@ def main(config: BenchRopeFitConfig) -> int:
     from ttviz.knots import crossings, knot_determinant
     from ttviz.library import load_library
     from ttviz.scan.pipeline import execute_on_rope, library_rope_config, transfer_to_cloud
-    from ttviz.scan.rope_fit import fit_rope_to_cloud
+    from ttviz.rope_fit import fit_rope_to_cloud
     from ttviz.sim import RopeWorld
 
     library = load_library(default_library() if config.library is None else config.library)

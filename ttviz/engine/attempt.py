@@ -28,7 +28,7 @@ from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
-from ttviz.scan.rope_fit import fit_rope_to_cloud
+from ttviz.rope_fit import fit_rope_to_cloud
 
 
 def attempt_generators(seed: Sequence[int]) -> tuple[np.random.Generator, np.random.Generator]:
@@ -47,7 +47,7 @@ def library_table(library: Library) -> tuple[list[np.ndarray], np.ndarray, np.nd
 
 
 def cloud_stage(cloud: np.ndarray, config: Any) -> RopeStage | None:
-    """The `rope_stage` of a rope fitted along the (M, 3) cloud (`ttviz.scan.rope_fit`; config: the world's
+    """The `rope_stage` of a rope fitted along the (M, 3) cloud (`ttviz.rope_fit`; config: the world's
     RopeConfig), or None when no single rope fits it (a tight knot's tangle, a gap)."""
     try:
         return rope_stage(fit_rope_to_cloud(cloud, config).nodes)

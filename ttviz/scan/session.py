@@ -21,7 +21,7 @@ from ttviz.scan.pipeline import (
     transfer_to_cloud,
 )
 from ttviz.scan.prepare import ScanCloud
-from ttviz.scan.rope_fit import RopeFit, fit_rope_to_cloud
+from ttviz.rope_fit import RopeFit, fit_rope_to_cloud
 from ttviz.scan.trajectory_file import TrajectoryDocument
 
 

@@ -22,7 +22,7 @@ from ttviz.registration import EXECUTION, SELECTION
 from ttviz.scan.clouds import parse_cloud
 from ttviz.scan.pipeline import library_rope_config, transfer_to_cloud
 from ttviz.scan.prepare import ObservationDensity, ScanCloud, Units, prepare_scan_cloud
-from ttviz.scan.rope_fit import fit_rope_to_cloud
+from ttviz.rope_fit import fit_rope_to_cloud
 from ttviz.scan.session import make_document
 from ttviz.scan.trajectory_file import document_json
 
