@@ -17,10 +17,10 @@ from ttviz.engine.presets import VARIANTS
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import arc_fractions
 from ttviz.library import Library, load_library
+from ttviz.rope_fit import fit_rope, order_along_curve
 from ttviz.scan.clouds import save_cloud
 from ttviz.scan.pipeline import library_rope_config, transfer_to_cloud
 from ttviz.scan.prepare import ObservationDensity, load_test_cloud
-from ttviz.rope_fit import fit_rope, order_along_curve
 from ttviz.scan.trajectory_file import load_trajectory_file
 from ttviz.scan.upload import scan_scene, trajectory_download
 

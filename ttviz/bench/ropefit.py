@@ -38,8 +38,8 @@ def main(config: BenchRopeFitConfig) -> int:
     from ttviz.errors import InvalidInputError
     from ttviz.knots import crossings, knot_determinant
     from ttviz.library import load_library
-    from ttviz.scan.pipeline import execute_on_rope, library_rope_config, transfer_to_cloud
     from ttviz.rope_fit import fit_rope_to_cloud
+    from ttviz.scan.pipeline import execute_on_rope, library_rope_config, transfer_to_cloud
     from ttviz.sim import RopeWorld
 
     library = load_library(default_library() if config.library is None else config.library)

@@ -14,6 +14,7 @@ from ttviz.engine.presets import Policy
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
+from ttviz.rope_fit import RopeFit, fit_rope_to_cloud
 from ttviz.scan.pipeline import (
     CloudTransfer,
     execute_on_rope,
@@ -21,7 +22,6 @@ from ttviz.scan.pipeline import (
     transfer_to_cloud,
 )
 from ttviz.scan.prepare import ScanCloud
-from ttviz.rope_fit import RopeFit, fit_rope_to_cloud
 from ttviz.scan.trajectory_file import TrajectoryDocument
 
 

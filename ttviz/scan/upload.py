@@ -19,10 +19,10 @@ from ttviz.engine.presets import Policy
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION
+from ttviz.rope_fit import fit_rope_to_cloud
 from ttviz.scan.clouds import parse_cloud
 from ttviz.scan.pipeline import library_rope_config, transfer_to_cloud
 from ttviz.scan.prepare import ObservationDensity, ScanCloud, Units, prepare_scan_cloud
-from ttviz.rope_fit import fit_rope_to_cloud
 from ttviz.scan.session import make_document
 from ttviz.scan.trajectory_file import document_json
 
