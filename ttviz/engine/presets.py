@@ -12,11 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
+from ttviz.engine.registrations import RegistrationMethod, check_name
 from ttviz.errors import InvalidInputError
 
 SelectionRule = Literal["nn", "eq2"]
 TransferMode = Literal["iterated", "warp_root", "selection_only"]
-RegistrationMethod = Literal["tps_rpm", "rope", "known"]
 Exploration = Literal["greedy", "softmax", "ucb"]
 VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope", "known", "stage"]
 PresetName = Literal["smoke", "quick", "local", "paper"]
@@ -85,8 +85,7 @@ class Policy:
             raise InvalidInputError(f"cost_grids: expected an integer from 1 to 4, got {self.cost_grids!r}")
         if self.grids > 1 and self.cost_grids not in (1, self.grids):
             raise InvalidInputError(f"cost_grids: expected 1 or grids ({self.grids}), got {self.cost_grids}")
-        if self.registration not in ("tps_rpm", "rope", "known"):
-            raise InvalidInputError(f'registration: expected "tps_rpm", "rope" or "known", got {self.registration!r}')
+        check_name(self.registration)
 
     @property
     def observed_grids(self) -> int:
