@@ -244,14 +244,22 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     assert [e.id for e in lib.derived_of("d0-s0")] == ["d0-s0+a0"]
 
 
-@pytest.mark.parametrize("option", ["--library", "--tasks", "--run"])
+@pytest.mark.parametrize("option", ["--library", "--tasks", "--run", "--cloud", "--cloud missing"])
 def test_bad_inputs_stop_the_app_before_it_serves(
     option: str, data: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from ttviz.cli import main as cli_main
 
     port = _free_port()
-    bad = {"--library": data["bad_library"], "--tasks": tmp_path / "missing.npz", "--run": tmp_path}[option]
+    (tmp_path / "garbage.pcd").write_bytes(b"garbage\x00\x01 not a point cloud")
+    bad = {
+        "--library": data["bad_library"],
+        "--tasks": tmp_path / "missing.npz",
+        "--run": tmp_path,
+        "--cloud": tmp_path / "garbage.pcd",
+        "--cloud missing": tmp_path / "missing.ply",
+    }[option]
+    option = option.split()[0]
     args = ["--library", str(data["library"]), "--tasks", str(data["tasks"])]
     args = [*args, option, str(bad)] if option != "--library" else ["--library", str(bad)]
     assert cli_main(["view", *args, "--port", str(port)]) == 2

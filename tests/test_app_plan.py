@@ -8,8 +8,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from ttviz.app.plan import Caches, derived_for, plan_registration
-from ttviz.app.state import CostsJob, HalfwayJob, JobFailure, MadeState, SceneJob, Selection, ViewJob
+from ttviz.app.jobcache import JobCache
+from ttviz.app.plan import derived_for, plan_registration
+from ttviz.app.state import CostsJob, HalfwayJob, JobCaches, JobFailure, MadeState, SceneJob, Selection, ViewJob
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
 from ttviz.trajectory import GripperTrajectory, Trajectory
@@ -28,9 +29,39 @@ LIB = Library((_entry("a"), _entry("b"), _entry("a+1", "a", "a"), _entry("a+2", 
 TEST = SimpleNamespace(label="task 0", cloud=np.zeros((6, 3)))
 
 
-def _caches(**kwargs: object) -> Caches:
-    base: dict[str, object] = {"scenes": {SCENE: TEST}, "costs": {}, "views": {}, "made": {}, "failed": {}}
-    return Caches(**{**base, **kwargs})  # type: ignore[arg-type]
+def _caches(
+    *,
+    scenes: dict | None = None,
+    costs: dict | None = None,
+    views: dict | None = None,
+    made: dict | None = None,
+    failed: dict | None = None,
+) -> JobCaches:
+    """The job caches holding these results (scenes and costs by scene key, the rest by job key)."""
+    c = JobCaches()
+    for key, test in ({SCENE: TEST} if scenes is None else scenes).items():
+        c.scenes.put(SceneJob(key), test)
+    for key, value in (costs or {}).items():
+        c.costs.put(CostsJob(key), value)
+    for cache, results in ((c.views, views), (c.made, made)):
+        for key, value in (results or {}).items():
+            cache.put(key, value)
+    for key, failure in (failed or {}).items():
+        c.of(key).fail(key, failure)
+    return c
+
+
+def test_a_job_cache_holds_a_value_a_pending_key_or_a_failure() -> None:
+    cache: JobCache[str, int] = JobCache()
+    assert cache.claim("a") and not cache.claim("a") and cache.busy and cache.result("a") is None
+    cache.put("a", 1)
+    assert cache.result("a") == 1 and not cache.busy and not cache.claim("a")
+    assert cache.claim("b")
+    cache.fail("b", JobFailure("singular"))
+    assert cache.result("b") == JobFailure("singular") and not cache.claim("b")  # not started again
+    snapshot = cache.copy()
+    cache.put("c", 3)
+    assert "c" not in snapshot and "c" in cache
 
 
 def _view(quality: str) -> SimpleNamespace:

@@ -9,6 +9,7 @@ from ttviz import warp_grid
 from ttviz.app import scene
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import make_pose, resample_polyline, rot_z, wxyz_to_rotation
+from ttviz.trajectory import GripperTrajectory, Trajectory
 
 
 class Affine:
@@ -75,16 +76,33 @@ def test_identity_warp_leaves_grid_and_reads_rigid() -> None:
     assert lo[2] == pytest.approx(cloud[:, 2].min())
 
 
-def test_nonrigidity_zero_for_rotation_positive_for_stretch() -> None:
-    pts = np.random.default_rng(1).normal(size=(20, 3))
+def test_grid_stretch_reads_one_for_a_rotation_and_the_factor_for_a_stretch() -> None:
+    grid = warp_grid.make_grid(np.array([-0.3, -0.2, 0.0]), np.array([0.3, 0.2, 0.1]), cells=(3, 2, 1), samples=4)
     rigid = Affine(rot_z(0.7), np.array([1.0, 2.0, 3.0]))
-    np.testing.assert_allclose(warp_grid.nonrigidity(rigid, pts), 0.0, atol=1e-12)
-    stretch = Affine(np.diag([1.0, 1.0, 2.0]), np.zeros(3))
-    np.testing.assert_allclose(warp_grid.nonrigidity(stretch, pts), np.log(2.0))
-    colors = warp_grid.nonrigidity_colors(np.array([0.0, 0.25, 0.5, 3.0]), full_scale=0.5)
+    np.testing.assert_allclose(warp_grid.segment_stretch(grid, warp_grid.warp_grid(rigid, grid)), 1.0)
+    squeeze = Affine(np.diag([0.5, 1.0, 1.0]), np.zeros(3))  # x lengths halved: reads 2x, as a doubling would
+    factors = warp_grid.segment_stretch(grid, warp_grid.warp_grid(squeeze, grid))
+    assert factors.max() == pytest.approx(2.0) and factors.min() == pytest.approx(1.0)
+    colors = warp_grid.stretch_colors(np.array([1.0, 1.3, warp_grid.GRID_SCALE[-1][0], 9.0]))
     assert colors.dtype == np.uint8
-    assert tuple(colors[0]) == scene.GRID_RGB and tuple(colors[2]) == tuple(colors[3]) == (230, 30, 30)
-    assert colors[1, 0] > colors[0, 0] and colors[1, 2] < colors[0, 2]
+    assert tuple(colors[0]) == scene.GRID_RGB and tuple(colors[2]) == tuple(colors[3]) == warp_grid.GRID_SCALE[-1][1]
+    assert colors[1, 0] > colors[0, 0]
+
+
+def test_warp_quality_compares_stretch_and_grasp_offsets() -> None:
+    grid = warp_grid.make_grid(np.array([-0.3, -0.2, 0.0]), np.array([0.3, 0.2, 0.1]), cells=(3, 2, 1), samples=4)
+    stretch = Affine(np.diag([1.5, 1.0, 3.0]), np.zeros(3))  # the z lines do not count: the table's plane only
+    rope = np.stack([np.linspace(-0.5, 0.5, 11), np.zeros(11), np.zeros(11)], axis=1)
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    poses[:, :3, 3] = [[0.0, 0.02, 0.0], [0.1, 0.03, 0.0], [0.2, 0.0, 0.5]]
+    closes = GripperTrajectory(poses, np.array([1.0, 0.0, 1.0]))  # closes at the second waypoint only
+    parked = GripperTrajectory(poses, np.ones(3))
+    q = warp_grid.warp_quality(grid, warp_grid.warp_grid(stretch, grid), Trajectory(closes, parked), rope)
+    assert q.max_stretch == pytest.approx(1.5) and q.grasp_offset == pytest.approx(0.03)
+    assert warp_grid.warp_quality(grid, grid, Trajectory(parked, parked), rope).grasp_offset is None
+    segs = np.array([[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [[0.0, 0.0, 0.0], [0.9, 0.0, 0.0]]])
+    kept, _ = warp_grid.clip_segments(segs, segs, np.array([-0.5, -0.5]), np.array([0.5, 0.5]))
+    assert len(kept) == 1
 
 
 def test_colours_are_distinct_and_solid() -> None:
@@ -228,15 +246,6 @@ def test_the_camera_frames_the_box_beside_the_controls(preset: str) -> None:
     view = (pose.position - pose.look_at) / np.linalg.norm(pose.position - pose.look_at)
     expected_z = 1.0 if preset == "top" else np.sin(scene.SIDE_ELEVATION)
     assert abs(view[2] - expected_z) < 1e-3
-
-
-def test_current_event_is_the_last_one_reached() -> None:
-    times = np.arange(10) * 0.5
-    events = [1.0, 1.0, 3.2]
-    assert [scene.current_event(times, events, f) for f in (0, 1, 2, 6, 7, 9)] == [-1, -1, 1, 1, 2, 2]
-    assert scene.current_event(times, [], 5) == -1
-    # Jumping to an event lands on the first frame where it has happened: it is then the current one.
-    assert [scene.current_event(times, events, scene.frame_of_event(times, t)) for t in (1.0, 3.2)] == [1, 2]
 
 
 def test_table_matches_the_simulator() -> None:

@@ -1,6 +1,7 @@
-"""A warp drawn as a grid: a lattice around a cloud, pushed through the warp and coloured by how far the warp is
-from rigid there (numpy only). The app's registration views, the offline Fig. 4 and `ttviz transfer`'s recording
-draw their warps with it; a warp is any `ttviz.registration.Warp` (`.transform`, `.jacobian`).
+"""A warp drawn as a grid: a lattice around a cloud, pushed through the warp and coloured by how much the warp
+stretches it there, and the figures that compare warps (`warp_quality`); numpy only. The app's registration
+views, the offline Fig. 4 and `ttviz transfer`'s recording draw their warps with it; a warp is any
+`ttviz.registration.Warp` (`.transform`, `.jacobian`).
 """
 
 from __future__ import annotations
@@ -13,9 +14,11 @@ import numpy as np
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
 from ttviz.palette import GRID_RGB
+from ttviz.trajectory import GRIPPERS
 
 if TYPE_CHECKING:
     from ttviz.registration import Warp
+    from ttviz.trajectory import Trajectory
 
 
 @dataclass(frozen=True)
@@ -80,28 +83,90 @@ def polyline_segments(polylines: np.ndarray) -> np.ndarray:
     return np.stack([p[:, :-1], p[:, 1:]], axis=2).reshape(-1, 2, 3)
 
 
-def nonrigidity(warp: Warp, points: np.ndarray) -> np.ndarray:
-    """(M,) local departure from a rigid motion at (M, 3) points: max |log σ| over the Jacobian's singular values.
-
-    0 for a rigid motion; log 2 ≈ 0.69 where the warp locally doubles or halves a length.
-    """
-    J = np.asarray(warp.jacobian(points))
-    sigma = np.linalg.svd(J, compute_uv=False)
-    return np.abs(np.log(np.maximum(sigma, 1e-12))).max(axis=1)
-
-
-def nonrigidity_colors(values: np.ndarray, *, full_scale: float = 1.0) -> np.ndarray:
-    """(M, 3) uint8: grey where rigid (0) blending to red at `full_scale` (default 1: a length scaled by e) and
-    beyond. The -r kernel's Jacobian varies sharply near the data points, so moderate values are normal there."""
-    a = np.clip(np.asarray(values, dtype=np.float64) / full_scale, 0.0, 1.0)[:, None]
-    return np.round((1 - a) * np.asarray(GRID_RGB) + a * np.asarray([230, 30, 30])).astype(np.uint8)
+# The grid's colour scale: (stretch factor, colour) stops, linear between them. A factor is a grid segment's warped
+# length over its rest length or the inverse, whichever is >= 1 (a squeeze to half reads 2x like a doubling). Grid
+# segments rather than the Jacobian: the -r kernel's Jacobian swings by 10x near the data points, segments ~1 cm
+# long show the stretch a grasp point sees (measured on the shipped library: 1.3x-2.4x in the table plane).
+GRID_SCALE: tuple[tuple[float, tuple[int, int, int]], ...] = (
+    (1.0, GRID_RGB),
+    (1.75, (240, 150, 30)),
+    (2.5, (220, 30, 30)),
+)
 
 
-def warped_grid_segments(warp: Warp, grid: Grid, *, full_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Warped grid as (K, 2, 3) segments and (K, 2, 3) uint8 colours by non-rigidity at each source sample."""
+def segment_stretch(grid: Grid, warped: Grid) -> np.ndarray:
+    """(K,) stretch factor >= 1 of each segment of `grid` (`Grid.segments` order) under the warp to `warped`."""
+    rest = np.linalg.norm(np.diff(grid.segments(), axis=1)[:, 0], axis=1)
+    now = np.linalg.norm(np.diff(warped.segments(), axis=1)[:, 0], axis=1)
+    ratio = np.maximum(now, 1e-12) / np.maximum(rest, 1e-12)
+    return np.maximum(ratio, 1.0 / ratio)
+
+
+def stretch_colors(factors: np.ndarray) -> np.ndarray:
+    """(K, 3) uint8 colours of stretch factors along `GRID_SCALE` (clamped at its ends)."""
+    f = np.asarray(factors, dtype=np.float64)
+    stops = np.array([v for v, _ in GRID_SCALE])
+    rgbs = np.array([c for _, c in GRID_SCALE], dtype=np.float64)
+    return np.round(np.stack([np.interp(f, stops, rgbs[:, k]) for k in range(3)], axis=1)).astype(np.uint8)
+
+
+def warped_grid_segments(warp: Warp, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Warped grid as (K, 2, 3) segments and (K, 2, 3) uint8 colours by each segment's stretch (`GRID_SCALE`)."""
     warped = warp_grid(warp, grid)
-    L, S, _ = grid.polylines.shape
-    colors = nonrigidity_colors(nonrigidity(warp, grid.polylines.reshape(-1, 3)), full_scale=full_scale)
-    colors = colors.reshape(L, S, 3)
-    seg_colors = np.stack([colors[:, :-1], colors[:, 1:]], axis=2).reshape(-1, 2, 3)
-    return warped.segments(), seg_colors
+    colors = stretch_colors(segment_stretch(grid, warped))
+    return warped.segments(), np.repeat(colors[:, None], 2, axis=1)
+
+
+@dataclass(frozen=True)
+class WarpQuality:
+    """Figures that compare warps of one demonstration onto one test rope.
+
+    max_stretch: the largest stretch factor of a grid segment in the table plane (1: the warp keeps lengths there).
+    grasp_offset: the largest distance (m) of a warped grasp point from the test rope (None: no grasp, or no rope
+    known for the test cloud); a grasp much farther than the rope's radius closes on nothing.
+    """
+
+    max_stretch: float
+    grasp_offset: float | None
+
+
+def warp_quality(grid: Grid, warped: Grid, trajectory: Trajectory, rope: np.ndarray | None) -> WarpQuality:
+    """`WarpQuality` of a warp drawn as `grid` -> `warped`, of its warped `trajectory`, to the test rope (V, 3)."""
+    segs = grid.segments()
+    flat = np.abs(segs[:, 1, 2] - segs[:, 0, 2]) < 1e-12  # lines along x and y: lengths on the table's plane
+    stretch = segment_stretch(grid, warped)[flat]
+    grasps = grasp_points(trajectory)
+    offset = None
+    if rope is not None and len(grasps):
+        offset = float(distance_to_polyline(grasps, np.asarray(rope, dtype=np.float64)).max())
+    return WarpQuality(float(stretch.max()) if len(stretch) else 1.0, offset)
+
+
+def grasp_points(trajectory: Trajectory) -> np.ndarray:
+    """(G, 3) tool positions where a gripper closes (a waypoint closed after an open one, or closed at the start)."""
+    points = []
+    for g in GRIPPERS:
+        gt = trajectory.gripper(g)
+        closed = gt.closed.astype(int)
+        closes = np.flatnonzero(np.diff(np.concatenate([[0], closed])) == 1)
+        points.append(gt.positions[closes])
+    return np.concatenate(points).reshape(-1, 3)
+
+
+def distance_to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """(M,) distance of (M, 3) points to the (V, 3) polyline's nearest segment."""
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    t = np.einsum("mvk,vk->mv", points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-18)
+    nearest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.linalg.norm(points[:, None] - nearest, axis=2).min(axis=1)
+
+
+def clip_segments(
+    segments: np.ndarray, colors: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The (K, 2, 3) segments (and their colours) with both ends inside the xy box [lo, hi]: a panel's content
+    kept inside its cell."""
+    xy = segments[..., :2]
+    inside = np.all((xy >= np.asarray(lo)[:2]) & (xy <= np.asarray(hi)[:2]), axis=(1, 2))
+    return segments[inside], colors[inside]

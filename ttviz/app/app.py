@@ -29,14 +29,17 @@ import viser
 from ttviz.app import compute, plan
 from ttviz.app.config import ViewConfig
 from ttviz.app.data import AppData, load_data
-from ttviz.app.draw_failures import FailureList, open_recording, step_text
-from ttviz.app.draw_registration import RegistrationDrawing, write_panel_text
+from ttviz.app.draw_failures import FailureList, recording_path, step_text
+from ttviz.app.draw_registration import RegistrationDrawing, figures_text, write_panel_text
 from ttviz.app.draw_rollout import RolloutDrawing
 from ttviz.app.gui import VIEW_LABELS, build_gui, legend_html
 from ttviz.app.handles import Camera
 from ttviz.app.jobs import Jobs
+from ttviz.app.rerun_viewer import RerunViewers
+from ttviz.app.scene import WARP_LABELS
 from ttviz.app.state import (
     AppState,
+    CostsJob,
     DemoJob,
     Download,
     Execute,
@@ -47,6 +50,7 @@ from ttviz.app.state import (
     Replay,
     ReplayJob,
     Request,
+    SceneJob,
     Selection,
     StepViewJob,
 )
@@ -80,7 +84,8 @@ class App:
         self.registration_view = RegistrationDrawing(self.server, camera)
         self.rollout_view = RolloutDrawing(self.server, camera, self.gui)
         self.jobs = Jobs(self.state, self.library, self.tasks, self.data.run)
-        self.failure_list = FailureList(self.gui, self.state, self.data.run)
+        self.viewers = RerunViewers()
+        self.failure_list = FailureList(self.gui, self.state, self.data.run, self.viewers)
         self.drawn_version = -1  # last selection version drawn with execution-quality fits
         self.drawn_preview = -1  # last selection version drawn at all
         self._drawn_signature: tuple[object, ...] = ()
@@ -107,6 +112,7 @@ class App:
         if self.loop_thread.is_alive():
             self.loop_thread.join(timeout=10)
         self.jobs.shutdown()
+        self.viewers.stop()
         self.server.stop()
 
     def wait_drawn(self, version: int | None = None, *, preview: bool = False, timeout: float = 60.0) -> bool:
@@ -145,7 +151,9 @@ class App:
                     else:
                         self.rollout_view.update(self.state, version, self.registration_view.handles)
                 with self.state.lock:
-                    status = (self.state.status, self.state.error)
+                    status = (self.state.status, self.state.error, self.state.status_since)
+                if status[0].endswith("…"):  # a job is running: how long so far (a replay takes seconds)
+                    status = (f"{status[0]} {time.perf_counter() - status[2]:.0f} s", *status[1:])
                 if status != shown_status:
                     self.gui.status.content = f"**status:** {status[0]}"
                     self.gui.error.content = f"**error:** {status[1]}" if status[1] else ""
@@ -161,7 +169,7 @@ class App:
         """Plan the registration view of `sel` and start the jobs it needs."""
         st = self.state
         with st.lock:
-            caches = plan.Caches(dict(st.scenes), dict(st.costs), dict(st.views), dict(st.made), dict(st.failed))
+            caches = st.jobs.copy()
         planned = plan.plan_registration(sel, library, caches)
         for key in planned.jobs:
             self.jobs.submit(key)
@@ -173,7 +181,7 @@ class App:
         test, panels = planned.test, planned.panels
         if test is None or any(p is None for p in panels):
             return
-        costs = self.state.costs.get(sel.scene_key)
+        costs = self.state.jobs.costs.get(CostsJob(sel.scene_key))
         signature = (version, costs is not None, *(id(p) for p in panels))
         if signature == self._drawn_signature:
             return
@@ -203,37 +211,68 @@ class App:
         self.drawn_preview = version
 
     def _draw_step(self, sel: Selection, version: int) -> None:
-        """A failed attempt's step as the attempt saw it (replayed first, then its registration fitted)."""
+        """A failed attempt's step as the attempt saw it (replayed first, then its registration fitted), or a
+        runner-up's warp onto the same cloud; the Scene and Warp panels say what it is, and nothing of an earlier
+        step stays shown while the next one is computed."""
         from ttviz.app import failures
 
         if sel.attempt is None:
-            self.state.set_status("ready", error="failure step: pick an attempt under Failed transfers")
+            self._clear_step("failure step: pick an attempt under *Failed transfers*", version)
             return
         st = self.state
-        rep = st.replays.get(sel.attempt)
+        rep = st.jobs.replays.get(ReplayJob(sel.attempt))
         if rep is None:
             self.jobs.replay(sel.attempt)
+            failed = st.jobs.replays.failure(ReplayJob(sel.attempt))
+            self._clear_step(failed.reason if failed else f"replaying attempt #{sel.attempt} …", version)
             return
         step = min(sel.step, rep.n_steps - 1)
-        key = StepViewJob(sel.attempt, step)
-        view = st.step_views.get(key) or st.failed.get(key)
+        key = StepViewJob(sel.attempt, step, sel.shown)
+        view = st.jobs.step_views.result(key)
         if view is None:
             self.jobs.step_view(key, rep)
+            self._clear_step(f"fitting step {step} of attempt #{sel.attempt} …", version)
             return
         signature = ("step", version, id(view))
         if signature == self._drawn_signature:
             return
+        record = rep.record.steps[step]
         test = failures.step_scene(rep, step)
-        entry = rep.library.get(rep.record.steps[step].chosen)
+        entry = rep.library.get(sel.shown or record.chosen)
         t0 = time.perf_counter()
         with self.server.atomic():
             self.rollout_view.set_visible(False)
             self.registration_view.handles.set_visible(True)
             drawn = replace(sel, side_by_side=False, method=sel.method if isinstance(view, JobFailure) else view.method)
             self.registration_view.draw(drawn, entry, test, (view,))
-            recomputed = None if isinstance(view, JobFailure) else view.trajectory
+            ran = sel.shown is None or sel.shown == record.chosen
+            recomputed = None if isinstance(view, JobFailure) or not ran else view.trajectory
             self.gui.step_info.content = step_text(rep.attempt.record, step, library=rep.library, recomputed=recomputed)
+            what = "chosen entry" if ran else "runner-up (not what ran)"
+            self.gui.chain.content = (
+                f"failure step {step} of #{sel.attempt} ({rep.attempt.key}), {what} {entry.id}  \n"
+                f"test: the cloud the attempt observed, {len(test.cloud)} points"
+            )
+            if isinstance(view, JobFailure):
+                self.gui.cost.content = f"- {view.reason}"
+            else:
+                self.gui.cost.content = (
+                    f"- {WARP_LABELS[view.method]}: {figures_text(view)}; fit {view.compute_s * 1e3:.0f} ms  \n"
+                    f"- recorded: registration cost {record.reg_cost:.4g}"
+                )
         self._record_timing(version, (view,) if not isinstance(view, JobFailure) else (), t0, time.perf_counter())
+        self._drawn_signature = signature
+
+    def _clear_step(self, why: str, version: int) -> None:
+        """The step view while its step is not known yet: nothing of another step drawn, and why."""
+        signature = ("step cleared", version, why)
+        if signature == self._drawn_signature:
+            return
+        with self.server.atomic():
+            self.rollout_view.set_visible(False)
+            self.registration_view.handles.set_visible(False)
+            self.gui.chain.content = why
+            self.gui.cost.content = ""
         self._drawn_signature = signature
 
     # ---- requests (execute, replay, play a step, open a recording)
@@ -250,7 +289,7 @@ class App:
             elif isinstance(req, PlayStep):
                 done = self._play_step(req)
             elif isinstance(req, Download):
-                test = self.state.scenes.get(sel.scene_key)
+                test = self.state.jobs.scenes.get(SceneJob(sel.scene_key))
                 if test is not None:  # else the scene is still being made
                     self.jobs.download(test, req.send)
                 done = test is not None
@@ -263,28 +302,33 @@ class App:
                 self.state.requests[:0] = waiting[-1:]
 
     def _replay(self, req: Replay) -> bool:
-        rep = self.state.replays.get(req.index)
+        st = self.state
+        if req.index != st.selection.attempt:  # the user moved on to another attempt
+            return True
+        rep = st.jobs.replays.get(ReplayJob(req.index))
         if rep is None:
             self.jobs.replay(req.index)
-            return ReplayJob(req.index) in self.state.failed  # a failed replay stops waiting (its error is shown)
-        self.state.set_rollout(rep.rollout)
-        self.state.select("replay ready", view="rollout")
+            return st.jobs.replays.failure(ReplayJob(req.index)) is not None  # a failed replay stops waiting
+        st.set_rollout(rep.rollout)
+        st.select("replay ready", view="rollout")
         return True
 
     def _play_step(self, req: PlayStep) -> bool:
         from ttviz.app import failures
 
         st = self.state
-        rep = st.replays.get(req.index)
+        if (req.index, req.step) != (st.selection.attempt, st.selection.step):
+            return True
+        rep = st.jobs.replays.get(ReplayJob(req.index))
         if rep is None:
             self.jobs.replay(req.index)
-            return ReplayJob(req.index) in st.failed
+            return st.jobs.replays.failure(ReplayJob(req.index)) is not None
         step = min(req.step, rep.n_steps - 1)
         key = DemoJob(req.index, step)
-        demo = st.demos.get(key)
+        demo = st.jobs.demos.get(key)
         if demo is None:
             self.jobs.demonstration(key, rep)
-            return key in st.failed
+            return st.jobs.demos.failure(key) is not None
         try:
             rollout = failures.step_rollout(rep, step, beside=demo)
         except TtvizError as exc:
@@ -295,10 +339,13 @@ class App:
         return True
 
     def _open(self, req: OpenRecording) -> bool:
-        if self.data.run is None:  # the button is shown only with a run
+        run = self.data.run
+        if run is None:  # the button is shown only with a run
             return True
-        message = open_recording(self.data.run, self.data.run.failures[req.index])
-        self.gui.recording.content = message
+        try:
+            self.viewers.open(recording_path(run, run.failures[req.index]))
+        except OSError as exc:
+            self.state.set_status("ready", error=str(exc))
         return True
 
     def _execute(self, sel: Selection, library: Library) -> bool:

@@ -76,6 +76,7 @@ class WarpView:
     cost: float
     compute_s: float
     quality: Quality = "execution"
+    figures: warp_grid.WarpQuality | None = None  # what compares it with the other warps of the same test
 
 
 def _grid_and_view(
@@ -89,9 +90,12 @@ def _grid_and_view(
     cost: float,
     t0: float,
     quality: Quality,
+    rope: np.ndarray | None,
 ) -> WarpView:
+    """rope: the test rope the warped grasp points are measured against (None: not known, a scan without one)."""
     grid = warp_grid.grid_around(source_cloud)
     segs, colors = warp_grid.warped_grid_segments(warp, grid)
+    figures = warp_grid.warp_quality(grid, warp_grid.warp_grid(warp, grid), trajectory, rope)
     return WarpView(
         method=method,
         chain=chain,
@@ -107,6 +111,7 @@ def _grid_and_view(
         cost=cost,
         compute_s=time.perf_counter() - t0,
         quality=quality,
+        figures=figures,
     )
 
 
@@ -147,7 +152,7 @@ def registration_view(
     )
     corr = tr.registration.corr
     return _grid_and_view(
-        method, (entry.id,), tr.warp, entry.cloud, corr, test.cloud, tr.trajectory, tr.reg_cost, t0, quality
+        method, (entry.id,), tr.warp, entry.cloud, corr, test.cloud, tr.trajectory, tr.reg_cost, t0, quality, test.nodes
     )
 
 
@@ -182,6 +187,7 @@ def bootstrapped_view(
         tr.reg_cost,
         t0,
         quality,
+        test.nodes,
     )
 
 
@@ -287,5 +293,15 @@ def attempt_step_view(library: Library, step: StepRecord, policy: Policy, test: 
     source = library.get(tr.source).cloud
     chain = (tr.source,) if tr.source == step.chosen else (tr.source, step.chosen)
     return _grid_and_view(
-        policy.registration, chain, tr.warp, source, corr, test.cloud, tr.trajectory, tr.reg_cost, t0, "execution"
+        policy.registration,
+        chain,
+        tr.warp,
+        source,
+        corr,
+        test.cloud,
+        tr.trajectory,
+        tr.reg_cost,
+        t0,
+        "execution",
+        test.nodes,
     )

@@ -1,7 +1,8 @@
 """What the app shows: the library, the task set and, with `--run`, the run's failed attempts (loaded once).
 
-A library, task set or run that cannot be read stops the app before it serves (`TtvizError`, one line: the command
-line prints it and exits 2). Inside a run, a malformed record is skipped and counted in the page (`AppData.notes`).
+A library, task set, run or `--cloud` file that cannot be read stops the app before it serves (`TtvizError`, one
+line: the command line prints it and exits 2). Inside a run, a malformed record is skipped and counted in the page
+(`AppData.notes`).
 """
 
 from __future__ import annotations
@@ -71,8 +72,11 @@ def load_data(
             notes = (f"run: skipped {len(run_context.skipped)} malformed record(s); first: {run_context.skipped[0]}",)
     scan = None
     if cloud is not None:
+        from ttviz.scan.upload import scan_cloud
+
         with _option("--cloud"):
             scan = ScanFile(Path(cloud).name, Path(cloud).read_bytes(), units)
+            scan_cloud(str(cloud), scan.data, lib, units=units)  # read and prepared now: a bad file stops here
     return AppData(lib, task_set, run_context, notes, scan)
 
 

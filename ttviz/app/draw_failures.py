@@ -1,33 +1,35 @@
-"""The failed-transfers panel: the filtered attempt list, the step selector's text, the attempt's recording.
+"""The failed-transfers panel: the filtered attempt list, why it failed, the step selector and its text, the
+runner-ups, the attempt's recording.
 
 Written by the redraw loop (`FailureList.update`) from the state the filter and attempt callbacks set.
 """
 
 from __future__ import annotations
 
-import shutil
-import subprocess
-import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ttviz.app import failures
-from ttviz.app.gui import NONE_LEFT, Gui, attempt_label
-from ttviz.app.state import AppState, Selection
+from ttviz.app.gui import NONE_LEFT, Gui, attempt_label, shown_entry, shown_label
+from ttviz.app.rerun_viewer import RerunViewers
+from ttviz.app.state import AppState, ReplayJob, Selection
 
 if TYPE_CHECKING:
-    from ttviz.app.failures import FailedAttempt, RunContext
+    from ttviz.app.failures import AttemptReplay, FailedAttempt, RunContext
     from ttviz.library import Library
     from ttviz.trajectory import Trajectory
 
 
 class FailureList:
-    """Keeps the attempt dropdown, its count, the step slider and the step text in step with the state."""
+    """Keeps the attempt dropdown, its count, the why line, the step slider, the runner-ups, the step text, the
+    recording and which controls can act in step with the state."""
 
-    def __init__(self, gui: Gui, st: AppState, run: RunContext | None) -> None:
-        self.gui, self.state, self.run = gui, st, run
+    def __init__(self, gui: Gui, st: AppState, run: RunContext | None, viewers: RerunViewers) -> None:
+        self.gui, self.state, self.run, self.viewers = gui, st, run, viewers
         self._filter: object = None
-        self._attempt: tuple[int | None, int] = (None, -1)
+        self._shown: tuple[object, ...] = ()
+        self._recording = self._default_recording = ""
 
     def update(self, sel: Selection) -> None:
         run = self.run
@@ -46,26 +48,81 @@ class FailureList:
             self.gui.failures_count.content = (
                 f"{len(shown)} of {len(run.failures)} failed attempts ({len(run.reader.results)} records{skipped})"
             )
-            if shown and sel.attempt not in shown:
-                self.state.select("attempt", attempt=shown[0], step=0)
-            if labels[0] == NONE_LEFT:
+            if not shown:
                 self.gui.attempt.value = NONE_LEFT
-        if (sel.attempt, sel.step) != self._attempt and sel.attempt is not None:
-            attempt = run.failures[sel.attempt]
-            if self._attempt[0] != sel.attempt:
-                label = attempt_label(sel.attempt, attempt)
-                if label in self.gui.attempt.options:
-                    self.gui.attempt.value = label
-                n = len(attempt.record.steps)
-                self.gui.step.max = max(n - 1, 1)
-                self.gui.step.disabled = n < 2
-                self.gui.recording.content = recording_text(run, attempt)
-            if self.gui.step.value != sel.step:
-                self.gui.step.value = sel.step
-            self._attempt = (sel.attempt, sel.step)
-            rep = self.state.replays.get(sel.attempt)
-            library = None if rep is None else rep.library
-            self.gui.step_info.content = step_text(attempt.record, sel.step, library=library)
+                self.state.select("attempt", attempt=None, step=0)
+                sel = replace(sel, attempt=None, step=0, shown=None)
+            elif sel.attempt not in shown:
+                self.state.select("attempt", attempt=shown[0], step=0)
+                sel = replace(sel, attempt=shown[0], step=0, shown=None)
+        with self.state.lock:
+            rep = None if sel.attempt is None else self.state.jobs.replays.get(ReplayJob(sel.attempt))
+        key = (sel.attempt, sel.step, sel.shown, rep is not None)
+        if key != self._shown:
+            self._shown = key
+            self._write(run, sel, rep)
+        if sel.attempt is not None:  # a viewer opened for it starts, serves or exits while it stays selected
+            path = recording_path(run, run.failures[sel.attempt])
+            text = self.viewers.describe(path) or self._default_recording
+            if text != self._recording:
+                self._recording = self.gui.recording.content = text
+
+    def _write(self, run: RunContext, sel: Selection, rep: AttemptReplay | None) -> None:
+        """Everything the selected attempt and step say; with no attempt, nothing, and no control can act."""
+        gui = self.gui
+        none = sel.attempt is None
+        for button in (gui.replay, gui.show_step, gui.play_step, gui.open_rrd):
+            button.disabled = none
+        gui.shown.disabled = none
+        if none:
+            gui.step.disabled = True
+            gui.why.content = gui.step_info.content = gui.recording.content = ""
+            gui.shown.options = (NONE_LEFT,)
+            self._recording = self._default_recording = ""
+            return
+        attempt = run.failures[sel.attempt]
+        record = attempt.record
+        label = attempt_label(sel.attempt, attempt)
+        if label in gui.attempt.options and gui.attempt.value != label:
+            gui.attempt.value = label
+        n = len(record.steps)
+        gui.step.max = max(n - 1, 1)
+        gui.step.disabled = n < 2
+        if gui.step.value != sel.step:
+            gui.step.value = sel.step
+        library = None if rep is None else rep.library
+        gui.why.content = why_text(attempt, library)
+        gui.open_rrd.disabled = not recording_path(run, attempt).exists()
+        self._default_recording = recording_text(run, attempt)
+        if record.steps:
+            step = record.steps[min(sel.step, n - 1)]
+            options = tuple(shown_label(e, c, chosen=e == step.chosen) for e, c in _chosen_first(step.top, step.chosen))
+            gui.shown.options = options
+            current = next((o for o in options if shown_entry(o) == (sel.shown or step.chosen)), options[0])
+            if gui.shown.value != current:
+                gui.shown.value = current
+        gui.step_info.content = step_text(record, sel.step, library=library)
+
+
+def _chosen_first(top: tuple[tuple[str, float], ...], chosen: str) -> list[tuple[str, float]]:
+    """The selection's top-k with the chosen entry first (it may not be among them: then with no cost)."""
+    costs = dict(top)
+    return [(chosen, costs.get(chosen, float("nan"))), *((e, c) for e, c in top if e != chosen)]
+
+
+def why_text(attempt: FailedAttempt, library: Library | None) -> str:
+    """One line per step of why the attempt failed: its outcome, and each step's status with a wrong-stage flag
+    (`ttviz.engine.explain.explain_step`, the story the step text tells in full)."""
+    from ttviz.engine.explain import explain_step
+
+    record = attempt.record
+    parts = []
+    for k in range(len(record.steps)):
+        story = explain_step(record, k, library=library)
+        flag = f" **wrong stage** ({story.chosen_stage} state, {story.stage_before} rope)" if story.wrong_stage else ""
+        misgrasp = ", misgrasp" if any(e.kind == "misgrasp" for e in story.events) else ""
+        parts.append(f"{k}: {story.chosen}{flag}, {story.fault or story.status}{misgrasp}")
+    return f"**why:** {attempt.kind}  \nsteps " + " · ".join(parts)
 
 
 def step_text(record: Any, k: int, *, library: Library | None = None, recomputed: Trajectory | None = None) -> str:
@@ -84,39 +141,13 @@ def recording_path(run: RunContext, attempt: FailedAttempt) -> Path:
     return run.reader.run.rrd(attempt.key)
 
 
-def rerun_command(path: Path) -> list[str]:
-    """The Rerun viewer command line for `path` (the viewer shipped with rerun-sdk, beside this Python)."""
-    beside = Path(sys.executable).parent / "rerun"
-    exe = str(beside) if beside.exists() else (shutil.which("rerun") or "rerun")
-    return [exe, str(path)]
-
-
 def recording_text(run: RunContext, attempt: FailedAttempt) -> str:
     from ttviz.engine.rerun_log import unit_recording_path
 
     path = recording_path(run, attempt)
     if not path.exists():
         mode = run.reader.config.get("preset", {}).get("rrd")
-        return f"no recording of {attempt.key} (the run's preset records {mode!r} attempts)"
+        return f"no recording of {attempt.key} (the run's preset records {mode or 'no'} attempts)"
     unit = unit_recording_path(path)
     whole = f"  \nits set, attempts one after another: `rerun {unit}`" if unit.exists() else ""
     return f"recording: `rerun {path}`{whole}"
-
-
-def open_recording(run: RunContext, attempt: FailedAttempt) -> str:
-    """Start the Rerun viewer on the attempt's recording (detached); what happened, as the page shows it."""
-    path = recording_path(run, attempt)
-    if not path.exists():
-        return recording_text(run, attempt)
-    command = rerun_command(path)
-    try:
-        proc = subprocess.Popen(
-            command,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-    except OSError as exc:
-        return f"could not start the Rerun viewer ({exc.strerror or exc}); run `{' '.join(command)}`"
-    return f"opened in the Rerun viewer (pid {proc.pid}): `{' '.join(command)}`"

@@ -21,6 +21,7 @@ from ttviz.app.state import JobFailure, Selection
 from ttviz.trajectory import GRIPPERS
 
 if TYPE_CHECKING:
+    from ttviz.app.compute import WarpView
     from ttviz.app.scenes import TestScene
     from ttviz.library import Library, LibraryEntry
     from ttviz.trajectory import Trajectory
@@ -48,17 +49,19 @@ class RegistrationDrawing:
         shown: list[np.ndarray] = []  # what the camera frames
         if not sel.side_by_side:
             new["/reg/table"] = _add_table(sc, "/reg/table", scene.TABLE_SIZE, (0.0, 0.0))
+        tile = (spacing[0] - 0.05, spacing[1] - 0.05)
+        half = np.array([tile[0] / 2, tile[1] / 2, 0.0])
         for (name, view), offset in zip(named, offsets, strict=True):
             root = f"/reg/{name}"
             cloud = entry.cloud if name == "demo" else test.cloud
             centre = (cloud.min(0) + cloud.max(0)) / 2 if sel.side_by_side else np.zeros(3)
             shift = offset - [centre[0], centre[1], 0.0]
             pos = tuple(shift)
-            if sel.side_by_side:  # each panel on its own piece of table
-                tile = (spacing[0] - 0.05, spacing[1] - 0.05)
+            # Side by side, each panel's content is kept inside its own piece of table (its cell).
+            cell = (centre - half, centre + half) if sel.side_by_side else None
+            if sel.side_by_side:
                 new[root + "/table"] = _add_table(sc, root + "/table", tile, (offset[0], offset[1]))
-                half = np.array([tile[0] / 2, tile[1] / 2, 0.0])
-                shown += [offset - half, offset + half + (0.0, 0.05, 0.0)]  # the title above the tile
+                shown += [offset - half, offset + half]
             else:
                 shown += [entry.cloud, test.cloud]
             subtitle = ""
@@ -71,7 +74,7 @@ class RegistrationDrawing:
                 new[root + "/grid"] = sc.add_line_segments(
                     root + "/grid", grid.segments(), scene.GRID_RGB, thickness=0.0015, position=pos
                 )
-                self._add_trajectory(new, root, entry.trajectory, pos)
+                self._add_trajectory(new, root, entry.trajectory, pos, cell)
             else:
                 letter = LETTERS[name] if sel.side_by_side else ""
                 title = f"{letter} {scene.WARP_LABELS[name]}".strip()  # type: ignore[index]
@@ -81,18 +84,23 @@ class RegistrationDrawing:
                 if isinstance(view, JobFailure):
                     subtitle = view.reason
                 elif view is not None:
+                    title += f" · {figures_text(view)}"
                     subtitle = " → ".join(view.chain) + " → test"
                     if view.chain[-1].endswith("+halfway"):
                         subtitle += " (derived state made in simulation)"
                     if not sel.side_by_side:
                         shown += [view.warped_cloud, view.grid_segments.reshape(-1, 3)]
+                    warped = view.warped_cloud if cell is None else _inside(view.warped_cloud, *cell)
                     new[root + "/warped"] = sc.add_point_cloud(
-                        root + "/warped", view.warped_cloud, scene.WARPED_RGB, point_size=0.007, position=pos
+                        root + "/warped", warped, scene.WARPED_RGB, point_size=0.007, position=pos
                     )
+                    segs, colors = view.grid_segments, view.grid_colors
+                    if cell is not None:
+                        segs, colors = warp_grid.clip_segments(segs, colors, *cell)
                     new[root + "/grid"] = sc.add_line_segments(
-                        root + "/grid", view.grid_segments, view.grid_colors, thickness=0.0015, position=pos
+                        root + "/grid", segs, colors, thickness=0.0015, position=pos
                     )
-                    self._add_trajectory(new, root, view.trajectory, pos)
+                    self._add_trajectory(new, root, view.trajectory, pos, cell)
                     if not sel.side_by_side:
                         new[root + "/source"] = sc.add_point_cloud(
                             root + "/source", view.source_cloud, scene.DEMO_RGB, point_size=0.007, position=pos
@@ -109,17 +117,16 @@ class RegistrationDrawing:
                                 root + "/corr", lines.segments, scene.CORR_RGB, thickness=0.001, position=pos
                             )
             if sel.side_by_side:
-                # Titles inside their tile, on the side away from the neighbour, so none runs under the controls.
-                side = "right" if offset[0] > 1e-6 else "left" if offset[0] < -1e-6 else "center"
-                x = offset[0] + (tile[0] / 2 - 0.01) * {"right": 1, "left": -1, "center": 0}[side]
+                # One caption style: the title at the cell's top-left corner, the chain at its bottom-left.
+                x = offset[0] - tile[0] / 2 + 0.01
                 new[root + "/label"] = sc.add_label(
-                    root + "/label", title, position=(x, offset[1] + tile[1] / 2 - 0.01, 0.01), anchor=f"top-{side}"
+                    root + "/label", title, position=(x, offset[1] + tile[1] / 2 - 0.01, 0.01), anchor="top-left"
                 )
                 new[root + "/chain"] = sc.add_label(
                     root + "/chain",
                     subtitle,
                     position=(x, offset[1] - tile[1] / 2 + 0.01, 0.01),
-                    anchor=f"bottom-{side}",
+                    anchor="bottom-left",
                     font_screen_scale=0.85,
                 )
             else:
@@ -131,19 +138,30 @@ class RegistrationDrawing:
         self.camera.frame(box.min(0), box.max(0), sel.camera)
 
     def _add_trajectory(
-        self, new: dict[str, viser.SceneNodeHandle], root: str, traj: Trajectory, pos: tuple[float, ...]
+        self,
+        new: dict[str, viser.SceneNodeHandle],
+        root: str,
+        traj: Trajectory,
+        pos: tuple[float, ...],
+        cell: tuple[np.ndarray, np.ndarray] | None,
     ) -> None:
+        """The grippers' paths with their grasp and release marks (inside `cell` when given)."""
         sc = self.scene
         for g in GRIPPERS:
             gt = traj.gripper(g)
             name = f"{root}/traj_{g}"
-            new[name] = sc.add_line_segments(
-                name, warp_grid.polyline_segments(gt.positions), scene.GRIPPER_RGB[g], thickness=0.003, position=pos
-            )
+            segs = warp_grid.polyline_segments(gt.positions)
+            if cell is not None:
+                segs, _ = warp_grid.clip_segments(segs, segs, *cell)
+            new[name] = sc.add_line_segments(name, segs, scene.GRIPPER_RGB[g], thickness=0.003, position=pos)
             closed = gt.closed.astype(int)
             grasp = np.flatnonzero(np.diff(closed) == 1) + 1
             release = np.flatnonzero(np.diff(closed) == -1) + 1
             marks = np.concatenate([gt.positions[grasp], gt.positions[release]])
+            if cell is not None:
+                keep = _inside_mask(marks, *cell)
+                grasp, release = grasp[keep[: len(grasp)]], release[keep[len(grasp) :]]
+                marks = marks[keep]
             if len(marks):
                 colors = np.concatenate(
                     [
@@ -154,6 +172,24 @@ class RegistrationDrawing:
                 new[name + "_events"] = sc.add_point_cloud(
                     name + "_events", marks, colors, point_size=0.02, point_shape="circle", position=pos
                 )
+
+
+def figures_text(view: WarpView) -> str:
+    """A warp's comparable figures in one line: registration cost, largest stretch, grasp offset from the rope."""
+    parts = [f"cost {view.cost:.3g}"]
+    if view.figures is not None:
+        parts.append(f"stretch ≤ {view.figures.max_stretch:.2f}×")
+        if view.figures.grasp_offset is not None:
+            parts.append(f"grasps ≤ {view.figures.grasp_offset * 1e3:.0f} mm off the rope")
+    return " · ".join(parts)
+
+
+def _inside_mask(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.all((points[:, :2] >= lo[:2]) & (points[:, :2] <= hi[:2]), axis=1)
+
+
+def _inside(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return points[_inside_mask(points, lo, hi)]
 
 
 def _add_table(sc: viser.SceneApi, name: str, size: tuple[float, float], xy: tuple[float, float]) -> viser.BoxHandle:
@@ -184,9 +220,7 @@ def write_panel_text(
         if isinstance(v, JobFailure):
             lines.append(f"- {v.reason}")
         elif v is not None:
-            lines.append(
-                f"- {scene.WARP_LABELS[v.method]}: registration cost {v.cost:.4g}, fit {v.compute_s * 1e3:.0f} ms"
-            )
+            lines.append(f"- {scene.WARP_LABELS[v.method]}: {figures_text(v)}; fit {v.compute_s * 1e3:.0f} ms")
     if costs is not None:
         rank = 1 + sum(c < costs[entry.id] for c in costs.values())
         lines.append(f"- selection cost of {entry.id}: {costs[entry.id]:.4g} (rank {rank} of {len(costs)})")

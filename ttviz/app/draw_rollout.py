@@ -14,7 +14,7 @@ import numpy as np
 import viser
 
 from ttviz import warp_grid
-from ttviz.app import scene
+from ttviz.app import scene, timeline
 from ttviz.app.gui import Gui
 from ttviz.app.handles import Camera, HandleSet
 from ttviz.app.scene import CameraPreset
@@ -42,6 +42,8 @@ class RolloutDrawing:
         self._box: tuple[np.ndarray, np.ndarray] | None = None
         self._event_label: viser.LabelHandle | None = None
         self._current_event: tuple[int, bool] = (-2, False)
+        self._lines: tuple[timeline.TimelineLine, ...] = ()
+        self._line_frames = np.zeros(0, dtype=np.int64)
         self._speed = 1.0
 
     def set_visible(self, visible: bool) -> None:
@@ -57,11 +59,13 @@ class RolloutDrawing:
             rollout, rv, frame, playing, speed = st.rollout, st.rollout_version, st.frame, st.playing, st.speed
         camera = st.selection.camera
         if rollout is None:
-            if version != self._view_version:
+            if (rv, version) != (self.drawn[0], self._view_version):
                 with self.server.atomic():
                     hide_registration.set_visible(False)
-                    self.set_visible(True)
-                self.gui.verdict.content = "no rollout yet: press *Execute transfer*"
+                    self.handles.replace({})
+                    self._actors, self._event_label, self._box = [], None, None
+                self.clear_panel("no rollout yet: press *Execute transfer* or *Replay attempt*")
+                self.drawn = (rv, -1)
                 self._view_version = version
             return
         now = time.perf_counter()
@@ -100,6 +104,17 @@ class RolloutDrawing:
         self.drawn = (rv, frame)
         self._view_version = version
 
+    def clear_panel(self, verdict: str) -> None:
+        """The Rollout panel with nothing of an earlier rollout left in it."""
+        self.gui.verdict.content = verdict
+        self.gui.jump.options = (NO_EVENTS,)
+        self.gui.jump.value = NO_EVENTS
+        self.gui.jump.disabled = True
+        self.gui.events.content = ""
+        self.gui.outcome.content = ""
+        self.gui.diagram.visible = False
+        self._lines, self._line_frames = (), np.zeros(0, dtype=np.int64)
+
     def playback_fps(self) -> float:
         """Frames drawn per second over the last playback (distinct frames shown)."""
         pts = self._playback
@@ -123,11 +138,30 @@ class RolloutDrawing:
         self._box = (lo, hi)
         self.camera.frame(lo, hi, camera)
         for i, ev in enumerate(rollout.events):  # small marks; only the current event is labelled
-            f = scene.frame_at_time(rollout.times, float(ev.time))
-            p = rollout.T_world_tool[ev.gripper][f, :3, 3] if ev.gripper in GRIPPERS else rollout.rope_nodes[f].mean(0)
             name = f"/rollout/event_{i}"
             new[name] = sc.add_point_cloud(
-                name, p[None], scene.EVENT_RGB.get(ev.kind, (0, 0, 0)), point_size=0.012, point_shape="circle"
+                name,
+                _event_position(rollout, ev)[None],
+                scene.EVENT_RGB.get(ev.kind, (0, 0, 0)),
+                point_size=0.012,
+                point_shape="circle",
+            )
+        if rollout.fault is not None:  # where it happened: the overstretched edge, the vertex off the table
+            site = rollout.fault
+            nodes = rollout.rope_nodes[site.frame]
+            rgb = scene.EVENT_RGB["fault"]
+            if len(site.vertices) == 2:
+                new["/rollout/fault/edge"] = sc.add_line_segments(
+                    "/rollout/fault/edge", nodes[list(site.vertices)][None], rgb, thickness=6.0,
+                    thickness_units="screen",
+                )  # fmt: skip
+            new["/rollout/fault/site"] = sc.add_point_cloud(
+                "/rollout/fault/site", site.position[None], rgb, point_size=0.03, point_shape="circle"
+            )
+            new["/rollout/fault/label"] = sc.add_label(
+                "/rollout/fault/label",
+                f"{site.kind} at {site.time:.2f} s",
+                position=(float(site.position[0]), float(site.position[1]), float(site.position[2]) + 0.04),
             )
         self._event_label = new["/rollout/event_label"] = sc.add_label(
             "/rollout/event_label", "", position=(0.0, 0.0, 0.0), visible=False
@@ -138,11 +172,13 @@ class RolloutDrawing:
         self.handles.replace(new)
         n = len(rollout.times)
         self.gui.frame.max = max(n - 1, 1)
-        self._current_event = -2
-        t0 = float(rollout.times[0])
-        labels = tuple(_event_label(i, e, t0) for i, e in enumerate(rollout.events)) or (NO_EVENTS,)
+        self._current_event = (-2, False)
+        self._lines = timeline.timeline(rollout.events)
+        self._line_frames = timeline.line_frames(self._lines, rollout.times)
+        labels = tuple(line.label(i + 1) for i, line in enumerate(self._lines)) or (NO_EVENTS,)
         self.gui.jump.options = labels
         self.gui.jump.value = labels[0]
+        self.gui.jump.disabled = not self._lines
         self.gui.diagram.image = rollout.diagram if rollout.diagram is not None else np.full((8, 8, 3), 255, np.uint8)
         self.gui.diagram.visible = False
         self.gui.verdict.content = (
@@ -156,28 +192,31 @@ class RolloutDrawing:
             actor.show(t)
         if self.gui.frame.value != frame:
             self.gui.frame.value = frame
-        current = scene.current_event(rollout.times, [e.time for e in rollout.events], frame)
+        current = timeline.current_line(self._line_frames, frame, len(rollout.times))
         last = frame >= len(rollout.times) - 1
         if (current, last) != self._current_event:
             self._current_event = (current, last)
             self._write_timeline(rollout, current, last)
 
     def _write_timeline(self, rollout: Rollout, current: int, last: bool) -> None:
-        """The events list with the current one marked, its label in the scene; the verdict at the end."""
-        t0 = float(rollout.times[0])
+        """The events list with the current line marked (the list keeps its length: no scroll jump), Jump to event
+        following it, its label in the scene; the verdict at the end."""
         lines = [
-            f"- {'**▶ ' if i == current else ''}{_event_label(i, e, t0)}{'**' if i == current else ''}"
-            for i, e in enumerate(rollout.events)
+            f"- {'**▶ ' if i == current else ''}{line.label(i + 1)}{'**' if i == current else ''}"
+            for i, line in enumerate(self._lines)
         ]
         self.gui.events.content = "\n".join(lines) or "no events"
         label = self._event_label
         if current >= 0:
-            ev = rollout.events[current]
-            f = scene.frame_at_time(rollout.times, float(ev.time))
-            p = rollout.T_world_tool[ev.gripper][f, :3, 3] if ev.gripper in GRIPPERS else rollout.rope_nodes[f].mean(0)
-            label.text = f"{ev.kind} ({ev.gripper}) t={ev.time - t0:.1f} s"
+            line = self._lines[current]
+            ev = rollout.events[line.last]
+            p = _event_position(rollout, ev)
+            label.text = line.label(current + 1).split(". ", 1)[1]
             label.position = (float(p[0]), float(p[1]), float(p[2]) + 0.03)
-        label.visible = current >= 0
+            if self.gui.jump.value != self.gui.jump.options[current]:
+                self.gui.jump.value = self.gui.jump.options[current]
+        if label is not None:
+            label.visible = current >= 0
         if last:
             verdict = "**knot** (overhand)" if rollout.knot else "**no knot**"
             self.gui.outcome.content = f"verdict: {verdict}, {rollout.crossings} crossings, status {rollout.status}"
@@ -189,8 +228,14 @@ class RolloutDrawing:
 NO_EVENTS = "(no events)"
 
 
-def _event_label(i: int, ev: TimelineEvent, t0: float) -> str:
-    return f"{i + 1}. {ev.time - t0:.2f} s · {ev.kind} · {ev.gripper}"
+def _event_position(rollout: Rollout, ev: TimelineEvent) -> np.ndarray:
+    """Where an event is marked: its gripper's tool point, a fault's site, else the rope's centre."""
+    f = scene.frame_of_event(rollout.times, float(ev.time))
+    if ev.gripper in GRIPPERS:
+        return np.asarray(rollout.T_world_tool[ev.gripper][f, :3, 3])
+    if ev.kind == "fault" and rollout.fault is not None:
+        return np.asarray(rollout.fault.position)
+    return np.asarray(rollout.rope_nodes[f].mean(0))
 
 
 def _extent(rollout: Rollout) -> tuple[np.ndarray, np.ndarray]:

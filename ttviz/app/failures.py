@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ttviz.engine.explain import failure_kind, step_events
+from ttviz.engine.explain import Event, FaultSite, failure_kind, fault_site, step_events
 from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
@@ -110,6 +110,7 @@ class AttemptReplay:
     observed cloud, true nodes and recorded frames) and the whole attempt as one rollout."""
 
     attempt: FailedAttempt
+    index: int  # into the run's failures
     library: Library
     record: AttemptRecord
     rollout: Rollout
@@ -119,8 +120,8 @@ class AttemptReplay:
         return len(self.record.steps)
 
 
-def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> AttemptReplay:
-    """Re-run a failed attempt exactly; its steps laid end to end as one `ttviz.app.rollouts.Rollout`."""
+def replay(ctx: RunContext, index: int, *, record_fps: float) -> AttemptReplay:
+    """Re-run failed attempt `index` exactly; its steps laid end to end as one `ttviz.app.rollouts.Rollout`."""
     from ttviz.app.rollouts import Rollout, verdict_of
     from ttviz.engine.attempt import replay_attempt
     from ttviz.engine.context import attempt_context
@@ -128,6 +129,7 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Att
     from ttviz.trajectory import GRIPPERS
 
     t0 = time.perf_counter()
+    attempt = ctx.failures[index]
     run = attempt_context(ctx.reader, attempt.key)
     fresh = replay_attempt(
         RopeWorld(), run.library, run.initial_nodes, run.record, stats=run.stats, record_fps=record_fps
@@ -138,7 +140,7 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Att
     if not steps_with_frames:
         raise InvalidInputError(f"replay: {attempt.key} recorded no frames")
     parts = [f for _, f in steps_with_frames]
-    times, events, offset, last = [], [], 0.0, -np.inf
+    times, events, offset, last, fault = [], [], 0.0, -np.inf, None
     for step, f in steps_with_frames:
         t = np.asarray(f.times, dtype=np.float64)
         if t[0] + offset < last:  # a step's clock restarted: lay the steps end to end
@@ -146,6 +148,9 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Att
         times.append(t + offset)
         last = times[-1][-1]
         events += [replace(e, time=e.time + offset) for e in step_events(step)]
+        if step.fault is not None:
+            fault = fault_site(step.fault, times[-1], f.rope_nodes)
+            events.append(fault_event(fault))
     knot, n_crossings, diagram = verdict_of(np.asarray(parts[-1].rope_nodes[-1]))
     steps = ", ".join(
         f"step {s.step}: {s.chosen} ({s.status}{', misgrasp' if s.misgrasp else ''}{', slip' if s.slips else ''})"
@@ -157,14 +162,21 @@ def replay(ctx: RunContext, attempt: FailedAttempt, *, record_fps: float) -> Att
         rope_nodes=np.concatenate([f.rope_nodes for f in parts]),
         T_world_tool={g: np.concatenate([f.T_world_tool[g] for f in parts]) for g in GRIPPERS},
         opening={g: np.concatenate([f.opening[g] for f in parts]) for g in GRIPPERS},
-        events=tuple(events),
+        events=tuple(sorted(events, key=lambda e: e.time)),
         status=attempt.kind,
         knot=knot,
         crossings=n_crossings,
         wall_s=time.perf_counter() - t0,
         diagram=diagram,
+        fault=fault,
+        attempt=index,
     )
-    return AttemptReplay(attempt, run.library, fresh, rollout)
+    return AttemptReplay(attempt, index, run.library, fresh, rollout)
+
+
+def fault_event(site: FaultSite) -> Event:
+    """The fault as a timeline event (of the rope, not of a gripper)."""
+    return Event("rope", site.time, "fault")
 
 
 def step_scene(rep: AttemptReplay, k: int) -> TestScene:
@@ -192,10 +204,13 @@ def step_rollout(rep: AttemptReplay, k: int, *, beside: Rollout | None = None) -
     step, frames = rep.record.steps[k], _payload(rep, k).frames
     if frames is None or not len(frames.times):
         raise InvalidInputError(f"replay: step {k} of {rep.attempt.key} recorded no frames")
-    events = step_events(step)
+    fault = None if step.fault is None else fault_site(step.fault, frames.times, frames.rope_nodes)
+    events = tuple(
+        sorted((*step_events(step), *(() if fault is None else (fault_event(fault),))), key=lambda e: e.time)
+    )
     label = f"{rep.attempt.key} step {k}: {step.chosen} ({step.status}{', misgrasp' if step.misgrasp else ''})"
     rollout = rollout_from_frames(label, frames, events, step.status, np.asarray(frames.rope_nodes[-1]), 0.0)
-    return replace(rollout, beside=beside)
+    return replace(rollout, beside=beside, fault=fault, attempt=rep.index, step=k)
 
 
 def _payload(rep: AttemptReplay, k: int) -> Any:

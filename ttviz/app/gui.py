@@ -11,7 +11,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import viser
 
-from ttviz.app import scans, scene
+from ttviz import warp_grid
+from ttviz.app import scans, scene, timeline
 from ttviz.app.data import AppData
 from ttviz.app.state import AppState, Execute, OpenRecording, PlayStep, Replay, SceneKey, ViewName
 
@@ -47,8 +48,14 @@ class Gui:
     diagram: viser.GuiImageHandle
     failures_count: viser.GuiMarkdownHandle
     attempt: viser.GuiDropdownHandle[str]
+    why: viser.GuiMarkdownHandle
+    replay: viser.GuiButtonHandle
     step: viser.GuiSliderHandle[int]
+    show_step: viser.GuiButtonHandle
+    shown: viser.GuiDropdownHandle[str]
+    play_step: viser.GuiButtonHandle
     step_info: viser.GuiMarkdownHandle
+    open_rrd: viser.GuiButtonHandle
     recording: viser.GuiMarkdownHandle
 
 
@@ -61,6 +68,15 @@ def attempt_index(label: str) -> int | None:
     return int(label[1:].split(" ", 1)[0]) if label.startswith("#") else None
 
 
+def shown_label(entry: str, cost: float, *, chosen: bool) -> str:
+    """An option of "Warp shown": the chosen entry or a runner-up, with its selection cost."""
+    return f"{entry} · {'chosen' if chosen else 'runner-up'} · cost {cost:.3g}"
+
+
+def shown_entry(label: str) -> str:
+    return label.split(" · ", 1)[0]
+
+
 def entry_label(library: Library, entry: LibraryEntry) -> str:
     """`id · step · original` or `id · step · derived ← parent ← … ← root`."""
     if entry.is_original:
@@ -71,20 +87,32 @@ def entry_label(library: Library, entry: LibraryEntry) -> str:
 
 
 def legend_html(view: ViewName) -> str:
-    """What each colour of `view` means, as swatches."""
-    if view == "registration":
+    """What each colour of `view` means, as swatches; a registration (and a failure step, which is one) shows the
+    grid's colour scale (`ttviz.warp_grid.GRID_SCALE`)."""
+    if view in ("registration", "step"):
         items = [
             (scene.DEMO_RGB, "demonstration cloud"),
             (scene.TEST_RGB, "test cloud"),
             (scene.WARPED_RGB, "warped demonstration"),
             (scene.CORR_RGB, "correspondences"),
         ]
-        grid = "warped grid: grey where rigid, red where the warp stretches or bends"
+        stops = ", ".join(f"rgb{tuple(int(c) for c in rgb)} {100 * i / (len(warp_grid.GRID_SCALE) - 1):.0f}%"
+                          for i, (_, rgb) in enumerate(warp_grid.GRID_SCALE))  # fmt: skip
+        ticks = "".join(
+            f'<span style="flex:1;text-align:{a}">{v:g}×</span>'
+            for (v, _), a in zip(warp_grid.GRID_SCALE, ("left", "center", "right"), strict=False)
+        )
+        grid = (
+            'warped grid: largest stretch (or squeeze) of a length<div style="height:8px;margin-top:2px;'
+            f'background:linear-gradient(to right, {stops})"></div><div style="display:flex">{ticks}</div>'
+        )
     else:
         items = [(scene.ROPE_RGB, "rope")]
         grid = "marks: the current event"
     items += [(scene.GRIPPER_RGB[g], f"{g} gripper") for g in ("left", "right")]
     items += [(scene.EVENT_RGB[k], k) for k in ("grasp", "release", "misgrasp", "slip")]
+    if view != "registration":
+        items.append((scene.EVENT_RGB["fault"], "fault (where the simulator stopped)"))
     swatches = "".join(
         f'<span style="white-space:nowrap;margin-right:8px"><span style="display:inline-block;width:10px;'
         f'height:10px;background:rgb{rgb};margin-right:3px"></span>{text}</span> '
@@ -192,11 +220,12 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
                 return
             with st.lock:
                 rollout = st.rollout
-                if rollout is None or jump.value not in jump.options or not rollout.events:
+                lines = timeline.timeline(rollout.events) if rollout is not None else ()
+                if rollout is None or jump.value not in jump.options or not lines:
                     return
-                ev = rollout.events[list(jump.options).index(jump.value)]
+                line = lines[list(jump.options).index(jump.value)]
                 st.playing = False
-                st.set_frame(scene.frame_of_event(rollout.times, float(ev.time)))
+                st.set_frame(scene.frame_of_event(rollout.times, line.start))
 
         events = g.add_markdown("")
         outcome = g.add_markdown("")
@@ -226,7 +255,8 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
             if index is not None:
                 st.select("attempt", attempt=index, step=0)
 
-        replay = g.add_button("Replay attempt", disabled=not found, hint="re-run it exactly and play it whole")
+        why = g.add_markdown("")
+        replay = g.add_button("Replay attempt", disabled=True, hint="re-run it exactly and play it whole")
 
         @replay.on_click
         def _(_: object) -> None:
@@ -240,9 +270,17 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
             if event.client is not None:
                 st.select("step", step=int(step.value))
 
-        show_step = g.add_button("Show step registration", disabled=not found, hint="the step as the attempt saw it")
+        show_step = g.add_button("Show step registration", disabled=True, hint="the step as the attempt saw it")
         show_step.on_click(lambda _: st.select("show step", view="step"))
-        play_step = g.add_button("Play step beside demonstration", disabled=not found)
+        shown = g.add_dropdown("Warp shown", (NONE_LEFT,), disabled=True, hint="the chosen entry or a runner-up")
+
+        @shown.on_update
+        def _(event: viser.GuiEvent[viser.GuiDropdownHandle[str]]) -> None:
+            if event.client is not None and shown.value in shown.options:
+                runner_up = list(shown.options).index(shown.value) > 0  # the first option is the chosen entry
+                st.select("runner-up", view="step", shown=shown_entry(shown.value) if runner_up else None)
+
+        play_step = g.add_button("Play step beside demonstration", disabled=True)
 
         @play_step.on_click
         def _(_: object) -> None:
@@ -251,7 +289,7 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
                 st.request(PlayStep(sel.attempt, sel.step))
 
         step_info = g.add_markdown("")
-        open_rrd = g.add_button("Open in Rerun", disabled=not found, hint="the attempt's .rrd in the Rerun viewer")
+        open_rrd = g.add_button("Open in Rerun", disabled=True, hint="the attempt's .rrd in the Rerun viewer")
 
         @open_rrd.on_click
         def _(_: object) -> None:
@@ -276,7 +314,13 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
         diagram,
         failures_count,
         attempt,
+        why,
+        replay,
         step,
+        show_step,
+        shown,
+        play_step,
         step_info,
+        open_rrd,
         recording,
     )

@@ -12,6 +12,7 @@ import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
@@ -39,7 +40,7 @@ if TYPE_CHECKING:
     from ttviz.app.failures import AttemptReplay, RunContext
     from ttviz.app.rollouts import Rollout
     from ttviz.app.scenes import TestScene
-    from ttviz.library import Library
+    from ttviz.library import Library, LibraryEntry
     from ttviz.sim import RopeWorld
     from ttviz.tasks import TaskSet
 
@@ -91,32 +92,26 @@ class Jobs:
         """Start a job the registration plan asked for (`ttviz.app.plan`)."""
         st = self.state
         if isinstance(key, SceneJob):
-            self._submit(key, f"simulating test scene {key.scene}", lambda: self._scene(key), lambda _: None)
+            self._submit(key, f"simulating {scenes.scene_label(key.scene, self.state.scans)}", lambda: self._scene(key))
             return
-        test = st.scenes[key.scene]
+        test = st.jobs.scenes[SceneJob(key.scene)]
         if isinstance(key, CostsJob):
             library = self._library()
-            self._submit(
-                key,
-                "scoring library entries",
-                lambda: self._costs(library, test),
-                lambda costs: st.costs.__setitem__(key.scene, costs),
-            )
+            self._submit(key, "scoring library entries", lambda: self._costs(library, test))
         elif isinstance(key, HalfwayJob):
             library = self._library()
             root = library.get(key.root)
             self._submit(
                 key,
                 f"making a derived state of {root.id} halfway to {test.label}",
-                lambda: compute.intermediate_entry(self.world(), library, root, test),
-                lambda d: st.made.__setitem__(key, MadeState(d, library.with_entries([d]))),
+                lambda: self._halfway(library, root, test),
             )
         else:
             self._submit(
                 key,
                 f"{scene.WARP_LABELS[key.method]} ({key.quality}): {key.entry_id} → {test.label}",
                 lambda: self._view(key, test),
-                lambda v: self._store_view(key, v),
+                stored=lambda v: self.done_at.__setitem__(id(v), time.perf_counter()),
                 wanted=lambda: key in self.wanted,
             )
 
@@ -130,9 +125,11 @@ class Jobs:
             made = scans.scan_test_scene(self._library(), value, self.state.scans[value])
         else:
             made = scenes.seed_scene(self.world(), self._library(), value)
-        with self.state.lock:
-            self.state.scenes[key.scene] = made
         return made
+
+    def _halfway(self, library: Library, root: LibraryEntry, test: TestScene) -> MadeState:
+        made = compute.intermediate_entry(self.world(), library, root, test)
+        return MadeState(made, library.with_entries([made]))
 
     @staticmethod
     def _costs(library: Library, test: TestScene) -> dict[str, float]:
@@ -141,14 +138,10 @@ class Jobs:
 
     def _view(self, key: ViewJob, test: TestScene) -> WarpView:
         with self.state.lock:
-            library = plan.view_library(key.derived_id, self._library(), self.state.made)
+            library = plan.view_library(key.derived_id, self._library(), self.state.jobs.made.values())
         derived = library.get(key.derived_id) if key.derived_id is not None else None
         entry = library.get(key.entry_id)
         return compute.warp_view(library, entry, test, key.method, derived=derived, quality=key.quality)
-
-    def _store_view(self, key: ViewJob, view: WarpView) -> None:
-        self.state.views[key] = view
-        self.done_at[id(view)] = time.perf_counter()
 
     # ---- rollouts
 
@@ -158,33 +151,31 @@ class Jobs:
             ExecuteJob(view.method, view.chain, test.key, time.monotonic()),
             f"executing {scene.WARP_LABELS[view.method]} transfer in MuJoCo",
             lambda: rollouts.execute_view(self.world(), test, view, record_fps=RECORD_FPS),
-            lambda rollout: self._show(rollout, "rollout ready"),
+            stored=lambda rollout: self._show(rollout, "rollout ready"),
         )
 
     def replay(self, index: int) -> None:
-        """Replay failed attempt `index` of the run exactly (cached in `state.replays`)."""
+        """Replay failed attempt `index` of the run exactly (cached in `state.jobs.replays`)."""
         from ttviz.app import failures
 
         if self.run is None:
             raise TtvizError("replay: no run directory is open")
-        run, attempt = self.run, self.run.failures[index]
-        self._submit(
-            ReplayJob(index),
-            f"replaying failed attempt #{index}",
-            lambda: failures.replay(run, attempt, record_fps=RECORD_FPS),
-            lambda rep: self.state.replays.__setitem__(index, rep),
-        )
+        run = self.run
+        n = len(run.failures[index].record.steps)
+        label = f"replaying failed attempt #{index} ({n} step{'s' if n != 1 else ''} in MuJoCo)"
+        self._submit(ReplayJob(index), label, lambda: failures.replay(run, index, record_fps=RECORD_FPS))
 
     def step_view(self, key: StepViewJob, rep: AttemptReplay) -> None:
-        """The registration of a replayed attempt's step (cached in `state.step_views`)."""
+        """The registration of a replayed attempt's step, or of a runner-up onto its cloud (`state.jobs.step_views`)."""
         from ttviz.app import failures
 
         step = rep.record.steps[key.step]
+        if key.entry is not None:
+            step = replace(step, chosen=key.entry)
         self._submit(
             key,
-            f"fitting step {key.step} of failed attempt #{key.index}",
+            f"fitting {step.chosen} for step {key.step} of failed attempt #{key.index}",
             lambda: compute.attempt_step_view(rep.library, step, rep.record.policy, failures.step_scene(rep, key.step)),
-            lambda view: self.state.step_views.__setitem__(key, view),
         )
 
     def demonstration(self, key: DemoJob, rep: AttemptReplay) -> None:
@@ -194,7 +185,6 @@ class Jobs:
             key,
             f"executing demonstration {entry.id}",
             lambda: rollouts.demonstration_rollout(self.world(), entry, record_fps=RECORD_FPS),
-            lambda rollout: self.state.demos.__setitem__(key, rollout),
         )
 
     def download(self, test: TestScene, send: Callable[[str, bytes], None]) -> None:
@@ -204,9 +194,13 @@ class Jobs:
         self._submit(
             DownloadJob(test.key, time.monotonic()),
             f"transferring onto {test.label} for the download",
-            lambda: scans.trajectory_file(library, test, scan),
-            lambda file: send(*file),
+            lambda: self._send(scans.trajectory_file(library, test, scan), send),
         )
+
+    @staticmethod
+    def _send(file: tuple[str, bytes], send: Callable[[str, bytes], None]) -> str:
+        send(*file)
+        return file[0]
 
     def _show(self, rollout: Rollout, what: str) -> None:
         self.state.set_rollout(rollout)
@@ -224,45 +218,46 @@ class Jobs:
         key: JobKey,
         label: str,
         fn: Callable[[], _T],
-        store: Callable[[_T], None],
         *,
+        stored: Callable[[_T], None] | None = None,
         wanted: Callable[[], bool] | None = None,
     ) -> None:
-        """Run `fn` once per key on its worker; `store` its result under the lock; show failures in the app.
+        """Run `fn` once per key on its worker; keep its result in the key's cache (then call `stored`); show a
+        failure in the app.
 
         wanted: checked when the job starts; a job nobody needs any more (the selection moved on) is dropped.
         """
         st = self.state
+        cache = st.jobs.of(key)
         with st.lock:
-            if key in st.pending or key in st.failed:
+            if not cache.claim(key):
                 return
-            st.pending.add(key)
 
         def job() -> None:
             if wanted is not None and not wanted():
                 with st.lock:
-                    st.pending.discard(key)
+                    cache.release(key)
                 return
             st.set_status(label + " …")
             try:
                 result = fn()
             except (TtvizError, ValueError, np.linalg.LinAlgError) as exc:
-                self._failed(key, str(exc), f"{label}: {exc}")
+                self._failed(key, JobFailure(str(exc)), f"{label}: {exc}")
                 return
             except Exception as exc:  # an unexpected fault must not kill the app: show it, keep serving
                 traceback.print_exc()
-                self._failed(key, repr(exc), f"{label}: internal error {exc!r}")
+                self._failed(key, JobFailure(repr(exc), internal=True), f"{label}: internal error {exc!r}")
                 return
             with st.lock:
-                store(result)
-                st.pending.discard(key)
-                busy = bool(st.pending)
+                cache.put(key, result)
+                busy = st.jobs.busy
+            if stored is not None:
+                stored(result)
             st.set_status("working …" if busy else "ready")
 
         self._pools[pool_for(key)].submit(job)
 
-    def _failed(self, key: JobKey, reason: str, message: str) -> None:
+    def _failed(self, key: JobKey, failure: JobFailure, message: str) -> None:
         with self.state.lock:
-            self.state.failed[key] = JobFailure(reason)
-            self.state.pending.discard(key)
+            self.state.jobs.of(key).fail(key, failure)
         self.state.set_status("ready", error=message)

@@ -15,17 +15,7 @@ from typing import TYPE_CHECKING, Union
 
 from ttviz.app import compute, scene
 from ttviz.app.scene import WarpMethod
-from ttviz.app.state import (
-    CostsJob,
-    HalfwayJob,
-    JobFailure,
-    JobKey,
-    MadeState,
-    SceneJob,
-    SceneKey,
-    Selection,
-    ViewJob,
-)
+from ttviz.app.state import CostsJob, HalfwayJob, JobCaches, JobFailure, JobKey, MadeState, SceneJob, Selection, ViewJob
 from ttviz.errors import InvalidInputError
 
 if TYPE_CHECKING:
@@ -34,17 +24,6 @@ if TYPE_CHECKING:
     from ttviz.library import Library, LibraryEntry
 
 Panel = Union["WarpView", JobFailure, None]  # a fit to draw, why there is none, or not known yet
-
-
-@dataclass(frozen=True)
-class Caches:
-    """Read-only view of what the jobs have computed (the `AppState` dictionaries)."""
-
-    scenes: dict[SceneKey, TestScene]
-    costs: dict[SceneKey, dict[str, float]]
-    views: dict[ViewJob, WarpView]
-    made: dict[HalfwayJob, MadeState]
-    failed: dict[JobKey, JobFailure]
 
 
 @dataclass(frozen=True)
@@ -70,7 +49,7 @@ def selected_entry(sel: Selection, library: Library) -> LibraryEntry:
     return library.get(sel.entry_id)
 
 
-def derived_for(sel: Selection, library: Library, caches: Caches) -> LibraryEntry | None:
+def derived_for(sel: Selection, library: Library, caches: JobCaches) -> LibraryEntry | None:
     """The bootstrapped method's derived entry, or None while unknown (costs or the made state pending)."""
     entry = selected_entry(sel, library)
     candidates = library.derived_of(entry.root)
@@ -81,20 +60,20 @@ def derived_for(sel: Selection, library: Library, caches: Caches) -> LibraryEntr
         return library.get(sel.derived_id)
     if not entry.is_original:
         return entry
-    costs = caches.costs.get(sel.scene_key)
+    costs = caches.costs.get(CostsJob(sel.scene_key))
     if costs is None:
         return None
     return min(candidates, key=lambda e: costs[e.id])
 
 
-def plan_registration(sel: Selection, library: Library, caches: Caches) -> RegistrationPlan:
+def plan_registration(sel: Selection, library: Library, caches: JobCaches) -> RegistrationPlan:
     """What the registration view of `sel` draws now and which jobs it needs (see the module docstring)."""
     key = sel.scene_key
     entry = selected_entry(sel, library)
-    test = caches.scenes.get(key)
+    test = caches.scenes.get(SceneJob(key))
     if test is None:
         return RegistrationPlan(None, (), (SceneJob(key),), frozenset())
-    jobs: list[JobKey] = [] if key in caches.costs else [CostsJob(key)]
+    jobs: list[JobKey] = [] if CostsJob(key) in caches.costs else [CostsJob(key)]
     panels: list[Panel] = []
     wanted: set[ViewJob] = set()
     for method in methods(sel):
@@ -105,9 +84,8 @@ def plan_registration(sel: Selection, library: Library, caches: Caches) -> Regis
                 halfway = HalfwayJob(entry.root, key)
                 if library.derived_of(entry.root):
                     panels.append(None)  # the nearest one is known once the selection costs are in
-                elif halfway in caches.failed:
-                    why = caches.failed[halfway].reason
-                    panels.append(JobFailure(f"no derived entry with root {entry.root}: {why}"))
+                elif (failure := caches.made.failure(halfway)) is not None:
+                    panels.append(JobFailure(f"no derived entry with root {entry.root}: {failure.reason}"))
                 else:
                     jobs.append(halfway)
                     panels.append(None)
@@ -119,16 +97,16 @@ def plan_registration(sel: Selection, library: Library, caches: Caches) -> Regis
             vkey = ViewJob(entry.id, key, method, derived_id, quality)
             wanted.add(vkey)
             if best is None:
-                best = caches.views.get(vkey) or caches.failed.get(vkey)
+                best = caches.views.result(vkey)
                 if best is None:
                     jobs.append(vkey)
         panels.append(best)
     return RegistrationPlan(test, tuple(panels), tuple(jobs), frozenset(wanted))
 
 
-def view_library(derived_id: str | None, library: Library, made: dict[HalfwayJob, MadeState]) -> Library:
+def view_library(derived_id: str | None, library: Library, made: list[MadeState]) -> Library:
     """The library a view fit uses: the app's, or one extended with the made state it warps from."""
-    for state in made.values():
+    for state in made:
         if state.entry.id == derived_id:
             return state.library
     return library

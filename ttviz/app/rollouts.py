@@ -16,6 +16,7 @@ from ttviz.trajectory import GRIPPERS, Trajectory
 if TYPE_CHECKING:
     from ttviz.app.compute import WarpView
     from ttviz.app.scenes import TestScene
+    from ttviz.engine.explain import FaultSite
     from ttviz.library import LibraryEntry
     from ttviz.sim import RopeWorld
     from ttviz.sim.types import Frames
@@ -49,6 +50,9 @@ class Rollout:
     wall_s: float
     diagram: np.ndarray | None = None  # (H, W, 3) uint8: the final rope's crossing diagram
     beside: Rollout | None = None  # played beside this one (the demonstration's own execution of a step)
+    fault: FaultSite | None = None  # where the simulator fault that ended it happened (also a "fault" event)
+    attempt: int | None = None  # the failed attempt it shows (index into the run's failures), with its step
+    step: int | None = None
 
 
 def verdict_of(final_nodes: np.ndarray) -> tuple[bool, int, np.ndarray]:

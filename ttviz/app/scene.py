@@ -246,9 +246,3 @@ def camera_framing(
     shift = covered * distance * tan * aspect
     look_at = centre + np.array([shift, 0.0, 0.0])
     return CameraPose(look_at + distance * view / np.linalg.norm(view), look_at)
-
-
-def current_event(times: np.ndarray, event_times: list[float] | np.ndarray, frame: int) -> int:
-    """Index of the last event at or before frame `frame`'s time (events in time order), -1 before the first."""
-    t = float(np.asarray(times)[frame])
-    return int(np.searchsorted(np.asarray(event_times, dtype=np.float64), t + 1e-9, side="right")) - 1

@@ -4,6 +4,7 @@ selection costs of the library on one."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -43,6 +44,18 @@ class TestScene:
         if self.nodes is None:
             raise InvalidInputError(f"{self.label}: no rope fitted to the scan: {self.rope_error}")
         return self.nodes
+
+
+def scene_label(key: SceneKey, scan_names: Sequence[object] = ()) -> str:
+    """A scene key as the page words it ("task 3 (run seed 0)", "scan 0: loop.pcd"), never as a tuple."""
+    if key[0] == "task":
+        return f"task {key[1]}" + (f" (run seed {key[2]})" if len(key) > 2 else "")
+    if key[0] == "seed":
+        return f"fresh state, seed {key[1]}"
+    if key[0] == "scan":
+        name = getattr(scan_names[key[1]], "name", "") if key[1] < len(scan_names) else ""
+        return f"scan {key[1]}" + (f": {name}" if name else "")
+    return f"step {key[1]} of the attempt"
 
 
 def observe_scene(world: RopeWorld, nodes: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -10,9 +10,11 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from ttviz.app.compute import Quality
+from ttviz.app.jobcache import JobCache
+from ttviz.app.jobcache import JobFailure as JobFailure  # re-exported: the panels import it with the job keys
 from ttviz.app.scene import CameraPreset, WarpMethod
 from ttviz.app.scenes import SceneKey
 
@@ -87,10 +89,12 @@ class ReplayJob:
 
 @dataclass(frozen=True)
 class StepViewJob:
-    """The registration of step `step` of replayed failed attempt `index`, as the attempt saw it."""
+    """The registration of step `step` of replayed failed attempt `index`, as the attempt saw it; entry: a
+    runner-up's warp onto the same cloud instead of the chosen entry's (None: the chosen, what ran)."""
 
     index: int
     step: int
+    entry: str | None = None
 
 
 @dataclass(frozen=True)
@@ -105,18 +109,50 @@ JobKey = SceneJob | CostsJob | HalfwayJob | ViewJob | ExecuteJob | ReplayJob | S
 
 
 @dataclass(frozen=True)
-class JobFailure:
-    """Why a job produced nothing: its one-line reason, drawn where its result would be."""
-
-    reason: str
-
-
-@dataclass(frozen=True)
 class MadeState:
     """A derived entry made in simulation halfway to a test scene, and the library extended with it."""
 
     entry: LibraryEntry
     library: Library
+
+
+@dataclass(frozen=True)
+class JobCaches:
+    """One keyed cache per job type (read and written under `AppState.lock`)."""
+
+    scenes: JobCache[SceneJob, TestScene] = field(default_factory=JobCache)
+    costs: JobCache[CostsJob, dict[str, float]] = field(default_factory=JobCache)
+    made: JobCache[HalfwayJob, MadeState] = field(default_factory=JobCache)
+    views: JobCache[ViewJob, WarpView] = field(default_factory=JobCache)
+    executions: JobCache[ExecuteJob, Rollout] = field(default_factory=JobCache)
+    downloads: JobCache[DownloadJob, str] = field(default_factory=JobCache)  # the file name sent
+    replays: JobCache[ReplayJob, AttemptReplay] = field(default_factory=JobCache)
+    step_views: JobCache[StepViewJob, WarpView] = field(default_factory=JobCache)
+    demos: JobCache[DemoJob, Rollout] = field(default_factory=JobCache)
+
+    def of(self, key: JobKey) -> JobCache[Any, Any]:
+        """The cache of `key`'s job type."""
+        return getattr(self, _CACHE_OF[type(key)])  # type: ignore[no-any-return]
+
+    @property
+    def busy(self) -> bool:
+        return any(getattr(self, name).busy for name in _CACHE_OF.values())
+
+    def copy(self) -> JobCaches:
+        return JobCaches(**{name: getattr(self, name).copy() for name in _CACHE_OF.values()})
+
+
+_CACHE_OF: dict[type, str] = {
+    SceneJob: "scenes",
+    CostsJob: "costs",
+    HalfwayJob: "made",
+    ViewJob: "views",
+    ExecuteJob: "executions",
+    DownloadJob: "downloads",
+    ReplayJob: "replays",
+    StepViewJob: "step_views",
+    DemoJob: "demos",
+}
 
 
 # ------------------------------------------------------------------------------------------- requests
@@ -192,6 +228,7 @@ class Selection:
     camera: CameraPreset = "top"
     attempt: int | None = None  # the failed attempt picked (index into the run's failures)
     step: int = 0  # its step shown by the step view
+    shown: str | None = None  # the step view's runner-up whose warp is drawn (None: the chosen entry)
 
 
 @dataclass(frozen=True)
@@ -214,20 +251,10 @@ class AppState:
     version: int = 0  # bumped by every selection change
     changed_at: float = field(default_factory=time.perf_counter)
     changed_what: str = "start"
-    # Caches filled by the background jobs.
-    scenes: dict[SceneKey, TestScene] = field(default_factory=dict)
-    views: dict[ViewJob, WarpView] = field(default_factory=dict)
-    costs: dict[SceneKey, dict[str, float]] = field(default_factory=dict)
-    made: dict[HalfwayJob, MadeState] = field(default_factory=dict)
+    jobs: JobCaches = field(default_factory=JobCaches)  # filled by the background jobs
     scans: list[ScanFile] = field(default_factory=list)  # ("scan", i) is scans[i]
-    pending: set[JobKey] = field(default_factory=set)
-    failed: dict[JobKey, JobFailure] = field(default_factory=dict)
     requests: list[Request] = field(default_factory=list)
-    # Failed attempts: the list's filter, and what their replays computed.
     failure_filter: FailureFilter = field(default_factory=FailureFilter)
-    replays: dict[int, AttemptReplay] = field(default_factory=dict)
-    step_views: dict[StepViewJob, WarpView] = field(default_factory=dict)
-    demos: dict[DemoJob, Rollout] = field(default_factory=dict)
     # Rollout playback.
     rollout: Rollout | None = None
     rollout_version: int = 0
@@ -237,6 +264,7 @@ class AppState:
     # Messages shown in the GUI. A failure's error stays shown until the selection changes (a later job that
     # succeeds does not clear it); load_errors stay shown while nothing else is wrong.
     status: str = "starting"
+    status_since: float = field(default_factory=time.perf_counter)
     error: str = ""
     load_errors: str = ""
     timings: list[RedrawTiming] = field(default_factory=list)
@@ -246,9 +274,16 @@ class AppState:
     def select(self, what: str, **changes: object) -> None:
         """Change the selection (from a GUI callback); the loop redraws."""
         with self.lock:
-            new = replace(self.selection, **changes)  # type: ignore[arg-type]
-            if new == self.selection:
+            old = self.selection
+            new = replace(old, **changes)  # type: ignore[arg-type]
+            if new == old:
                 return
+            if (new.attempt, new.step) != (old.attempt, old.step):
+                new = replace(new, shown=changes.get("shown"))  # type: ignore[arg-type]
+                # The failure browser owns its context: a rollout of another attempt (or step) is not shown.
+                r = self.rollout
+                if r is not None and (new.attempt != old.attempt or (r.step is not None and r.step != new.step)):
+                    self.clear_rollout()
             self.selection = new
             self.version += 1
             self.changed_at = time.perf_counter()
@@ -299,8 +334,16 @@ class AppState:
             self.frame = 0
             self.playing = False
 
+    def clear_rollout(self) -> None:
+        with self.lock:
+            self.rollout = None
+            self.rollout_version += 1
+            self.frame = 0
+            self.playing = False
+
     def set_status(self, status: str, *, error: str | None = None) -> None:
         with self.lock:
-            self.status = status
+            if status != self.status:
+                self.status, self.status_since = status, time.perf_counter()
             if error is not None:
                 self.error = error

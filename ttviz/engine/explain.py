@@ -48,6 +48,37 @@ def step_events(step: StepRecord) -> tuple[Event, ...]:
     return tuple(sorted(events, key=lambda e: e.time))
 
 
+@dataclass(frozen=True)
+class FaultSite:
+    """Where a step's simulator fault happened in its recorded frames: the frame (its time on the simulator clock),
+    the vertices at fault (overstretch: the longest edge's two ends; off_table: the lowest vertex; unstable: none)
+    and the point to mark (their midpoint; the rope's centre for unstable)."""
+
+    kind: str
+    time: float
+    frame: int
+    vertices: tuple[int, ...]
+    position: np.ndarray
+
+
+def fault_site(kind: str, times: np.ndarray, rope_nodes: np.ndarray) -> FaultSite:
+    """The frame where fault `kind` was worst over a step's frames (times (F,), rope_nodes (F, V, 3)): the
+    longest edge (overstretch) or the lowest vertex (off_table); the last frame for any other fault."""
+    nodes = np.asarray(rope_nodes, dtype=np.float64)
+    if kind == "overstretch":
+        edges = np.linalg.norm(np.diff(nodes, axis=1), axis=2)  # (F, V - 1)
+        frame, edge = np.unravel_index(int(np.argmax(edges)), edges.shape)
+        vertices: tuple[int, ...] = (int(edge), int(edge) + 1)
+    elif kind == "off_table":
+        frame, vertex = np.unravel_index(int(np.argmin(nodes[..., 2])), nodes.shape[:2])
+        vertices = (int(vertex),)
+    else:
+        frame, vertices = len(nodes) - 1, ()
+    at = nodes[int(frame)]
+    position = at[list(vertices)].mean(0) if vertices else at.mean(0)
+    return FaultSite(kind, float(np.asarray(times)[int(frame)]), int(frame), vertices, position)
+
+
 def failure_kind(record: AttemptRecord) -> str:
     """The record's outcome (knot, no_knot, sim_fault with its kind, invalid_transfer) and its misgrasp and slip
     counts, e.g. "sim_fault (off_table), 1 misgrasp, 2 slips"."""
@@ -295,6 +326,7 @@ def step_markdown(story: StepStory, n_steps: int) -> str:
         + (" (witness)" if c.entry == story.witness and not c.chosen else "")
         for n, c in enumerate(story.candidates, start=1)
     )
+    how = "direct" if story.original else story.transfer  # an original's trajectory is warped once, not iterated
     outcome = "knot" if story.knot else (f"{story.status}: {story.detail}" if story.status != "ok" else "no knot")
     events = ", ".join(f"{e.kind} {e.gripper} {e.time:.2f} s" for e in story.events)
     checked = {
@@ -304,7 +336,7 @@ def step_markdown(story: StepStory, n_steps: int) -> str:
     }
     return (
         f"**step {story.step} of {n_steps}** ({stages}): chose **{story.chosen}**{details} of {story.n_candidates} "
-        f"candidates; {story.transfer} transfer, {story.registration} registration cost {story.reg_cost:.4g}, "
+        f"candidates; {how} transfer, {story.registration} registration cost {story.reg_cost:.4g}, "
         f"bending {story.bending_f:.3g} / {story.bending_g:.3g}; outcome: {outcome}{flag}  \n"
         f"events (simulator clock): {events or 'none'}  \n"
         f"top {len(story.candidates)} by selection cost (margin over the winner):\n\n{top}"
