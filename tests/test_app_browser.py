@@ -454,7 +454,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             _wait(lambda: st.frame == scene.frame_of_event(rollout.times, second.time), 30, "the jump to event 2")
             _wait(lambda: h["/rollout/event_label"].visible and second.kind in h["/rollout/event_label"].text, 30,
                   "the current event's label")  # fmt: skip
-            assert "**▶ 2." in app.gui.events.content
+            assert "**▶ 2\\." in app.gui.events.content
             _set_slider(page, "Speed", 2.0, lambda: st.speed == 2.0)
             middle = len(rollout.times) // 2
             _set_slider(page, "Frame", middle, lambda: st.frame == middle)
@@ -497,8 +497,22 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             chosen = rep.record.steps[0].chosen
             assert f"**{chosen}**" in app.gui.step_info.content and "top " in app.gui.step_info.content
             assert chosen in app.registration_view.handles["/reg/tps_rpm/label"].text
+            # The failure browser owns the context: the Scene and Warp panels and the legend are the step's.
+            assert app.gui.chain.content.startswith(f"failure step 0 of #0 ({rep.attempt.key}), chosen entry {chosen}")
+            assert "recorded: registration cost" in app.gui.cost.content and "stretch ≤" in app.gui.cost.content
+            assert "fault (where the simulator stopped)" in app.gui.legend.content
+            assert app.gui.why.content.startswith("**why:** no_knot") and f"0: {chosen}" in app.gui.why.content
             time.sleep(2)
             page.screenshot(path=tmp_path / "failure_step.png")
+            # A runner-up's warp onto the same cloud, picked from the step's candidates.
+            runner_up = next(e for e, _ in rep.record.steps[0].top if e != chosen)
+            _pick(page, "Warp shown", runner_up)
+            _wait(lambda: st.selection.shown == runner_up, 30, "the runner-up picked")
+            _wait(lambda: f"runner-up (not what ran) {runner_up}" in app.gui.chain.content, 120, "the runner-up drawn")
+            assert runner_up in app.registration_view.handles["/reg/tps_rpm/label"].text
+            assert "recomputed" not in app.gui.step_info.content  # a runner-up's warp is not compared with the record
+            _pick(page, "Warp shown", chosen)
+            _wait(lambda: st.selection.shown is None, 30, "back to the chosen entry")
             page.get_by_role("button", name="Play step beside demonstration").click()
             _wait(
                 lambda: (
@@ -525,9 +539,55 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
                 "the replay",
             )
             assert not st.rollout.knot
+            _check_the_replays_timeline(app, page, rep)
+            # Open in Rerun: no display here, so Rerun's web viewer is served and its URL shown.
+            page.get_by_role("button", name="Open in Rerun").click()
+            _wait(lambda: "Rerun web viewer (no display here): [http://127.0.0.1:" in app.gui.recording.content, 90,
+                  "the Rerun web viewer's URL")  # fmt: skip
+            web_port = int(app.gui.recording.content.split("[http://127.0.0.1:", 1)[1].split("/", 1)[0])
+            assert _serves(web_port)
+            # No attempt matches the filter: nothing of the last one stays, and nothing that cannot act is enabled.
+            _pick(page, "Cause", "sim_fault")
+            _wait(lambda: app.gui.failures_count.content.startswith("0 of 1 failed"), 30, "no attempt left")
+            _wait(lambda: st.selection.attempt is None and st.rollout is None, 30, "the attempt and its rollout gone")
+            for name in ("Replay attempt", "Show step registration", "Play step beside demonstration", "Open in Rerun"):
+                _wait(lambda n=name: page.get_by_role("button", name=n).is_disabled(), 30, f"{name} disabled")
+            _wait(lambda: app.gui.events.content == "" and not app.gui.diagram.visible, 30, "the Rollout panel cleared")
+            assert app.gui.why.content == app.gui.step_info.content == "" and app.gui.jump.disabled
             browser.close()
     finally:
         app.stop()
+
+
+def _check_the_replays_timeline(app, page, rep) -> None:
+    """The replay's timeline: the step text's clock, a fault drawn and listed, the current line followed by Jump to
+    event up to the last one."""
+    from dataclasses import replace
+
+    from ttviz.app.failures import fault_event
+    from ttviz.engine.explain import fault_site
+
+    st = app.state
+    rollout = st.rollout
+    first = rollout.events[0]
+    assert app.gui.jump.options[0].startswith(f"1. {first.time:.2f} s · {first.kind}")
+    assert f"{first.kind} {first.gripper} {first.time:.2f} s" in app.gui.step_info.content  # one clock
+    # A fault where the rope stretched most: drawn there, and the last line of the timeline.
+    site = fault_site("overstretch", rollout.times, rollout.rope_nodes)
+    events = tuple(sorted((*rollout.events, fault_event(site)), key=lambda e: e.time))
+    st.set_rollout(replace(rollout, fault=site, events=events))
+    _wait(lambda: app.rollout_view.drawn[0] == st.rollout_version, 30, "the rollout with a fault")
+    h = app.rollout_view.handles
+    assert {"/rollout/fault/site", "/rollout/fault/edge", "/rollout/fault/label"} <= set(h)
+    np.testing.assert_allclose(h["/rollout/fault/site"].points[0], site.position, atol=1e-3)
+    last = len(rollout.times) - 1
+    _set_slider(page, "Frame", last, lambda: st.frame == last)
+    n = len(app.gui.jump.options)
+    _wait(lambda: app.gui.jump.value == app.gui.jump.options[-1], 30, "Jump to event at the last line")
+    assert app.gui.jump.value.startswith(f"{n}. {site.time:.2f} s · fault · rope")
+    assert f"**▶ {n}\\." in app.gui.events.content
+    _set_slider(page, "Frame", 0, lambda: st.frame == 0)
+    _wait(lambda: "▶" not in app.gui.events.content, 30, "no current line before the first event")
 
 
 @pytest.mark.browser

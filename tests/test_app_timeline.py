@@ -15,14 +15,13 @@ def test_repeated_slips_are_one_line_with_their_span_and_count() -> None:
     lines = timeline.timeline(events)
     assert [(ln.kind, ln.gripper, ln.count) for ln in lines] == [
         ("grasp", "left", 1),
-        ("slip", "left", 35),
-        ("slip", "right", 1),
+        ("slip", "left, right", 36),  # both grippers' slips of one storm
         ("release", "left", 1),
         ("slip", "left", 1),
     ]
-    assert lines[1].label(2) == "2. 1.50–4.90 s · slip ×35 · left"
+    assert lines[1].label(2) == "2. 1.50–5.00 s · slip ×36 · left, right"
     assert lines[0].label(1) == "1. 1.00 s · grasp · left"  # the simulator's clock, as the step text shows it
-    assert (lines[1].first, lines[1].last) == (1, 35)
+    assert (lines[1].first, lines[1].last) == (1, 36)
 
 
 def test_the_current_line_follows_the_frame_and_reaches_the_last_event() -> None:

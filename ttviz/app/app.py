@@ -18,6 +18,8 @@ the execution fits land; every fit is cached, so going back to a selection redra
 
 from __future__ import annotations
 
+import signal
+import sys
 import threading
 import time
 import traceback
@@ -27,10 +29,11 @@ from typing import TYPE_CHECKING
 import viser
 
 from ttviz.app import compute, plan
+from ttviz.app.compute import figures_text
 from ttviz.app.config import ViewConfig
 from ttviz.app.data import AppData, load_data
 from ttviz.app.draw_failures import FailureList, recording_path, step_text
-from ttviz.app.draw_registration import RegistrationDrawing, figures_text, write_panel_text
+from ttviz.app.draw_registration import RegistrationDrawing, write_panel_text
 from ttviz.app.draw_rollout import RolloutDrawing
 from ttviz.app.gui import VIEW_LABELS, build_gui, legend_html
 from ttviz.app.handles import Camera
@@ -367,6 +370,8 @@ class App:
 def main(config: ViewConfig) -> int:
     app = App(config).start()
     print(f"ttviz view: serving on {app.url}", flush=True)
+    # A plain kill stops the app as Ctrl-C does: the Rerun web viewers it started go with it.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
         while True:
             time.sleep(3600)

@@ -79,6 +79,16 @@ class WarpView:
     figures: warp_grid.WarpQuality | None = None  # what compares it with the other warps of the same test
 
 
+def figures_text(view: WarpView) -> str:
+    """A warp's comparable figures in one line: registration cost, largest stretch, grasp offset from the rope."""
+    parts = [f"cost {view.cost:.3g}"]
+    if view.figures is not None:
+        parts.append(f"stretch ≤ {view.figures.max_stretch:.2f}×")
+        if view.figures.grasp_offset is not None:
+            parts.append(f"grasps ≤ {view.figures.grasp_offset * 1e3:.0f} mm off the rope")
+    return " · ".join(parts)
+
+
 def _grid_and_view(
     method: WarpMethod,
     chain: tuple[str, ...],

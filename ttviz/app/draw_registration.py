@@ -14,6 +14,7 @@ import viser
 
 from ttviz import warp_grid
 from ttviz.app import scene
+from ttviz.app.compute import figures_text
 from ttviz.app.gui import NEAREST, Gui
 from ttviz.app.handles import Camera, HandleSet
 from ttviz.app.plan import Panel, methods
@@ -21,7 +22,6 @@ from ttviz.app.state import JobFailure, Selection
 from ttviz.trajectory import GRIPPERS
 
 if TYPE_CHECKING:
-    from ttviz.app.compute import WarpView
     from ttviz.app.scenes import TestScene
     from ttviz.library import Library, LibraryEntry
     from ttviz.trajectory import Trajectory
@@ -172,16 +172,6 @@ class RegistrationDrawing:
                 new[name + "_events"] = sc.add_point_cloud(
                     name + "_events", marks, colors, point_size=0.02, point_shape="circle", position=pos
                 )
-
-
-def figures_text(view: WarpView) -> str:
-    """A warp's comparable figures in one line: registration cost, largest stretch, grasp offset from the rope."""
-    parts = [f"cost {view.cost:.3g}"]
-    if view.figures is not None:
-        parts.append(f"stretch ≤ {view.figures.max_stretch:.2f}×")
-        if view.figures.grasp_offset is not None:
-            parts.append(f"grasps ≤ {view.figures.grasp_offset * 1e3:.0f} mm off the rope")
-    return " · ".join(parts)
 
 
 def _inside_mask(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

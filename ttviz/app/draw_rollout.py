@@ -201,11 +201,10 @@ class RolloutDrawing:
     def _write_timeline(self, rollout: Rollout, current: int, last: bool) -> None:
         """The events list with the current line marked (the list keeps its length: no scroll jump), Jump to event
         following it, its label in the scene; the verdict at the end."""
-        lines = [
-            f"- {'**▶ ' if i == current else ''}{line.label(i + 1)}{'**' if i == current else ''}"
-            for i, line in enumerate(self._lines)
-        ]
-        self.gui.events.content = "\n".join(lines) or "no events"
+        lines = [line.label(i + 1).replace(". ", "\\. ", 1) for i, line in enumerate(self._lines)]  # not a list
+        if current >= 0:
+            lines[current] = f"**▶ {lines[current]}**"
+        self.gui.events.content = "  \n".join(lines) or "no events"
         label = self._event_label
         if current >= 0:
             line = self._lines[current]

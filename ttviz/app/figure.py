@@ -127,11 +127,13 @@ def render_fig4(panels: Fig4Panels, out: Path) -> None:
     specs = [
         ("(a) demonstration state " + entry.id, entry.cloud, scene.DEMO_RGB, grid.segments(), scene.GRID_RGB,
          entry.trajectory, None),
-        (f"(b) TPS-RPM from the root (cost {tps.cost:.3g})", test.cloud, scene.TEST_RGB, tps.grid_segments,
+        (f"(b) TPS-RPM from the root\n{compute.figures_text(tps)}", test.cloud, scene.TEST_RGB, tps.grid_segments,
          tps.grid_colors, tps.trajectory, tps.warped_cloud),
-        ("(c) TPS on known correspondences", test.cloud, scene.TEST_RGB, known.grid_segments, known.grid_colors,
+        (f"(c) TPS on known correspondences\n{compute.figures_text(known)}", test.cloud, scene.TEST_RGB,
+         known.grid_segments, known.grid_colors,
          known.trajectory, known.warped_cloud),
-        (f"(d) from a nearby bootstrapped state\n{boot_note}", test.cloud, scene.TEST_RGB, boot.grid_segments,
+        (f"(d) from a nearby bootstrapped state\n{boot_note}\n{compute.figures_text(boot)}", test.cloud,
+         scene.TEST_RGB, boot.grid_segments,
          boot.grid_colors, boot.trajectory, boot.warped_cloud),
     ]  # fmt: skip
     for i, (title, cloud, rgb, segs, colors, traj, extra) in enumerate(specs):
@@ -147,7 +149,7 @@ def render_fig4(panels: Fig4Panels, out: Path) -> None:
         ax.tick_params(labelsize=6)
     fig.legend(*fig.axes[1].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=9)
     fig.suptitle(
-        f"Fig. 4: {test.label} warped four ways (grid lines coloured by local non-rigidity: grey rigid → red)",
+        f"Fig. 4: {test.label} warped four ways (grid coloured by stretch: grey 1× → orange 1.75× → red ≥ 2.5×)",
         fontsize=12,
     )
     fig.tight_layout(rect=(0, 0.04, 1, 0.96))

@@ -44,12 +44,14 @@ class TimelineLine:
 
 
 def timeline(events: Sequence[TimelineEvent]) -> tuple[TimelineLine, ...]:
-    """The events (in time order) as lines; consecutive events of a `COLLAPSED` kind and the same gripper merge."""
+    """The events (in time order) as lines; consecutive events of a `COLLAPSED` kind merge into one line, whichever
+    gripper slipped (both grippers' slips interleave in a storm): `gripper` then lists them ("left, right")."""
     lines: list[TimelineLine] = []
     for i, ev in enumerate(events):
         prev = lines[-1] if lines else None
-        if prev is not None and ev.kind in COLLAPSED and (prev.kind, prev.gripper) == (ev.kind, ev.gripper):
-            lines[-1] = TimelineLine(prev.kind, prev.gripper, prev.start, float(ev.time), prev.first, i)
+        if prev is not None and ev.kind in COLLAPSED and prev.kind == ev.kind:
+            grippers = ", ".join(sorted({*prev.gripper.split(", "), ev.gripper}))
+            lines[-1] = TimelineLine(prev.kind, grippers, prev.start, float(ev.time), prev.first, i)
         else:
             lines.append(TimelineLine(ev.kind, ev.gripper, float(ev.time), float(ev.time), i, i))
     return tuple(lines)

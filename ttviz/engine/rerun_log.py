@@ -38,7 +38,7 @@ os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=error")
 import rerun as rr
 import rerun.blueprint as rrb
 
-from ttviz.engine.records import AttemptRecord
+from ttviz.engine.records import AttemptRecord, StepRecord
 from ttviz.palette import DEMO_RGB, GRIPPER_RGB, ROPE_RGB, TABLE_RGB, TABLE_SIZE, TEST_RGB
 from ttviz.trajectory import GRIPPERS
 
@@ -50,12 +50,17 @@ def new_recording(recording_id: str, *, app_id: str = APP_ID) -> rr.RecordingStr
     return rr.RecordingStream(app_id, recording_id=recording_id)
 
 
+# Straight down (a hair off vertical, so that +y is up on screen) on the part of the table the ropes lie on
+# (the task distribution's states fit within about ±0.45 m of the centre): at Rerun's 55° field of view, 1.05 m up
+# frames ±0.55 m, so the rope fills the view rather than a corner of the whole 1.6 m table.
+TOP_EYE = ((0.0, -0.002, 1.05), (0.0, 0.0, 0.0))
+
+
 def blueprint(*, timeline: str) -> rrb.Blueprint:
-    """The layout: the 3-D view framed on the table from above, beside the events log over the per-step and
+    """The layout: the 3-D view from straight above the table, beside the events log over the per-step and
     per-attempt plots; the time panel on `timeline`."""
-    top = rrb.EyeControls3D(
-        kind=rrb.Eye3DKind.Orbital, position=(0.0, -0.35, 1.6), look_target=(0.0, 0.0, 0.0), eye_up=(0.0, 0.0, 1.0)
-    )
+    position, target = TOP_EYE
+    top = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=position, look_target=target, eye_up=(0.0, 0.0, 1.0))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(origin="/world", name="table (from above)", eye_controls=top),
@@ -149,16 +154,20 @@ def log_attempt(
         rec.set_time("sim_time", duration=t)
         rec.set_time("set_time", duration=set_offset + t)
 
+    def stats() -> None:
+        rec.log("stats/success", rr.Scalars(float(record.success)))
+        rec.log("stats/running_success_rate", rr.Scalars(running_success_rate))
+
     rec.set_time("attempt", sequence=record.index)
     at(0.0)
-    rec.log("stats/success", rr.Scalars(float(record.success)))
-    rec.log("stats/running_success_rate", rr.Scalars(running_success_rate))
+    stats()
     rec.log("events", rr.TextLog(f"{name}: attempt {record.index} starts ({record.key})", level="INFO"))
     offset = 0.0
     for k, step in enumerate(record.steps):
         extra = payload[k] if k < len(payload) else None
         rec.set_time("step", sequence=k)
         at(offset)
+        step_scalars(rec, step)
         if extra is not None:
             rec.log("world/observed", rr.Points3D(extra.cloud, radii=0.004, colors=TEST_RGB))
         cloud = entry_cloud(step.chosen)
@@ -200,10 +209,7 @@ def log_attempt(
             rec.log("events", rr.TextLog(f"{name} step {k}: {text}", level="WARN" if warn else "INFO"))
         offset += step.sim_time
         at(offset)
-        rec.log("steps/registration_cost", rr.Scalars(step.reg_cost))
-        rec.log("steps/knot", rr.Scalars(float(step.knot)))
-        rec.log("steps/misgrasps", rr.Scalars(float(step.misgrasps)))
-        rec.log("steps/slips", rr.Scalars(float(len(step.slips))))
+        step_scalars(rec, step)
         verdict = "knot" if step.knot else (f"{step.status}: {step.detail}" if step.status != "ok" else "no knot")
         rec.log("events", rr.TextLog(f"{name} step {k} ({step.chosen}): {verdict}", level="INFO"))
     final = (
@@ -211,7 +217,16 @@ def log_attempt(
         f"step(s), {record.misgrasps} misgrasp(s), {record.slips} slip(s)"
     )
     rec.log("events", rr.TextLog(final, level="INFO" if record.success else "WARN"))
+    stats()  # at the end too: each value spans its step or attempt, so one attempt's plots are lines, not a dot
     return offset
+
+
+def step_scalars(rec: rr.RecordingStream, step: StepRecord) -> None:
+    """The step's plotted values (logged at its start and at its end)."""
+    rec.log("steps/registration_cost", rr.Scalars(step.reg_cost))
+    rec.log("steps/knot", rr.Scalars(float(step.knot)))
+    rec.log("steps/misgrasps", rr.Scalars(float(step.misgrasps)))
+    rec.log("steps/slips", rr.Scalars(float(len(step.slips))))
 
 
 class AttemptRecorder:
