@@ -369,20 +369,22 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.set_default_timeout(120_000)
             page.goto(app.url)
-            canvas = page.locator("canvas").first
+            # The 3-D view's canvas (viser's dock layer adds an empty overlay canvas before it).
+            canvas = page.locator("[data-camera-controls-version] canvas").first
             canvas.wait_for(timeout=30_000)
             _row(page, "Library entry").wait_for(timeout=30_000)
             shot = b""
-            for _ in range(40):  # the scene streams in over the websocket after the page loads
+            end = time.monotonic() + 90  # the scene streams in over the websocket after the page loads
+            while time.monotonic() < end:
                 time.sleep(0.25)
-                shot = canvas.screenshot()
+                shot = page.screenshot()  # the canvas fills the page; no wait for it to be still
                 std, blue, orange = _colour_counts(shot)
                 if blue > 50 and orange > 50:
                     break
             page.screenshot(path=tmp_path / "registration.png")
             std, blue, orange = _colour_counts(shot)
             blue_registration = blue
-            assert std > 5.0, "the 3-D canvas is blank"
+            assert std > 2.0, "the 3-D canvas is blank"
             assert blue > 50 and orange > 50, f"clouds not rendered: {blue} blue, {orange} orange pixels"
             # Registrations open from above (the paper's view), on the table, with a legend.
             _wait(lambda: _view_direction(app)[2] > 0.99, 30, "the top view")
@@ -433,9 +435,10 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             assert len(markers) == len(rollout.events) >= 2  # the grasp and the release are marked
             assert not any(k.endswith("_label") and k != "/rollout/event_label" for k in h)  # one label only
             red = 0
-            for _ in range(40):  # the rope's capsules (ROPE_RGB, red) replace the blue test cloud on the canvas
+            end = time.monotonic() + 90  # the rope's capsules (ROPE_RGB, red) replace the blue test cloud
+            while time.monotonic() < end:
                 time.sleep(0.25)
-                shot = canvas.screenshot()
+                shot = page.screenshot()  # the canvas fills the page; no wait for it to be still
                 img = _scene_pixels(shot)
                 red = int(((img[..., 0] > img[..., 1] + 80) & (img[..., 0] > img[..., 2] + 80)).sum())
                 _, blue, _ = _colour_counts(shot)

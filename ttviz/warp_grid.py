@@ -121,7 +121,8 @@ def warped_grid_segments(warp: Warp, grid: Grid) -> tuple[np.ndarray, np.ndarray
 class WarpQuality:
     """Figures that compare warps of one demonstration onto one test rope.
 
-    max_stretch: the largest stretch factor of a grid segment in the table plane (1: the warp keeps lengths there).
+    max_stretch: the largest stretch factor of a grid segment on the table, in the lattice's lowest layer (1: the
+    warp keeps lengths there).
     grasp_offset: the largest distance (m) of a warped grasp point from the test rope (None: no grasp, or no rope
     known for the test cloud); a grasp much farther than the rope's radius closes on nothing.
     """
@@ -133,7 +134,10 @@ class WarpQuality:
 def warp_quality(grid: Grid, warped: Grid, trajectory: Trajectory, rope: np.ndarray | None) -> WarpQuality:
     """`WarpQuality` of a warp drawn as `grid` -> `warped`, of its warped `trajectory`, to the test rope (V, 3)."""
     segs = grid.segments()
-    flat = np.abs(segs[:, 1, 2] - segs[:, 0, 2]) < 1e-12  # lines along x and y: lengths on the table's plane
+    # Lines along x and y in the lattice's lowest layer: lengths on the table where the rope lies (the layers
+    # above are extrapolated from a flat cloud, and a warp may squash them without touching the rope).
+    low = segs[:, :, 2].min()
+    flat = np.all(np.abs(segs[:, :, 2] - low) < 1e-9, axis=1)
     stretch = segment_stretch(grid, warped)[flat]
     grasps = grasp_points(trajectory)
     offset = None

@@ -2,7 +2,7 @@
 
 Entities: `scan/cloud` (the prepared test cloud), `scan/chosen_cloud` (the chosen entry's cloud), `scan/source_cloud`
 and `scan/warped_cloud` (the cloud whose trajectory was warped, before and after the warp), `scan/warp_grid`
-(a lattice around the source cloud pushed through the warp, coloured by non-rigidity), `scan/trajectory/<gripper>`
+(a lattice around the source cloud pushed through the warp, coloured by stretch), `scan/trajectory/<gripper>`
 (warped tool path, each waypoint's approach axis), `scan/selection` (the top-k as text), and with a
 simulation `scan/fitted_rope`, `sim/rope` and `sim/grippers/<gripper>` over the "sim_time" timeline and
 `scan/verdict`.
