@@ -88,7 +88,7 @@ class App:
         self.rollout_view = RolloutDrawing(self.server, camera, self.gui)
         self.jobs = Jobs(self.state, self.library, self.tasks, self.data.run)
         self.viewers = RerunViewers()
-        self.failure_list = FailureList(self.gui, self.state, self.data.run, self.viewers)
+        self.failure_list = FailureList(self.gui, self.state, self.data.run, self.viewers, base=self.library)
         self.drawn_version = -1  # last selection version drawn with execution-quality fits
         self.drawn_preview = -1  # last selection version drawn at all
         self._drawn_signature: tuple[object, ...] = ()

@@ -25,8 +25,8 @@ class FailureList:
     """Keeps the attempt dropdown, its count, the why line, the step slider, the runner-ups, the step text, the
     recording and which controls can act in step with the state."""
 
-    def __init__(self, gui: Gui, st: AppState, run: RunContext | None, viewers: RerunViewers) -> None:
-        self.gui, self.state, self.run, self.viewers = gui, st, run, viewers
+    def __init__(self, gui: Gui, st: AppState, run: RunContext | None, viewers: RerunViewers, *, base: Library) -> None:
+        self.gui, self.state, self.run, self.viewers, self.base = gui, st, run, viewers, base
         self._filter: object = None
         self._shown: tuple[object, ...] = ()
         self._recording = self._default_recording = ""
@@ -90,7 +90,9 @@ class FailureList:
         gui.step.disabled = n < 2
         if gui.step.value != sel.step:
             gui.step.value = sel.step
-        library = None if rep is None else rep.library
+        # The library it ran with, for the lineage: known once replayed, or the base library for an attempt that
+        # chose among its originals only (a baseline or burn-in attempt).
+        library = rep.library if rep is not None else self.base if record.policy.originals_only else None
         gui.why.content = why_text(attempt, library)
         gui.open_rrd.disabled = not recording_path(run, attempt).exists()
         self._default_recording = recording_text(run, attempt)
