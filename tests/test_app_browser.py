@@ -154,7 +154,7 @@ def test_failed_attempts_are_listed_and_replayed_exactly(data: dict[str, Path], 
     assert failures.filter_failures(ctx.failures, cause="no_knot", set="baseline", snapshot="base library") == (0,)
     assert failures.filter_failures(ctx.failures, cause="sim_fault") == ()
     assert failures.filter_failures(ctx.failures, variant="iterated") == ()
-    rep = failures.replay(ctx, failed, record_fps=20.0)
+    rep = failures.replay(ctx, 0, record_fps=20.0)
     rollout = rep.rollout
     assert not rollout.knot and rollout.status == failed.kind and rollout.diagram is not None
     assert len(rollout.times) == len(rollout.rope_nodes) > 5 and np.all(np.diff(rollout.times) > 0)
@@ -166,10 +166,11 @@ def test_failed_attempts_are_listed_and_replayed_exactly(data: dict[str, Path], 
     np.testing.assert_array_equal(scene.cloud, rep.record.payload[0].cloud)
     played = failures.step_rollout(rep, 0)
     assert len(played.times) == len(rep.record.payload[0].frames.times) and played.beside is None
+    assert (rollout.attempt, played.attempt, played.step) == (0, 0, 0) and rollout.fault is None  # it has none
     # Inputs other than the run's are refused (the replay could not be exact).
     other = failures.load_run(run_dir, library_path=data["bad_library"], tasks_dir=data["tasks"].parent)
     with pytest.raises(FileFormatError, match="digest"):
-        failures.replay(other, other.failures[0], record_fps=20.0)
+        failures.replay(other, 0, record_fps=20.0)
 
 
 def _free_port() -> int:

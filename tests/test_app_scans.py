@@ -56,7 +56,7 @@ def _wait(predicate, timeout: float, what: str) -> None:
 
 
 def test_view_cloud_makes_the_scan_the_test_scene_and_downloads_its_trajectory(files):
-    from ttviz.app.state import Download, ScanFile
+    from ttviz.app.state import Download, ScanFile, SceneJob
     from ttviz.scan.upload import scan_cloud, trajectory_download
 
     app = _start(library=files["library"], cloud=files["scan"])
@@ -64,7 +64,7 @@ def test_view_cloud_makes_the_scan_the_test_scene_and_downloads_its_trajectory(f
     try:
         assert st.selection.scene_key == ("scan", 0)
         assert app.wait_drawn(timeout=120), st.error
-        test = st.scenes[("scan", 0)]
+        test = st.jobs.scenes[SceneJob(("scan", 0))]
         assert (
             test.label == "scan loop1.pcd"
             and test.nodes is not None
@@ -94,7 +94,7 @@ def test_view_cloud_makes_the_scan_the_test_scene_and_downloads_its_trajectory(f
         st.select("scene", scene_key=key)
         assert app.wait_drawn(timeout=120), st.error
         expected = library.get("demo02.step1").cloud  # in metres, and once downsampled a fixed point of the grid
-        np.testing.assert_allclose(st.scenes[key].cloud, expected, atol=1e-9)
+        np.testing.assert_allclose(st.jobs.scenes[SceneJob(key)].cloud, expected, atol=1e-9)
 
         # A bad upload is reported in one line naming the file; the app keeps serving.
         from ttviz.app import scans
@@ -123,6 +123,7 @@ def test_browser_uploads_a_scan_and_downloads_the_trajectory(files, tmp_path):
         pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
     from playwright.sync_api import sync_playwright
 
+    from ttviz.app.state import SceneJob
     from ttviz.scan.trajectory_file import parse_trajectory_document
 
     app = _start(library=files["library"])
@@ -145,7 +146,7 @@ def test_browser_uploads_a_scan_and_downloads_the_trajectory(files, tmp_path):
             _wait(lambda: st.selection.scene_key == ("scan", 0), 30, "the upload selecting its scene")
             assert st.scans[0].name == "loop1.pcd" and st.scans[0].units == "m"
             assert app.wait_drawn(timeout=120), st.error
-            assert st.scenes[("scan", 0)].label == "scan loop1.pcd"
+            assert st.jobs.scenes[SceneJob(("scan", 0))].label == "scan loop1.pcd"
             with page.expect_download(timeout=120_000) as download:
                 page.get_by_role("button", name="Download trajectory").dispatch_event("click")
             assert download.value.suggested_filename == "loop1.trajectory.json"
@@ -155,6 +156,6 @@ def test_browser_uploads_a_scan_and_downloads_the_trajectory(files, tmp_path):
         doc = parse_trajectory_document(saved.read_text(), source=str(saved))
         assert doc.chosen == "demo01.step1" and doc.cloud_source == "loop1.pcd"
         assert doc.settings["cloud"]["units"] == "m"
-        np.testing.assert_allclose(doc.cloud, st.scenes[("scan", 0)].cloud)
+        np.testing.assert_allclose(doc.cloud, st.jobs.scenes[SceneJob(("scan", 0))].cloud)
     finally:
         app.stop()

@@ -154,9 +154,7 @@ class App:
                     else:
                         self.rollout_view.update(self.state, version, self.registration_view.handles)
                 with self.state.lock:
-                    status = (self.state.status, self.state.error, self.state.status_since)
-                if status[0].endswith("…"):  # a job is running: how long so far (a replay takes seconds)
-                    status = (f"{status[0]} {time.perf_counter() - status[2]:.0f} s", *status[1:])
+                    status = (self.state.status, self.state.error)
                 if status != shown_status:
                     self.gui.status.content = f"**status:** {status[0]}"
                     self.gui.error.content = f"**error:** {status[1]}" if status[1] else ""

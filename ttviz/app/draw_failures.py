@@ -6,12 +6,13 @@ Written by the redraw loop (`FailureList.update`) from the state the filter and 
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ttviz.app import failures
-from ttviz.app.gui import NONE_LEFT, Gui, attempt_label, shown_entry, shown_label
+from ttviz.app.gui import NONE_LEFT, REPLAY_LABEL, Gui, attempt_label, shown_entry, shown_label
 from ttviz.app.rerun_viewer import RerunViewers
 from ttviz.app.state import AppState, ReplayJob, Selection
 
@@ -30,6 +31,7 @@ class FailureList:
         self._filter: object = None
         self._shown: tuple[object, ...] = ()
         self._recording = self._default_recording = ""
+        self._replay_since: float | None = None
 
     def update(self, sel: Selection) -> None:
         run = self.run
@@ -61,11 +63,26 @@ class FailureList:
         if key != self._shown:
             self._shown = key
             self._write(run, sel, rep)
+        self._show_replay_progress(sel.attempt)
         if sel.attempt is not None:  # a viewer opened for it starts, serves or exits while it stays selected
             path = recording_path(run, run.failures[sel.attempt])
             text = self.viewers.describe(path) or self._default_recording
             if text != self._recording:
                 self._recording = self.gui.recording.content = text
+
+    def _show_replay_progress(self, attempt: int | None) -> None:
+        """While the attempt is replayed (seconds of MuJoCo), its button says so and for how long (a label keeps
+        the panel's layout: a status line that changes every second would move the buttons under the pointer)."""
+        with self.state.lock:
+            busy = attempt is not None and self.state.jobs.replays.is_pending(ReplayJob(attempt))
+        if not busy:
+            label, self._replay_since = REPLAY_LABEL, None
+        else:
+            self._replay_since = self._replay_since or time.perf_counter()
+            label = f"Replaying … {time.perf_counter() - self._replay_since:.0f} s"
+        if self.gui.replay.label != label:
+            self.gui.replay.label = label
+            self.gui.replay.disabled = busy or attempt is None
 
     def _write(self, run: RunContext, sel: Selection, rep: AttemptReplay | None) -> None:
         """Everything the selected attempt and step say; with no attempt, nothing, and no control can act."""

@@ -27,6 +27,7 @@ SCENE_TASK, SCENE_SEED = "task set", "fresh state (seed)"
 VIEWS: dict[str, ViewName] = {"registration": "registration", "rollout": "rollout", "failure step": "step"}
 VIEW_LABELS = {view: label for label, view in VIEWS.items()}
 ANY = "(any)"
+REPLAY_LABEL = "Replay attempt"
 
 
 @dataclass(frozen=True)
@@ -256,7 +257,7 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
                 st.select("attempt", attempt=index, step=0)
 
         why = g.add_markdown("")
-        replay = g.add_button("Replay attempt", disabled=True, hint="re-run it exactly and play it whole")
+        replay = g.add_button(REPLAY_LABEL, disabled=True, hint="re-run it exactly and play it whole")
 
         @replay.on_click
         def _(_: object) -> None:

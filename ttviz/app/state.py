@@ -264,7 +264,6 @@ class AppState:
     # Messages shown in the GUI. A failure's error stays shown until the selection changes (a later job that
     # succeeds does not clear it); load_errors stay shown while nothing else is wrong.
     status: str = "starting"
-    status_since: float = field(default_factory=time.perf_counter)
     error: str = ""
     load_errors: str = ""
     timings: list[RedrawTiming] = field(default_factory=list)
@@ -343,7 +342,6 @@ class AppState:
 
     def set_status(self, status: str, *, error: str | None = None) -> None:
         with self.lock:
-            if status != self.status:
-                self.status, self.status_since = status, time.perf_counter()
+            self.status = status
             if error is not None:
                 self.error = error
