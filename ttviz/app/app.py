@@ -12,7 +12,7 @@ Where things are:
   ttviz/bench/app.py   `ttviz bench app`: the measuring harness
 
 Threads: viser's own (GUI callbacks), one redraw loop (reads the state, starts jobs, redraws inside
-`server.atomic()`) and the four workers. A selection change is drawn first with the preview fits and redrawn when
+`server.atomic()`) and the five workers. A selection change is drawn first with the preview fits and redrawn when
 the execution fits land; every fit is cached, so going back to a selection redraws at once.
 """
 
@@ -145,6 +145,8 @@ class App:
                     self.gui.legend.content = legend_html(sel.view)
                     legend_for = sel.view
                 self.failure_list.update(sel)
+                if sel.attempt is not None:  # replayed as soon as it is picked: its steps are then drawn at once
+                    self.jobs.replay(sel.attempt)
                 if sel.entry_id is not None:
                     self._handle_requests(sel, self.library)
                     if sel.view == "registration":

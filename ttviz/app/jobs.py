@@ -1,9 +1,10 @@
-"""Background jobs of the app: four single-thread workers, each job keyed by a typed key of `ttviz.app.state`.
+"""Background jobs of the app: five single-thread workers, each job keyed by a typed key of `ttviz.app.state`.
 
-sim owns the `RopeWorld` (test scenes, states made halfway, rollouts, replays: MuJoCo data is not shared); fit
-runs execution-setting TPS-RPM; fast runs previews and known-correspondence fits; score computes every entry's
+sim owns the `RopeWorld` (test scenes, states made halfway, rollouts: MuJoCo data is not shared); replay re-runs
+a failed attempt in its own world (seconds of MuJoCo, started as soon as the attempt is picked); fit runs
+execution-setting TPS-RPM; fast runs previews and known-correspondence fits; score computes every entry's
 selection cost (~1 s for 100 entries). Slow work so never delays a preview. A job runs once per key; its result
-is stored under the state's lock, and its failure is shown in the app (the app keeps serving).
+is kept in its type's `JobCache` under the state's lock, and its failure is shown in the app (it keeps serving).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ if TYPE_CHECKING:
     from ttviz.sim import RopeWorld
     from ttviz.tasks import TaskSet
 
-Pool = Literal["sim", "fit", "fast", "score"]
+Pool = Literal["sim", "fit", "fast", "score", "replay"]
 _T = TypeVar("_T")
 RECORD_FPS = 30.0
 
@@ -57,6 +58,8 @@ def pool_for(key: JobKey) -> Pool:
         return "fit" if key.quality == "execution" and compute.previewed(key.method) else "fast"
     if isinstance(key, StepViewJob):
         return "fit"
+    if isinstance(key, ReplayJob):  # a replay builds its own RopeWorld: it never holds up a test scene
+        return "replay"
     return "sim"
 
 
@@ -71,7 +74,7 @@ class Jobs:
         self.wanted: frozenset[ViewJob] = frozenset()
         self.done_at: dict[int, float] = {}  # id(view) -> when its fit finished (redraw timings)
         self._world: RopeWorld | None = None
-        names: tuple[Pool, ...] = ("sim", "fit", "fast", "score")
+        names: tuple[Pool, ...] = ("sim", "fit", "fast", "score", "replay")
         self._pools = {name: ThreadPoolExecutor(1, thread_name_prefix=f"ttviz-{name}") for name in names}
 
     def shutdown(self) -> None:
