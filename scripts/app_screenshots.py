@@ -128,7 +128,7 @@ def main() -> None:
                 box.fill(str(n))
                 box.press("Enter")
                 _wait(lambda: app.gui.diagram.visible, 60, "the verdict")
-                shot("replay_end")
+                shot("replay")
             browser.close()
     finally:
         app.stop()
