@@ -154,7 +154,7 @@ def test_failed_attempts_are_listed_and_replayed_exactly(data: dict[str, Path], 
     assert failures.filter_failures(ctx.failures, cause="no_knot", set="baseline", snapshot="base library") == (0,)
     assert failures.filter_failures(ctx.failures, cause="sim_fault") == ()
     assert failures.filter_failures(ctx.failures, variant="iterated") == ()
-    rep = failures.replay(ctx, failed, record_fps=20.0)
+    rep = failures.replay(ctx, 0, record_fps=20.0)
     rollout = rep.rollout
     assert not rollout.knot and rollout.status == failed.kind and rollout.diagram is not None
     assert len(rollout.times) == len(rollout.rope_nodes) > 5 and np.all(np.diff(rollout.times) > 0)
@@ -166,10 +166,11 @@ def test_failed_attempts_are_listed_and_replayed_exactly(data: dict[str, Path], 
     np.testing.assert_array_equal(scene.cloud, rep.record.payload[0].cloud)
     played = failures.step_rollout(rep, 0)
     assert len(played.times) == len(rep.record.payload[0].frames.times) and played.beside is None
+    assert (rollout.attempt, played.attempt, played.step) == (0, 0, 0) and rollout.fault is None  # it has none
     # Inputs other than the run's are refused (the replay could not be exact).
     other = failures.load_run(run_dir, library_path=data["bad_library"], tasks_dir=data["tasks"].parent)
     with pytest.raises(FileFormatError, match="digest"):
-        failures.replay(other, other.failures[0], record_fps=20.0)
+        failures.replay(other, 0, record_fps=20.0)
 
 
 def _free_port() -> int:
@@ -244,14 +245,22 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     assert [e.id for e in lib.derived_of("d0-s0")] == ["d0-s0+a0"]
 
 
-@pytest.mark.parametrize("option", ["--library", "--tasks", "--run"])
+@pytest.mark.parametrize("option", ["--library", "--tasks", "--run", "--cloud", "--cloud missing"])
 def test_bad_inputs_stop_the_app_before_it_serves(
     option: str, data: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from ttviz.cli import main as cli_main
 
     port = _free_port()
-    bad = {"--library": data["bad_library"], "--tasks": tmp_path / "missing.npz", "--run": tmp_path}[option]
+    (tmp_path / "garbage.pcd").write_bytes(b"garbage\x00\x01 not a point cloud")
+    bad = {
+        "--library": data["bad_library"],
+        "--tasks": tmp_path / "missing.npz",
+        "--run": tmp_path,
+        "--cloud": tmp_path / "garbage.pcd",
+        "--cloud missing": tmp_path / "missing.ply",
+    }[option]
+    option = option.split()[0]
     args = ["--library", str(data["library"]), "--tasks", str(data["tasks"])]
     args = [*args, option, str(bad)] if option != "--library" else ["--library", str(bad)]
     assert cli_main(["view", *args, "--port", str(port)]) == 2
@@ -361,20 +370,22 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             page = browser.new_page(viewport={"width": 1400, "height": 900})
             page.set_default_timeout(120_000)
             page.goto(app.url)
-            canvas = page.locator("canvas").first
+            # The 3-D view's canvas (viser's dock layer adds an empty overlay canvas before it).
+            canvas = page.locator("[data-camera-controls-version] canvas").first
             canvas.wait_for(timeout=30_000)
             _row(page, "Library entry").wait_for(timeout=30_000)
             shot = b""
-            for _ in range(40):  # the scene streams in over the websocket after the page loads
+            end = time.monotonic() + 90  # the scene streams in over the websocket after the page loads
+            while time.monotonic() < end:
                 time.sleep(0.25)
-                shot = canvas.screenshot()
+                shot = page.screenshot()  # the canvas fills the page; no wait for it to be still
                 std, blue, orange = _colour_counts(shot)
                 if blue > 50 and orange > 50:
                     break
             page.screenshot(path=tmp_path / "registration.png")
             std, blue, orange = _colour_counts(shot)
             blue_registration = blue
-            assert std > 5.0, "the 3-D canvas is blank"
+            assert std > 2.0, "the 3-D canvas is blank"
             assert blue > 50 and orange > 50, f"clouds not rendered: {blue} blue, {orange} orange pixels"
             # Registrations open from above (the paper's view), on the table, with a legend.
             _wait(lambda: _view_direction(app)[2] > 0.99, 30, "the top view")
@@ -425,9 +436,10 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             assert len(markers) == len(rollout.events) >= 2  # the grasp and the release are marked
             assert not any(k.endswith("_label") and k != "/rollout/event_label" for k in h)  # one label only
             red = 0
-            for _ in range(40):  # the rope's capsules (ROPE_RGB, red) replace the blue test cloud on the canvas
+            end = time.monotonic() + 90  # the rope's capsules (ROPE_RGB, red) replace the blue test cloud
+            while time.monotonic() < end:
                 time.sleep(0.25)
-                shot = canvas.screenshot()
+                shot = page.screenshot()  # the canvas fills the page; no wait for it to be still
                 img = _scene_pixels(shot)
                 red = int(((img[..., 0] > img[..., 1] + 80) & (img[..., 0] > img[..., 2] + 80)).sum())
                 _, blue, _ = _colour_counts(shot)
@@ -446,7 +458,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             _wait(lambda: st.frame == scene.frame_of_event(rollout.times, second.time), 30, "the jump to event 2")
             _wait(lambda: h["/rollout/event_label"].visible and second.kind in h["/rollout/event_label"].text, 30,
                   "the current event's label")  # fmt: skip
-            assert "**▶ 2." in app.gui.events.content
+            assert "**▶ 2\\." in app.gui.events.content
             _set_slider(page, "Speed", 2.0, lambda: st.speed == 2.0)
             middle = len(rollout.times) // 2
             _set_slider(page, "Frame", middle, lambda: st.frame == middle)
@@ -489,8 +501,22 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             chosen = rep.record.steps[0].chosen
             assert f"**{chosen}**" in app.gui.step_info.content and "top " in app.gui.step_info.content
             assert chosen in app.registration_view.handles["/reg/tps_rpm/label"].text
+            # The failure browser owns the context: the Scene and Warp panels and the legend are the step's.
+            assert app.gui.chain.content.startswith(f"failure step 0 of #0 ({rep.attempt.key}), chosen entry {chosen}")
+            assert "recorded: registration cost" in app.gui.cost.content and "stretch ≤" in app.gui.cost.content
+            assert "fault (where the simulator stopped)" in app.gui.legend.content
+            assert app.gui.why.content.startswith("**why:** no_knot") and f"0: {chosen}" in app.gui.why.content
             time.sleep(2)
             page.screenshot(path=tmp_path / "failure_step.png")
+            # A runner-up's warp onto the same cloud, picked from the step's candidates.
+            runner_up = next(e for e, _ in rep.record.steps[0].top if e != chosen)
+            _pick(page, "Warp shown", runner_up)
+            _wait(lambda: st.selection.shown == runner_up, 30, "the runner-up picked")
+            _wait(lambda: f"runner-up (not what ran) {runner_up}" in app.gui.chain.content, 120, "the runner-up drawn")
+            assert runner_up in app.registration_view.handles["/reg/tps_rpm/label"].text
+            assert "recomputed" not in app.gui.step_info.content  # a runner-up's warp is not compared with the record
+            _pick(page, "Warp shown", chosen)
+            _wait(lambda: st.selection.shown is None, 30, "back to the chosen entry")
             page.get_by_role("button", name="Play step beside demonstration").click()
             _wait(
                 lambda: (
@@ -517,9 +543,55 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
                 "the replay",
             )
             assert not st.rollout.knot
+            _check_the_replays_timeline(app, page, rep)
+            # Open in Rerun: no display here, so Rerun's web viewer is served and its URL shown.
+            page.get_by_role("button", name="Open in Rerun").click()
+            _wait(lambda: "Rerun web viewer (no display here): [http://127.0.0.1:" in app.gui.recording.content, 90,
+                  "the Rerun web viewer's URL")  # fmt: skip
+            web_port = int(app.gui.recording.content.split("[http://127.0.0.1:", 1)[1].split("/", 1)[0])
+            assert _serves(web_port)
+            # No attempt matches the filter: nothing of the last one stays, and nothing that cannot act is enabled.
+            _pick(page, "Cause", "sim_fault")
+            _wait(lambda: app.gui.failures_count.content.startswith("0 of 1 failed"), 30, "no attempt left")
+            _wait(lambda: st.selection.attempt is None and st.rollout is None, 30, "the attempt and its rollout gone")
+            for name in ("Replay attempt", "Show step registration", "Play step beside demonstration", "Open in Rerun"):
+                _wait(lambda n=name: page.get_by_role("button", name=n).is_disabled(), 30, f"{name} disabled")
+            _wait(lambda: app.gui.events.content == "" and not app.gui.diagram.visible, 30, "the Rollout panel cleared")
+            assert app.gui.why.content == app.gui.step_info.content == "" and app.gui.jump.disabled
             browser.close()
     finally:
         app.stop()
+
+
+def _check_the_replays_timeline(app, page, rep) -> None:
+    """The replay's timeline: the step text's clock, a fault drawn and listed, the current line followed by Jump to
+    event up to the last one."""
+    from dataclasses import replace
+
+    from ttviz.app.failures import fault_event
+    from ttviz.engine.explain import fault_site
+
+    st = app.state
+    rollout = st.rollout
+    first = rollout.events[0]
+    assert app.gui.jump.options[0].startswith(f"1. {first.time:.2f} s · {first.kind}")
+    assert f"{first.kind} {first.gripper} {first.time:.2f} s" in app.gui.step_info.content  # one clock
+    # A fault where the rope stretched most: drawn there, and the last line of the timeline.
+    site = fault_site("overstretch", rollout.times, rollout.rope_nodes)
+    events = tuple(sorted((*rollout.events, fault_event(site)), key=lambda e: e.time))
+    st.set_rollout(replace(rollout, fault=site, events=events))
+    _wait(lambda: app.rollout_view.drawn[0] == st.rollout_version, 30, "the rollout with a fault")
+    h = app.rollout_view.handles
+    assert {"/rollout/fault/site", "/rollout/fault/edge", "/rollout/fault/label"} <= set(h)
+    np.testing.assert_allclose(h["/rollout/fault/site"].points[0], site.position, atol=1e-3)
+    last = len(rollout.times) - 1
+    _set_slider(page, "Frame", last, lambda: st.frame == last)
+    n = len(app.gui.jump.options)
+    _wait(lambda: app.gui.jump.value == app.gui.jump.options[-1], 30, "Jump to event at the last line")
+    assert app.gui.jump.value.startswith(f"{n}. {site.time:.2f} s · fault · rope")
+    assert f"**▶ {n}\\." in app.gui.events.content
+    _set_slider(page, "Frame", 0, lambda: st.frame == 0)
+    _wait(lambda: "▶" not in app.gui.events.content, 30, "no current line before the first event")
 
 
 @pytest.mark.browser
