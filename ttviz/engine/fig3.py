@@ -76,8 +76,11 @@ def plot_fig3(summary: dict[str, Any], path: str | os.PathLike[str]) -> None:
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success rate (evaluation set)")
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7, frameon=False)
+    legend: dict[str, Any] = {}  # every panel's entries once (a variant's own baseline is only in its panel)
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=4, fontsize=7, frameon=False)
     fig.suptitle(f"ttviz {summary['preset']} (seed {summary['seed']}): bootstrapped libraries vs baseline", fontsize=10)
     fig.tight_layout(rect=(0, 0.13, 1, 1))
     target = Path(path)
