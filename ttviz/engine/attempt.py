@@ -1,10 +1,10 @@
 """One knot-tying attempt (SPEC §5) and its exact replay.
 
-Per step: park the grippers, observe the cloud, score every library entry (batched, selection settings), choose
-by the policy, register with the execution settings and warp the trajectory, execute, settle, check for the
-overhand knot. The attempt stops at the first knot, after max_steps, or at a simulator fault / invalid transfer
-(the world restores the state from before the step, so the next step would see the same rope and repeat it); its
-`AttemptRecord.outcome` says which.
+Per step: park the grippers, observe the cloud, score the library entries (batched, selection settings; every
+entry, or the policy's short list: `ttviz.engine.selection`), choose by the policy, register with the execution
+settings and warp the trajectory, execute, settle, check for the overhand knot. The attempt stops at the first
+knot, after max_steps, or at a simulator fault / invalid transfer (the world restores the state from before the
+step, so the next step would see the same rope and repeat it); its `AttemptRecord.outcome` says which.
 All randomness comes from two generators spawned from the attempt's SeedSequence entropy: one for observations,
 one for the policy, so an exploring policy does not shift the observation noise and an attempt is a pure
 function of (world config, library, initial nodes, policy, seed, stats).
@@ -23,11 +23,12 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.policies import EntryStats, choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
+from ttviz.engine.selection import selection_costs
 from ttviz.engine.transfer import transfer
 from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
 from ttviz.library import Library
-from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
+from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.scan.rope_fit import fit_rope_to_cloud
 
 
@@ -110,9 +111,12 @@ def run_attempt(
         nodes = world.rope_nodes()
         cloud, *grid_clouds = world.observe_grids(obs_rng, policy.grids)
         t_observed = time.perf_counter()
-        costs = np.asarray(registration_costs(clouds, cloud, selection, workers=registration_threads), dtype=np.float64)
         read = cloud_stage(cloud, world.config) if policy.stages else None
         allowed = None if read is None else np.array([st == read for st in stages])
+        costs = selection_costs(
+            clouds, cloud, policy=policy, roots=roots, is_original=is_original, allowed=allowed, settings=selection,
+            workers=registration_threads,
+        )  # fmt: skip
         choice = choose(
             costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats, allowed=allowed
         )

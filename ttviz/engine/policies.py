@@ -52,6 +52,38 @@ def _candidate_groups(costs: np.ndarray, roots: np.ndarray, mask: np.ndarray, po
     return np.asarray(reps), np.asarray(witnesses), np.asarray(group_costs)
 
 
+def candidate_mask(is_original: np.ndarray, policy: Policy, allowed: np.ndarray | None) -> np.ndarray:
+    """(L,) bool: the entries `choose` considers (the originals under originals_only, then those `allowed` where
+    that leaves any)."""
+    is_original = np.asarray(is_original, dtype=bool)
+    n = len(is_original)
+    mask = is_original if policy.originals_only else np.ones(n, dtype=bool)
+    if allowed is not None:
+        allowed = np.asarray(allowed, dtype=bool)
+        if allowed.shape != (n,):
+            raise InvalidInputError(f"allowed: expected a ({n},) bool array, got shape {allowed.shape}")
+        if np.any(mask & allowed):
+            mask = mask & allowed
+    return mask
+
+
+def shortlist(cheap: np.ndarray, *, roots: np.ndarray, mask: np.ndarray, policy: Policy) -> np.ndarray:
+    """(K,) sorted indices of the candidates (mask (L,) bool) the exact scoring keeps, from the cheap first pass's
+    costs cheap (L,): the policy.shortlist cheapest (ties: lowest index), extended in that order until they span
+    the candidate groups `choose` ranks (entries under nn, roots under eq2) that it needs, 1 when greedy, top_k when
+    exploring. All candidates when policy.shortlist is None or not below their count.
+    """
+    idx = np.flatnonzero(mask)
+    if policy.shortlist is None or len(idx) <= policy.shortlist:
+        return idx
+    ordered = idx[np.argsort(np.where(np.isnan(cheap[idx]), np.inf, cheap[idx]), kind="stable")]
+    groups = ordered if policy.selection == "nn" else np.asarray(roots)[ordered]
+    need = 1 if policy.explore == "greedy" else policy.top_k
+    _, first = np.unique(groups, return_index=True)  # where each group first appears in the cheap order
+    count = max(policy.shortlist, int(np.sort(first)[min(need, len(first)) - 1]) + 1)
+    return np.sort(ordered[:count])
+
+
 def choose(
     costs: np.ndarray,
     *,
@@ -80,13 +112,7 @@ def choose(
     if np.any(roots < 0) or np.any(roots >= n) or not np.all(is_original[roots]):
         raise InvalidInputError("roots: every entry's root must index an original entry")
     costs = np.where(np.isnan(costs), np.inf, costs)
-    mask = is_original if policy.originals_only else np.ones(n, dtype=bool)
-    if allowed is not None:
-        allowed = np.asarray(allowed, dtype=bool)
-        if allowed.shape != (n,):
-            raise InvalidInputError(f"allowed: expected a ({n},) bool array, got shape {allowed.shape}")
-        if np.any(mask & allowed):
-            mask = mask & allowed
+    mask = candidate_mask(is_original, policy, allowed)
     reps, witnesses, group_costs = _candidate_groups(costs, roots, mask, policy)
     order = np.argsort(group_costs, kind="stable")  # ties: lowest entry index first (groups are index-sorted)
     if policy.explore == "greedy" or len(order) == 1:

@@ -53,6 +53,9 @@ class Policy:
     (1, the default: one grid, as the paper; 2: four grids, method §10). stages: an extension beyond the paper;
     candidates are the entries whose state has the rope stage (`rope_stage`) read off the observed cloud
     (`cloud_stage`: a rope fitted along it), all of them when no rope fits or no entry has that stage.
+    shortlist: how many candidates the exact TPS-RPM scores per step, the cheapest by a coarse first pass
+    (`ttviz.registration.shortlist`; kept larger where exploration needs top_k groups); None scores every entry
+    exactly (exhaustive, what records from before the field ran with).
     """
 
     selection: SelectionRule = "nn"
@@ -66,6 +69,7 @@ class Policy:
     registration: RegistrationMethod = "tps_rpm"
     grids: int = 1
     stages: bool = False
+    shortlist: int | None = 32
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -76,6 +80,10 @@ class Policy:
             raise InvalidInputError(f"top_k: expected >= 1, got {self.top_k}")
         if isinstance(self.grids, bool) or not isinstance(self.grids, int) or not 1 <= self.grids <= 4:
             raise InvalidInputError(f"grids: expected an integer from 1 to 4, got {self.grids!r}")
+        if self.shortlist is not None and (
+            isinstance(self.shortlist, bool) or not isinstance(self.shortlist, int) or self.shortlist < 1
+        ):
+            raise InvalidInputError(f"shortlist: expected None or an integer >= 1, got {self.shortlist!r}")
         if self.registration not in ("tps_rpm", "rope", "known"):
             raise InvalidInputError(f'registration: expected "tps_rpm", "rope" or "known", got {self.registration!r}')
 

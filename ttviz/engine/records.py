@@ -297,7 +297,7 @@ class AttemptIdentity:
 
 
 # Policy fields newer than some records, with the value those records ran with.
-_POLICY_FIELDS_ADDED: dict[str, Any] = {"grids": 1, "stages": False}
+_POLICY_FIELDS_ADDED: dict[str, Any] = {"grids": 1, "stages": False, "shortlist": None}
 
 
 def _policy(r: Fields) -> Policy:
@@ -315,6 +315,8 @@ def _policy(r: Fields) -> Policy:
             values[f] = p.get(f, bool)
         elif hint is int:
             values[f] = p.get(f, int)
+        elif hint == int | None:
+            values[f] = p.get(f, (int, type(None)))
         else:
             values[f] = p.number(f)
     extra = sorted(set(p.obj) - set(values))

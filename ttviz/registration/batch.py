@@ -252,6 +252,7 @@ def registration_costs(
     settings: RegistrationSettings = SELECTION,
     *,
     workers: int = 1,
+    entries: np.ndarray | None = None,
 ) -> np.ndarray:
     """(L,) `tps_rpm_bij(library_clouds[i], test_cloud, settings=settings).cost` for every entry, batched.
 
@@ -259,15 +260,19 @@ def registration_costs(
     sharing the entries (compiled kernels and numpy release the GIL; each entry is computed alone, so results do not
     depend on it). `settings.precision` picks the compiled float32 path (default) or the float64 numpy one. Settings
     with `weighted_fit=True` have no fixed fit operator; they run `tps_rpm_bij` per entry.
+    entries (K,) int: score only these entries and return their (K,) costs, bit for bit those of the full call (the
+    whole library is prepared and padded as for it; a short list of the selection scores this way).
     """
     _check_settings(settings)
     check_workers(workers)
+    count = len(library_clouds)
+    picked = np.arange(count) if entries is None else _check_entries(entries, count)
     if settings.weighted_fit:
         if isinstance(library_clouds, PreparedLibrary):
             raise InvalidInputError("library_clouds: a PreparedLibrary needs settings with weighted_fit=False")
         clouds = _check_clouds(library_clouds)
         test = check_points("test_cloud", test_cloud, min_points=2)
-        return np.array([tps_rpm_bij(c, test, settings=settings).cost for c in clouds])
+        return np.array([tps_rpm_bij(clouds[i], test, settings=settings).cost for i in picked])
     if isinstance(library_clouds, PreparedLibrary):
         lib = library_clouds
         if not np.array_equal(lib.rho, settings.rot_coefs()):
@@ -278,19 +283,33 @@ def registration_costs(
     compiled = kernels() if settings.precision == "float32" else None
     if compiled is not None:
         with single_threaded_blas():
-            return _score_compiled(compiled, lib, test, settings, workers)
+            return _score_compiled(compiled, lib, test, settings, workers, picked)
     prep = prepare_cloud(test, lib.rho, name="test_cloud")
-    chunks = [slice(start, start + _CHUNK) for start in range(0, len(lib), _CHUNK)]
+    chunks = [picked[start : start + _CHUNK] for start in range(0, len(picked), _CHUNK)]
     if workers == 1 or len(chunks) == 1:
         return np.concatenate([_score_chunk(lib, sl, prep, settings) for sl in chunks])
     with ThreadPoolExecutor(min(workers, len(chunks))) as pool:
         return np.concatenate(list(pool.map(lambda sl: _score_chunk(lib, sl, prep, settings), chunks)))
 
 
+def _check_entries(entries: object, count: int) -> np.ndarray:
+    """(K,) int64 indices into a library of `count` entries."""
+    arr = np.asarray(entries)
+    if arr.ndim != 1 or arr.dtype.kind not in "iu" or len(arr) == 0 or arr.min() < 0 or arr.max() >= count:
+        raise InvalidInputError(f"entries: expected a non-empty (K,) int array of indices below {count}")
+    return arr.astype(np.int64)
+
+
 def _score_compiled(
-    compiled: ModuleType, lib: PreparedLibrary, test_cloud: np.ndarray, settings: RegistrationSettings, workers: int
+    compiled: ModuleType,
+    lib: PreparedLibrary,
+    test_cloud: np.ndarray,
+    settings: RegistrationSettings,
+    workers: int,
+    picked: np.ndarray,
 ) -> np.ndarray:
-    """`registration_costs` by the compiled float32 kernels, entries split between `workers` threads.
+    """`registration_costs` of the entries `picked` (K,) by the compiled float32 kernels, split between `workers`
+    threads.
 
     The first iteration's correspondences need no fit operator of the test cloud, so with workers >= 2 one thread
     runs them for every entry, part by part, while another prepares that operator (an eigendecomposition, ≈ 10 % of
@@ -299,7 +318,7 @@ def _score_compiled(
     """
     box = UnitBox.of(test_cloud, name="test_cloud")
     ys = box.apply(test_cloud)
-    out = np.empty(len(lib))
+    out = np.full(len(lib), np.nan)
     x_targets, y_targets = np.empty(lib.points.shape), np.empty((len(lib), len(ys), 3))
     rads, iters = settings.radius_schedule(), settings.sinkhorn_iters
     prior, frac = settings.outlier_prior, settings.outlier_frac
@@ -316,12 +335,12 @@ def _score_compiled(
             out,
         )  # fmt: skip
 
-    parts = np.array_split(np.arange(len(lib)), min(workers, len(lib)))
+    parts = np.array_split(picked, min(workers, len(picked)))
     if len(parts) == 1:
         test = prepare_cloud(test_cloud, lib.rho, name="test_cloud")
         first(parts[0])
         score(parts[0], test)
-        return out
+        return out[picked]
     ready = [threading.Event() for _ in parts]
 
     def first_parts() -> None:
@@ -346,11 +365,13 @@ def _score_compiled(
         firsts.result()
         for job in scored:
             job.result()
-    return out
+    return out[picked]
 
 
-def _score_chunk(lib: PreparedLibrary, sl: slice, test: PreparedCloud, settings: RegistrationSettings) -> np.ndarray:
-    """Costs of the library entries `sl` against the prepared test cloud: all iterations, batched over entries."""
+def _score_chunk(
+    lib: PreparedLibrary, sl: np.ndarray, test: PreparedCloud, settings: RegistrationSettings
+) -> np.ndarray:
+    """Costs of the library entries `sl` (indices) against the prepared test cloud: all iterations, batched."""
     x, u, sigma, h = lib.points[sl], lib.u[sl], lib.sigma[sl], lib.h[sl]
     sizes = lib.sizes[sl]
     c, n, _ = x.shape

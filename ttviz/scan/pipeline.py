@@ -19,17 +19,19 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.attempt import cloud_stage, entry_stages, library_table
 from ttviz.engine.policies import choose, top_k
 from ttviz.engine.presets import Policy
+from ttviz.engine.selection import selection_costs
 from ttviz.engine.transfer import Transfer, transfer
 from ttviz.library import Library
-from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings, registration_costs
+from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.scan.trajectory_file import Simulation
 from ttviz.trajectory import Trajectory
 
 
 @dataclass(frozen=True, eq=False)
 class CloudTransfer:
-    """costs: (L,) selection cost per library entry. top: ((entry id, cost), ...) the k cheapest. chosen: the
-    entry picked. transfer: the execution registration's result (warped trajectory, costs)."""
+    """costs: (L,) selection cost per library entry (+inf outside the policy's short list). top: ((entry id,
+    cost), ...) the k cheapest. chosen: the entry picked. transfer: the execution registration's result (warped
+    trajectory, costs)."""
 
     costs: np.ndarray
     top: tuple[tuple[str, float], ...]
@@ -65,14 +67,16 @@ def transfer_to_cloud(
     the stage extension reads the cloud's stage as attempts do). The policy is used greedily (exploration needs a
     training history a scan does not have); its registration "known" is refused (a scan has no rope nodes)."""
     clouds, roots, is_original = library_table(library)
-    costs = np.asarray(registration_costs(clouds, cloud, selection), dtype=np.float64)
+    greedy = policy.greedy()
     read = cloud_stage(cloud, library_rope_config(library)) if policy.stages else None
     allowed = None if read is None else np.array([st == read for st in entry_stages(library)])
+    costs = selection_costs(
+        clouds, cloud, policy=greedy, roots=roots, is_original=is_original, allowed=allowed, settings=selection
+    )
     # Greedy choices never draw from the generator; it is only the argument `choose` requires.
     choice = choose(
-        costs, roots=roots, is_original=is_original, policy=policy.greedy(), rng=np.random.default_rng(0),
-        allowed=allowed,
-    )  # fmt: skip
+        costs, roots=roots, is_original=is_original, policy=greedy, rng=np.random.default_rng(0), allowed=allowed
+    )
     chosen = library.entries[choice.index]
     tr = transfer(
         library, chosen, cloud, mode=policy.transfer, settings=execution, registration=policy.registration,

@@ -1,0 +1,73 @@
+"""The cheap first pass of library selection: a coarse TPS-RPM whose cost ranks entries as the exact one does.
+
+Selection scores every library entry against the test cloud with `SELECTION` (10 annealing iterations on the full
+clouds, ≈ 130 points each); its time grows with the library. The first pass runs the same batched registration
+(`registration_costs`, compiled kernels, one entry at a time) on farthest-point subsamples of `COARSE_POINTS`
+points with `COARSE` (8 iterations down to the same final radius), ≈ 14 times cheaper per entry; the exact scoring
+then runs on the few entries it ranks cheapest (`ttviz.engine.policies.shortlist`). Why this one (docs/method.md,
+"Selection short list"): the cost is a bending energy after an almost free affine part, which a descriptor
+distance does not see (a chamfer distance between unit-box clouds put the exact argmin at rank 60 of 206 on
+average); the coarse registration keeps it within its first 15 on real queries. Fewer annealing iterations
+cost more rank than fewer points do: the schedule, not the resolution, finds the pairing.
+
+Everything is deterministic: the subsample starts at the point farthest from the centroid and adds the point
+farthest from those taken (ties: lowest index), and keeps the cloud's order.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from ttviz.errors import InvalidInputError
+from ttviz.geometry import check_points
+from ttviz.registration.batch import registration_costs
+from ttviz.registration.settings import SELECTION, RegistrationSettings
+
+COARSE_POINTS = 24
+COARSE: RegistrationSettings = replace(SELECTION, n_iter=8)
+
+
+def subsample(cloud: np.ndarray, points: int) -> np.ndarray:
+    """(min(N, points), 3) farthest-point subsample of the (N, 3) cloud, in the cloud's order (points >= 4: a TPS
+    fit in 3-D needs them)."""
+    if isinstance(points, bool) or not isinstance(points, int | np.integer) or points < 4:
+        raise InvalidInputError(f"points: expected an integer >= 4, got {points!r}")
+    cloud = check_points("cloud", cloud, min_points=1)
+    if len(cloud) <= points:
+        return cloud
+    return _subsample(cloud.tobytes(), len(cloud), points)
+
+
+@functools.lru_cache(maxsize=16384)
+def _subsample(data: bytes, n: int, points: int) -> np.ndarray:
+    """Cached by content: a library's entries come back every step."""
+    cloud = np.frombuffer(data, dtype=np.float64).reshape(n, 3)
+    taken = np.zeros(n, dtype=bool)
+    i = int(np.argmax(np.sum((cloud - cloud.mean(axis=0)) ** 2, axis=1)))
+    nearest = np.full(n, np.inf)
+    for _ in range(points):
+        taken[i] = True
+        nearest = np.minimum(nearest, np.sum((cloud - cloud[i]) ** 2, axis=1))
+        i = int(np.argmax(nearest))
+    out = cloud[taken]
+    out.flags.writeable = False
+    return out
+
+
+def coarse_costs(
+    library_clouds: Sequence[np.ndarray],
+    test_cloud: np.ndarray,
+    *,
+    points: int = COARSE_POINTS,
+    settings: RegistrationSettings = COARSE,
+    workers: int = 1,
+) -> np.ndarray:
+    """(L,) first-pass cost of every library cloud (each (Nᵢ, 3)) against the (M, 3) test cloud: `settings`'
+    registration cost between their `points`-point subsamples. Lower ranks closer to the exact cost's argmin; the
+    values are not comparable with exact costs."""
+    small = [subsample(c, points) for c in library_clouds]
+    return registration_costs(small, subsample(test_cloud, points), settings, workers=workers)
