@@ -41,6 +41,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.registration import BenchRegistrationConfig
     from ttviz.bench.rollout import BenchRolloutConfig
     from ttviz.bench.ropefit import BenchRopeFitConfig
+    from ttviz.bench.selection import BenchSelectionConfig
     from ttviz.bench.sim import BenchSimConfig
     from ttviz.bench.stability import BenchStabilityConfig
     from ttviz.bench.transfer import BenchTransferConfig
@@ -68,6 +69,9 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             "ropefit": Command(BenchRopeFitConfig, "ttviz.bench.ropefit:main", "ropes fitted to clouds: right/wrong"),
             "memory": Command(BenchMemoryConfig, "ttviz.bench.memory:main", "driver and worker RSS over N attempts"),
             "transfer": Command(BenchTransferConfig, "ttviz.bench.transfer:main", "baseline outcomes by cause"),
+            "selection": Command(
+                BenchSelectionConfig, "ttviz.bench.selection:main", "short-listed vs exhaustive selection by size"
+            ),
             "stability": Command(
                 BenchStabilityConfig, "ttviz.bench.stability:main", "outcomes: the state's or the noise's (by stage)"
             ),

@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.policies import EntryStats, choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
-from ttviz.engine.selection import selection_costs
+from ttviz.engine.selection import prepare_selection, selection_costs
 from ttviz.engine.transfer import transfer
 from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
@@ -98,6 +98,7 @@ def run_attempt(
         raise InvalidInputError("library: expected at least one entry")
     obs_rng, pol_rng = attempt_generators(seed)
     clouds, roots, is_original = library_table(library)
+    table = prepare_selection(clouds, policy=policy, settings=selection, workers=registration_threads)
     stages = entry_stages(library)
     t_start = time.perf_counter()
     world.reset(np.asarray(initial_nodes, dtype=np.float64))
@@ -114,7 +115,7 @@ def run_attempt(
         read = cloud_stage(cloud, world.config) if policy.stages else None
         allowed = None if read is None else np.array([st == read for st in stages])
         costs = selection_costs(
-            clouds, cloud, policy=policy, roots=roots, is_original=is_original, allowed=allowed, settings=selection,
+            table, cloud, policy=policy, roots=roots, is_original=is_original, allowed=allowed, settings=selection,
             workers=registration_threads,
         )  # fmt: skip
         choice = choose(

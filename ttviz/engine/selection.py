@@ -11,17 +11,42 @@ unchanged) and picks the exhaustive choice whenever the short list holds the ent
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from ttviz.engine.policies import candidate_mask, shortlist
 from ttviz.engine.presets import Policy
-from ttviz.registration import SELECTION, RegistrationSettings, registration_costs
-from ttviz.registration.shortlist import coarse_costs
+from ttviz.errors import InvalidInputError
+from ttviz.registration import SELECTION, PreparedLibrary, RegistrationSettings, prepare_library, registration_costs
+from ttviz.registration.shortlist import coarse_costs, prepare_coarse
+
+
+@dataclass(frozen=True, eq=False)
+class SelectionLibrary:
+    """A library's clouds prepared once for every step of an attempt (held here, so that the process-wide caches
+    cannot evict one library while the other is in use). exact: the selection settings' operators, None where they
+    have none (weighted fits); coarse: the first pass's, None when the policy scores every entry."""
+
+    clouds: tuple[np.ndarray, ...]
+    exact: PreparedLibrary | None
+    coarse: PreparedLibrary | None
+
+    def __len__(self) -> int:
+        return len(self.clouds)
+
+
+def prepare_selection(
+    clouds: Sequence[np.ndarray], *, policy: Policy, settings: RegistrationSettings = SELECTION, workers: int = 1
+) -> SelectionLibrary:
+    """The library clouds (each (Nᵢ, 3)) prepared for `selection_costs` under `policy` and `settings`."""
+    exact = None if settings.weighted_fit else prepare_library(clouds, settings=settings, workers=workers)
+    coarse = None if policy.shortlist is None else prepare_coarse(clouds, workers=workers)
+    return SelectionLibrary(tuple(clouds), exact, coarse)
 
 
 def selection_costs(
-    clouds: Sequence[np.ndarray],
+    library: SelectionLibrary,
     cloud: np.ndarray,
     *,
     policy: Policy,
@@ -31,17 +56,21 @@ def selection_costs(
     settings: RegistrationSettings = SELECTION,
     workers: int = 1,
 ) -> np.ndarray:
-    """(L,) float64 costs of the library clouds (each (Nᵢ, 3)) against the (M, 3) test cloud: exact for every entry
-    when policy.shortlist is None, else exact on the short list and +inf elsewhere. roots (L,) int, is_original
-    (L,) bool, allowed (L,) bool or None: as `choose` takes them."""
+    """(L,) float64 costs of the library's entries against the (M, 3) test cloud: exact for every entry when
+    policy.shortlist is None, else exact on the short list and +inf elsewhere. roots (L,) int, is_original (L,)
+    bool, allowed (L,) bool or None: as `choose` takes them. library: `prepare_selection` with the same policy
+    and settings."""
+    source = library.clouds if library.exact is None else library.exact
     if policy.shortlist is None:
-        return np.asarray(registration_costs(clouds, cloud, settings, workers=workers), dtype=np.float64)
+        return np.asarray(registration_costs(source, cloud, settings, workers=workers), dtype=np.float64)
+    if library.coarse is None:
+        raise InvalidInputError("library: prepared for exhaustive scoring, the policy has a short list")
     mask = candidate_mask(is_original, policy, allowed)
     candidates = np.flatnonzero(mask)
-    cheap = np.full(len(clouds), np.inf)
+    cheap = np.full(len(library), np.inf)
     if len(candidates) > policy.shortlist:
-        cheap[candidates] = coarse_costs([clouds[i] for i in candidates], cloud, workers=workers)
+        cheap[candidates] = coarse_costs(library.coarse, cloud, entries=candidates, workers=workers)
     kept = shortlist(cheap, roots=roots, mask=mask, policy=policy)
-    costs = np.full(len(clouds), np.inf)
-    costs[kept] = registration_costs(clouds, cloud, settings, workers=workers, entries=kept)
+    costs = np.full(len(library), np.inf)
+    costs[kept] = registration_costs(source, cloud, settings, workers=workers, entries=kept)
     return costs

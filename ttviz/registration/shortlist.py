@@ -24,7 +24,7 @@ import numpy as np
 
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
-from ttviz.registration.batch import registration_costs
+from ttviz.registration.batch import PreparedLibrary, prepare_library, registration_costs
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 
 COARSE_POINTS = 24
@@ -58,16 +58,28 @@ def _subsample(data: bytes, n: int, points: int) -> np.ndarray:
     return out
 
 
-def coarse_costs(
+def prepare_coarse(
     library_clouds: Sequence[np.ndarray],
-    test_cloud: np.ndarray,
     *,
     points: int = COARSE_POINTS,
     settings: RegistrationSettings = COARSE,
     workers: int = 1,
+) -> PreparedLibrary:
+    """The `points`-point subsamples of the library clouds (each (Nᵢ, 3)), prepared for `coarse_costs`."""
+    return prepare_library([subsample(c, points) for c in library_clouds], settings=settings, workers=workers)
+
+
+def coarse_costs(
+    library: PreparedLibrary,
+    test_cloud: np.ndarray,
+    *,
+    entries: np.ndarray | None = None,
+    points: int = COARSE_POINTS,
+    settings: RegistrationSettings = COARSE,
+    workers: int = 1,
 ) -> np.ndarray:
-    """(L,) first-pass cost of every library cloud (each (Nᵢ, 3)) against the (M, 3) test cloud: `settings`'
-    registration cost between their `points`-point subsamples. Lower ranks closer to the exact cost's argmin; the
-    values are not comparable with exact costs."""
-    small = [subsample(c, points) for c in library_clouds]
-    return registration_costs(small, subsample(test_cloud, points), settings, workers=workers)
+    """(L,) first-pass cost of every entry of a `prepare_coarse` library (or (K,) of `entries`) against the (M, 3)
+    test cloud: `settings`' registration cost between their `points`-point subsamples (the library's prepared with
+    the same `points` and settings). Lower ranks closer to the exact cost's argmin; the values are not comparable
+    with exact costs."""
+    return registration_costs(library, subsample(test_cloud, points), settings, workers=workers, entries=entries)

@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.attempt import cloud_stage, entry_stages, library_table
 from ttviz.engine.policies import choose, top_k
 from ttviz.engine.presets import Policy
-from ttviz.engine.selection import selection_costs
+from ttviz.engine.selection import prepare_selection, selection_costs
 from ttviz.engine.transfer import Transfer, transfer
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
@@ -70,8 +70,9 @@ def transfer_to_cloud(
     greedy = policy.greedy()
     read = cloud_stage(cloud, library_rope_config(library)) if policy.stages else None
     allowed = None if read is None else np.array([st == read for st in entry_stages(library)])
+    table = prepare_selection(clouds, policy=greedy, settings=selection)
     costs = selection_costs(
-        clouds, cloud, policy=greedy, roots=roots, is_original=is_original, allowed=allowed, settings=selection
+        table, cloud, policy=greedy, roots=roots, is_original=is_original, allowed=allowed, settings=selection
     )
     # Greedy choices never draw from the generator; it is only the argument `choose` requires.
     choice = choose(
