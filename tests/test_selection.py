@@ -1,0 +1,142 @@
+"""The selection short list: a coarse first pass, then exact TPS-RPM on the kept entries, pinned to exhaustive."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ttviz.assets import default_eval_tasks, default_library
+from ttviz.engine.policies import candidate_mask, choose, shortlist
+from ttviz.engine.presets import VARIANTS, Policy
+from ttviz.engine.records import AttemptRecord
+from ttviz.engine.selection import prepare_selection, selection_costs
+from ttviz.errors import InvalidInputError
+from ttviz.library import load_library
+from ttviz.registration import SELECTION, registration_costs
+from ttviz.registration.shortlist import COARSE, coarse_costs, prepare_coarse, subsample
+from ttviz.sim import RopeWorld
+from ttviz.tasks import load_tasks
+
+
+@pytest.fixture(scope="module")
+def real() -> tuple[list[np.ndarray], np.ndarray, np.ndarray, list[np.ndarray]]:
+    """(the shipped library's clouds, roots, is_original, observed clouds of evaluation states 0-5)."""
+    library = load_library(default_library())
+    index = {e.id: i for i, e in enumerate(library.entries)}
+    roots = np.array([index[e.root] for e in library.entries])
+    is_original = np.array([e.is_original for e in library.entries])
+    world = RopeWorld()
+    queries = []
+    for nodes in load_tasks(default_eval_tasks()).initial_nodes[:6]:
+        world.reset(nodes)
+        world.move_grippers_away()
+        queries.append(world.observe(np.random.default_rng(len(queries))))
+    world.close()
+    return [e.cloud for e in library.entries], roots, is_original, queries
+
+
+def test_scoring_some_entries_gives_their_costs_of_the_full_call_bit_for_bit(real) -> None:
+    clouds, _, _, queries = real
+    clouds = clouds[:14]
+    picked = np.array([9, 2, 13, 5, 6])
+    for settings in (SELECTION, replace(SELECTION, precision="float64")):
+        for workers in (1, 2):
+            full = registration_costs(clouds, queries[0], settings, workers=workers)
+            part = registration_costs(clouds, queries[0], settings, workers=workers, entries=picked)
+            np.testing.assert_array_equal(part, full[picked])
+    with pytest.raises(InvalidInputError, match="entries: expected a non-empty"):
+        registration_costs(clouds, queries[0], entries=np.array([14]))
+
+
+def test_subsample_is_deterministic_spread_and_in_cloud_order() -> None:
+    t = np.linspace(0.0, 1.0, 200)
+    cloud = np.stack([t, np.sin(6 * t), 0.1 * t**2], axis=1)
+    small = subsample(cloud, 24)
+    assert small.shape == (24, 3) and np.array_equal(small, subsample(cloud.copy(), 24))
+    rows = [int(np.flatnonzero((cloud == p).all(axis=1))[0]) for p in small]
+    assert rows == sorted(rows) and rows[0] == 0 and rows[-1] == 199  # both ends of the curve, in order
+    gaps = np.linalg.norm(cloud[:, None] - small[None], axis=2).min(axis=1)
+    assert gaps.max() < 0.2  # spread along the curve (≈ 4 long): every point near a kept one
+    assert subsample(cloud[:10], 24).shape == (10, 3)
+    with pytest.raises(InvalidInputError, match="points: expected an integer >= 4"):
+        subsample(cloud, 3)
+
+
+def test_coarse_costs_compiled_follow_the_numpy_reference(real) -> None:
+    clouds, _, _, queries = real
+    picked = np.array([0, 9, 18])
+    fast = coarse_costs(prepare_coarse(clouds[:24]), queries[1], entries=picked)
+    numpy = replace(COARSE, precision="float64")
+    reference = coarse_costs(prepare_coarse(clouds[:24], settings=numpy), queries[1], entries=picked, settings=numpy)
+    np.testing.assert_allclose(fast, reference, rtol=1e-3)
+
+
+def _table(n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """(roots, is_original) of n entries: originals 0 and 1, entries 2.. derived alternately from them."""
+    roots = np.array([0, 1] + [k % 2 for k in range(n - 2)])
+    return roots, np.arange(n) < 2
+
+
+def test_shortlist_keeps_the_cheapest_candidates_and_the_groups_choose_needs() -> None:
+    roots, is_original = _table()
+    cheap = np.array([5.0, 6.0, 1.0, 3.0, 2.0, 4.0, 0.5, 7.0])
+    everyone = np.ones(8, dtype=bool)
+    nn = Policy(shortlist=3)
+    assert shortlist(cheap, roots=roots, mask=everyone, policy=nn).tolist() == [2, 4, 6]
+    assert shortlist(cheap, roots=roots, mask=everyone, policy=replace(nn, shortlist=None)).tolist() == list(range(8))
+    originals = candidate_mask(is_original, nn.burn_in(), None)
+    assert shortlist(cheap, roots=roots, mask=originals, policy=nn).tolist() == [0, 1]  # fewer than 3: all of them
+    # eq2 exploring over the top 2 roots: the cheap order 6, 2, 4 covers root 0 alone, so it reaches entry 3 (root 1)
+    eq2 = Policy(selection="eq2", explore="softmax", top_k=2, shortlist=3)
+    assert shortlist(cheap, roots=roots, mask=everyone, policy=eq2).tolist() == [2, 3, 4, 6]
+    allowed = np.array([True, True, False, True, False, True, False, True])
+    mask = candidate_mask(is_original, nn, allowed)
+    assert shortlist(cheap, roots=roots, mask=mask, policy=nn).tolist() == [0, 3, 5]  # filtered first
+    assert np.all(candidate_mask(is_original, nn, np.zeros(8, dtype=bool)))  # a mask leaving none is ignored
+
+
+def test_policy_shortlist_is_checked_and_older_records_read_as_exhaustive() -> None:
+    assert Policy().shortlist == 32 and all(p.shortlist == 32 for p in VARIANTS.values())
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(InvalidInputError, match="shortlist: expected None or an integer >= 1"):
+            Policy(shortlist=bad)
+    record = AttemptRecord.from_json(_record_json(), "r")
+    assert record.policy.shortlist == 32
+    older = _record_json()
+    del older["policy"]["shortlist"]
+    assert AttemptRecord.from_json(older, "old").policy.shortlist is None
+    older["policy"]["shortlist"] = None
+    assert AttemptRecord.from_json(older, "old").policy.shortlist is None
+
+
+def _record_json() -> dict:
+    from ttviz.engine.records import AttemptIdentity
+
+    identity = AttemptIdentity("eval/baseline/s0000", "eval", "baseline", None, None, 0, "t", 0)
+    record = AttemptRecord(identity, (0, 1), 108, 5, Policy(), False, (), {"total": 0.0, "steps": []})
+    return json.loads(record.to_line())
+
+
+@pytest.mark.parametrize("variant", ["iterated", "eq2", "ucb", "stage"])
+def test_short_list_choice_and_cost_equal_exhaustive_on_real_clouds(real, variant: str) -> None:
+    clouds, roots, is_original, queries = real
+    policy = VARIANTS[variant]
+    exhaustive = replace(policy, shortlist=None)
+    table = prepare_selection(clouds, policy=policy)
+    allowed = np.arange(len(clouds)) % 3 != 0 if policy.stages else None  # some stage mask
+    args = {"roots": roots, "is_original": is_original, "allowed": allowed}
+    for i, q in enumerate(queries):
+        full = selection_costs(table, q, policy=exhaustive, **args)
+        np.testing.assert_array_equal(full, registration_costs(clouds, q, SELECTION))  # exhaustive: as before
+        fast = selection_costs(table, q, policy=policy, **args)
+        kept = np.isfinite(fast)
+        assert kept.sum() >= policy.shortlist and np.array_equal(fast[kept], full[kept])
+        if allowed is not None:
+            assert not np.any(kept & ~allowed)
+        want = choose(full, policy=exhaustive, rng=np.random.default_rng(i), **args)
+        got = choose(fast, policy=policy, rng=np.random.default_rng(i), **args)
+        assert got == want
+        assert fast[got.witness] == full[want.witness]
