@@ -99,32 +99,32 @@ def test_shortlist_keeps_the_cheapest_candidates_and_the_groups_choose_needs() -
 
 
 def test_policy_shortlist_is_checked_and_older_records_read_as_exhaustive() -> None:
-    assert Policy().shortlist == 32 and all(p.shortlist == 32 for p in VARIANTS.values())
+    assert Policy().shortlist is None and all(p.shortlist is None for p in VARIANTS.values())  # exhaustive
     for bad in (0, -3, 2.5, True):
         with pytest.raises(InvalidInputError, match="shortlist: expected None or an integer >= 1"):
             Policy(shortlist=bad)
-    record = AttemptRecord.from_json(_record_json(), "r")
+    record = AttemptRecord.from_json(_record_json(Policy(shortlist=32)), "r")
     assert record.policy.shortlist == 32
-    older = _record_json()
+    older = _record_json(Policy(shortlist=32))
     del older["policy"]["shortlist"]
     assert AttemptRecord.from_json(older, "old").policy.shortlist is None
     older["policy"]["shortlist"] = None
     assert AttemptRecord.from_json(older, "old").policy.shortlist is None
 
 
-def _record_json() -> dict:
+def _record_json(policy: Policy) -> dict:
     from ttviz.engine.records import AttemptIdentity
 
     identity = AttemptIdentity("eval/baseline/s0000", "eval", "baseline", None, None, 0, "t", 0)
-    record = AttemptRecord(identity, (0, 1), 108, 5, Policy(), False, (), {"total": 0.0, "steps": []})
+    record = AttemptRecord(identity, (0, 1), 108, 5, policy, False, (), {"total": 0.0, "steps": []})
     return json.loads(record.to_line())
 
 
 @pytest.mark.parametrize("variant", ["iterated", "eq2", "ucb", "stage"])
 def test_short_list_choice_and_cost_equal_exhaustive_on_real_clouds(real, variant: str) -> None:
     clouds, roots, is_original, queries = real
-    policy = VARIANTS[variant]
-    exhaustive = replace(policy, shortlist=None)
+    exhaustive = VARIANTS[variant]
+    policy = replace(exhaustive, shortlist=32)
     table = prepare_selection(clouds, policy=policy)
     allowed = np.arange(len(clouds)) % 3 != 0 if policy.stages else None  # some stage mask
     args = {"roots": roots, "is_original": is_original, "allowed": allowed}
@@ -140,3 +140,24 @@ def test_short_list_choice_and_cost_equal_exhaustive_on_real_clouds(real, varian
         got = choose(fast, policy=policy, rng=np.random.default_rng(i), **args)
         assert got == want
         assert fast[got.witness] == full[want.witness]
+
+
+def test_an_attempt_with_a_short_list_makes_the_exhaustive_choice(real) -> None:
+    from conftest import ObserveOnly
+
+    from ttviz.engine.attempt import run_attempt
+    from ttviz.engine.records import AttemptIdentity
+
+    library = load_library(default_library())
+    nodes = load_tasks(default_eval_tasks()).initial_nodes[7]
+    identity = AttemptIdentity("eval/baseline/s0007", "eval", "baseline", None, None, 7, "eval", 7)
+    world = RopeWorld()
+    records = [
+        run_attempt(ObserveOnly(world), library, nodes, p, (0, 1, 0, 7), identity=identity, max_steps=1)
+        for p in (Policy(), Policy(shortlist=32))
+    ]
+    world.close()
+    exhaustive, fast = (r.steps[0] for r in records)
+    assert fast.chosen == exhaustive.chosen and fast.reg_cost == exhaustive.reg_cost
+    assert fast.top[0] == exhaustive.top[0] and fast.n_candidates == exhaustive.n_candidates == len(library)
+    assert records[1].policy.shortlist == 32 and records[0].policy.shortlist is None

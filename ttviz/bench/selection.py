@@ -1,16 +1,17 @@
 """`ttviz bench selection`: the short-listed selection against exhaustive scoring, by library size.
 
 Queries are real observed clouds: the clouds of the library deltas of run directories (`--runs`), every executed
-step of their successful training attempts. The last unit (variant, set) of the first run is held out as queries;
-the libraries are the originals followed by every other unit's delta entries (run, variant, set, attempt order),
-cut at each of `--sizes`. A size beyond the real entries is padded with synthetic ones, copies of the real entries
-(cyclically) each moved by a small random rigid motion (rotation about a random axis, N(0, `--rotation-deg`), and a
-shift N(0, `--shift`) m), and says how many it holds. Per size and query both `selection_costs` (exhaustive:
-`shortlist` None; fast: `--shortlist`) feed the greedy policy's `choose`. Prints one JSON object with, per size: the
-queries, the fraction where the fast choice equals the exhaustive one, the largest relative excess of the chosen
-entry's exhaustive cost over the exhaustive best, whether every kept cost is bit for bit the exhaustive one, the
-fraction of queries whose exhaustive top_k all survive the short list (what exploration ranks), the worst rank of
-the exhaustive argmin in the first pass's order, and ms per step of both. `--table` also prints a summary on stderr.
+step of their successful training attempts. One unit (variant, set) of the first run is held out as queries
+(`--held-out`, default its last); the libraries are the originals followed by every other unit's delta entries
+(run, variant, set, attempt order), cut at each of `--sizes`. A size beyond the real entries is padded with
+synthetic ones, copies of the real entries (cyclically) each moved by a small random rigid motion (rotation about a
+random axis, N(0, `--rotation-deg`), and a shift N(0, `--shift`) m), and says how many it holds. Per size and
+query both `selection_costs` (exhaustive: `shortlist` None; fast: `--shortlist`) feed the greedy policy's
+`choose`. Prints one JSON object with, per size: the queries, the fraction where the fast choice equals the
+exhaustive one, the largest relative excess of the chosen entry's exhaustive cost over the exhaustive best, whether
+every kept cost is bit for bit the exhaustive one, the fraction of queries whose exhaustive top_k all survive the
+short list (what exploration ranks), the worst rank of the exhaustive argmin in the first pass's order, and ms per
+step of both. `--table` also prints a summary on stderr.
 Timings are of this process alone (one thread), after one untimed query per size.
 """
 
@@ -43,6 +44,9 @@ class BenchSelectionConfig:
     """The policy (a variant name), run greedily; its selection rule and top_k apply."""
     queries: int = 200
     """At most this many queries, evenly spread over the held-out unit's steps."""
+    held_out: str | None = None
+    """The unit of the first run whose entries are the queries, as "<variant>/set<SS>" (default: its last; name it
+    for a run still going, whose last unit changes)."""
     rotation_deg: float = 3.0
     """Synthetic entries: standard deviation of the rotation angle (degrees)."""
     shift: float = 0.01
@@ -66,28 +70,30 @@ class Pool:
     held_out: Path
 
 
-def load_pool(runs: tuple[Path, ...], root_index: dict[str, int]) -> Pool:
-    """The delta entries of every unit of `runs` but the first run's last one, whose entries' clouds are the
-    queries. root_index: original entry id -> its index."""
+def load_pool(runs: tuple[Path, ...], root_index: dict[str, int], held_out: str | None = None) -> Pool:
+    """The delta entries of every unit of `runs` but the held-out one of the first run (default: its last), whose
+    entries' clouds are the queries. root_index: original entry id -> its index."""
     from ttviz.engine.library_growth import load_delta
     from ttviz.errors import InvalidInputError
 
     units = [sorted(p for p in (run / "deltas").glob("*/set*") if p.is_dir()) for run in runs]
     if not units or not units[0]:
         raise InvalidInputError(f"runs: expected run directories with library deltas, got {[str(r) for r in runs]}")
-    held_out = units[0][-1]
+    named = units[0][-1] if held_out is None else runs[0] / "deltas" / held_out
+    if named not in units[0]:
+        raise InvalidInputError(f"held_out: {runs[0]} has no unit {held_out!r}")
     clouds, roots, queries = [], [], []
     for unit in (u for run_units in units for u in run_units):
         for path in sorted(unit.glob("a*.npz")):
             for e in load_delta(path):
-                if unit == held_out:
+                if unit == named:
                     queries.append(e.cloud)
                 else:
                     clouds.append(e.cloud)
                     roots.append(root_index[e.root])
     if not queries:
-        raise InvalidInputError(f"runs: the held-out unit {held_out} has no entries yet")
-    return Pool(clouds, roots, queries, held_out)
+        raise InvalidInputError(f"runs: the held-out unit {named} has no entries yet")
+    return Pool(clouds, roots, queries, named)
 
 
 def rigid_copy(cloud: np.ndarray, rng: np.random.Generator, *, rotation_deg: float, shift: float) -> np.ndarray:
@@ -184,7 +190,7 @@ def main(config: BenchSelectionConfig) -> int:
     originals = load_library(config.library if config.library is not None else assets.default_library())
     if min(config.sizes) < len(originals) or list(config.sizes) != sorted(set(config.sizes)):
         raise InvalidInputError(f"sizes: expected increasing sizes >= the {len(originals)} originals")
-    pool = load_pool(config.runs, {e.id: i for i, e in enumerate(originals.entries)})
+    pool = load_pool(config.runs, {e.id: i for i, e in enumerate(originals.entries)}, config.held_out)
     picks = np.unique(np.linspace(0, len(pool.queries) - 1, min(config.queries, len(pool.queries))).astype(int))
     queries = [pool.queries[i] for i in picks]
     set_cache_bytes(clouds=512 * 2**20, libraries=64 * 2**20)  # the largest library's operators, prepared once

@@ -54,8 +54,8 @@ class Policy:
     candidates are the entries whose state has the rope stage (`rope_stage`) read off the observed cloud
     (`cloud_stage`: a rope fitted along it), all of them when no rope fits or no entry has that stage.
     shortlist: how many candidates the exact TPS-RPM scores per step, the cheapest by a coarse first pass
-    (`ttviz.registration.shortlist`; kept larger where exploration needs top_k groups); None scores every entry
-    exactly (exhaustive, what records from before the field ran with).
+    (`ttviz.engine.selection`; more where exploration needs top_k groups); None (the default, and what records
+    from before the field ran with) scores every entry exactly. 32 is the measured setting (method §11).
     """
 
     selection: SelectionRule = "nn"
@@ -69,7 +69,7 @@ class Policy:
     registration: RegistrationMethod = "tps_rpm"
     grids: int = 1
     stages: bool = False
-    shortlist: int | None = 32
+    shortlist: int | None = None
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:

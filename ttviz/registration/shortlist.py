@@ -1,24 +1,24 @@
-"""The cheap first pass of library selection: a coarse TPS-RPM whose cost ranks entries as the exact one does.
+"""The cheap first pass of library selection: TPS-RPM on small subsamples, whose cost ranks entries as the exact one.
 
 Selection scores every library entry against the test cloud with `SELECTION` (10 annealing iterations on the full
-clouds, ≈ 130 points each); its time grows with the library. The first pass runs the same batched registration
-(`registration_costs`, compiled kernels, one entry at a time) on farthest-point subsamples of `COARSE_POINTS`
-points with `COARSE` (8 iterations down to the same final radius), ≈ 14 times cheaper per entry; the exact scoring
-then runs on the few entries it ranks cheapest (`ttviz.engine.policies.shortlist`). Why this one (docs/method.md,
-"Selection short list"): the cost is a bending energy after an almost free affine part, which a descriptor
-distance does not see (a chamfer distance between unit-box clouds put the exact argmin at rank 60 of 206 on
-average); the coarse registration keeps it within its first 15 on real queries. Fewer annealing iterations
-cost more rank than fewer points do: the schedule, not the resolution, finds the pairing.
+clouds, ≈ 135 points each); its time grows with the library. The first pass runs the same batched registration
+(`registration_costs`: compiled kernels, entries one by one, the same settings) on farthest-point subsamples of
+`COARSE_POINTS` points of both clouds, ≈ 13 times cheaper per entry; the exact scoring then runs on the entries it
+ranks cheapest (`ttviz.engine.selection`). Why this pass (docs/method.md §11): the cost is a bending energy after
+an almost free affine part, which a descriptor distance does not see (a chamfer distance between unit-box clouds
+put the exact argmin about 60th of 210 on average); the subsampled registration keeps it within its first 22 on
+every real query measured. Resolution matters more than the schedule: 24 points with 8 iterations once ranked the
+argmin 95th of 300.
 
 Everything is deterministic: the subsample starts at the point farthest from the centroid and adds the point
-farthest from those taken (ties: lowest index), and keeps the cloud's order.
+farthest from those taken (ties: lowest index), and keeps the cloud's order. The compiled path and its float64
+numpy reference are those of `registration_costs` (`precision`).
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
-from dataclasses import replace
 
 import numpy as np
 
@@ -27,8 +27,8 @@ from ttviz.geometry import check_points
 from ttviz.registration.batch import PreparedLibrary, prepare_library, registration_costs
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 
-COARSE_POINTS = 24
-COARSE: RegistrationSettings = replace(SELECTION, n_iter=8)
+COARSE_POINTS = 32
+COARSE: RegistrationSettings = SELECTION
 
 
 def subsample(cloud: np.ndarray, points: int) -> np.ndarray:
