@@ -161,3 +161,27 @@ def test_an_attempt_with_a_short_list_makes_the_exhaustive_choice(real) -> None:
     assert fast.chosen == exhaustive.chosen and fast.reg_cost == exhaustive.reg_cost
     assert fast.top[0] == exhaustive.top[0] and fast.n_candidates == exhaustive.n_candidates == len(library)
     assert records[1].policy.shortlist == 32 and records[0].policy.shortlist is None
+
+
+def test_bench_selection_reports_each_size_against_exhaustive(tmp_path, capsys) -> None:
+    from ttviz.bench.selection import BenchSelectionConfig, main
+    from ttviz.engine.library_growth import save_delta
+    from ttviz.library import LibraryEntry
+
+    library = load_library(default_library())
+    for s, picks in (("set00", (0, 4, 8)), ("set01", (1, 5))):
+        originals = [library.entries[i] for i in picks]
+        entries = tuple(
+            LibraryEntry(f"train/iterated/{s}/a0000/s{k}", e.step, e.id, e.root, e.cloud + 0.001, e.nodes, e.trajectory)
+            for k, e in enumerate(originals)
+        )
+        save_delta(entries, tmp_path / "deltas" / "iterated" / s / "a0000.npz")
+    config = BenchSelectionConfig(runs=(tmp_path,), sizes=(110, 113), queries=2)
+    assert main(config) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["real_entries"] == 111 and out["queries_from"].endswith("iterated/set01")
+    assert [out["sizes"][k]["synthetic"] for k in ("110", "113")] == [0, 2]
+    for r in out["sizes"].values():
+        assert r["queries"] == 2 and r["kept_costs_bitwise_exhaustive"] and 0.0 <= r["choice_equal"] <= 1.0
+    with pytest.raises(InvalidInputError, match="held_out"):
+        main(replace(config, held_out="stage/set00"))
