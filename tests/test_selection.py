@@ -12,7 +12,8 @@ from ttviz.assets import default_eval_tasks, default_library
 from ttviz.engine.policies import candidate_mask, choose, shortlist
 from ttviz.engine.presets import VARIANTS, Policy
 from ttviz.engine.records import AttemptRecord
-from ttviz.engine.selection import prepare_selection, selection_costs
+from ttviz.engine.selection import prepare_selection, step_costs
+from ttviz.engine.transfer import selection_costs
 from ttviz.errors import InvalidInputError
 from ttviz.library import load_library
 from ttviz.registration import SELECTION, registration_costs
@@ -23,7 +24,8 @@ from ttviz.tasks import load_tasks
 
 @pytest.fixture(scope="module")
 def real() -> tuple[list[np.ndarray], np.ndarray, np.ndarray, list[np.ndarray]]:
-    """(the shipped library's clouds, roots, is_original, observed clouds of evaluation states 0-5)."""
+    """(the shipped library's clouds, roots, is_original, observations of evaluation states 0-5 on 2 x 2 voxel
+    grids, the test cloud first)."""
     library = load_library(default_library())
     index = {e.id: i for i, e in enumerate(library.entries)}
     roots = np.array([index[e.root] for e in library.entries])
@@ -33,14 +35,14 @@ def real() -> tuple[list[np.ndarray], np.ndarray, np.ndarray, list[np.ndarray]]:
     for nodes in load_tasks(default_eval_tasks()).initial_nodes[:6]:
         world.reset(nodes)
         world.move_grippers_away()
-        queries.append(world.observe(np.random.default_rng(len(queries))))
+        queries.append(world.observe_grids(np.random.default_rng(len(queries)), 2))
     world.close()
     return [e.cloud for e in library.entries], roots, is_original, queries
 
 
 def test_scoring_some_entries_gives_their_costs_of_the_full_call_bit_for_bit(real) -> None:
-    clouds, _, _, queries = real
-    clouds = clouds[:14]
+    clouds, _, _, observed = real
+    clouds, queries = clouds[:14], [o[0] for o in observed]
     picked = np.array([9, 2, 13, 5, 6])
     for settings in (SELECTION, replace(SELECTION, precision="float64")):
         for workers in (1, 2):
@@ -66,7 +68,8 @@ def test_subsample_is_deterministic_spread_and_in_cloud_order() -> None:
 
 
 def test_coarse_costs_compiled_follow_the_numpy_reference(real) -> None:
-    clouds, _, _, queries = real
+    clouds, _, _, observed = real
+    queries = [o[0] for o in observed]
     picked = np.array([0, 9, 18])
     fast = coarse_costs(prepare_coarse(clouds[:24]), queries[1], entries=picked)
     numpy = replace(COARSE, precision="float64")
@@ -120,7 +123,7 @@ def _record_json(policy: Policy) -> dict:
     return json.loads(record.to_line())
 
 
-@pytest.mark.parametrize("variant", ["iterated", "eq2", "ucb", "stage"])
+@pytest.mark.parametrize("variant", ["iterated", "eq2", "ucb", "stage", "pooled"])
 def test_short_list_choice_and_cost_equal_exhaustive_on_real_clouds(real, variant: str) -> None:
     clouds, roots, is_original, queries = real
     exhaustive = VARIANTS[variant]
@@ -129,9 +132,9 @@ def test_short_list_choice_and_cost_equal_exhaustive_on_real_clouds(real, varian
     allowed = np.arange(len(clouds)) % 3 != 0 if policy.stages else None  # some stage mask
     args = {"roots": roots, "is_original": is_original, "allowed": allowed}
     for i, q in enumerate(queries):
-        full = selection_costs(table, q, policy=exhaustive, **args)
-        np.testing.assert_array_equal(full, registration_costs(clouds, q, SELECTION))  # exhaustive: as before
-        fast = selection_costs(table, q, policy=policy, **args)
+        full = step_costs(table, q, policy=exhaustive, **args)
+        np.testing.assert_array_equal(full, selection_costs(clouds, q, cost_grids=policy.cost_grids))  # as before
+        fast = step_costs(table, q, policy=policy, **args)
         kept = np.isfinite(fast)
         assert kept.sum() >= policy.shortlist and np.array_equal(fast[kept], full[kept])
         if allowed is not None:

@@ -6,7 +6,7 @@ step of their successful training attempts. One unit (variant, set) of the first
 (run, variant, set, attempt order), cut at each of `--sizes`. A size beyond the real entries is padded with
 synthetic ones, copies of the real entries (cyclically) each moved by a small random rigid motion (rotation about a
 random axis, N(0, `--rotation-deg`), and a shift N(0, `--shift`) m), and says how many it holds. Per size and
-query both `selection_costs` (exhaustive: `shortlist` None; fast: `--shortlist`) feed the greedy policy's
+query both `step_costs` (exhaustive: `shortlist` None; fast: `--shortlist`) feed the greedy policy's
 `choose`. Prints one JSON object with, per size: the queries, the fraction where the fast choice equals the
 exhaustive one, the largest relative excess of the chosen entry's exhaustive cost over the exhaustive best, whether
 every kept cost is bit for bit the exhaustive one, the fraction of queries whose exhaustive top_k all survive the
@@ -112,7 +112,7 @@ def measure_size(
 ) -> dict[str, Any]:
     """The figures of one library (see the module docstring) under the greedy `policy` with a short list."""
     from ttviz.engine.policies import choose
-    from ttviz.engine.selection import prepare_selection, selection_costs
+    from ttviz.engine.selection import prepare_selection, step_costs
     from ttviz.registration.shortlist import coarse_costs
 
     exhaustive = replace(policy, shortlist=None)
@@ -120,13 +120,13 @@ def measure_size(
     rng = np.random.default_rng(0)  # greedy choices never draw from it
     args = {"roots": roots, "is_original": is_original}
     for p in (exhaustive, policy):  # warm-up: compilation, first touch
-        selection_costs(table, queries[0], policy=p, **args)
+        step_costs(table, queries[:1], policy=p, **args)
     equal, excess, bitwise, top_kept, best_rank, t_exh, t_fast = [], [], [], [], [], [], []
     for q in queries:
         t0 = time.perf_counter()
-        full = selection_costs(table, q, policy=exhaustive, **args)
+        full = step_costs(table, (q,), policy=exhaustive, **args)
         t1 = time.perf_counter()
-        fast = selection_costs(table, q, policy=policy, **args)
+        fast = step_costs(table, (q,), policy=policy, **args)
         t2 = time.perf_counter()
         t_exh.append(t1 - t0)
         t_fast.append(t2 - t1)
@@ -185,6 +185,8 @@ def main(config: BenchSelectionConfig) -> int:
     if config.variant not in VARIANTS:
         raise InvalidInputError(f"variant: expected one of {', '.join(VARIANTS)}, got {config.variant!r}")
     policy = replace(VARIANTS[config.variant].greedy(), shortlist=config.shortlist)  # checks shortlist >= 1
+    if policy.cost_grids > 1:
+        raise InvalidInputError(f"variant: {config.variant!r} pools costs over voxel grids; deltas keep one cloud")
     if config.queries < 1 or not config.sizes or config.rotation_deg < 0 or config.shift < 0:
         raise InvalidInputError("queries, sizes, rotation_deg, shift: expected queries >= 1, sizes, motions >= 0")
     originals = load_library(config.library if config.library is not None else assets.default_library())

@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.policies import EntryStats, choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
-from ttviz.engine.selection import prepare_selection, selection_costs
+from ttviz.engine.selection import prepare_selection, step_costs
 from ttviz.engine.transfer import transfer
 from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
@@ -110,12 +110,13 @@ def run_attempt(
         t0 = time.perf_counter()
         world.move_grippers_away()
         nodes = world.rope_nodes()
-        cloud, *grid_clouds = world.observe_grids(obs_rng, policy.grids)
+        observed = world.observe_grids(obs_rng, policy.observed_grids)
+        cloud, grid_clouds = observed[0], observed[1:] if policy.grids > 1 else ()
         t_observed = time.perf_counter()
         read = cloud_stage(cloud, world.config) if policy.stages else None
         allowed = None if read is None else np.array([st == read for st in stages])
-        costs = selection_costs(
-            table, cloud, policy=policy, roots=roots, is_original=is_original, allowed=allowed, settings=selection,
+        costs = step_costs(
+            table, observed, policy=policy, roots=roots, is_original=is_original, allowed=allowed, settings=selection,
             workers=registration_threads,
         )  # fmt: skip
         choice = choose(

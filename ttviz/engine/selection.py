@@ -1,11 +1,12 @@
 """One step's library scoring for `choose`: exact TPS-RPM costs of the entries the policy's short list keeps.
 
-With `Policy.shortlist` = None every entry is scored exactly (exhaustive, the paper's). Otherwise a coarse first
-pass (`ttviz.registration.shortlist.coarse_costs`) ranks the candidates `choose` would consider (originals only,
-the stage mask: filtered before shortlisting), `policies.shortlist` keeps the cheapest, and only those are scored
-exactly, with the very function and padded library of the exhaustive call, so each kept entry's cost is bit for
-bit its exhaustive cost. Entries left out cost +inf: `choose` then ranks the same groups (its n_candidates is
-unchanged) and picks the exhaustive choice whenever the short list holds the entries that choice depends on.
+With `Policy.shortlist` = None every entry is scored exactly (exhaustive, the paper's; `transfer.selection_costs`,
+pooled over the observation's voxel grids under `cost_grids`). Otherwise a coarse first pass
+(`ttviz.registration.shortlist.coarse_costs`, on the test cloud alone) ranks the candidates `choose` would
+consider (originals only, the stage mask: filtered before shortlisting), `policies.shortlist` keeps the cheapest,
+and only those are scored exactly, by the same function on the same padded library as the exhaustive call, so each
+kept entry's cost is bit for bit its exhaustive cost. Entries left out cost +inf: `choose` then counts the same
+candidates and picks the exhaustive choice whenever the short list holds the entries that choice depends on.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ import numpy as np
 
 from ttviz.engine.policies import candidate_mask, shortlist
 from ttviz.engine.presets import Policy
+from ttviz.engine.transfer import selection_costs
 from ttviz.errors import InvalidInputError
-from ttviz.registration import SELECTION, PreparedLibrary, RegistrationSettings, prepare_library, registration_costs
+from ttviz.registration import SELECTION, PreparedLibrary, RegistrationSettings, prepare_library
 from ttviz.registration.shortlist import coarse_costs, prepare_coarse
 
 
@@ -39,15 +41,15 @@ class SelectionLibrary:
 def prepare_selection(
     clouds: Sequence[np.ndarray], *, policy: Policy, settings: RegistrationSettings = SELECTION, workers: int = 1
 ) -> SelectionLibrary:
-    """The library clouds (each (Nᵢ, 3)) prepared for `selection_costs` under `policy` and `settings`."""
+    """The library clouds (each (Nᵢ, 3)) prepared for `step_costs` under `policy` and `settings`."""
     exact = None if settings.weighted_fit else prepare_library(clouds, settings=settings, workers=workers)
     coarse = None if policy.shortlist is None else prepare_coarse(clouds, workers=workers)
     return SelectionLibrary(tuple(clouds), exact, coarse)
 
 
-def selection_costs(
+def step_costs(
     library: SelectionLibrary,
-    cloud: np.ndarray,
+    observed: Sequence[np.ndarray],
     *,
     policy: Policy,
     roots: np.ndarray,
@@ -56,21 +58,23 @@ def selection_costs(
     settings: RegistrationSettings = SELECTION,
     workers: int = 1,
 ) -> np.ndarray:
-    """(L,) float64 costs of the library's entries against the (M, 3) test cloud: exact for every entry when
+    """(L,) float64 selection costs of the library's entries against an observation (`observed`: its clouds on the
+    voxel grids, the (M, 3) test cloud first, as `transfer.selection_costs` takes them): exact for every entry when
     policy.shortlist is None, else exact on the short list and +inf elsewhere. roots (L,) int, is_original (L,)
     bool, allowed (L,) bool or None: as `choose` takes them. library: `prepare_selection` with the same policy
     and settings."""
     source = library.clouds if library.exact is None else library.exact
+    exact = {"cost_grids": policy.cost_grids, "settings": settings, "workers": workers}
     if policy.shortlist is None:
-        return np.asarray(registration_costs(source, cloud, settings, workers=workers), dtype=np.float64)
+        return selection_costs(source, observed, **exact)
     if library.coarse is None:
         raise InvalidInputError("library: prepared for exhaustive scoring, the policy has a short list")
     mask = candidate_mask(is_original, policy, allowed)
     candidates = np.flatnonzero(mask)
     cheap = np.full(len(library), np.inf)
     if len(candidates) > policy.shortlist:
-        cheap[candidates] = coarse_costs(library.coarse, cloud, entries=candidates, workers=workers)
+        cheap[candidates] = coarse_costs(library.coarse, observed[0], entries=candidates, workers=workers)
     kept = shortlist(cheap, roots=roots, mask=mask, policy=policy)
     costs = np.full(len(library), np.inf)
-    costs[kept] = registration_costs(source, cloud, settings, workers=workers, entries=kept)
+    costs[kept] = selection_costs(source, observed, entries=kept, **exact)
     return costs

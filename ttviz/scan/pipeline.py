@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.attempt import cloud_stage, entry_stages, library_table
 from ttviz.engine.policies import choose, top_k
 from ttviz.engine.presets import Policy
-from ttviz.engine.selection import prepare_selection, selection_costs
+from ttviz.engine.selection import prepare_selection, step_costs
 from ttviz.engine.transfer import Transfer, transfer
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
@@ -63,7 +63,7 @@ def transfer_to_cloud(
     grid_clouds: Sequence[np.ndarray] = (),
 ) -> CloudTransfer:
     """Select over `library` for the (M, 3) test cloud and warp the chosen entry's trajectory onto it, as an
-    attempt's step does (grid_clouds: the scan on the execution warp's other voxel grids, `ScanCloud.grid_clouds`;
+    attempt's step does (grid_clouds: the scan on the policy's other voxel grids, `ScanCloud.grid_clouds`;
     the stage extension reads the cloud's stage as attempts do). The policy is used greedily (exploration needs a
     training history a scan does not have); its registration "known" is refused (a scan has no rope nodes)."""
     clouds, roots, is_original = library_table(library)
@@ -71,9 +71,10 @@ def transfer_to_cloud(
     read = cloud_stage(cloud, library_rope_config(library)) if policy.stages else None
     allowed = None if read is None else np.array([st == read for st in entry_stages(library)])
     table = prepare_selection(clouds, policy=greedy, settings=selection)
-    costs = selection_costs(
-        table, cloud, policy=greedy, roots=roots, is_original=is_original, allowed=allowed, settings=selection
-    )
+    costs = step_costs(
+        table, (cloud, *grid_clouds), policy=greedy, roots=roots, is_original=is_original, allowed=allowed,
+        settings=selection,
+    )  # fmt: skip
     # Greedy choices never draw from the generator; it is only the argument `choose` requires.
     choice = choose(
         costs, roots=roots, is_original=is_original, policy=greedy, rng=np.random.default_rng(0), allowed=allowed
@@ -81,7 +82,7 @@ def transfer_to_cloud(
     chosen = library.entries[choice.index]
     tr = transfer(
         library, chosen, cloud, mode=policy.transfer, settings=execution, registration=policy.registration,
-        grid_clouds=grid_clouds,
+        grid_clouds=grid_clouds if policy.grids > 1 else (),
     )  # fmt: skip
     top = tuple((library.entries[i].id, float(costs[i])) for i in top_k(costs, k))
     return CloudTransfer(costs, top, chosen.id, tr)
