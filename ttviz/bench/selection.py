@@ -11,8 +11,8 @@ query both `step_costs` (exhaustive: `shortlist` None; fast: `--shortlist`) feed
 exhaustive one, the largest relative excess of the chosen entry's exhaustive cost over the exhaustive best, whether
 every kept cost is bit for bit the exhaustive one, the fraction of queries whose exhaustive top_k all survive the
 short list (what exploration ranks), the worst rank of the exhaustive argmin in the first pass's order, and ms per
-step of both. `--table` also prints a summary on stderr.
-Timings are of this process alone (one thread), after one untimed query per size.
+step of both, wall and this process's CPU time (one thread; on a shared machine the CPU time is the steadier
+figure), after one untimed query per size. `--table` also prints a summary on stderr.
 """
 
 from __future__ import annotations
@@ -121,15 +121,15 @@ def measure_size(
     args = {"roots": roots, "is_original": is_original}
     for p in (exhaustive, policy):  # warm-up: compilation, first touch
         step_costs(table, queries[:1], policy=p, **args)
-    equal, excess, bitwise, top_kept, best_rank, t_exh, t_fast = [], [], [], [], [], [], []
+    equal, excess, bitwise, top_kept, best_rank = [], [], [], [], []
+    wall, cpu = np.zeros(2), np.zeros(2)  # seconds, exhaustive and fast
     for q in queries:
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         full = step_costs(table, (q,), policy=exhaustive, **args)
-        t1 = time.perf_counter()
+        w1, c1 = time.perf_counter(), time.process_time()
         fast = step_costs(table, (q,), policy=policy, **args)
-        t2 = time.perf_counter()
-        t_exh.append(t1 - t0)
-        t_fast.append(t2 - t1)
+        wall += (w1 - w0, time.perf_counter() - w1)
+        cpu += (c1 - c0, time.process_time() - c1)
         want = choose(full, policy=exhaustive, rng=rng, **args)
         got = choose(fast, policy=policy, rng=rng, **args)
         equal.append(got.index == want.index)
@@ -148,8 +148,10 @@ def measure_size(
         "top_k_kept": float(np.mean(top_kept)),
         "best_rank_in_first_pass_max": max(best_rank),
         "best_rank_in_first_pass_p99": float(np.percentile(best_rank, 99)),
-        "ms_per_step_exhaustive": 1000.0 * float(np.mean(t_exh)),
-        "ms_per_step_fast": 1000.0 * float(np.mean(t_fast)),
+        "ms_per_step_exhaustive": 1000.0 * wall[0] / len(queries),
+        "ms_per_step_fast": 1000.0 * wall[1] / len(queries),
+        "cpu_ms_per_step_exhaustive": 1000.0 * cpu[0] / len(queries),
+        "cpu_ms_per_step_fast": 1000.0 * cpu[1] / len(queries),
     }
 
 
@@ -158,7 +160,7 @@ def render_table(out: dict[str, Any]) -> str:
     lines = [
         f"selection: short list {out['shortlist']} vs exhaustive, {out['variant']} (greedy), queries from "
         f"{out['queries_from']}",
-        "   size  synth  queries  equal   max excess  top_k kept  worst rank   ms exhaustive   ms fast",
+        "   size  synth  queries  equal   max excess  top_k kept  worst rank   ms exhaustive   ms fast  (CPU ms)",
     ]
     for size, r in out["sizes"].items():
         cells = (
@@ -171,6 +173,7 @@ def render_table(out: dict[str, Any]) -> str:
             f"{r['best_rank_in_first_pass_max']:>10}",
             f"{r['ms_per_step_exhaustive']:>13.1f}",
             f"{r['ms_per_step_fast']:>8.1f}",
+            f"({r['cpu_ms_per_step_exhaustive']:.1f} / {r['cpu_ms_per_step_fast']:.1f})",
         )
         lines.append("  " + "  ".join(cells))
     return "\n".join(lines)
