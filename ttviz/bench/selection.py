@@ -45,8 +45,7 @@ class BenchSelectionConfig:
     queries: int = 200
     """At most this many queries, evenly spread over the held-out unit's steps."""
     held_out: str | None = None
-    """The unit of the first run whose entries are the queries, as "<variant>/set<SS>" (default: its last; name it
-    for a run still going, whose last unit changes)."""
+    """The first run's unit giving the queries, "<variant>/set<SS>" (default: its last, which moves as a run goes)."""
     rotation_deg: float = 3.0
     """Synthetic entries: standard deviation of the rotation angle (degrees)."""
     shift: float = 0.01
