@@ -6,9 +6,9 @@ clouds, ≈ 135 points each); its time grows with the library. The first pass ru
 `COARSE_POINTS` points of both clouds, ≈ 13 times cheaper per entry; the exact scoring then runs on the entries it
 ranks cheapest (`ttviz.engine.selection`). Why this pass (docs/method.md §11): the cost is a bending energy after
 an almost free affine part, which a descriptor distance does not see (a chamfer distance between unit-box clouds
-put the exact argmin about 60th of 210 on average); the subsampled registration keeps it within its first 22 on
-every real query measured. Resolution matters more than the schedule: 24 points with 8 iterations once ranked the
-argmin 95th of 300.
+put the exact argmin about 60th of 210 on average); the subsampled registration kept it within its first 31 on
+every real query measured (108 and 300 entries). Resolution matters more than the schedule: 24 points with 8
+iterations once ranked the argmin 96th of 300.
 
 Everything is deterministic: the subsample starts at the point farthest from the centroid and adds the point
 farthest from those taken (ties: lowest index), and keeps the cloud's order. The compiled path and its float64
