@@ -1,10 +1,10 @@
 """One knot-tying attempt (SPEC §5) and its exact replay.
 
-Per step: park the grippers, observe the cloud, score every library entry (batched, selection settings), choose
-by the policy, register with the execution settings and warp the trajectory, execute, settle, check for the
-overhand knot. The attempt stops at the first knot, after max_steps, or at a simulator fault / invalid transfer
-(the world restores the state from before the step, so the next step would see the same rope and repeat it); its
-`AttemptRecord.outcome` says which.
+Per step: park the grippers, observe the cloud, score the library entries (batched, selection settings; every
+entry, or the policy's short list: `ttviz.engine.selection`), choose by the policy, register with the execution
+settings and warp the trajectory, execute, settle, check for the overhand knot. The attempt stops at the first
+knot, after max_steps, or at a simulator fault / invalid transfer (the world restores the state from before the
+step, so the next step would see the same rope and repeat it); its `AttemptRecord.outcome` says which.
 All randomness comes from two generators spawned from the attempt's SeedSequence entropy: one for observations,
 one for the policy, so an exploring policy does not shift the observation noise and an attempt is a pure
 function of (world config, library, initial nodes, policy, seed, stats).
@@ -23,7 +23,8 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.policies import EntryStats, choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
-from ttviz.engine.transfer import selection_costs, transfer
+from ttviz.engine.selection import prepare_selection, step_costs
+from ttviz.engine.transfer import transfer
 from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
 from ttviz.library import Library
@@ -97,6 +98,7 @@ def run_attempt(
         raise InvalidInputError("library: expected at least one entry")
     obs_rng, pol_rng = attempt_generators(seed)
     clouds, roots, is_original = library_table(library)
+    table = prepare_selection(clouds, policy=policy, settings=selection, workers=registration_threads)
     stages = entry_stages(library)
     t_start = time.perf_counter()
     world.reset(np.asarray(initial_nodes, dtype=np.float64))
@@ -111,11 +113,12 @@ def run_attempt(
         observed = world.observe_grids(obs_rng, policy.observed_grids)
         cloud, grid_clouds = observed[0], observed[1:] if policy.grids > 1 else ()
         t_observed = time.perf_counter()
-        costs = selection_costs(
-            clouds, observed, cost_grids=policy.cost_grids, settings=selection, workers=registration_threads
-        )
         read = cloud_stage(cloud, world.config) if policy.stages else None
         allowed = None if read is None else np.array([st == read for st in stages])
+        costs = step_costs(
+            table, observed, policy=policy, roots=roots, is_original=is_original, allowed=allowed, settings=selection,
+            workers=registration_threads,
+        )  # fmt: skip
         choice = choose(
             costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats, allowed=allowed
         )

@@ -57,6 +57,9 @@ class Policy:
     cost_grids: an extension beyond the paper; the selection cost is the mean of the costs against the observation
     downsampled on cost_grids x cost_grids offset voxel grids (1, the default: one grid, the paper's cost; with
     grids > 1 it must be 1 or grids, the same clouds).
+    shortlist: how many candidates the exact TPS-RPM scores per step, the cheapest by a coarse first pass
+    (`ttviz.engine.selection`; more where exploration needs top_k groups); None (the default, and what records
+    from before the field ran with) scores every entry exactly. 32 is the measured setting (method §11).
     """
 
     selection: SelectionRule = "nn"
@@ -71,6 +74,7 @@ class Policy:
     grids: int = 1
     stages: bool = False
     cost_grids: int = 1
+    shortlist: int | None = None
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -85,6 +89,10 @@ class Policy:
             raise InvalidInputError(f"cost_grids: expected an integer from 1 to 4, got {self.cost_grids!r}")
         if self.grids > 1 and self.cost_grids not in (1, self.grids):
             raise InvalidInputError(f"cost_grids: expected 1 or grids ({self.grids}), got {self.cost_grids}")
+        if self.shortlist is not None and (
+            isinstance(self.shortlist, bool) or not isinstance(self.shortlist, int) or self.shortlist < 1
+        ):
+            raise InvalidInputError(f"shortlist: expected None or an integer >= 1, got {self.shortlist!r}")
         check_name(self.registration)
 
     @property
