@@ -11,6 +11,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import signal
 import socket
 import time
@@ -411,13 +412,12 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             assert app.wait_drawn(timeout=120), st.error
             h = app.registration_view.handles
             titles = {n: h[f"/reg/{n}/label"].text for n in ("demo", "tps_rpm", "known", "bootstrapped", "rope")}
-            assert titles == {
-                "demo": "(a) demonstration",
-                "tps_rpm": "(b) TPS-RPM",
-                "known": "(c) Known correspondences",
-                "bootstrapped": "(d) Bootstrapped",
-                "rope": "(e) Rope-aware (arc length)",
-            }
+            assert titles["demo"] == "(a) demonstration"
+            figures = r" · cost \d\.\d{3} · stretch p95 \d+\.\d\d× · grasps ≤ \d+ mm off the rope"
+            warps = {"tps_rpm": "(b) TPS-RPM", "known": "(c) Known correspondences", "bootstrapped": "(d) Bootstrapped"}
+            warps["rope"] = "(e) Rope-aware (arc length)"
+            for name, title in warps.items():  # each warp's figures, to compare: cost, stretch, grasps' offsets
+                assert re.fullmatch(re.escape(title) + figures, titles[name]), titles[name]
             # d1-s0 has no derived entry: (d) warps from a state made in simulation halfway to the test.
             assert "d1-s0+halfway" in h["/reg/bootstrapped/chain"].text
             assert {"/reg/rope/warped", "/reg/rope/table", "/reg/bootstrapped/grid"} <= set(h)
@@ -503,7 +503,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             assert chosen in app.registration_view.handles["/reg/tps_rpm/label"].text
             # The failure browser owns the context: the Scene and Warp panels and the legend are the step's.
             assert app.gui.chain.content.startswith(f"failure step 0 of #0 ({rep.attempt.key}), chosen entry {chosen}")
-            assert "recorded: registration cost" in app.gui.cost.content and "stretch ≤" in app.gui.cost.content
+            assert "recorded: registration cost" in app.gui.cost.content and "stretch p95" in app.gui.cost.content
             assert "fault (where the simulator stopped)" in app.gui.legend.content
             assert app.gui.why.content.startswith("**why:** no_knot") and f"0: {chosen}" in app.gui.why.content
             time.sleep(2)

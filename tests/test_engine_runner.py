@@ -152,6 +152,12 @@ def test_bad_run_directories_are_rejected(reference_run, tmp_path):
     (older / "config.json").write_text(json.dumps(config))
     with pytest.raises(InvalidInputError, match=r"field 'policies.baseline.grids': 2 there, 1 now"):
         run_experiment(TINY, out=older, workers=1, seed=3, library_path=LIBRARY, tasks_dir=TASKS, progress=False)
+    config["policies"]["baseline"]["grids"] = 1
+    del config["policies"]["baseline"]["cost_grids"]  # begun before the field: ran with one grid, resumed
+    config["policies"]["iterated"]["shortlist"] = 32  # but a value the field did not have then is a difference
+    (older / "config.json").write_text(json.dumps(config))
+    with pytest.raises(InvalidInputError, match=r"different configuration: field 'policies.iterated.shortlist': 32"):
+        run_experiment(TINY, out=older, workers=1, seed=3, library_path=LIBRARY, tasks_dir=TASKS, progress=False)
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "config.json").write_text((reference_run / "config.json").read_text())

@@ -121,13 +121,14 @@ def warped_grid_segments(warp: Warp, grid: Grid) -> tuple[np.ndarray, np.ndarray
 class WarpQuality:
     """Figures that compare warps of one demonstration onto one test rope.
 
-    max_stretch: the largest stretch factor of a grid segment on the table, in the lattice's lowest layer (1: the
-    warp keeps lengths there).
+    stretch_p95: the 95th percentile of the grid segments' stretch factors on the table, in the lattice's lowest
+    layer (1: the warp keeps lengths there; the percentile, as a few segments at the lattice's corners, far from
+    any data, extrapolate to 50x and more).
     grasp_offset: the largest distance (m) of a warped grasp point from the test rope (None: no grasp, or no rope
     known for the test cloud); a grasp much farther than the rope's radius closes on nothing.
     """
 
-    max_stretch: float
+    stretch_p95: float
     grasp_offset: float | None
 
 
@@ -143,7 +144,7 @@ def warp_quality(grid: Grid, warped: Grid, trajectory: Trajectory, rope: np.ndar
     offset = None
     if rope is not None and len(grasps):
         offset = float(distance_to_polyline(grasps, np.asarray(rope, dtype=np.float64)).max())
-    return WarpQuality(float(stretch.max()) if len(stretch) else 1.0, offset)
+    return WarpQuality(float(np.percentile(stretch, 95)) if len(stretch) else 1.0, offset)
 
 
 def grasp_points(trajectory: Trajectory) -> np.ndarray:

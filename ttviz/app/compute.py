@@ -83,7 +83,7 @@ def figures_text(view: WarpView) -> str:
     """A warp's comparable figures in one line: registration cost, largest stretch, grasp offset from the rope."""
     parts = [f"cost {view.cost:.3g}"]
     if view.figures is not None:
-        parts.append(f"stretch ≤ {view.figures.max_stretch:.2f}×")
+        parts.append(f"stretch p95 {view.figures.stretch_p95:.2f}×")
         if view.figures.grasp_offset is not None:
             parts.append(f"grasps ≤ {view.figures.grasp_offset * 1e3:.0f} mm off the rope")
     return " · ".join(parts)

@@ -253,7 +253,7 @@ class AttemptIdentity:
 
 
 # Policy fields newer than some records, with the value those records ran with.
-_POLICY_FIELDS_ADDED: dict[str, Any] = {"grids": 1, "stages": False, "cost_grids": 1, "shortlist": None}
+POLICY_FIELDS_ADDED: dict[str, Any] = {"grids": 1, "stages": False, "cost_grids": 1, "shortlist": None}
 
 
 def _policy(r: Fields) -> Policy:
@@ -261,8 +261,8 @@ def _policy(r: Fields) -> Policy:
     p = r.sub("policy")
     values: dict[str, Any] = {}
     for f, hint in get_type_hints(Policy).items():
-        if f in _POLICY_FIELDS_ADDED and f not in p.obj:
-            values[f] = _POLICY_FIELDS_ADDED[f]  # a record from before the field: what it ran with
+        if f in POLICY_FIELDS_ADDED and f not in p.obj:
+            values[f] = POLICY_FIELDS_ADDED[f]  # a record from before the field: what it ran with
             continue
         choices = get_args(hint)
         if choices and all(isinstance(c, str) for c in choices):

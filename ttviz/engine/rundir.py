@@ -92,10 +92,17 @@ def _differences(old: Any, new: Any, path: str = "") -> list[tuple[str, Any, Any
     return [] if old == new else [(path, old, new)]
 
 
-def check_or_write_config(run: RunDir, config: dict[str, Any], *, flags: dict[str, str] | None = None) -> None:
+def check_or_write_config(
+    run: RunDir,
+    config: dict[str, Any],
+    *,
+    flags: dict[str, str] | None = None,
+    upgrade: Callable[[dict[str, Any]], None] | None = None,
+) -> None:
     """First run: write config.json. Resume: it must equal `config`, else one error naming every differing field.
 
-    flags: dotted config path -> the command-line option that sets it, named in the error.
+    flags: dotted config path -> the command-line option that sets it, named in the error. upgrade: fills in place
+    what a config written before a field existed lacks (the value it then ran with), before comparing.
     """
     config = {"format": RUN_FORMAT, "version": RUN_VERSION, **config}
     if not run.config.exists():
@@ -109,6 +116,8 @@ def check_or_write_config(run: RunDir, config: dict[str, Any], *, flags: dict[st
         raise FileFormatError(f"{run.config}: not readable JSON ({exc})") from exc
     if not isinstance(old, dict) or old.get("format") != RUN_FORMAT:
         raise FileFormatError(f"{run.config}: field 'format': expected {RUN_FORMAT!r}; not a ttviz run directory")
+    if upgrade is not None:
+        upgrade(old)
     diffs = _differences(old, json.loads(json.dumps(config)))
     if diffs:
         flags = flags or {}

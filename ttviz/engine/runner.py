@@ -46,7 +46,7 @@ from ttviz.engine.library_growth import (
     update_stats,
 )
 from ttviz.engine.presets import BASELINE, VARIANTS, Preset
-from ttviz.engine.records import RECORD_VERSION, AttemptRecord, eval_key, train_key
+from ttviz.engine.records import POLICY_FIELDS_ADDED, RECORD_VERSION, AttemptRecord, eval_key, train_key
 from ttviz.engine.rerun_log import AttemptRecorder, unit_recording_path
 from ttviz.engine.rundir import (
     INPUTS,
@@ -65,6 +65,15 @@ from ttviz.engine.work import EvalTask, RunSpec, TrainTask, execute_task
 from ttviz.errors import FileFormatError, IncompleteRunError, InvalidInputError
 from ttviz.library import Library, load_library, save_library
 from ttviz.tasks import load_tasks
+
+
+def _policy_fields_added(old: dict[str, Any]) -> None:
+    """A run begun before a policy field existed ran with the field's old value (as its records read)."""
+    for policy in (old.get("policies") or {}).values():
+        if isinstance(policy, dict):
+            for name, value in POLICY_FIELDS_ADDED.items():
+                policy.setdefault(name, value)
+
 
 _DERIVED_ID = re.compile(r"^train/(?P<variant>[^/]+)/set(?P<set>\d+)/a(?P<index>\d+)/s\d+$")
 # Where each part of config.json comes from on the command line (named when a resume finds a difference).
@@ -124,7 +133,7 @@ class _Driver:
                     f"({preset.n_burn_in} burn-in + {preset.n_boot}), {f} has {n}"
                 )
         with run_directory_errors(self.run.root):
-            check_or_write_config(self.run, self._config_json(), flags=CONFIG_FLAGS)
+            check_or_write_config(self.run, self._config_json(), flags=CONFIG_FLAGS, upgrade=_policy_fields_added)
             inputs = {"library": str(self.library_path.resolve()), "tasks_dir": str(Path(tasks_dir).resolve())}
             write_text_atomic(self.run.root / INPUTS, json.dumps(inputs, indent=1) + "\n")
         self.spec = RunSpec(
