@@ -12,7 +12,7 @@ wall-clock timings live in each line's "timing" field) and writes summary.json a
 cannot be written (disk full, read-only) stops the run with one `OutputError` line; what was written stays
 consistent, so a re-run resumes.
 
-One module on purpose (≈ 470 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
+One module on purpose (≈ 480 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
 one state machine over one run directory; the command line around it is `ttviz.engine.command`, its units' records
 `ttviz.engine.units`, the backends `ttviz.engine.backend.make_backend`, the directory's I/O `ttviz.engine.rundir`.
 """
