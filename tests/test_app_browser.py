@@ -358,7 +358,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
         pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
     from playwright.sync_api import sync_playwright
 
-    from ttviz.app import scene, scenes
+    from ttviz.app import scene, scenes, timeline
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
@@ -385,7 +385,9 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
                     break
             page.screenshot(path=tmp_path / "registration.png")
             std, blue, orange = _colour_counts(shot)
-            blue_registration = blue
+            # The test cloud once streamed in whole (the loop above stops at its first points).
+            assert app.wait_drawn(timeout=60), st.error
+            blue_registration = max(_colour_counts(page.screenshot())[1] for _ in range(4))
             assert std > 2.0, "the 3-D canvas is blank"
             assert blue > 50 and orange > 50, f"clouds not rendered: {blue} blue, {orange} orange pixels"
             # Registrations open from above (the paper's view), on the table, with a legend.
@@ -454,7 +456,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             assert not h["/rollout/event_label"].visible  # before the first event: no label
             # The events timeline: jump to the second event; its label is the one shown.
             second = rollout.events[1]
-            _pick(page, "Jump to event", f"2. {second.time - rollout.times[0]:.2f} s")
+            _pick(page, "Jump to event", timeline.timeline(rollout.events)[1].label(2))  # the simulator's clock
             _wait(lambda: st.frame == scene.frame_of_event(rollout.times, second.time), 30, "the jump to event 2")
             _wait(lambda: h["/rollout/event_label"].visible and second.kind in h["/rollout/event_label"].text, 30,
                   "the current event's label")  # fmt: skip
