@@ -359,6 +359,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
     from playwright.sync_api import sync_playwright
 
     from ttviz.app import scene, scenes, timeline
+    from ttviz.app.state import ReplayJob
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
@@ -493,7 +494,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             assert "set, attempts one after another" in app.gui.recording.content
             page.get_by_role("button", name="Show step registration").click()
             _wait(lambda: st.selection.view == "step" and app._drawn_signature[:1] == ("step",), 180, "the step view")
-            rep = st.replays[0]
+            rep = st.jobs.replays[ReplayJob(0)]
             seen = rep.record.payload[0].cloud  # the cloud the attempt observed, with its own noise
             drawn = np.asarray(app.registration_view.handles["/reg/tps_rpm/test"].points)
             np.testing.assert_allclose(drawn, seen, atol=1e-3)
