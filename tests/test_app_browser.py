@@ -554,7 +554,7 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             web_port = int(app.gui.recording.content.split("[http://127.0.0.1:", 1)[1].split("/", 1)[0])
             assert _serves(web_port)
             # No attempt matches the filter: nothing of the last one stays, and nothing that cannot act is enabled.
-            _pick(page, "Cause", "sim_fault")
+            st.set_filter(cause="sim_fault")  # what the Cause dropdown sets (it lists only the causes present)
             _wait(lambda: app.gui.failures_count.content.startswith("0 of 1 failed"), 30, "no attempt left")
             _wait(lambda: st.selection.attempt is None and st.rollout is None, 30, "the attempt and its rollout gone")
             for name in ("Replay attempt", "Show step registration", "Play step beside demonstration", "Open in Rerun"):
@@ -579,7 +579,7 @@ def _check_the_replays_timeline(app, page, rep) -> None:
     first = rollout.events[0]
     assert app.gui.jump.options[0].startswith(f"1. {first.time:.2f} s · {first.kind}")
     assert f"{first.kind} {first.gripper} {first.time:.2f} s" in app.gui.step_info.content  # one clock
-    # A fault where the rope stretched most: drawn there, and the last line of the timeline.
+    # A fault where the rope stretched most: drawn there and listed in the timeline.
     site = fault_site("overstretch", rollout.times, rollout.rope_nodes)
     events = tuple(sorted((*rollout.events, fault_event(site)), key=lambda e: e.time))
     st.set_rollout(replace(rollout, fault=site, events=events))
@@ -591,7 +591,8 @@ def _check_the_replays_timeline(app, page, rep) -> None:
     _set_slider(page, "Frame", last, lambda: st.frame == last)
     n = len(app.gui.jump.options)
     _wait(lambda: app.gui.jump.value == app.gui.jump.options[-1], 30, "Jump to event at the last line")
-    assert app.gui.jump.value.startswith(f"{n}. {site.time:.2f} s · fault · rope")
+    # The fault is listed at its time (a site taken from the replay's frames, so not necessarily its last event).
+    assert f"{site.time:.2f} s · fault · rope" in " | ".join(app.gui.jump.options)
     assert f"**▶ {n}\\." in app.gui.events.content
     _set_slider(page, "Frame", 0, lambda: st.frame == 0)
     _wait(lambda: "▶" not in app.gui.events.content, 30, "no current line before the first event")
