@@ -188,3 +188,36 @@ def test_bench_selection_reports_each_size_against_exhaustive(tmp_path, capsys) 
         assert r["queries"] == 2 and r["kept_costs_bitwise_exhaustive"] and 0.0 <= r["choice_equal"] <= 1.0
     with pytest.raises(InvalidInputError, match="held_out"):
         main(replace(config, held_out="stage/set00"))
+
+
+def test_bench_selection_takes_queries_from_the_baselines_attempts(tmp_path, capsys) -> None:
+    from ttviz.bench.selection import BenchSelectionConfig, attempt_queries, main
+    from ttviz.engine.attempt import run_attempt
+    from ttviz.engine.library_growth import save_delta
+    from ttviz.engine.records import AttemptIdentity
+    from ttviz.engine.work import eval_policy, eval_seed
+    from ttviz.library import LibraryEntry
+
+    library = load_library(default_library())
+    entries = tuple(
+        LibraryEntry(f"train/iterated/set00/a0000/s{k}", e.step, e.id, e.root, e.cloud + 0.001, e.nodes, e.trajectory)
+        for k, e in enumerate(library.entries[:3])
+    )
+    save_delta(entries, tmp_path / "deltas" / "iterated" / "set00" / "a0000.npz")
+    queries = attempt_queries(default_library(), default_eval_tasks(), range(7, 8), workers=1, seed=0, max_steps=1)
+    identity = AttemptIdentity("eval/baseline/e0007", "eval", "baseline", None, None, 7, "eval", 7)
+    nodes = load_tasks(default_eval_tasks()).initial_nodes[7]
+    world = RopeWorld()
+    here = run_attempt(world, library, nodes, eval_policy("baseline"), eval_seed(0, 7), identity=identity, max_steps=1)
+    world.close()
+    assert len(queries) == 1 and np.array_equal(queries[0], here.payload[0].cloud)
+
+    config = BenchSelectionConfig(runs=(tmp_path,), sizes=(111,), query_states=(7, 1), max_steps=1, workers=1)
+    assert main(config) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["real_entries"] == 111 and out["queries_from"].startswith("baseline attempts on evaluation states 7..7")
+    assert out["sizes"]["111"]["queries"] == 1 and out["sizes"]["111"]["synthetic"] == 0
+    with pytest.raises(InvalidInputError, match="held_out, query_states"):
+        main(replace(config, held_out="iterated/set00"))
+    with pytest.raises(InvalidInputError, match="query_states"):
+        main(replace(config, query_states=(7, 0)))

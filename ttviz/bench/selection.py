@@ -1,9 +1,12 @@
 """`ttviz bench selection`: the short-listed selection against exhaustive scoring, by library size.
 
-Queries are real observed clouds: the clouds of the library deltas of run directories (`--runs`), every executed
-step of their successful training attempts. One unit (variant, set) of the first run is held out as queries
-(`--held-out`, default its last); the libraries are the originals followed by every other unit's delta entries
-(run, variant, set, attempt order), cut at each of `--sizes`. A size beyond the real entries is padded with
+Queries are real observed clouds, from one of two sources. By default, the clouds of the library deltas of run
+directories (`--runs`), every executed step of their successful training attempts: one unit (variant, set) of the
+first run is held out as queries (`--held-out`, default its last), and the libraries are the originals followed by
+every other unit's delta entries (run, variant, set, attempt order). With `--query-states START N`, the observed
+cloud of every step of the baseline's attempts on evaluation states START .. START + N - 1 (run seed `--seed`, a
+local pool of `--workers`, failed steps included), and the libraries hold every unit's entries. The libraries are
+cut at each of `--sizes`. A size beyond the real entries is padded with
 synthetic ones, copies of the real entries (cyclically) each moved by a small random rigid motion (rotation about a
 random axis, N(0, `--rotation-deg`), and a shift N(0, `--shift`) m), and says how many it holds. Per size and
 query both `step_costs` (exhaustive: `shortlist` None; fast: `--shortlist`) feed the greedy policy's
@@ -50,8 +53,14 @@ class BenchSelectionConfig:
     """Synthetic entries: standard deviation of the rotation angle (degrees)."""
     shift: float = 0.01
     """Synthetic entries: standard deviation of the shift per axis (m)."""
+    query_states: tuple[int, int] | None = None
+    """Queries from the baseline's attempts on evaluation states START N instead of a held-out unit."""
+    workers: int = 2
+    """Worker processes of the query attempts (`--query-states`)."""
+    max_steps: int = 5
+    """Step limit of the query attempts."""
     seed: int = 0
-    """Seed of the synthetic motions."""
+    """Seed of the synthetic motions and run seed of the query attempts."""
     table: bool = False
     """Also print a readable summary on stderr."""
     library: Path | None = None
@@ -66,20 +75,23 @@ class Pool:
     clouds: list[np.ndarray]
     roots: list[int]
     queries: list[np.ndarray]
-    held_out: Path
+    held_out: Path | None
 
 
-def load_pool(runs: tuple[Path, ...], root_index: dict[str, int], held_out: str | None = None) -> Pool:
+def load_pool(
+    runs: tuple[Path, ...], root_index: dict[str, int], held_out: str | None = None, *, hold_out: bool = True
+) -> Pool:
     """The delta entries of every unit of `runs` but the held-out one of the first run (default: its last), whose
-    entries' clouds are the queries. root_index: original entry id -> its index."""
+    entries' clouds are the queries; with hold_out False, every unit's entries and no queries (held_out: None).
+    root_index: original entry id -> its index."""
     from ttviz.engine.library_growth import load_delta
     from ttviz.errors import InvalidInputError
 
     units = [sorted(p for p in (run / "deltas").glob("*/set*") if p.is_dir()) for run in runs]
     if not units or not units[0]:
         raise InvalidInputError(f"runs: expected run directories with library deltas, got {[str(r) for r in runs]}")
-    named = units[0][-1] if held_out is None else runs[0] / "deltas" / held_out
-    if named not in units[0]:
+    named = None if not hold_out else units[0][-1] if held_out is None else runs[0] / "deltas" / held_out
+    if hold_out and named not in units[0]:
         raise InvalidInputError(f"held_out: {runs[0]} has no unit {held_out!r}")
     clouds, roots, queries = [], [], []
     for unit in (u for run_units in units for u in run_units):
@@ -90,9 +102,28 @@ def load_pool(runs: tuple[Path, ...], root_index: dict[str, int], held_out: str 
                 else:
                     clouds.append(e.cloud)
                     roots.append(root_index[e.root])
-    if not queries:
+    if hold_out and not queries:
         raise InvalidInputError(f"runs: the held-out unit {named} has no entries yet")
     return Pool(clouds, roots, queries, named)
+
+
+def attempt_queries(
+    library: Path, eval_file: Path, states: range, *, workers: int, seed: int, max_steps: int
+) -> list[np.ndarray]:
+    """The (M, 3) observed cloud of every step of the baseline's attempts on evaluation `states`, in state then
+    step order (exactly the clouds `ttviz run` scores when it evaluates the baseline with run seed `seed`)."""
+    from tqdm import tqdm
+
+    from ttviz.bench.rollout import baseline_records
+
+    by_state = {}
+    with tqdm(total=len(states), desc="query attempts", unit="attempt", file=sys.stderr) as bar:
+        for record in baseline_records(
+            library, eval_file, list(states), workers=workers, seed=seed, max_steps=max_steps, chunk=5
+        ):  # fmt: skip
+            by_state[record.identity.index] = [p.cloud for p in record.payload]
+            bar.update()
+    return [cloud for i in states for cloud in by_state[i]]
 
 
 def rigid_copy(cloud: np.ndarray, rng: np.random.Generator, *, rotation_deg: float, shift: float) -> np.ndarray:
@@ -191,12 +222,30 @@ def main(config: BenchSelectionConfig) -> int:
         raise InvalidInputError(f"variant: {config.variant!r} pools costs over voxel grids; deltas keep one cloud")
     if config.queries < 1 or not config.sizes or config.rotation_deg < 0 or config.shift < 0:
         raise InvalidInputError("queries, sizes, rotation_deg, shift: expected queries >= 1, sizes, motions >= 0")
+    if config.query_states is not None and config.held_out is not None:
+        raise InvalidInputError("held_out, query_states: expected one source of queries, got both")
     originals = load_library(config.library if config.library is not None else assets.default_library())
     if min(config.sizes) < len(originals) or list(config.sizes) != sorted(set(config.sizes)):
         raise InvalidInputError(f"sizes: expected increasing sizes >= the {len(originals)} originals")
-    pool = load_pool(config.runs, {e.id: i for i, e in enumerate(originals.entries)}, config.held_out)
-    picks = np.unique(np.linspace(0, len(pool.queries) - 1, min(config.queries, len(pool.queries))).astype(int))
-    queries = [pool.queries[i] for i in picks]
+    root_index = {e.id: i for i, e in enumerate(originals.entries)}
+    if config.query_states is None:
+        pool = load_pool(config.runs, root_index, config.held_out)
+        found, queries_from = pool.queries, str(pool.held_out)
+    else:
+        from ttviz.bench.transfer import evaluation_inputs
+
+        start, n = config.query_states
+        if start < 0 or n < 1 or config.workers < 1 or config.max_steps < 1:
+            raise InvalidInputError("query_states, workers, max_steps: expected START >= 0 and N, workers, steps >= 1")
+        pool = load_pool(config.runs, root_index, hold_out=False)
+        library, eval_file = evaluation_inputs(config.library, None, start, n)
+        states = range(start, start + n)
+        found = attempt_queries(
+            library, eval_file, states, workers=config.workers, seed=config.seed, max_steps=config.max_steps
+        )  # fmt: skip
+        queries_from = f"baseline attempts on evaluation states {start}..{start + n - 1}, seed {config.seed}"
+    picks = np.unique(np.linspace(0, len(found) - 1, min(config.queries, len(found))).astype(int))
+    queries = [found[i] for i in picks]
     set_cache_bytes(clouds=512 * 2**20, libraries=64 * 2**20)  # the largest library's operators, prepared once
     rng = np.random.default_rng(config.seed)
     clouds = [e.cloud for e in originals.entries] + pool.clouds
@@ -216,7 +265,7 @@ def main(config: BenchSelectionConfig) -> int:
         "bench": "selection",
         "shortlist": config.shortlist,
         "variant": config.variant,
-        "queries_from": str(pool.held_out),
+        "queries_from": queries_from,
         "real_entries": n_real,
         "cpu_count": os.cpu_count(),
         "sizes": sizes,
