@@ -277,6 +277,24 @@ def test_successful_attempts_add_every_executed_step_with_parent_and_root():
     assert derived_entries(lib, _record(2, (_step(0, "A", rng),), rng, success=False)) == ()
 
 
+def test_progress_growth_keeps_only_the_steps_that_advanced_the_ropes_stage():
+    rng = np.random.default_rng(6)
+    lib = _library(rng)
+    stages = [("straight", "straight"), ("straight", "loop"), ("loop", "loop"), ("loop", "straight"), ("loop", "knot")]
+    steps = tuple(
+        replace(_step(k, "A", rng, knot=after == "knot"), stage_before=before, stage_after=after, chosen_stage=before)
+        for k, (before, after) in enumerate(stages)
+    )
+    record = _record(0, steps, rng, success=True)
+    assert [e.id for e in derived_entries(lib, record)] == [f"{record.key}/s{k}" for k in range(5)]  # Alg. 1
+    progress = replace(record, policy=VARIANTS["progress"])
+    assert [e.id for e in derived_entries(lib, progress)] == [f"{record.key}/s1", f"{record.key}/s4"]
+    assert VARIANTS["progress"].burn_in().growth == "progress"  # burn-in successes grow the same way
+    unstaged = replace(progress, steps=(replace(steps[0], stage_before=None, stage_after=None, chosen_stage=None),))
+    with pytest.raises(InvalidInputError, match="stages before and after"):
+        derived_entries(lib, replace(unstaged, payload=progress.payload[:1]))
+
+
 def test_stats_and_snapshot_schedule():
     rng = np.random.default_rng(3)
     lib = _library(rng)

@@ -2,7 +2,8 @@
 
 Every executed step of a successful training attempt (burn-in included) adds the entry (observed cloud, true
 nodes, executed warped trajectory) with parent = the chosen entry and root = its root; steps that faulted in the
-simulator (state restored, nothing executed) are skipped. Entry ids are "<attempt key>/s<step>", so the library
+simulator (state restored, nothing executed) are skipped. Under the extension `Policy.growth` = "progress" a step
+that did not advance the rope's stage is skipped too. Entry ids are "<attempt key>/s<step>", so the library
 at any training attempt is the originals plus the deltas of earlier successful attempts, in attempt order.
 
 A delta file (`.npz`, no pickles) holds one attempt's new entries; it is written atomically (temporary file,
@@ -22,9 +23,10 @@ import numpy as np
 from ttviz.atomic import write_bytes_atomic
 from ttviz.codec import ENTRY_ROWS, entry_arrays, entry_header
 from ttviz.engine.policies import EntryStats
-from ttviz.engine.records import AttemptRecord
+from ttviz.engine.records import AttemptRecord, StepRecord
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.jsonfields import Fields
+from ttviz.knots import ROPE_STAGES
 from ttviz.library import Library, LibraryEntry
 
 DELTA_FORMAT = "ttviz-library-delta"
@@ -32,14 +34,16 @@ DELTA_VERSION = 1
 
 
 def derived_entries(library: Library, record: AttemptRecord) -> tuple[LibraryEntry, ...]:
-    """The entries a training record adds to `library` (the library it ran with): none unless it succeeded."""
+    """The entries a training record adds to `library` (the library it ran with): none unless it succeeded; under
+    the policy's growth "progress" only the steps that advanced the rope's stage."""
     if record.phase != "train" or not record.success:
         return ()
     if record.payload is None or len(record.payload) != len(record.steps):
         raise InvalidInputError(f"record {record.key!r}: needs its in-memory payload to derive library entries")
     out = []
+    progress_only = record.policy.growth == "progress"
     for step, extra in zip(record.steps, record.payload, strict=True):
-        if step.status != "ok":
+        if step.status != "ok" or (progress_only and not advanced(step)):
             continue
         parent = library.get(step.chosen)
         out.append(
@@ -55,6 +59,13 @@ def derived_entries(library: Library, record: AttemptRecord) -> tuple[LibraryEnt
             )
         )
     return tuple(out)
+
+
+def advanced(step: StepRecord) -> bool:
+    """Whether the step left the rope at a later stage (`ROPE_STAGES` order) than it found it."""
+    if step.stage_before is None or step.stage_after is None:
+        raise InvalidInputError(f"step {step.step}: needs the rope's stages before and after it (a current record)")
+    return ROPE_STAGES.index(step.stage_after) > ROPE_STAGES.index(step.stage_before)
 
 
 def snapshot_after(n_burn_in: int, snapshots: Iterable[int], index: int) -> int | None:

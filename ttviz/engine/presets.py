@@ -18,7 +18,10 @@ from ttviz.errors import InvalidInputError
 SelectionRule = Literal["nn", "eq2"]
 TransferMode = Literal["iterated", "warp_root", "selection_only"]
 Exploration = Literal["greedy", "softmax", "ucb"]
-VariantName = Literal["iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope", "known", "stage"]
+VariantName = Literal[
+    "iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope", "known", "stage", "pooled", "progress"
+]
+Growth = Literal["all", "progress"]
 PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
 VARIANT_NAMES: tuple[VariantName, ...] = (
@@ -32,6 +35,7 @@ VARIANT_NAMES: tuple[VariantName, ...] = (
     "known",
     "stage",
     "pooled",
+    "progress",
 )
 
 
@@ -60,6 +64,9 @@ class Policy:
     shortlist: how many candidates the exact TPS-RPM scores per step, the cheapest by a coarse first pass
     (`ttviz.engine.selection`; more where exploration needs top_k groups); None (the default, and what records
     from before the field ran with) scores every entry exactly. 32 is the measured setting (method §11).
+    growth: which executed steps of a successful training attempt become library entries: "all" (Alg. 1, the
+    paper's) or "progress" (an extension beyond the paper: only the steps that advanced the rope's stage, straight <
+    loop < tucked < knot; method §12). Selection and transfer do not read it.
     """
 
     selection: SelectionRule = "nn"
@@ -75,6 +82,7 @@ class Policy:
     stages: bool = False
     cost_grids: int = 1
     shortlist: int | None = None
+    growth: Growth = "all"
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -120,6 +128,7 @@ VARIANTS: dict[VariantName, Policy] = {
     "known": Policy(transfer="iterated", registration="known"),
     "stage": Policy(transfer="iterated", stages=True),
     "pooled": Policy(transfer="iterated", cost_grids=2),
+    "progress": Policy(transfer="iterated", growth="progress"),
 }
 BASELINE = Policy(originals_only=True)
 

@@ -253,7 +253,9 @@ class AttemptIdentity:
 
 
 # Policy fields newer than some records, with the value those records ran with.
-POLICY_FIELDS_ADDED: dict[str, Any] = {"grids": 1, "stages": False, "cost_grids": 1, "shortlist": None}
+POLICY_FIELDS_ADDED: dict[str, Any] = {
+    "grids": 1, "stages": False, "cost_grids": 1, "shortlist": None, "growth": "all"
+}  # fmt: skip
 
 
 def _policy(r: Fields) -> Policy:
