@@ -41,7 +41,7 @@ class BenchSelectionConfig:
     """Run directories with library deltas (the first one's last unit gives the queries)."""
     sizes: tuple[int, ...] = (108, 300, 1000)
     """Library sizes (originals first, then the other units' entries, then synthetic ones)."""
-    shortlist: int = 32
+    shortlist: int = 64
     """The fast path's `Policy.shortlist`."""
     variant: str = "iterated"
     """The policy (a variant name), run greedily; its selection rule and top_k apply."""

@@ -63,7 +63,7 @@ class Policy:
     grids > 1 it must be 1 or grids, the same clouds).
     shortlist: how many candidates the exact TPS-RPM scores per step, the cheapest by a coarse first pass
     (`ttviz.engine.selection`; more where exploration needs top_k groups); None (the default, and what records
-    from before the field ran with) scores every entry exactly. 32 is the measured setting (method §11).
+    from before the field ran with) scores every entry exactly. 64 is the measured setting (method §11).
     growth: which executed steps of a successful training attempt become library entries: "all" (Alg. 1, the
     paper's) or "progress" (an extension beyond the paper: only the steps that advanced the rope's stage, straight <
     loop < tucked < knot; method §12). Selection and transfer do not read it.

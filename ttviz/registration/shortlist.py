@@ -3,12 +3,12 @@
 Selection scores every library entry against the test cloud with `SELECTION` (10 annealing iterations on the full
 clouds, ≈ 135 points each); its time grows with the library. The first pass runs the same batched registration
 (`registration_costs`: compiled kernels, entries one by one, the same settings) on farthest-point subsamples of
-`COARSE_POINTS` points of both clouds, ≈ 13 times cheaper per entry; the exact scoring then runs on the entries it
+`COARSE_POINTS` points of both clouds, ≈ 5 times cheaper per entry; the exact scoring then runs on the entries it
 ranks cheapest (`ttviz.engine.selection`). Why this pass (docs/method.md §11): the cost is a bending energy after
 an almost free affine part, which a descriptor distance does not see (a chamfer distance between unit-box clouds
-put the exact argmin about 60th of 210 on average); the subsampled registration kept it within its first 31 on
-every real query measured (108 and 300 entries). Resolution matters more than the schedule: 24 points with 8
-iterations once ranked the argmin 96th of 300.
+put the exact argmin about 60th of 210 on average). Resolution matters more than the schedule: on held-out training
+clouds 48 points ranked the exact argmin better than 24, 32 or 64. It still misses now and then (once 284th of
+300), which is why the short list is not the default.
 
 Everything is deterministic: the subsample starts at the point farthest from the centroid and adds the point
 farthest from those taken (ties: lowest index), and keeps the cloud's order. The compiled path and its float64
@@ -27,7 +27,7 @@ from ttviz.geometry import check_points
 from ttviz.registration.batch import PreparedLibrary, prepare_library, registration_costs
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 
-COARSE_POINTS = 32
+COARSE_POINTS = 48
 COARSE: RegistrationSettings = SELECTION
 
 
