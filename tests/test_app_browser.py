@@ -566,6 +566,57 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
         app.stop()
 
 
+PLAYBACK = ("Play / pause", "Step back", "Step forward")
+
+
+@pytest.mark.browser
+def test_browser_a_new_user_finds_why_an_attempt_failed(data: dict[str, Path], run_dir: Path) -> None:
+    """From opening the run to reading why its first failed attempt failed (which step, what it chose, what
+    happened), as a user does it, timed (the goal: under a minute); with no rollout, playback cannot be pressed,
+    and it can once the attempt is replayed."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    app = _start(library=data["library"], tasks=data["tasks"], run=run_dir)
+    st = app.state
+    try:
+        with sync_playwright() as pw:
+            browser = _launch(pw)
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.set_default_timeout(120_000)
+            t0 = time.perf_counter()
+            page.goto(app.url)
+            _row(page, "Attempt").scroll_into_view_if_needed()  # Failed transfers, below Scene, Warp and Rollout
+            why = page.get_by_text("why:", exact=True).first.locator("xpath=..")
+            why.wait_for(state="visible")  # the first failed attempt is selected when the run opens
+            shown = time.perf_counter() - t0
+            _pick(page, "Attempt", "#0 ·")  # as a user picks it (or another)
+            _wait(lambda: st.selection.attempt == 0, 30, "the attempt picked")
+            why.wait_for(state="visible")
+            elapsed = time.perf_counter() - t0
+            print(f"\npage load -> why line visible {shown:.2f} s; attempt #0 picked, its why line {elapsed:.2f} s")
+            text = why.inner_text()
+            record = app.data.run.failures[0].record
+            assert f"0: {record.steps[0].chosen}" in text and "no_knot" in text, text
+            assert elapsed < 60, f"{elapsed:.1f} s to the why line"
+            # Nothing to play yet: the playback controls and Jump to event cannot be pressed.
+            for name in PLAYBACK:
+                assert page.get_by_role("button", name=name).is_disabled(), name
+            assert app.gui.frame.disabled and app.gui.jump.disabled
+            assert page.get_by_role("button", name="Replay attempt").is_enabled()
+            assert page.get_by_role("button", name="Open in Rerun").is_enabled()  # the fixture records it
+            assert "('" not in page.locator("body").inner_text()  # no Python tuple reprs in the page
+            page.get_by_role("button", name="Replay attempt").click()
+            _wait(lambda: st.rollout is not None, 180, "the replay")
+            for name in PLAYBACK:
+                _wait(lambda n=name: page.get_by_role("button", name=n).is_enabled(), 30, f"{name} enabled")
+            _wait(lambda: not app.gui.frame.disabled and not app.gui.jump.disabled, 30, "the frame slider enabled")
+            browser.close()
+    finally:
+        app.stop()
+
+
 def _check_the_replays_timeline(app, page, rep) -> None:
     """The replay's timeline: the step text's clock, a fault drawn and listed, the current line followed by Jump to
     event up to the last one."""

@@ -100,9 +100,6 @@ def test_warp_quality_compares_stretch_and_grasp_offsets() -> None:
     q = warp_grid.warp_quality(grid, warp_grid.warp_grid(stretch, grid), Trajectory(closes, parked), rope)
     assert q.stretch_p95 == pytest.approx(1.5) and q.grasp_offset == pytest.approx(0.03)
     assert warp_grid.warp_quality(grid, grid, Trajectory(parked, parked), rope).grasp_offset is None
-    segs = np.array([[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [[0.0, 0.0, 0.0], [0.9, 0.0, 0.0]]])
-    kept, _ = warp_grid.clip_segments(segs, segs, np.array([-0.5, -0.5]), np.array([0.5, 0.5]))
-    assert len(kept) == 1
 
 
 def test_colours_are_distinct_and_solid() -> None:

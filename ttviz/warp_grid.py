@@ -165,13 +165,3 @@ def distance_to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray
     t = np.einsum("mvk,vk->mv", points[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-18)
     nearest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
     return np.linalg.norm(points[:, None] - nearest, axis=2).min(axis=1)
-
-
-def clip_segments(
-    segments: np.ndarray, colors: np.ndarray, lo: np.ndarray, hi: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The (K, 2, 3) segments (and their colours) with both ends inside the xy box [lo, hi]: a panel's content
-    kept inside its cell."""
-    xy = segments[..., :2]
-    inside = np.all((xy >= np.asarray(lo)[:2]) & (xy <= np.asarray(hi)[:2]), axis=(1, 2))
-    return segments[inside], colors[inside]

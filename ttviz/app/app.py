@@ -145,6 +145,9 @@ class App:
                     self.gui.legend.content = legend_html(sel.view)
                     legend_for = sel.view
                 self.failure_list.update(sel)
+                with self.state.lock:
+                    has_rollout = self.state.rollout is not None
+                self.rollout_view.enable_playback(has_rollout)
                 if sel.attempt is not None:  # replayed as soon as it is picked: its steps are then drawn at once
                     self.jobs.replay(sel.attempt)
                 if sel.entry_id is not None:

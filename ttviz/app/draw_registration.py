@@ -2,7 +2,8 @@
 
 Alone, one warp is drawn in world coordinates with the demonstration cloud beside the test cloud; side by side,
 the four panels of Fig. 4 ((a) the demonstration, (b)-(d) the three warps) and (e) the rope-aware warp, three to
-a row, each centred on its own cloud on its own piece of table and titled inside it.
+a row, each centred on its own cloud on its own piece of table, clipped to it and captioned inside it
+(`ttviz.app.panels` lays them out).
 """
 
 from __future__ import annotations
@@ -17,16 +18,18 @@ from ttviz.app import scene
 from ttviz.app.compute import figures_text
 from ttviz.app.gui import NEAREST, Gui
 from ttviz.app.handles import Camera, HandleSet
+from ttviz.app.panels import Cell, clip_to_cell, panel_grid, points_in_cell
 from ttviz.app.plan import Panel, methods
 from ttviz.app.state import JobFailure, Selection
 from ttviz.trajectory import GRIPPERS
 
 if TYPE_CHECKING:
+    from ttviz.app.compute import WarpView
     from ttviz.app.scenes import TestScene
     from ttviz.library import Library, LibraryEntry
     from ttviz.trajectory import Trajectory
 
-LETTERS = {"tps_rpm": "(b)", "known": "(c)", "bootstrapped": "(d)", "rope": "(e)"}
+LETTERS = {"demo": "(a)", "tps_rpm": "(b)", "known": "(c)", "bootstrapped": "(d)", "rope": "(e)"}
 
 
 class RegistrationDrawing:
@@ -37,129 +40,154 @@ class RegistrationDrawing:
 
     def draw(self, sel: Selection, entry: LibraryEntry, test: TestScene, panels: tuple[Panel, ...]) -> None:
         """Rebuild the view (call inside `server.atomic()`)."""
+        if sel.side_by_side:
+            new, (lo, hi) = self._draw_panels(sel, entry, test, panels)
+        else:
+            new, (lo, hi) = self._draw_one(sel, entry, test, panels[0])
+        self.handles.replace(new)
+        self.camera.frame(lo, hi, sel.camera)
+
+    def _draw_one(
+        self, sel: Selection, entry: LibraryEntry, test: TestScene, view: Panel
+    ) -> tuple[dict[str, viser.SceneNodeHandle], tuple[np.ndarray, np.ndarray]]:
+        """One warp in world coordinates, the demonstration cloud beside the test cloud, titled above them."""
+        sc = self.scene
+        (name,) = methods(sel)
+        root = f"/reg/{name}"
+        new: dict[str, viser.SceneNodeHandle] = {"/reg/table": _add_table(sc, "/reg/table", scene.TABLE_SIZE, (0, 0))}
+        shown = [entry.cloud, test.cloud]
+        title, subtitle = _title(name, view, entry, letter=""), _subtitle(name, view, entry)
+        new[root + "/test"] = sc.add_point_cloud(root + "/test", test.cloud, scene.TEST_RGB, point_size=0.008)
+        if view is not None and not isinstance(view, JobFailure):
+            shown += [view.warped_cloud, view.grid_segments.reshape(-1, 3)]
+            self._add_warp(new, root, sel, view, origin=np.zeros(3), clip=None)
+            new[root + "/source"] = sc.add_point_cloud(
+                root + "/source", view.source_cloud, scene.DEMO_RGB, point_size=0.007
+            )
+        cloud = test.cloud
+        corner = (cloud[:, 0].min(), cloud[:, 1].max() + 0.06, 0.0)
+        text = f"{title} ({subtitle})" if subtitle else title
+        new[root + "/label"] = self.scene.add_label(root + "/label", text, position=corner, anchor="bottom-left")
+        box = np.concatenate([np.atleast_2d(p) for p in shown])
+        return new, (box.min(0), box.max(0))
+
+    def _draw_panels(
+        self, sel: Selection, entry: LibraryEntry, test: TestScene, panels: tuple[Panel, ...]
+    ) -> tuple[dict[str, viser.SceneNodeHandle], tuple[np.ndarray, np.ndarray]]:
+        """Fig. 4 side by side: (a) the demonstration, (b)-(e) the warps, each on its own piece of table with its
+        content clipped to it as the camera sees it, titled at its top-left and captioned at its bottom-left."""
         sc = self.scene
         new: dict[str, viser.SceneNodeHandle] = {}
+        named: list[tuple[str, Panel]] = [("demo", None), *zip(methods(sel), panels, strict=True)]
         extent = np.maximum(np.ptp(test.cloud, axis=0), np.ptp(entry.cloud, axis=0))
-        spacing = (float(extent[0]) + 0.3, float(extent[1]) + 0.3)
-        named: list[tuple[str, Panel]] = [("demo", None)] if sel.side_by_side else []
-        named += list(zip(methods(sel), panels, strict=True))
-        offsets = (
-            scene.side_by_side_offsets(len(named), spacing=spacing, columns=3) if sel.side_by_side else np.zeros((1, 3))
+        grid = panel_grid(
+            (float(extent[0]), float(extent[1])),
+            tuple(_title(name, view, entry, letter=LETTERS[name]) for name, view in named),
+            tuple(_subtitle(name, view, entry) for name, view in named),
         )
-        shown: list[np.ndarray] = []  # what the camera frames
-        if not sel.side_by_side:
-            new["/reg/table"] = _add_table(sc, "/reg/table", scene.TABLE_SIZE, (0.0, 0.0))
-        tile = (spacing[0] - 0.05, spacing[1] - 0.05)
-        half = np.array([tile[0] / 2, tile[1] / 2, 0.0])
-        for (name, view), offset in zip(named, offsets, strict=True):
-            root = f"/reg/{name}"
+        lo, hi = grid.box
+        eye = self.camera.eye(lo, hi, sel.camera)
+        for i, (name, view) in enumerate(named):
+            root, cell = f"/reg/{name}", grid.cells[i]
             cloud = entry.cloud if name == "demo" else test.cloud
-            centre = (cloud.min(0) + cloud.max(0)) / 2 if sel.side_by_side else np.zeros(3)
-            shift = offset - [centre[0], centre[1], 0.0]
-            pos = tuple(shift)
-            # Side by side, each panel's content is kept inside its own piece of table (its cell).
-            cell = (centre - half, centre + half) if sel.side_by_side else None
-            if sel.side_by_side:
-                new[root + "/table"] = _add_table(sc, root + "/table", tile, (offset[0], offset[1]))
-                shown += [offset - half, offset + half]
-            else:
-                shown += [entry.cloud, test.cloud]
-            subtitle = ""
+            # The panel's content is drawn in its own frame, centred on its cloud, at its place in the grid.
+            origin = grid.content[i] - [*(cloud.min(0) + cloud.max(0))[:2] / 2, 0.0]
+            clip = (cell, eye)
+            centre = ((cell.lo[0] + cell.hi[0]) / 2, (cell.lo[1] + cell.hi[1]) / 2)
+            size = (cell.hi[0] - cell.lo[0], cell.hi[1] - cell.lo[1])
+            new[root + "/table"] = _add_table(sc, root + "/table", size, centre)
+            pos = tuple(origin)
             if name == "demo":
-                title, subtitle = "(a) demonstration", f"state {entry.id}"
                 new[root + "/cloud"] = sc.add_point_cloud(
-                    root + "/cloud", entry.cloud, scene.DEMO_RGB, point_size=0.008, position=pos
-                )
-                grid = warp_grid.grid_around(entry.cloud)
+                    root + "/cloud", _clip_points(entry.cloud, origin, clip), scene.DEMO_RGB, point_size=0.008,
+                    position=pos,
+                )  # fmt: skip
+                segs = warp_grid.grid_around(entry.cloud).segments()
+                cut = clip_to_cell(segs + origin, cell, eye=eye)
                 new[root + "/grid"] = sc.add_line_segments(
-                    root + "/grid", grid.segments(), scene.GRID_RGB, thickness=0.0015, position=pos
+                    root + "/grid", cut.segments - origin, scene.GRID_RGB, thickness=0.0015, position=pos
                 )
-                self._add_trajectory(new, root, entry.trajectory, pos, cell)
+                self._add_trajectory(new, root, entry.trajectory, origin, clip)
             else:
-                letter = LETTERS[name] if sel.side_by_side else ""
-                title = f"{letter} {scene.WARP_LABELS[name]}".strip()  # type: ignore[index]
                 new[root + "/test"] = sc.add_point_cloud(
-                    root + "/test", test.cloud, scene.TEST_RGB, point_size=0.008, position=pos
+                    root + "/test", _clip_points(test.cloud, origin, clip), scene.TEST_RGB, point_size=0.008,
+                    position=pos,
+                )  # fmt: skip
+                if view is not None and not isinstance(view, JobFailure):
+                    self._add_warp(new, root, sel, view, origin=origin, clip=clip)
+            for part, lines, at, anchor in (
+                ("label", grid.titles[i], grid.title_at[i], "top-left"),
+                ("chain", grid.captions[i], grid.caption_at[i], "bottom-left"),
+            ):
+                new[f"{root}/{part}"] = sc.add_label(
+                    f"{root}/{part}", "\n".join(lines), position=tuple(at), anchor=anchor,  # type: ignore[arg-type]
+                    font_size_mode="scene", font_scene_height=grid.font_height,
+                )  # fmt: skip
+        return new, (lo, hi)
+
+    def _add_warp(
+        self,
+        new: dict[str, viser.SceneNodeHandle],
+        root: str,
+        sel: Selection,
+        view: WarpView,
+        *,
+        origin: np.ndarray,
+        clip: Clip | None,
+    ) -> None:
+        """A fit's warped cloud, its grid coloured by stretch, its warped trajectory and its correspondences (side
+        by side from the warped cloud, alone from the source cloud), drawn at `origin`, clipped by `clip`."""
+        sc = self.scene
+        pos = tuple(origin)
+        new[root + "/warped"] = sc.add_point_cloud(
+            root + "/warped", _clip_points(view.warped_cloud, origin, clip), scene.WARPED_RGB, point_size=0.007,
+            position=pos,
+        )  # fmt: skip
+        segs, colors = view.grid_segments, view.grid_colors
+        if clip is not None:
+            cut = clip_to_cell(segs + origin, clip[0], eye=clip[1])
+            segs, colors = cut.segments - origin, colors[cut.source]
+        new[root + "/grid"] = sc.add_line_segments(root + "/grid", segs, colors, thickness=0.0015, position=pos)
+        self._add_trajectory(new, root, view.trajectory, origin, clip)
+        if sel.show_corr:
+            lines = scene.select_correspondences(
+                view.source_cloud if clip is None else view.warped_cloud,
+                view.corr_targets,
+                view.corr,
+                threshold=sel.corr_threshold,
+            )
+            segs = lines.segments
+            if clip is not None:
+                segs = clip_to_cell(segs + origin, clip[0], eye=clip[1]).segments - origin
+            if len(segs):
+                new[root + "/corr"] = sc.add_line_segments(
+                    root + "/corr", segs, scene.CORR_RGB, thickness=0.001, position=pos
                 )
-                if isinstance(view, JobFailure):
-                    subtitle = view.reason
-                elif view is not None:
-                    title += f" · {figures_text(view)}"
-                    subtitle = " → ".join(view.chain) + " → test"
-                    if view.chain[-1].endswith("+halfway"):
-                        subtitle += " (derived state made in simulation)"
-                    if not sel.side_by_side:
-                        shown += [view.warped_cloud, view.grid_segments.reshape(-1, 3)]
-                    warped = view.warped_cloud if cell is None else _inside(view.warped_cloud, *cell)
-                    new[root + "/warped"] = sc.add_point_cloud(
-                        root + "/warped", warped, scene.WARPED_RGB, point_size=0.007, position=pos
-                    )
-                    segs, colors = view.grid_segments, view.grid_colors
-                    if cell is not None:
-                        segs, colors = warp_grid.clip_segments(segs, colors, *cell)
-                    new[root + "/grid"] = sc.add_line_segments(
-                        root + "/grid", segs, colors, thickness=0.0015, position=pos
-                    )
-                    self._add_trajectory(new, root, view.trajectory, pos, cell)
-                    if not sel.side_by_side:
-                        new[root + "/source"] = sc.add_point_cloud(
-                            root + "/source", view.source_cloud, scene.DEMO_RGB, point_size=0.007, position=pos
-                        )
-                    if sel.show_corr:
-                        lines = scene.select_correspondences(
-                            view.source_cloud if not sel.side_by_side else view.warped_cloud,
-                            view.corr_targets,
-                            view.corr,
-                            threshold=sel.corr_threshold,
-                        )
-                        if len(lines.pairs):
-                            new[root + "/corr"] = sc.add_line_segments(
-                                root + "/corr", lines.segments, scene.CORR_RGB, thickness=0.001, position=pos
-                            )
-            if sel.side_by_side:
-                # One caption style: the title at the cell's top-left corner, the chain at its bottom-left.
-                x = offset[0] - tile[0] / 2 + 0.01
-                new[root + "/label"] = sc.add_label(
-                    root + "/label", title, position=(x, offset[1] + tile[1] / 2 - 0.01, 0.01), anchor="top-left"
-                )
-                new[root + "/chain"] = sc.add_label(
-                    root + "/chain",
-                    subtitle,
-                    position=(x, offset[1] - tile[1] / 2 + 0.01, 0.01),
-                    anchor="bottom-left",
-                    font_screen_scale=0.85,
-                )
-            else:
-                corner = (shift[0] + cloud[:, 0].min(), shift[1] + cloud[:, 1].max() + 0.06, 0.0)
-                text = f"{title} ({subtitle})" if subtitle else title
-                new[root + "/label"] = sc.add_label(root + "/label", text, position=corner, anchor="bottom-left")
-        self.handles.replace(new)
-        box = np.concatenate([np.atleast_2d(p) for p in shown])
-        self.camera.frame(box.min(0), box.max(0), sel.camera)
 
     def _add_trajectory(
         self,
         new: dict[str, viser.SceneNodeHandle],
         root: str,
         traj: Trajectory,
-        pos: tuple[float, ...],
-        cell: tuple[np.ndarray, np.ndarray] | None,
+        origin: np.ndarray,
+        clip: Clip | None,
     ) -> None:
-        """The grippers' paths with their grasp and release marks (inside `cell` when given)."""
+        """The grippers' paths with their grasp and release marks, drawn at `origin`, clipped by `clip`."""
         sc = self.scene
+        pos = tuple(origin)
         for g in GRIPPERS:
             gt = traj.gripper(g)
             name = f"{root}/traj_{g}"
             segs = warp_grid.polyline_segments(gt.positions)
-            if cell is not None:
-                segs, _ = warp_grid.clip_segments(segs, segs, *cell)
+            if clip is not None:
+                segs = clip_to_cell(segs + origin, clip[0], eye=clip[1]).segments - origin
             new[name] = sc.add_line_segments(name, segs, scene.GRIPPER_RGB[g], thickness=0.003, position=pos)
             closed = gt.closed.astype(int)
             grasp = np.flatnonzero(np.diff(closed) == 1) + 1
             release = np.flatnonzero(np.diff(closed) == -1) + 1
             marks = np.concatenate([gt.positions[grasp], gt.positions[release]])
-            if cell is not None:
-                keep = _inside_mask(marks, *cell)
+            if clip is not None:
+                keep = points_in_cell(marks + origin, clip[0], eye=clip[1])
                 grasp, release = grasp[keep[: len(grasp)]], release[keep[len(grasp) :]]
                 marks = marks[keep]
             if len(marks):
@@ -174,12 +202,32 @@ class RegistrationDrawing:
                 )
 
 
-def _inside_mask(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    return np.all((points[:, :2] >= lo[:2]) & (points[:, :2] <= hi[:2]), axis=1)
+Clip = tuple[Cell, "np.ndarray | None"]  # a panel's cell and the camera's eye it is seen from
 
 
-def _inside(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    return points[_inside_mask(points, lo, hi)]
+def _clip_points(points: np.ndarray, origin: np.ndarray, clip: Clip | None) -> np.ndarray:
+    """The (N, 3) points (drawn at `origin`) seen inside the clip's cell."""
+    return points if clip is None else points[points_in_cell(points + origin, clip[0], eye=clip[1])]
+
+
+def _title(name: str, view: Panel, entry: LibraryEntry, *, letter: str) -> str:
+    """A panel's title: its letter, what it shows, and a fit's figures (cost, stretch, grasp offset)."""
+    if name == "demo":
+        return f"{letter} demonstration"
+    title = f"{letter} {scene.WARP_LABELS[name]}".strip()  # type: ignore[index]
+    return f"{title} · {figures_text(view)}" if view is not None and not isinstance(view, JobFailure) else title
+
+
+def _subtitle(name: str, view: Panel, entry: LibraryEntry) -> str:
+    """A panel's caption: the demonstration's state, a fit's chain of states, or why there is no fit."""
+    if name == "demo":
+        return f"state {entry.id}"
+    if isinstance(view, JobFailure):
+        return view.reason
+    if view is None:
+        return ""
+    text = " → ".join(view.chain) + " → test"
+    return text + " (derived state made in simulation)" if view.chain[-1].endswith("+halfway") else text
 
 
 def _add_table(sc: viser.SceneApi, name: str, size: tuple[float, float], xy: tuple[float, float]) -> viser.BoxHandle:

@@ -45,6 +45,7 @@ class RolloutDrawing:
         self._lines: tuple[timeline.TimelineLine, ...] = ()
         self._line_frames = np.zeros(0, dtype=np.int64)
         self._speed = 1.0
+        self._playable = False  # as the GUI builds the playback controls
 
     def set_visible(self, visible: bool) -> None:
         self.handles.set_visible(visible)
@@ -64,7 +65,7 @@ class RolloutDrawing:
                     hide_registration.set_visible(False)
                     self.handles.replace({})
                     self._actors, self._event_label, self._box = [], None, None
-                self.clear_panel("no rollout yet: press *Execute transfer* or *Replay attempt*")
+                self.clear_panel(NO_ROLLOUT)
                 self.drawn = (rv, -1)
                 self._view_version = version
             return
@@ -103,6 +104,17 @@ class RolloutDrawing:
             st.frames_drawn += 1
         self.drawn = (rv, frame)
         self._view_version = version
+
+    def enable_playback(self, has_rollout: bool) -> None:
+        """Play, step and the frame slider act on a rollout: enabled while there is one; when it goes (in any
+        view), nothing of it stays in the Rollout panel."""
+        if has_rollout == self._playable:
+            return
+        self._playable = has_rollout
+        for control in (*self.gui.playback, self.gui.frame):
+            control.disabled = not has_rollout
+        if not has_rollout:
+            self.clear_panel(NO_ROLLOUT)
 
     def clear_panel(self, verdict: str) -> None:
         """The Rollout panel with nothing of an earlier rollout left in it."""
@@ -225,6 +237,7 @@ class RolloutDrawing:
 
 
 NO_EVENTS = "(no events)"
+NO_ROLLOUT = "no rollout yet: press *Execute transfer* or *Replay attempt*"
 
 
 def _event_position(rollout: Rollout, ev: TimelineEvent) -> np.ndarray:

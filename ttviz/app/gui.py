@@ -41,6 +41,7 @@ class Gui:
     chain: viser.GuiMarkdownHandle
     derived: viser.GuiDropdownHandle[str]
     cost: viser.GuiMarkdownHandle
+    playback: tuple[viser.GuiButtonHandle, viser.GuiButtonHandle, viser.GuiButtonHandle]  # play, step back, forward
     frame: viser.GuiSliderHandle[int]
     verdict: viser.GuiMarkdownHandle
     jump: viser.GuiDropdownHandle[str]
@@ -190,13 +191,14 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
     with g.add_folder("Rollout"):
         execute = g.add_button("Execute transfer", hint="run the warped trajectory in MuJoCo")
         execute.on_click(lambda _: st.request(Execute()))
-        play = g.add_button("Play / pause")
+        # Playback controls act on a rollout: disabled until there is one (the loop keeps them in step).
+        play = g.add_button("Play / pause", disabled=True)
         play.on_click(lambda _: st.toggle_play())
-        step_back = g.add_button("Step back")
+        step_back = g.add_button("Step back", disabled=True)
         step_back.on_click(lambda _: st.step(-1))
-        step_forward = g.add_button("Step forward")
+        step_forward = g.add_button("Step forward", disabled=True)
         step_forward.on_click(lambda _: st.step(+1))
-        frame = g.add_slider("Frame", 0, 1, 1, 0)
+        frame = g.add_slider("Frame", 0, 1, 1, 0, disabled=True)
 
         @frame.on_update
         def _(event: viser.GuiEvent[viser.GuiSliderHandle[int]]) -> None:
@@ -213,7 +215,9 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
                 st.speed = float(speed.value)
 
         verdict = g.add_markdown("no rollout yet")
-        jump = g.add_dropdown("Jump to event", ("(no events)",), hint="grasp, release, slip, misgrasp, fault")
+        jump = g.add_dropdown(
+            "Jump to event", ("(no events)",), disabled=True, hint="grasp, release, slip, misgrasp, fault"
+        )
 
         @jump.on_update
         def _(event: viser.GuiEvent[viser.GuiDropdownHandle[str]]) -> None:
@@ -307,6 +311,7 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
         chain,
         derived,
         cost,
+        (play, step_back, step_forward),
         frame,
         verdict,
         jump,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from typing import Literal
 
 import numpy as np
 import viser
@@ -75,6 +76,24 @@ class Camera:
                 return
             time.sleep(0.05)
 
+    def eye(self, lo: np.ndarray, hi: np.ndarray, preset: CameraPreset) -> np.ndarray | None:
+        """Where a camera framing [lo, hi] from `preset` will be (the first client's; free: where it is now), to
+        clip what it shows; None when no client is known (a free camera)."""
+        clients = [c for c in self.server.get_clients().values() if c.camera.update_timestamp != 0.0]
+        if preset == "free":
+            return np.asarray(clients[0].camera.position) if clients else None
+        if clients:
+            return self._pose(clients[0], lo, hi, preset).position
+        return scene.camera_framing(lo, hi, preset, fov=np.deg2rad(50), aspect=1400 / 900, covered=0.24).position
+
+    def _pose(
+        self, client: viser.ClientHandle, lo: np.ndarray, hi: np.ndarray, preset: Literal["top", "side"]
+    ) -> scene.CameraPose:
+        cam = client.camera
+        width = int(cam.image_width or 0)
+        covered = min(self.PANEL_PX / width, 0.5) if width else 0.24
+        return scene.camera_framing(lo, hi, preset, fov=float(cam.fov), aspect=float(cam.aspect), covered=covered)
+
     def _aim(self, client: viser.ClientHandle) -> None:
         if self._box is None or client.camera.update_timestamp == 0.0:
             return
@@ -82,9 +101,7 @@ class Camera:
         if preset == "free":
             return
         cam = client.camera
-        width = int(cam.image_width or 0)
-        covered = min(self.PANEL_PX / width, 0.5) if width else 0.24
-        pose = scene.camera_framing(lo, hi, preset, fov=float(cam.fov), aspect=float(cam.aspect), covered=covered)
+        pose = self._pose(client, lo, hi, preset)
         with client.atomic():
             cam.up_direction = (0.0, 0.0, 1.0)
             cam.position = tuple(pose.position)  # moves look_at along; then look_at turns the camera
