@@ -5,7 +5,8 @@
 Starts the app in this process on the shipped library and evaluation tasks (with `--run`, its failed attempts),
 drives it with Playwright and Debian Chromium at 1600 x 1000 as a user would, saves one PNG per view and prints
 one JSON object: each panel change's `RedrawTiming` (from the callback to the end of the redraw that showed it;
-preview and execution fits) and the wall time of the changes that run the simulator (a rollout, a replay).
+preview and execution fits), the wall time of the changes that run the simulator (a rollout, a replay) and, with
+`--run`, the time from loading the page to the first failed attempt's why line being visible.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ def main() -> None:
             browser = pw.chromium.launch(executable_path=str(args.chromium), headless=True, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport=VIEWPORT)
             page.set_default_timeout(120_000)
+            t0 = time.perf_counter()
             page.goto(app.url)
 
             def row(label: str):
@@ -73,6 +75,11 @@ def main() -> None:
                 _wait(lambda: app.drawn_version >= version, timeout, "the execution fits drawn")
 
             row("Library entry").wait_for()
+            if args.run is not None:  # a new user's first question: why did the first failed attempt fail?
+                row("Attempt").scroll_into_view_if_needed()
+                page.get_by_text("why:", exact=True).first.wait_for(state="visible")
+                walls["page load → why line visible"] = time.perf_counter() - t0
+                page.get_by_text("status:").first.scroll_into_view_if_needed()
             drawn()
             shot("registration")
             entries = app.library.originals()
@@ -83,10 +90,10 @@ def main() -> None:
                 drawn()
             row("Side by side").locator("input[type=checkbox]").check()
             drawn(300)
-            shot("fig4")
+            shot("fig4", settle=20.0)  # software WebGL rasterizes the captions' glyphs a few per frame
             pick("Camera", "side")
             drawn()
-            shot("fig4_side")
+            shot("fig4_side", settle=8.0)
             pick("Camera", "top")
             row("Side by side").locator("input[type=checkbox]").uncheck()
             drawn()

@@ -414,7 +414,9 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             _wait(lambda: st.selection.side_by_side, 30, "side-by-side on the server")
             assert app.wait_drawn(timeout=120), st.error
             h = app.registration_view.handles
-            titles = {n: h[f"/reg/{n}/label"].text for n in ("demo", "tps_rpm", "known", "bootstrapped", "rope")}
+            # Titles are wrapped at their separators to fit their cell.
+            titles = {n: h[f"/reg/{n}/label"].text.replace("\n", " · ")
+                      for n in ("demo", "tps_rpm", "known", "bootstrapped", "rope")}  # fmt: skip
             assert titles["demo"] == "(a) demonstration"
             figures = r" · cost \d\.\d{3} · stretch p95 \d+\.\d\d× · grasps ≤ \d+ mm off the rope"
             warps = {"tps_rpm": "(b) TPS-RPM", "known": "(c) Known correspondences", "bootstrapped": "(d) Bootstrapped"}
@@ -424,6 +426,12 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             # d1-s0 has no derived entry: (d) warps from a state made in simulation halfway to the test.
             assert "d1-s0+halfway" in h["/reg/bootstrapped/chain"].text
             assert {"/reg/rope/warped", "/reg/rope/table", "/reg/bootstrapped/grid"} <= set(h)
+            _check_clipped_to_cells(app, ("demo", *warps))
+            _pick(page, "Camera", "side")
+            _wait(lambda: st.selection.camera == "side" and app.wait_drawn(timeout=1), 30, "the side view drawn")
+            _check_clipped_to_cells(app, ("demo", *warps))
+            _pick(page, "Camera", "top")
+            _wait(lambda: st.selection.camera == "top" and app.wait_drawn(timeout=1), 30, "the top view drawn")
             time.sleep(2)
             page.screenshot(path=tmp_path / "side_by_side.png")
             _row(page, "Side by side").locator("input[type=checkbox]").uncheck()
@@ -564,6 +572,31 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             browser.close()
     finally:
         app.stop()
+
+
+def _check_clipped_to_cells(app, names: tuple[str, ...]) -> None:
+    """Side by side, every panel's grid and paths are seen, from where the browser's camera is, over the panel's
+    own piece of table (nothing spills into a neighbour, whatever the camera)."""
+    from ttviz.app.panels import seen_on_table
+
+    h = app.registration_view.handles
+    (client,) = app.server.get_clients().values()
+    tables = [h[f"/reg/{n}/table"] for n in names]
+    lo = np.min([np.asarray(t.position) - np.asarray(t.dimensions) / 2 for t in tables], axis=0)
+    hi = np.max([np.asarray(t.position) + np.asarray(t.dimensions) / 2 for t in tables], axis=0)
+    aimed = app.registration_view.camera.eye(lo * [1, 1, 0], hi * [1, 1, 0], app.state.selection.camera)
+    _wait(lambda: np.allclose(client.camera.position, aimed, atol=5e-3), 30, "the camera at its framing")
+    eye = np.asarray(client.camera.position)
+    for name, table in zip(names, tables, strict=True):
+        cell_lo = np.asarray(table.position)[:2] - np.asarray(table.dimensions)[:2] / 2
+        cell_hi = np.asarray(table.position)[:2] + np.asarray(table.dimensions)[:2] / 2
+        for part in ("grid", "traj_left", "traj_right", "warped", "test", "cloud"):
+            if f"/reg/{name}/{part}" not in h:
+                continue
+            node = h[f"/reg/{name}/{part}"]
+            points = np.asarray(node.points, dtype=np.float64).reshape(-1, 3) + np.asarray(node.position)
+            seen, _ = seen_on_table(points, eye)
+            assert len(points) and np.all(seen >= cell_lo - 0.01) and np.all(seen <= cell_hi + 0.01), (name, part)
 
 
 PLAYBACK = ("Play / pause", "Step back", "Step forward")

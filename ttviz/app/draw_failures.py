@@ -112,6 +112,8 @@ class FailureList:
         library = rep.library if rep is not None else self.base if record.policy.originals_only else None
         gui.why.content = why_text(attempt, library)
         gui.open_rrd.disabled = not recording_path(run, attempt).exists()
+        for control in (gui.show_step, gui.play_step, gui.shown):  # a step to show, play or warp otherwise
+            control.disabled = not record.steps
         self._default_recording = recording_text(run, attempt)
         if record.steps:
             step = record.steps[min(sel.step, n - 1)]

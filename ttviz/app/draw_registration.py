@@ -266,3 +266,4 @@ def write_panel_text(
     options = (NEAREST, *[e.id for e in library.derived_of(entry.root)])
     if tuple(gui.derived.options) != options:
         gui.derived.options = options
+        gui.derived.disabled = len(options) == 1  # no derived entry of this root to choose

@@ -178,7 +178,7 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
         method.on_update(lambda _: st.select("method", method=METHOD_BY_LABEL[method.value]))
         side_by_side = g.add_checkbox("Side by side (Fig. 4)", False)
         side_by_side.on_update(lambda _: st.select("side by side", side_by_side=bool(side_by_side.value)))
-        derived = g.add_dropdown("Bootstrap from", (NEAREST,), initial_value=NEAREST)
+        derived = g.add_dropdown("Bootstrap from", (NEAREST,), initial_value=NEAREST, disabled=True)
         derived.on_update(
             lambda _: st.select("bootstrap entry", derived_id=None if derived.value == NEAREST else derived.value)
         )
