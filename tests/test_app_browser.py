@@ -596,7 +596,8 @@ def _check_clipped_to_cells(app, names: tuple[str, ...]) -> None:
             node = h[f"/reg/{name}/{part}"]
             points = np.asarray(node.points, dtype=np.float64).reshape(-1, 3) + np.asarray(node.position)
             seen, _ = seen_on_table(points, eye)
-            assert len(points) and np.all(seen >= cell_lo - 0.01) and np.all(seen <= cell_hi + 0.01), (name, part)
+            assert len(points) or part.startswith("traj_"), (name, part)  # a parked gripper's path may be all out
+            assert np.all(seen >= cell_lo - 0.01) and np.all(seen <= cell_hi + 0.01), (name, part)
 
 
 PLAYBACK = ("Play / pause", "Step back", "Step forward")
