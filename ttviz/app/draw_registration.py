@@ -67,7 +67,7 @@ class RegistrationDrawing:
         cloud = test.cloud
         corner = (cloud[:, 0].min(), cloud[:, 1].max() + 0.06, 0.0)
         text = f"{title} ({subtitle})" if subtitle else title
-        new[root + "/label"] = self.scene.add_label(root + "/label", text, position=corner, anchor="bottom-left")
+        new[root + "/label"] = sc.add_label(root + "/label", text, position=corner, anchor="bottom-left")
         box = np.concatenate([np.atleast_2d(p) for p in shown])
         return new, (box.min(0), box.max(0))
 
@@ -80,18 +80,18 @@ class RegistrationDrawing:
         new: dict[str, viser.SceneNodeHandle] = {}
         named: list[tuple[str, Panel]] = [("demo", None), *zip(methods(sel), panels, strict=True)]
         extent = np.maximum(np.ptp(test.cloud, axis=0), np.ptp(entry.cloud, axis=0))
-        grid = panel_grid(
+        layout = panel_grid(
             (float(extent[0]), float(extent[1])),
             tuple(_title(name, view, entry, letter=LETTERS[name]) for name, view in named),
             tuple(_subtitle(name, view, entry) for name, view in named),
         )
-        lo, hi = grid.box
+        lo, hi = layout.box
         eye = self.camera.eye(lo, hi, sel.camera)
         for i, (name, view) in enumerate(named):
-            root, cell = f"/reg/{name}", grid.cells[i]
+            root, cell = f"/reg/{name}", layout.cells[i]
             cloud = entry.cloud if name == "demo" else test.cloud
             # The panel's content is drawn in its own frame, centred on its cloud, at its place in the grid.
-            origin = grid.content[i] - [*(cloud.min(0) + cloud.max(0))[:2] / 2, 0.0]
+            origin = layout.content[i] - [*(cloud.min(0) + cloud.max(0))[:2] / 2, 0.0]
             clip = (cell, eye)
             centre = ((cell.lo[0] + cell.hi[0]) / 2, (cell.lo[1] + cell.hi[1]) / 2)
             size = (cell.hi[0] - cell.lo[0], cell.hi[1] - cell.lo[1])
@@ -116,12 +116,12 @@ class RegistrationDrawing:
                 if view is not None and not isinstance(view, JobFailure):
                     self._add_warp(new, root, sel, view, origin=origin, clip=clip)
             for part, lines, at, anchor in (
-                ("label", grid.titles[i], grid.title_at[i], "top-left"),
-                ("chain", grid.captions[i], grid.caption_at[i], "bottom-left"),
+                ("label", layout.titles[i], layout.title_at[i], "top-left"),
+                ("chain", layout.captions[i], layout.caption_at[i], "bottom-left"),
             ):
                 new[f"{root}/{part}"] = sc.add_label(
                     f"{root}/{part}", "\n".join(lines), position=tuple(at), anchor=anchor,  # type: ignore[arg-type]
-                    font_size_mode="scene", font_scene_height=grid.font_height,
+                    font_size_mode="scene", font_scene_height=layout.font_height,
                 )  # fmt: skip
         return new, (lo, hi)
 

@@ -119,6 +119,8 @@ class RolloutDrawing:
     def clear_panel(self, verdict: str) -> None:
         """The Rollout panel with nothing of an earlier rollout left in it."""
         self.gui.verdict.content = verdict
+        self.gui.frame.value = 0
+        self.gui.frame.max = 1
         self.gui.jump.options = (NO_EVENTS,)
         self.gui.jump.value = NO_EVENTS
         self.gui.jump.disabled = True
