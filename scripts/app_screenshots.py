@@ -76,10 +76,8 @@ def main() -> None:
 
             row("Library entry").wait_for()
             if args.run is not None:  # a new user's first question: why did the first failed attempt fail?
-                row("Attempt").scroll_into_view_if_needed()
                 page.get_by_text("why:", exact=True).first.wait_for(state="visible")
                 walls["page load → why line visible"] = time.perf_counter() - t0
-                page.get_by_text("status:").first.scroll_into_view_if_needed()
             drawn()
             shot("registration")
             entries = app.library.originals()

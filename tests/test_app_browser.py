@@ -621,10 +621,11 @@ def test_browser_a_new_user_finds_why_an_attempt_failed(data: dict[str, Path], r
             page.set_default_timeout(120_000)
             t0 = time.perf_counter()
             page.goto(app.url)
-            _row(page, "Attempt").scroll_into_view_if_needed()  # Failed transfers, below Scene, Warp and Rollout
             why = page.get_by_text("why:", exact=True).first.locator("xpath=..")
             why.wait_for(state="visible")  # the first failed attempt is selected when the run opens
             shown = time.perf_counter() - t0
+            box = why.bounding_box()  # the failures come first in the panel: no scrolling to read it
+            assert box is not None and box["y"] + box["height"] <= 1000, box
             text = why.inner_text()
             record = app.data.run.failures[0].record
             assert f"0: {record.steps[0].chosen}" in text and "no_knot" in text, text

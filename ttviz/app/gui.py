@@ -236,7 +236,9 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
         outcome = g.add_markdown("")
         diagram = g.add_image(np.full((8, 8, 3), 255, np.uint8), label="crossing diagram", visible=False)
 
-    with g.add_folder("Failed transfers", visible=data.run is not None):
+    # With a run, its failures are what a user opened it for: their folder comes first, under the legend (a new
+    # user reads why the first one failed without scrolling past the Scene, Warp and Rollout panels).
+    with g.add_folder("Failed transfers", visible=data.run is not None, order=legend.order + 0.5):
         found = data.failures
         failures_count = g.add_markdown("")
         filters = {
