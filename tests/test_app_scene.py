@@ -182,10 +182,6 @@ def test_meshes_frames_and_layout() -> None:
     assert open_g.vertices[:, 2].max() <= 1e-9  # nothing beyond the fingertips along the approach axis
     times = np.array([0.0, 0.1, 0.2, 0.3])
     assert [scene.frame_at_time(times, t) for t in (-1.0, 0.0, 0.15, 0.3, 9.0)] == [0, 0, 1, 3, 3]
-    np.testing.assert_allclose(
-        scene.side_by_side_offsets(4, spacing=(2.0, 1.0)), [[-1, 0.5, 0], [1, 0.5, 0], [-1, -0.5, 0], [1, -0.5, 0]]
-    )
-    np.testing.assert_allclose(scene.side_by_side_offsets(1, spacing=(2.0, 1.0)), [[0, 0, 0]])
     table = scene.table_grid_segments(size=(1.6, 1.2), cell=0.4)
     assert table.shape == (5 + 4, 2, 3) and np.all(table[..., 2] == 0.0)
     np.testing.assert_allclose(np.abs(table[..., :2]).max(axis=(0, 1)), [0.8, 0.6])

@@ -189,17 +189,6 @@ def frame_of_event(times: np.ndarray, t: float) -> int:
     return int(min(np.searchsorted(times, t - 1e-9, side="left"), len(times) - 1))
 
 
-def side_by_side_offsets(n: int, *, spacing: tuple[float, float], columns: int = 2) -> np.ndarray:
-    """(n, 3) translations laying `n` panels out row by row (`columns` per row, rows towards -y), centred on the
-    origin; spacing: (dx, dy) between panel centres."""
-    i = np.arange(n)
-    col, row = i % columns, i // columns
-    n_rows = (n + columns - 1) // columns
-    x = (col - (min(n, columns) - 1) / 2) * spacing[0]
-    y = ((n_rows - 1) / 2 - row) * spacing[1]
-    return np.stack([x, y, np.zeros(n)], axis=1)
-
-
 CameraPreset = Literal["top", "side", "free"]
 CAMERA_PRESETS: tuple[CameraPreset, ...] = ("top", "side", "free")
 SIDE_ELEVATION = np.deg2rad(30.0)
