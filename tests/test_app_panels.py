@@ -48,7 +48,11 @@ def test_panel_grid_fits_captions_and_content_in_each_cell() -> None:
             ca, cb = grid.cells[a], grid.cells[b]
             apart = ca.hi[0] <= cb.lo[0] or cb.hi[0] <= ca.lo[0] or ca.hi[1] <= cb.lo[1] or cb.hi[1] <= ca.lo[1]
             assert apart, (a, b)
+    # Symmetric about both axes: the last row's two panels centred under the three (the camera frames it centred).
+    centres = np.array([[(c.lo[0] + c.hi[0]) / 2, (c.lo[1] + c.hi[1]) / 2] for c in grid.cells])
+    np.testing.assert_allclose(centres[3:, 0], [-width / 2 - 0.025, width / 2 + 0.025], atol=1e-9)
     lo, hi = grid.box
+    np.testing.assert_allclose(lo[:2], -hi[:2], atol=1e-9)
     assert lo[0] == min(c.lo[0] for c in grid.cells) and hi[1] == max(c.hi[1] for c in grid.cells)
     with pytest.raises(InvalidInputError):
         panels.panel_grid((1.0, 0.4), ("a", "b"), ("c",))

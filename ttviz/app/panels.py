@@ -91,8 +91,9 @@ def panel_grid(
     *,
     columns: int = 3,
 ) -> PanelGrid:
-    """Lay `len(titles)` panels out row by row (`columns` per row, rows towards -y, centred on the origin), each
-    cell fitting content `content_size` (x, y extent, m) between its wrapped title and caption."""
+    """Lay `len(titles)` panels out row by row (`columns` per row, rows towards -y, each row centred on x = 0, the
+    grid on the origin), each cell fitting content `content_size` (x, y extent, m) between its wrapped title and
+    caption."""
     n = len(titles)
     if n == 0 or len(captions) != n or columns < 1:
         raise InvalidInputError(f"panels: expected one caption per title and columns >= 1, got {n}, {len(captions)}")
@@ -107,7 +108,8 @@ def panel_grid(
     i = np.arange(n)
     col, row = i % columns, i // columns
     n_rows = (n + columns - 1) // columns
-    x = (col - (min(n, columns) - 1) / 2) * cell_w
+    in_row = np.minimum(columns, n - row * columns)  # a last, shorter row is centred under the others
+    x = (col - (in_row - 1) / 2) * cell_w
     y = ((n_rows - 1) / 2 - row) * cell_h
     inset = 0.025  # a strip of the room's background between two cells
     half = np.array([cell_w / 2 - inset, cell_h / 2 - inset])
