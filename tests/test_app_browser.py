@@ -414,7 +414,9 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             _wait(lambda: st.selection.side_by_side, 30, "side-by-side on the server")
             assert app.wait_drawn(timeout=120), st.error
             h = app.registration_view.handles
-            titles = {n: h[f"/reg/{n}/label"].text for n in ("demo", "tps_rpm", "known", "bootstrapped", "rope")}
+            # Titles are wrapped at their separators to fit their cell.
+            titles = {n: h[f"/reg/{n}/label"].text.replace("\n", " · ")
+                      for n in ("demo", "tps_rpm", "known", "bootstrapped", "rope")}  # fmt: skip
             assert titles["demo"] == "(a) demonstration"
             figures = r" · cost \d\.\d{3} · stretch p95 \d+\.\d\d× · grasps ≤ \d+ mm off the rope"
             warps = {"tps_rpm": "(b) TPS-RPM", "known": "(c) Known correspondences", "bootstrapped": "(d) Bootstrapped"}
@@ -424,6 +426,12 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
             # d1-s0 has no derived entry: (d) warps from a state made in simulation halfway to the test.
             assert "d1-s0+halfway" in h["/reg/bootstrapped/chain"].text
             assert {"/reg/rope/warped", "/reg/rope/table", "/reg/bootstrapped/grid"} <= set(h)
+            _check_clipped_to_cells(app, ("demo", *warps))
+            _pick(page, "Camera", "side")
+            _wait(lambda: st.selection.camera == "side" and app.wait_drawn(timeout=1), 30, "the side view drawn")
+            _check_clipped_to_cells(app, ("demo", *warps))
+            _pick(page, "Camera", "top")
+            _wait(lambda: st.selection.camera == "top" and app.wait_drawn(timeout=1), 30, "the top view drawn")
             time.sleep(2)
             page.screenshot(path=tmp_path / "side_by_side.png")
             _row(page, "Side by side").locator("input[type=checkbox]").uncheck()
@@ -561,6 +569,86 @@ def test_browser_drives_the_app(data: dict[str, Path], run_dir: Path, tmp_path: 
                 _wait(lambda n=name: page.get_by_role("button", name=n).is_disabled(), 30, f"{name} disabled")
             _wait(lambda: app.gui.events.content == "" and not app.gui.diagram.visible, 30, "the Rollout panel cleared")
             assert app.gui.why.content == app.gui.step_info.content == "" and app.gui.jump.disabled
+            browser.close()
+    finally:
+        app.stop()
+
+
+def _check_clipped_to_cells(app, names: tuple[str, ...]) -> None:
+    """Side by side, every panel's grid and paths are seen, from where the browser's camera is, over the panel's
+    own piece of table (nothing spills into a neighbour, whatever the camera)."""
+    from ttviz.app.panels import seen_on_table
+
+    h = app.registration_view.handles
+    (client,) = app.server.get_clients().values()
+    tables = [h[f"/reg/{n}/table"] for n in names]
+    lo = np.min([np.asarray(t.position) - np.asarray(t.dimensions) / 2 for t in tables], axis=0)
+    hi = np.max([np.asarray(t.position) + np.asarray(t.dimensions) / 2 for t in tables], axis=0)
+    aimed = app.registration_view.camera.eye(lo * [1, 1, 0], hi * [1, 1, 0], app.state.selection.camera)
+    _wait(lambda: np.allclose(client.camera.position, aimed, atol=5e-3), 30, "the camera at its framing")
+    eye = np.asarray(client.camera.position)
+    for name, table in zip(names, tables, strict=True):
+        cell_lo = np.asarray(table.position)[:2] - np.asarray(table.dimensions)[:2] / 2
+        cell_hi = np.asarray(table.position)[:2] + np.asarray(table.dimensions)[:2] / 2
+        for part in ("grid", "traj_left", "traj_right", "warped", "test", "cloud"):
+            if f"/reg/{name}/{part}" not in h:
+                continue
+            node = h[f"/reg/{name}/{part}"]
+            points = np.asarray(node.points, dtype=np.float64).reshape(-1, 3) + np.asarray(node.position)
+            seen, _ = seen_on_table(points, eye)
+            assert len(points) or part.startswith("traj_"), (name, part)  # a parked gripper's path may be all out
+            assert np.all(seen >= cell_lo - 0.01) and np.all(seen <= cell_hi + 0.01), (name, part)
+
+
+PLAYBACK = ("Play / pause", "Step back", "Step forward")
+
+
+@pytest.mark.browser
+def test_browser_a_new_user_finds_why_an_attempt_failed(data: dict[str, Path], run_dir: Path) -> None:
+    """From opening the run to reading why its first failed attempt failed (which step, what it chose, what
+    happened), as a user does it, timed (the goal: under a minute); with no rollout, playback cannot be pressed,
+    and it can once the attempt is replayed."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    app = _start(library=data["library"], tasks=data["tasks"], run=run_dir)
+    st = app.state
+    try:
+        with sync_playwright() as pw:
+            browser = _launch(pw)
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.set_default_timeout(120_000)
+            t0 = time.perf_counter()
+            page.goto(app.url)
+            why = page.get_by_text("why:", exact=True).first.locator("xpath=..")
+            why.wait_for(state="visible")  # the first failed attempt is selected when the run opens
+            shown = time.perf_counter() - t0
+            box = why.bounding_box()  # the failures come first in the panel: no scrolling to read it
+            assert box is not None and box["y"] + box["height"] <= 1000, box
+            text = why.inner_text()
+            record = app.data.run.failures[0].record
+            assert f"0: {record.steps[0].chosen}" in text and "no_knot" in text, text
+            assert shown < 60, f"{shown:.1f} s to the why line"
+            # Picking it as a user would (or another): software WebGL makes each of the dropdown's animation
+            # frames slow on a loaded machine, so this is reported, not held to the minute.
+            t1 = time.perf_counter()
+            _pick(page, "Attempt", "#0 ·")
+            _wait(lambda: st.selection.attempt == 0, 30, "the attempt picked")
+            why.wait_for(state="visible")
+            print(f"\npage load -> why line visible {shown:.2f} s; picking attempt #0 {time.perf_counter() - t1:.2f} s")
+            # Nothing to play yet: the playback controls and Jump to event cannot be pressed.
+            for name in PLAYBACK:
+                assert page.get_by_role("button", name=name).is_disabled(), name
+            assert app.gui.frame.disabled and app.gui.jump.disabled
+            assert page.get_by_role("button", name="Replay attempt").is_enabled()
+            assert page.get_by_role("button", name="Open in Rerun").is_enabled()  # the fixture records it
+            assert "('" not in page.locator("body").inner_text()  # no Python tuple reprs in the page
+            page.get_by_role("button", name="Replay attempt").click()
+            _wait(lambda: st.rollout is not None, 180, "the replay")
+            for name in PLAYBACK:
+                _wait(lambda n=name: page.get_by_role("button", name=n).is_enabled(), 30, f"{name} enabled")
+            _wait(lambda: not app.gui.frame.disabled and not app.gui.jump.disabled, 30, "the frame slider enabled")
             browser.close()
     finally:
         app.stop()
