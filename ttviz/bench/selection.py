@@ -90,9 +90,11 @@ def load_pool(
     units = [sorted(p for p in (run / "deltas").glob("*/set*") if p.is_dir()) for run in runs]
     if not units or not units[0]:
         raise InvalidInputError(f"runs: expected run directories with library deltas, got {[str(r) for r in runs]}")
-    named = None if not hold_out else units[0][-1] if held_out is None else runs[0] / "deltas" / held_out
-    if hold_out and named not in units[0]:
-        raise InvalidInputError(f"held_out: {runs[0]} has no unit {held_out!r}")
+    named = None
+    if hold_out:
+        named = units[0][-1] if held_out is None else runs[0] / "deltas" / held_out
+        if named not in units[0]:
+            raise InvalidInputError(f"held_out: {runs[0]} has no unit {held_out!r}")
     clouds, roots, queries = [], [], []
     for unit in (u for run_units in units for u in run_units):
         for path in sorted(unit.glob("a*.npz")):
