@@ -136,3 +136,23 @@ def test_a_root_without_derived_entries_gets_a_state_made_halfway() -> None:
 def test_no_selected_entry_is_refused() -> None:
     with pytest.raises(InvalidInputError, match="no library entry is selected"):
         plan_registration(Selection(None, SCENE), LIB, _caches())
+
+
+def test_warp_controls_act_only_on_what_is_shown() -> None:
+    from ttviz.app.gui import warp_controls
+
+    sel = Selection(entry_id="a")
+    plain = warp_controls(sel, derived_choices=True)
+    assert plain.method and plain.side_by_side and plain.threshold
+    assert not plain.derived  # TPS-RPM alone: no bootstrapped warp to take a derived entry for
+    # The weight threshold filters correspondence lines: without them it has nothing to act on.
+    assert not warp_controls(replace(sel, show_corr=False), derived_choices=True).threshold
+    # The bootstrap entry acts on panel (d) side by side and on the bootstrapped warp (drawn or executed) ...
+    assert warp_controls(replace(sel, side_by_side=True), derived_choices=True).derived
+    assert warp_controls(replace(sel, method="bootstrapped", view="rollout"), derived_choices=True).derived
+    assert not warp_controls(replace(sel, side_by_side=True, view="rollout"), derived_choices=True).derived
+    # ... when the entry has a derived entry to choose.
+    assert not warp_controls(replace(sel, side_by_side=True), derived_choices=False).derived
+    # The failure step view shows the attempt's own warp of its step, alone: method and Fig. 4 cannot act there.
+    step = warp_controls(replace(sel, view="step", method="bootstrapped", side_by_side=True), derived_choices=True)
+    assert not (step.method or step.side_by_side or step.derived) and step.threshold

@@ -35,7 +35,7 @@ from ttviz.app.data import AppData, load_data
 from ttviz.app.draw_failures import FailureList, recording_path, step_text
 from ttviz.app.draw_registration import RegistrationDrawing, write_panel_text
 from ttviz.app.draw_rollout import RolloutDrawing
-from ttviz.app.gui import VIEW_LABELS, build_gui, legend_html
+from ttviz.app.gui import VIEW_LABELS, WarpControls, build_gui, legend_html, warp_controls
 from ttviz.app.handles import Camera
 from ttviz.app.jobs import Jobs
 from ttviz.app.rerun_viewer import RerunViewers
@@ -135,6 +135,7 @@ class App:
         period = 1.0 / LOOP_HZ
         shown_status = None
         legend_for = "registration"
+        enabled: WarpControls | None = None
         while not self._stop.is_set():
             tick = time.perf_counter()
             try:
@@ -144,6 +145,10 @@ class App:
                 if legend_for != sel.view:
                     self.gui.legend.content = legend_html(sel.view)
                     legend_for = sel.view
+                controls = warp_controls(sel, derived_choices=len(self.gui.derived.options) > 1)
+                if controls != enabled:
+                    self._enable_warp_controls(controls)
+                    enabled = controls
                 self.failure_list.update(sel)
                 with self.state.lock:
                     has_rollout = self.state.rollout is not None
@@ -170,6 +175,13 @@ class App:
                     traceback.print_exc()
                 self.state.set_status("ready", error=message)
             self._stop.wait(max(0.0, period - (time.perf_counter() - tick)))
+
+    def _enable_warp_controls(self, controls: WarpControls) -> None:
+        gui = self.gui
+        gui.method.disabled = not controls.method
+        gui.side_by_side.disabled = not controls.side_by_side
+        gui.derived.disabled = not controls.derived
+        gui.threshold.disabled = not controls.threshold
 
     def _plan(self, sel: Selection, library: Library) -> plan.RegistrationPlan:
         """Plan the registration view of `sel` and start the jobs it needs."""

@@ -265,5 +265,4 @@ def write_panel_text(
     gui.cost.content = "\n".join(lines)
     options = (NEAREST, *[e.id for e in library.derived_of(entry.root)])
     if tuple(gui.derived.options) != options:
-        gui.derived.options = options
-        gui.derived.disabled = len(options) == 1  # no derived entry of this root to choose
+        gui.derived.options = options  # the loop enables it when there is a derived entry to choose

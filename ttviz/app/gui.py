@@ -14,7 +14,7 @@ import viser
 from ttviz import warp_grid
 from ttviz.app import scans, scene, timeline
 from ttviz.app.data import AppData
-from ttviz.app.state import AppState, Execute, OpenRecording, PlayStep, Replay, SceneKey, ViewName
+from ttviz.app.state import AppState, Execute, OpenRecording, PlayStep, Replay, SceneKey, Selection, ViewName
 
 if TYPE_CHECKING:
     from ttviz.app.failures import FailedAttempt
@@ -39,7 +39,10 @@ class Gui:
     view: viser.GuiDropdownHandle[str]
     legend: viser.GuiHtmlHandle
     chain: viser.GuiMarkdownHandle
+    method: viser.GuiDropdownHandle[str]
+    side_by_side: viser.GuiCheckboxHandle
     derived: viser.GuiDropdownHandle[str]
+    threshold: viser.GuiSliderHandle[float]
     cost: viser.GuiMarkdownHandle
     playback: tuple[viser.GuiButtonHandle, viser.GuiButtonHandle, viser.GuiButtonHandle]  # play, step back, forward
     frame: viser.GuiSliderHandle[int]
@@ -59,6 +62,31 @@ class Gui:
     step_info: viser.GuiMarkdownHandle
     open_rrd: viser.GuiButtonHandle
     recording: viser.GuiMarkdownHandle
+
+
+@dataclass(frozen=True)
+class WarpControls:
+    """Which of the Warp panel's controls act on what is shown (the loop disables the others): the method and
+    Fig. 4 not in the failure step view (it shows the attempt's own warp of the step, alone); the bootstrap entry
+    only where a bootstrapped warp is drawn or executed, and a derived entry can be picked; the weight threshold
+    only while correspondence lines are drawn."""
+
+    method: bool
+    side_by_side: bool
+    derived: bool
+    threshold: bool
+
+
+def warp_controls(sel: Selection, *, derived_choices: bool) -> WarpControls:
+    """The Warp controls that can act for `sel`; derived_choices: the entry has derived entries to pick from."""
+    registration = sel.view != "step"
+    bootstrapped = sel.method == "bootstrapped" or (sel.side_by_side and sel.view == "registration")
+    return WarpControls(
+        method=registration,
+        side_by_side=registration,
+        derived=registration and bootstrapped and derived_choices,
+        threshold=sel.show_corr,
+    )
 
 
 def attempt_label(index: int, attempt: FailedAttempt) -> str:
@@ -207,6 +235,7 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
                     st.playing = False
                     st.set_frame(int(frame.value))
 
+        # Enabled without a rollout too: it sets the speed the next playback starts at.
         speed = g.add_slider("Speed", 0.1, 4.0, 0.1, 1.0, hint="playback speed, × simulated time")
 
         @speed.on_update
@@ -311,7 +340,10 @@ def build_gui(server: viser.ViserServer, st: AppState, data: AppData) -> Gui:
         view,
         legend,
         chain,
+        method,
+        side_by_side,
         derived,
+        threshold,
         cost,
         (play, step_back, step_forward),
         frame,
