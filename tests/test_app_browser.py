@@ -294,6 +294,42 @@ def test_malformed_records_are_skipped_and_counted(data: dict[str, Path], run_di
         app.stop()
 
 
+def test_an_attempt_with_no_steps_is_listed_with_nothing_to_step_through(
+    data: dict[str, Path], run_dir: Path, tmp_path: Path
+) -> None:
+    """An attempt that failed before its first step: the failure browser lists it and says so, its step controls
+    cannot be pressed, and asking for its step view (the View dropdown allows it) shows why there is none."""
+    import shutil
+    from dataclasses import replace
+
+    from ttviz.app.state import ReplayJob
+    from ttviz.engine.records import AttemptRecord
+
+    stepless = tmp_path / "run"
+    shutil.copytree(run_dir, stepless)
+    line = json.loads((run_dir / "results.jsonl").read_text().splitlines()[0])
+    record = AttemptRecord.from_json(line, "fixture")
+    (stepless / "results.jsonl").write_text(AttemptRecord.to_line(replace(record, steps=())) + "\n")
+    app = _start(library=data["library"], tasks=data["tasks"], run=stepless)
+    st, gui = app.state, app.gui
+    try:
+        _wait(lambda: gui.failures_count.content.startswith("1 of 1 failed"), 30, "the attempt listed")
+        _wait(lambda: st.selection.attempt == 0 and gui.step_info.content == "no steps", 30, "the attempt shown")
+        assert gui.why.content.startswith("**why:** no_knot")
+        assert gui.show_step.disabled and gui.play_step.disabled and gui.shown.disabled and gui.step.disabled
+        # Picked, it is replayed at once: the replay fails (here it takes the step the record lacks), saying why,
+        # and leaves nothing busy.
+        _wait(lambda: st.jobs.replays.failure(ReplayJob(0)) is not None and not gui.replay.disabled, 60, "the replay")
+        why = st.jobs.replays.failure(ReplayJob(0)).reason
+        assert why in st.error
+        st.select("view", view="step")
+        _wait(lambda: gui.chain.content == why, 30, "the step view saying why it is empty")
+        assert not any(app.registration_view.handles[n].visible for n in app.registration_view.handles)
+        assert "internal error" not in st.error, st.error
+    finally:
+        app.stop()
+
+
 def _row(page, label: str):
     """The viser GUI row whose label is `label` (the innermost flex row containing it)."""
     return page.locator("div.mantine-Flex-root", has=page.locator("label", has_text=label)).last
