@@ -636,6 +636,102 @@ def _check_clipped_to_cells(app, names: tuple[str, ...]) -> None:
             assert np.all(seen >= cell_lo - 0.01) and np.all(seen <= cell_hi + 0.01), (name, part)
 
 
+FIG4_PANELS = ("demo", "tps_rpm", "known", "bootstrapped", "rope")
+
+
+def _to_pixels(client, points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(N, 2) pixel (x, y) of (N, 3) world points in a `size` (width, height) image of the client's camera."""
+    cam = client.camera
+    eye, ahead = np.asarray(cam.position), np.asarray(cam.look_at) - np.asarray(cam.position)
+    ahead /= np.linalg.norm(ahead)
+    right = np.cross(ahead, np.asarray(cam.up_direction))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, ahead)
+    d = np.asarray(points, dtype=np.float64) - eye
+    tan = np.tan(cam.fov / 2) * (d @ ahead)
+    ndc = np.stack([(d @ right) / (tan * size[0] / size[1]), (d @ up) / tan], axis=1)
+    return (np.stack([ndc[:, 0] + 1, 1 - ndc[:, 1]], axis=1) / 2) * size
+
+
+def _unlabelled_bands(app, png: bytes) -> list[str]:
+    """Side by side, the title and caption bands (label by label) showing no text in the screenshot `png`: a band
+    shows its label's text when it holds the dark pixels of a few glyphs (the table and the labels' backgrounds
+    are light)."""
+    from PIL import Image
+
+    from ttviz.app.panels import LINE_EM
+
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    dark = img.max(axis=-1) < 120
+    (client,) = app.server.get_clients().values()
+    h = app.registration_view.handles
+    missing = []
+    for name in FIG4_PANELS:
+        table = h[f"/reg/{name}/table"]
+        width = float(np.asarray(table.dimensions)[0])
+        for part, down in (("label", 1), ("chain", -1)):  # a title hangs down from its corner, a caption sits up
+            label = h[f"/reg/{name}/{part}"]
+            lines = label.text.count("\n") + 1
+            corner = np.asarray(label.position)
+            # The band: the cell's width to the right of the corner, its lines' height down (up) from it.
+            far = corner + np.array([0.9 * width, -down * lines * LINE_EM * label.font_scene_height, 0.0])
+            (x0, y0), (x1, y1) = _to_pixels(client, np.stack([corner, far]), (img.shape[1], img.shape[0]))
+            band = dark[int(min(y0, y1)) : int(max(y0, y1)) + 1, int(x0) : int(x1) + 1]
+            if band.sum() < 30:
+                missing.append(f"{name}/{part} ({band.sum()} dark px)")
+    return missing
+
+
+@pytest.mark.browser
+def test_browser_fig4_titles_and_captions_show_on_the_first_draw(data: dict[str, Path], tmp_path: Path) -> None:
+    """Fig. 4 turned on from above, in a page slowed as on a loaded machine: every panel's title and caption is
+    rendered within 20 s of the draw, with no camera change or redraw (viser rasterises the scene-sized labels'
+    glyphs a few per frame: 30 s here for all of them had the app not had the page rasterise them in advance)."""
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} not installed (apt install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    from ttviz.app.draw_registration import FIG4_GLYPHS
+
+    parts = ("label", "chain")
+    app = _start(library=data["library"], tasks=data["tasks"])
+    st = app.state
+    try:
+        assert app.wait_drawn(timeout=180), st.error
+        with sync_playwright() as pw:
+            browser = _launch(pw)
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.set_default_timeout(120_000)
+            # As on a loaded machine (where the labels took over a minute): the page's scripts run slower.
+            page.context.new_cdp_session(page).send("Emulation.setCPUThrottlingRate", {"rate": 6})
+            page.goto(app.url)
+            page.locator("[data-camera-controls-version] canvas").first.wait_for(timeout=30_000)
+            end = time.monotonic() + 90  # the registration view streams in after the page loads
+            while time.monotonic() < end and min(_colour_counts(page.screenshot())[1:]) <= 50:
+                time.sleep(0.25)
+            _wait(lambda: _view_direction(app)[2] > 0.99, 30, "the top view")
+            time.sleep(45)  # a user reads the single view first (the page fills Fig. 4's glyph atlas meanwhile)
+            _row(page, "Side by side").locator("input[type=checkbox]").check()
+            _wait(lambda: st.selection.side_by_side, 30, "side-by-side on the server")
+            version = st.version
+            assert app.wait_drawn(version, timeout=180), st.error
+            drawn = time.monotonic()
+            missing = ["not looked at yet"]
+            while missing and time.monotonic() < drawn + 20:  # (each look places the bands from where the camera is)
+                time.sleep(0.5)
+                missing = _unlabelled_bands(app, page.screenshot())
+            page.screenshot(path=tmp_path / "fig4_top.png")
+            shown = time.monotonic() - drawn
+            print(f"\nFig. 4 labels all rendered {shown:.1f} s after the draw")
+            assert not missing, f"labels without text {shown:.0f} s after the draw: {missing}"
+            assert st.version == version and st.selection.camera == "top"  # nothing was redrawn meanwhile
+            texts = "".join(app.registration_view.handles[f"/reg/{n}/{p}"].text for n in FIG4_PANELS for p in parts)
+            assert set(texts) - set(FIG4_GLYPHS) <= {" ", "\n"}  # every glyph drawn was rasterised in advance
+            browser.close()
+    finally:
+        app.stop()
+
+
 PLAYBACK = ("Play / pause", "Step back", "Step forward")
 
 

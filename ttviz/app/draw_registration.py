@@ -8,6 +8,7 @@ a row, each centred on its own cloud on its own piece of table, clipped to it an
 
 from __future__ import annotations
 
+import string
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -30,6 +31,11 @@ if TYPE_CHECKING:
     from ttviz.trajectory import Trajectory
 
 LETTERS = {"demo": "(a)", "tps_rpm": "(b)", "known": "(c)", "bootstrapped": "(d)", "rope": "(e)"}
+# Every glyph Fig. 4's titles and captions use (ids, figures, separators). viser rasterises label glyphs into an
+# atlas per font size, within a few ms a frame, and shows a size's new text only once all its glyphs are in: the
+# panels' scene-sized labels have an atlas of their own, so on their first draw (software WebGL, a loaded
+# machine) they stayed blank for up to a minute, but for the one title migrating from the single view's atlas.
+FIG4_GLYPHS = string.ascii_letters + string.digits + "()+-.,:;_/'≤×·→"
 
 
 class RegistrationDrawing:
@@ -37,6 +43,8 @@ class RegistrationDrawing:
         self.scene = server.scene
         self.camera = camera
         self.handles = HandleSet()
+        # Hidden: every client fills that atlas from when it connects, before Fig. 4 is asked for.
+        self.scene.add_label("/fig4_glyphs", FIG4_GLYPHS, visible=False, font_size_mode="scene", font_scene_height=0.01)
 
     def draw(self, sel: Selection, entry: LibraryEntry, test: TestScene, panels: tuple[Panel, ...]) -> None:
         """Rebuild the view (call inside `server.atomic()`)."""
