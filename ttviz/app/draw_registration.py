@@ -44,7 +44,9 @@ class RegistrationDrawing:
         self.camera = camera
         self.handles = HandleSet()
         # Hidden: every client fills that atlas from when it connects, before Fig. 4 is asked for.
-        self.scene.add_label("/fig4_glyphs", FIG4_GLYPHS, visible=False, font_size_mode="scene", font_scene_height=0.01)
+        self.glyphs = self.scene.add_label(
+            "/fig4_glyphs", FIG4_GLYPHS, visible=False, font_size_mode="scene", font_scene_height=0.01
+        )
 
     def draw(self, sel: Selection, entry: LibraryEntry, test: TestScene, panels: tuple[Panel, ...]) -> None:
         """Rebuild the view (call inside `server.atomic()`)."""
