@@ -295,6 +295,16 @@ def test_progress_growth_keeps_only_the_steps_that_advanced_the_ropes_stage():
         derived_entries(lib, replace(unstaged, payload=progress.payload[:1]))
 
 
+def test_every_variant_is_a_name_the_cli_accepts():
+    from typing import get_args
+
+    from ttviz.engine.presets import VARIANT_NAMES, VariantName
+
+    assert set(VARIANTS) == set(VARIANT_NAMES) == set(get_args(VariantName))  # `pooled` once missed the Literal
+    assert VARIANTS["stage_progress"].stages and VARIANTS["stage_progress"].growth == "progress"
+    assert Preset("p", 1, 0, (1,), 1, ("stage_progress", "progress")).own_baselines == ("stage_progress",)
+
+
 def test_stats_and_snapshot_schedule():
     rng = np.random.default_rng(3)
     lib = _library(rng)

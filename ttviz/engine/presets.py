@@ -19,7 +19,18 @@ SelectionRule = Literal["nn", "eq2"]
 TransferMode = Literal["iterated", "warp_root", "selection_only"]
 Exploration = Literal["greedy", "softmax", "ucb"]
 VariantName = Literal[
-    "iterated", "warp_root", "selection_only", "eq2", "softmax", "ucb", "rope", "known", "stage", "pooled", "progress"
+    "iterated",
+    "warp_root",
+    "selection_only",
+    "eq2",
+    "softmax",
+    "ucb",
+    "rope",
+    "known",
+    "stage",
+    "pooled",
+    "progress",
+    "stage_progress",
 ]
 Growth = Literal["all", "progress"]
 PresetName = Literal["smoke", "quick", "local", "paper"]
@@ -36,6 +47,7 @@ VARIANT_NAMES: tuple[VariantName, ...] = (
     "stage",
     "pooled",
     "progress",
+    "stage_progress",
 )
 
 
@@ -129,6 +141,7 @@ VARIANTS: dict[VariantName, Policy] = {
     "stage": Policy(transfer="iterated", stages=True),
     "pooled": Policy(transfer="iterated", cost_grids=2),
     "progress": Policy(transfer="iterated", growth="progress"),
+    "stage_progress": Policy(transfer="iterated", stages=True, growth="progress"),
 }
 BASELINE = Policy(originals_only=True)
 
