@@ -19,9 +19,10 @@ def test_state_share_reproduces_the_issue_figure():
     assert state_share(np.ones((3, 2), dtype=bool)) is None
 
 
-def _attempt(success, chosen):
+def _attempt(success, chosen, misgrasps=0):
     stages = [{"stages": {"before": "straight", "chosen": "straight", "after": "loop"}} for _ in chosen]
     return {"success": success, "outcome": "knot" if success else "no_knot", "chosen": chosen, "steps": stages,
+            "misgrasps": misgrasps,
             "margins": [0.01, 0.5][: len(chosen)]}  # fmt: skip
 
 
@@ -32,8 +33,8 @@ def test_analyse_attributes_changes_to_choice_registration_and_execution():
         Probe("attempt", 5, 0): _attempt(True, ["a", "b"]),
         Probe("attempt", 5, 1): _attempt(True, ["a", "b"]),
         Probe("attempt", 6, 0): _attempt(False, ["c"]),
-        Probe("attempt", 6, 1): _attempt(True, ["d", "b"]),
-        Probe("attempt", 5, 0, moved): _attempt(False, ["a"]),
+        Probe("attempt", 6, 1): _attempt(True, ["d", "b"], misgrasps=2),
+        Probe("attempt", 5, 0, moved): _attempt(False, ["a"], misgrasps=1),  # shifted runs are not counted
         Probe("attempt", 6, 0, moved): _attempt(False, ["c"]),
     }
     g = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
@@ -50,6 +51,7 @@ def test_analyse_attributes_changes_to_choice_registration_and_execution():
     out = analyse(config, attempts, steps)
     assert out["per_state_success"] == {"5": 1.0, "6": 0.5}
     assert out["states_by_successes"] == {"0": 0, "1": 1, "2": 1}
+    assert out["misgrasp_attempts"] == 1
     assert out["first_choice_same_all_seeds"] == 0.5 and out["sequence_same_all_seeds"] == 0.5
     assert out["shift"]["0.002"]["outcome_agreement"] == 0.5
     assert out["shift"]["0.002"]["first_choice_same"] == 1.0 and out["shift"]["0.002"]["sequence_same"] == 0.5

@@ -146,6 +146,7 @@ def run_probe(probe: Probe) -> dict[str, Any]:
         return {
             "success": record.success,
             "outcome": record.outcome,
+            "misgrasps": record.misgrasps,
             "chosen": [s.chosen for s in record.steps],
             "steps": [
                 {"stages": {"before": s.stage_before, "chosen": s.chosen_stage, "after": s.stage_after}}
@@ -272,6 +273,7 @@ def analyse(
         "grids": config.grids,
         "max_steps": config.max_steps,
         "success_rate": float(success.mean()),
+        "misgrasp_attempts": int(sum(a["misgrasps"] > 0 for s in config.seeds for a in by_seed[s])),
         "success_rate_per_seed": {str(s): float(success[:, j].mean()) for j, s in enumerate(config.seeds)},
         "per_state_success": {str(i): float(success[k].mean()) for k, i in enumerate(states)},
         "states_by_successes": {str(t): ties.get(t, 0) for t in range(len(config.seeds) + 1)},
@@ -313,7 +315,8 @@ def render_table(out: dict[str, Any]) -> str:
     a = out["attribution"]
     lines = [
         f"stability of {out['variant']} on states {out['start']}..{out['start'] + out['n'] - 1}, seeds {out['seeds']}",
-        f"  success {out['success_rate']:.3f}; states by successes {out['states_by_successes']}",
+        f"  success {out['success_rate']:.3f}; states by successes {out['states_by_successes']}; "
+        f"misgrasping attempts {out['misgrasp_attempts']} of {out['n'] * len(out['seeds'])}",
         f"  state's share of outcome variance {_fmt(out['state_share_of_variance'])}",
         f"  first choice same under all seeds {_fmt(out['first_choice_same_all_seeds'])}, "
         f"whole sequence {_fmt(out['sequence_same_all_seeds'])}",
