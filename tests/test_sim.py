@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from ttviz.errors import InvalidInputError
-from ttviz.geometry import make_pose, polyline_length, rot_z
+from ttviz.geometry import make_pose, polyline_length, rot_z, voxel_cells
 from ttviz.sim import RopeConfig, RopeWorld, SimState
 from ttviz.sim.observe import surface_points, voxel_downsample
 from ttviz.trajectory import GripperTrajectory, Trajectory
@@ -272,6 +272,35 @@ def test_observe_grids_downsamples_one_observation_on_offset_grids(world: RopeWo
     np.testing.assert_allclose(moved, voxel_downsample(points, SMALL.voxel_size, 10_000), atol=1e-12)
     with pytest.raises(InvalidInputError, match="grids: expected an integer >= 1"):
         world.observe_grids(np.random.default_rng(0), 0)
+
+
+def test_voxel_cells_counts_the_points_of_each_cell() -> None:
+    points = np.random.default_rng(5).uniform(-0.1, 0.1, size=(400, 3))
+    centroids, counts = voxel_cells(points, 0.025, 10_000, origin=(0.01, 0.0, 0.0))
+    assert counts.dtype == np.int64 and counts.sum() == len(points) and np.all(counts >= 1)
+    np.testing.assert_array_equal(centroids, voxel_downsample(points, 0.025, 10_000, origin=(0.01, 0.0, 0.0)))
+    # A plain reference: every point's cell by its key, the cells in key order.
+    keys = [tuple(k) for k in np.floor((points - [0.01, 0.0, 0.0]) / 0.025).astype(int)]
+    cells = sorted(set(keys))
+    np.testing.assert_array_equal(counts, [keys.count(k) for k in cells])
+    np.testing.assert_allclose(
+        centroids, [points[[key == k for key in keys]].mean(axis=0) for k in cells], rtol=0, atol=1e-15
+    )
+    assert voxel_cells(np.zeros((0, 3)), 0.025, 10)[1].shape == (0,)
+
+
+@pytest.mark.parametrize("mode", ["surface", "depth"])
+def test_observe_cells_adds_the_first_grids_counts_to_the_same_clouds(world: RopeWorld, mode: str) -> None:
+    clouds, counts = world.observe_cells(np.random.default_rng(3), 2, mode=mode)  # type: ignore[arg-type]
+    expected = world.observe_grids(np.random.default_rng(3), 2, mode=mode)  # type: ignore[arg-type]
+    assert len(clouds) == len(expected) == 4
+    for got, want in zip(clouds, expected, strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert counts.shape == (len(clouds[0]),) and np.all(counts >= 1)
+    if mode == "surface":
+        assert counts.sum() == SMALL.surface_samples  # every sample falls in one cell
+    with pytest.raises(InvalidInputError, match="grids: expected an integer >= 1"):
+        world.observe_cells(np.random.default_rng(0), 0)
 
 
 def test_default_rope_cloud_at_most_150_points() -> None:

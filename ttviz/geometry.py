@@ -111,13 +111,14 @@ def wxyz_to_rotation(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(np.roll(q.reshape(-1, 4), -1, axis=-1)).as_matrix().reshape(*q.shape[:-1], 3, 3)
 
 
-def voxel_downsample(
+def voxel_cells(
     points: np.ndarray, voxel: float, max_points: int, *, origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
-) -> np.ndarray:
-    """(M, 3) centroids of the occupied cells of a world-anchored grid of size `voxel` with a corner at `origin`,
-    in cell order; the cell grows by 10 % steps until at most `max_points` cells are occupied."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """The occupied cells of a world-anchored grid of size `voxel` with a corner at `origin`, in cell order:
+    (centroids (M, 3), counts (M,) int64, the points in each cell, summing to N); the cell grows by 10 % steps
+    until at most `max_points` cells are occupied."""
     if len(points) == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     size = voxel
     anchored = points - np.asarray(origin, dtype=np.float64) if any(origin) else points
     while True:
@@ -128,14 +129,30 @@ def voxel_downsample(
         size *= 1.1
     sums = np.zeros((len(counts), 3))
     np.add.at(sums, inverse.ravel(), points)
-    return sums / counts[:, None]
+    return sums / counts[:, None], counts.astype(np.int64)
 
 
-def voxel_downsample_grids(points: np.ndarray, voxel: float, max_points: int, grids: int) -> tuple[np.ndarray, ...]:
-    """`voxel_downsample` of the same (N, 3) points on grids x grids grids whose corners step by voxel / grids in
-    x and y: grids² clouds, the unshifted grid's first (the execution warp averages over them, method §10)."""
+def voxel_downsample(
+    points: np.ndarray, voxel: float, max_points: int, *, origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> np.ndarray:
+    """(M, 3) centroids of `voxel_cells`."""
+    return voxel_cells(points, voxel, max_points, origin=origin)[0]
+
+
+def voxel_cells_grids(
+    points: np.ndarray, voxel: float, max_points: int, grids: int
+) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+    """`voxel_cells` of the same (N, 3) points on grids x grids grids whose corners step by voxel / grids in x and
+    y: (grids² centroid clouds (M_k, 3), their grids² counts (M_k,)), the unshifted grid's first (the execution
+    warp averages over them, method §10)."""
     if isinstance(grids, bool) or not isinstance(grids, int) or grids < 1:
         raise InvalidInputError(f"grids: expected an integer >= 1, got {grids!r}")
     step = voxel / grids
     corners = [(a * step, b * step, 0.0) for a in range(grids) for b in range(grids)]
-    return tuple(voxel_downsample(points, voxel, max_points, origin=c) for c in corners)
+    cells = [voxel_cells(points, voxel, max_points, origin=c) for c in corners]
+    return tuple(c[0] for c in cells), tuple(c[1] for c in cells)
+
+
+def voxel_downsample_grids(points: np.ndarray, voxel: float, max_points: int, grids: int) -> tuple[np.ndarray, ...]:
+    """The grids² centroid clouds of `voxel_cells_grids`."""
+    return voxel_cells_grids(points, voxel, max_points, grids)[0]

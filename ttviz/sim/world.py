@@ -31,7 +31,7 @@ from ttviz.geometry import (
     polyline_length,
     resample_polyline,
     rotation_to_wxyz,
-    voxel_downsample_grids,
+    voxel_cells_grids,
     wxyz_to_rotation,
 )
 from ttviz.sim import observe as _observe
@@ -578,6 +578,13 @@ class RopeWorld:
         """One observation downsampled on grids x grids voxel grids offset in x and y by voxel / grids steps:
         grids² (M_k, 3) clouds of the same sensed points, the unshifted grid's first (that is `observe`'s cloud,
         bit for bit, with the same draws from rng)."""
+        return self.observe_cells(rng, grids, mode=mode)[0]
+
+    def observe_cells(
+        self, rng: np.random.Generator, grids: int, *, mode: _observe.Mode = "surface"
+    ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+        """`observe_grids`' clouds (bit for bit, the same draws from rng) and the first grid's (M_0,) int cell counts:
+        how many sensed points (surface samples, or depth pixels) fell in each of its cells."""
         if isinstance(grids, bool) or not isinstance(grids, int) or grids < 1:
             raise InvalidInputError(f"grids: expected an integer >= 1, got {grids!r}")  # before drawing from rng
         if not isinstance(rng, np.random.Generator):
@@ -595,7 +602,8 @@ class RopeWorld:
             points = self._renderer.rope_points(self.data, rng, noise=c.depth_noise)
         else:
             raise InvalidInputError(f'mode: expected "surface" or "depth", got {mode!r}')
-        return voxel_downsample_grids(points, c.voxel_size, c.max_points, grids)
+        clouds, counts = voxel_cells_grids(points, c.voxel_size, c.max_points, grids)
+        return clouds, counts[0]
 
     def close(self) -> None:
         """Free the offscreen renderer (if one was created)."""
