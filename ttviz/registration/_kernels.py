@@ -224,11 +224,11 @@ def _add4x2(weights, d, p0, p1, p2, p3, acc0, acc1):
 
 
 @njit_cached(fastmath=_FASTMATH)
-def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m):
+def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m, mass):
     """One TPS-RPM correspondence step: fills P = prob (n,W) and c (W,), returns r (n,) (float32 scalings).
 
     xw (n,3) = f(x), xs (n,3) = x (float64), ys = y, yw = g(y) as `split_soa` pairs of width W = padded(m) (the m
-    real columns first), unit-box coordinates. Writes the fit targets and weights of corr = r_i P_ij c_j + floor:
+    real columns first), unit-box coordinates; mass (m,) float64: the columns' Sinkhorn targets (ones: unit). Writes the fit targets and weights of corr = r_i P_ij c_j + floor:
     x_target (n,3), y_target (m,3), w_n (n,), w_m (m,) (float64), as `balance` and `tps_rpm_bij` compute them
     (Sinkhorn with an outlier row and column). Each Sinkhorn pass reads P once: the row pass accumulates the next
     column sums.
@@ -281,7 +281,7 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
     for it in range(iters):
         sum_c = 0.0
         for j in range(m):
-            cj = 1.0 / col_sum[j]
+            cj = mass[j] / col_sum[j]
             c[j] = cj
             sum_c += cj
         c_out = b_out / col_out
@@ -434,6 +434,7 @@ def first_correspondences(
     c = np.empty(width, dtype=np.float32)
     w_n, w_m = np.empty(n_max), np.empty(m)
     x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
+    mass = np.ones(m)  # selection fits weigh every test point alike
     for e in entries:
         n = sizes[e]
         xs, xw = points[e, :n], x_warped[:n]
@@ -445,7 +446,7 @@ def first_correspondences(
                 y_warped[j, d] = ys[j, d] - shift
         correspond(
             xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[0]), prior, frac, iters, floor,
-            prob[:n], c, x_targets[e, :n], y_targets[e], w_n[:n], w_m,
+            prob[:n], c, x_targets[e, :n], y_targets[e], w_n[:n], w_m, mass,
         )  # fmt: skip
 
 
@@ -471,6 +472,7 @@ def score_entries(
     x_target, y_target = np.empty((n_max, 3)), np.empty((m, 3))
     w_n, w_m = np.empty(n_max), np.empty(m)
     x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
+    mass = np.ones(m)
     for e in entries:
         n, nz = sizes[e], zsizes[e]
         xs, xw, xt = points[e, :n], x_warped[:n], x_target[:n]
@@ -480,7 +482,7 @@ def score_entries(
             if it > 0:
                 correspond(
                     xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters,
-                    floor, prob[:n], c, xt, y_target, w_n[:n], w_m,
+                    floor, prob[:n], c, xt, y_target, w_n[:n], w_m, mass,
                 )  # fmt: skip
             z_f = _fit_values(u[e], n, nz, 1.0 / (1.0 + lams[it] * sigma[e, :nz]), h[e], xt, xw)
             z_g = _fit_values(test_u, m, zg, 1.0 / (1.0 + lams[it] * test_sigma), test_h, y_target, y_warped)
@@ -569,13 +571,13 @@ def _value_fit_cost(ops, rho, lam, weights, target, values, objective):
 @njit_cached(fastmath=_FASTMATH, nogil=True, parallel=True)
 def rpm_iterations(
     start, stop, xs, ys, x_warped, y_warped, lams, rads, prior, frac, iters, floor, weighted, objective,
-    ops_f, ops_g, rho, prob, c, costs,
+    ops_f, ops_g, rho, prob, c, costs, mass,
 ):  # fmt: skip
     """Iterations start..stop-1 of `tps_rpm_bij` (non-coplanar clouds): updates x_warped (n,3), y_warped (m,3),
     prob and c, writes costs[i] = (cost of f, cost of g); returns the row scalings r (n,) of the last one.
 
     xs (n,3) float64, ys its `split_soa` (width W); ops_f, ops_g as `_value_fit_cost` takes them; unit weights
-    unless weighted. The fits of f and g are independent: with numba's thread count at 2 they run at once, each
+    unless weighted; mass (m,): y's column masses (`tps_rpm_bij`'s y_mass, ones without). The fits of f and g are independent: with numba's thread count at 2 they run at once, each
     on one thread with the same operations as alone.
     """
     n, m, width = xs.shape[0], y_warped.shape[0], prob.shape[1]
@@ -587,7 +589,7 @@ def rpm_iterations(
     for it in range(start, stop):
         r = correspond(
             x_warped, xs, ys, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters, floor,
-            prob, c, x_target, y_target, w_n, w_m,
+            prob, c, x_target, y_target, w_n, w_m, mass,
         )  # fmt: skip
         lam = lams[it]
         for direction in prange(2):

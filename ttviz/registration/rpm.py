@@ -76,10 +76,18 @@ def pairwise_distance(left: np.ndarray, right: np.ndarray, *, out: np.ndarray | 
     return np.sqrt(d2, out=d2)
 
 
-def balance(prob: np.ndarray, *, outlier_prior: float, outlier_frac: float, iters: int) -> np.ndarray:
+def balance(
+    prob: np.ndarray,
+    *,
+    outlier_prior: float,
+    outlier_frac: float,
+    iters: int,
+    mass: np.ndarray | None = None,
+) -> np.ndarray:
     """Sinkhorn-balanced correspondence (N,M) of prob (N,M) with an outlier row and column.
 
-    Rows and columns sum to 1, the outlier row / column to M·frac / N·frac; the corner holds prior·√(NM) (authors).
+    Rows sum to 1 and columns to mass (M,) (None: 1), the outlier row / column to M·frac / N·frac; the corner holds
+    prior·√(NM) (authors).
     """
     n, m = prob.shape
     full = np.empty((n + 1, m + 1))
@@ -90,6 +98,8 @@ def balance(prob: np.ndarray, *, outlier_prior: float, outlier_frac: float, iter
     a = np.ones(n + 1)
     a[n] = m * outlier_frac
     b = np.ones(m + 1)
+    if mass is not None:
+        b[:m] = mass
     b[m] = n * outlier_frac
     r, c = np.ones(n + 1), np.empty(m + 1)
     col_sum, row_sum = np.empty(m + 1), np.empty(n + 1)
@@ -109,6 +119,22 @@ def check_workers(workers: object) -> None:
 
 def check_clouds(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return check_points("x", x, min_points=2), check_points("y", y, min_points=2)
+
+
+def check_mass(y_mass: object, m: int) -> np.ndarray | None:
+    """y_mass as (m,) float64 scaled to mean 1 (the columns' total stays M, as with unit masses), or None; an
+    InvalidInputError unless it is (m,) finite and > 0."""
+    if y_mass is None:
+        return None
+    try:
+        mass = np.asarray(y_mass, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"y_mass: expected an ({m},) array of numbers, got {type(y_mass).__name__}") from exc
+    if mass.shape != (m,):
+        raise InvalidInputError(f"y_mass: expected shape ({m},) (one mass per point of y), got {mass.shape}")
+    if not np.all(np.isfinite(mass)) or not np.all(mass > 0):
+        raise InvalidInputError("y_mass: expected finite masses > 0")
+    return mass / mass.mean()
 
 
 def _direction_cost(
@@ -139,9 +165,10 @@ def _run_numpy(
     y_warped: np.ndarray,
     costs: np.ndarray,
     on_iteration: OnIteration | None,
+    y_mass: np.ndarray | None,
 ) -> tuple[ThinPlateSpline, ThinPlateSpline, np.ndarray]:
     """The float64 reference iterations of `tps_rpm_bij`: writes costs (n_iter,), returns (f, g, corr (N,M)), f and g
-    in unit-box coordinates."""
+    in unit-box coordinates; y_mass (M,): the column masses (None: 1)."""
     xs, ys, rho = basis_f.x, basis_g.x, settings.rot_coefs()
     xs_left, ys_right = augment(xs, side="left"), augment(ys, side="right")
     lams, rads = settings.bend_schedule(), settings.radius_schedule()
@@ -153,6 +180,7 @@ def _run_numpy(
             outlier_prior=settings.outlier_prior,
             outlier_frac=settings.outlier_frac,
             iters=settings.sinkhorn_iters,
+            mass=y_mass,
         )
         corr += CORR_FLOOR
         wt_n, wt_m = corr.sum(axis=1), corr.sum(axis=0)
@@ -180,6 +208,7 @@ def _run_compiled(
     y_warped: np.ndarray,
     costs: np.ndarray,
     on_iteration: OnIteration | None,
+    y_mass: np.ndarray | None,
 ) -> tuple[ThinPlateSpline, ThinPlateSpline, np.ndarray]:
     """`_run_numpy` by the compiled kernel (float32 correspondences, float64 fits on the values; non-coplanar
     clouds), all iterations in one call unless on_iteration wants each; with workers >= 2, f and g fit at once."""
@@ -197,6 +226,7 @@ def _run_compiled(
         xs, compiled.split_soa(ys, width), x_warped, y_warped, settings.bend_schedule(), settings.radius_schedule(),
         settings.outlier_prior, settings.outlier_frac, settings.sinkhorn_iters, CORR_FLOOR, settings.weighted_fit,
         settings.cost == "objective", ops[0], ops[1], rho, prob, c, direction_costs,
+        np.ones(m) if y_mass is None else y_mass,
     )  # fmt: skip
 
     def corr() -> np.ndarray:
@@ -225,18 +255,23 @@ def tps_rpm_bij(
     settings: RegistrationSettings = SELECTION,
     iter_callback: Callable[[IterationInfo], None] | None = None,
     workers: int = 1,
+    y_mass: np.ndarray | None = None,
 ) -> Registration:
     """Register x (N,3) to y (M,3): f: x -> y, g: y -> x, soft correspondence (N,M), cost per `settings.cost`.
 
     workers: threads; with 2 the compiled path fits f and g at once (the result does not depend on it).
+    y_mass: (M,) finite masses > 0 of y's points, relative (scaled to mean 1 inside): y_j's Sinkhorn column sums to
+    its mass instead of 1, so a heavier point draws more correspondence (the outlier row and column unchanged).
+    None, or all ones: unit masses, bit for bit.
     """
     if not isinstance(settings, RegistrationSettings):
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
     check_workers(workers)
     x, y = check_clouds(x, y)
+    mass = check_mass(y_mass, len(y))
     compiled = kernels() if settings.precision == "float32" else None
     with contextlib.nullcontext() if compiled is None else single_threaded_blas():
-        return _register(x, y, settings, compiled, iter_callback, workers)
+        return _register(x, y, settings, compiled, iter_callback, workers, mass)
 
 
 def _register(
@@ -246,8 +281,9 @@ def _register(
     compiled: ModuleType | None,
     iter_callback: Callable[[IterationInfo], None] | None,
     workers: int,
+    y_mass: np.ndarray | None,
 ) -> Registration:
-    """`tps_rpm_bij` on checked clouds, by the compiled kernels unless compiled is None."""
+    """`tps_rpm_bij` on checked clouds (and masses), by the compiled kernels unless compiled is None."""
     box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
     xs, ys = box_x.apply(x), box_y.apply(y)
     basis_f, basis_g = TpsBasis(xs, name="x"), TpsBasis(ys, name="y")
@@ -272,8 +308,9 @@ def _register(
         compiled = None  # coplanar points: only the z-space fits of the float64 path handle them
     run = _run_numpy if compiled is None else functools.partial(_run_compiled, compiled, workers)
     f, g, corr = run(
-        basis_f, basis_g, settings, xs + shift, ys - shift, costs, None if iter_callback is None else on_iteration
-    )
+        basis_f, basis_g, settings, xs + shift, ys - shift, costs, None if iter_callback is None else on_iteration,
+        y_mass,
+    )  # fmt: skip
     for arr in (corr, lams, rads, costs):
         arr.flags.writeable = False
     return Registration(
