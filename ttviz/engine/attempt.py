@@ -2,9 +2,10 @@
 
 Per step: park the grippers, observe the cloud, score the library entries (batched, selection settings; every
 entry, or the policy's short list: `ttviz.engine.selection`), choose by the policy, register with the execution
-settings and warp the trajectory, execute, settle, check for the overhand knot. The attempt stops at the first
-knot, after max_steps, or at a simulator fault / invalid transfer (the world restores the state from before the
-step, so the next step would see the same rope and repeat it); its `AttemptRecord.outcome` says which.
+settings (the cloud's cells weighed by their sample counts under `Policy.cell_weights` = "samples") and warp the
+trajectory, execute, settle, check for the overhand knot. The attempt stops at the first knot, after max_steps, or
+at a simulator fault / invalid transfer (the world restores the state from before the step, so the next step would
+see the same rope and repeat it); its `AttemptRecord.outcome` says which.
 All randomness comes from two generators spawned from the attempt's SeedSequence entropy: one for observations,
 one for the policy, so an exploring policy does not shift the observation noise and an attempt is a pure
 function of (world config, library, initial nodes, policy, seed, stats).
@@ -110,7 +111,11 @@ def run_attempt(
         t0 = time.perf_counter()
         world.move_grippers_away()
         nodes = world.rope_nodes()
-        observed = world.observe_grids(obs_rng, policy.observed_grids)
+        counts = None
+        if policy.cell_weights == "samples":  # the same clouds and draws, and the first grid's cell counts
+            observed, counts = world.observe_cells(obs_rng, policy.observed_grids)
+        else:
+            observed = world.observe_grids(obs_rng, policy.observed_grids)
         cloud, grid_clouds = observed[0], observed[1:] if policy.grids > 1 else ()
         t_observed = time.perf_counter()
         read = cloud_stage(cloud, world.config) if policy.stages else None
@@ -134,6 +139,7 @@ def run_attempt(
             workers=registration_threads,
             test_nodes=nodes,
             grid_clouds=grid_clouds,
+            test_mass=counts,  # scaled to mean 1 by the registration
         )
         t2 = time.perf_counter()
         fault, grasps, slips, frames, sim_execute, sim_settle = None, (), (), None, 0.0, 0.0
@@ -182,7 +188,11 @@ def run_attempt(
                 chosen_stage=stages[choice.index],
             )
         )
-        payload.append(StepPayload(cloud, nodes, tr.corr_to_root, frames=frames, grid_clouds=tuple(grid_clouds)))
+        payload.append(
+            StepPayload(
+                cloud, nodes, tr.corr_to_root, frames=frames, grid_clouds=tuple(grid_clouds), cell_counts=counts
+            )
+        )
         timing_steps.append(
             {
                 "observe": t_observed - t0,

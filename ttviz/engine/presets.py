@@ -33,6 +33,8 @@ VariantName = Literal[
     "stage_progress",
 ]
 Growth = Literal["all", "progress"]
+CellWeights = Literal["uniform", "samples"]
+CELL_WEIGHTS: tuple[CellWeights, ...] = ("uniform", "samples")
 PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
 VARIANT_NAMES: tuple[VariantName, ...] = (
@@ -79,6 +81,11 @@ class Policy:
     growth: which executed steps of a successful training attempt become library entries: "all" (Alg. 1, the
     paper's) or "progress" (an extension beyond the paper: only the steps that advanced the rope's stage, straight <
     loop < tucked < knot; method §12). Selection and transfer do not read it.
+    cell_weights: an extension beyond the paper; how much each cell of the observed cloud weighs in the execution
+    registration: "uniform" (the default, the paper's: every cell one point) or "samples" (its Sinkhorn column
+    mass is its count of sensed points, scaled to mean 1: a cell the rope only grazes weighs little, and which such
+    cells the sensor's samples fill moves the warp less; method §10). "samples" needs the "tps_rpm" registration
+    and one grid (the counts are the first grid's). Selection stays unweighted.
     """
 
     selection: SelectionRule = "nn"
@@ -95,6 +102,7 @@ class Policy:
     cost_grids: int = 1
     shortlist: int | None = None
     growth: Growth = "all"
+    cell_weights: CellWeights = "uniform"
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -114,6 +122,13 @@ class Policy:
         ):
             raise InvalidInputError(f"shortlist: expected None or an integer >= 1, got {self.shortlist!r}")
         check_name(self.registration)
+        if self.cell_weights not in CELL_WEIGHTS:
+            raise InvalidInputError(f"cell_weights: expected one of {CELL_WEIGHTS}, got {self.cell_weights!r}")
+        if self.cell_weights == "samples" and (self.registration != "tps_rpm" or self.grids != 1):
+            raise InvalidInputError(
+                'cell_weights: "samples" needs registration "tps_rpm" and grids 1 (the counts are the first grid\'s), '
+                f"got registration {self.registration!r}, grids {self.grids}"
+            )
 
     @property
     def observed_grids(self) -> int:
@@ -150,7 +165,7 @@ def runs_baseline_on_originals(policy: Policy) -> bool:
     """Whether `policy`, greedy on the original demonstrations alone, makes the baseline's choices and warps: the
     transfer modes and eq2 coincide there (each original is its own root); a registration, grids or stage rule of
     its own does not, and such a variant gets its own baseline (its rule on the originals) to read its gain."""
-    keys = ("registration", "grids", "stages", "cost_grids")
+    keys = ("registration", "grids", "stages", "cost_grids", "cell_weights")
     return all(getattr(policy, k) == getattr(BASELINE, k) for k in keys)
 
 

@@ -57,13 +57,16 @@ def eval_key(variant: str, set_index: int | None, snapshot: int | None, index: i
 class StepPayload:
     """In-memory companions of a step (never serialised). cloud (M, 3) observed; nodes (V, 3) true rope at the
     step start; corr_to_root (N_root, M) row-normalised or None; frames: the recorded execution or None;
-    grid_clouds: the same observation on the other voxel grids of the execution warp (`Policy.grids`)."""
+    grid_clouds: the same observation on the other voxel grids of the execution warp (`Policy.grids`);
+    cell_counts: (M,) int the sensed points in each of cloud's cells, where the execution registration weighed them
+    (`Policy.cell_weights` = "samples": the transfer's test_mass), else None."""
 
     cloud: np.ndarray
     nodes: np.ndarray
     corr_to_root: np.ndarray | None
     frames: Any = None
     grid_clouds: tuple[np.ndarray, ...] = ()
+    cell_counts: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -254,7 +257,7 @@ class AttemptIdentity:
 
 # Policy fields newer than some records, with the value those records ran with.
 POLICY_FIELDS_ADDED: dict[str, Any] = {
-    "grids": 1, "stages": False, "cost_grids": 1, "shortlist": None, "growth": "all"
+    "grids": 1, "stages": False, "cost_grids": 1, "shortlist": None, "growth": "all", "cell_weights": "uniform"
 }  # fmt: skip
 
 

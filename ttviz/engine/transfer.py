@@ -102,11 +102,13 @@ def register(
     method: RegistrationMethod,
     workers: int = 1,
     test_nodes: np.ndarray | None = None,
+    test_mass: np.ndarray | None = None,
 ) -> Registration:
     """The execution registration source.cloud -> test_cloud by `method`, with `workers` threads (test_nodes: the
-    test rope's (V, 3) nodes, which "known" needs)."""
+    test rope's (V, 3) nodes, which "known" needs; test_mass: the (M,) relative masses of test_cloud's points,
+    which only "tps_rpm" takes)."""
     return method_named(method).register(
-        source.cloud, source.nodes, test_cloud, settings=settings, y_nodes=test_nodes, workers=workers
+        source.cloud, source.nodes, test_cloud, settings=settings, y_nodes=test_nodes, workers=workers, y_mass=test_mass
     )
 
 
@@ -132,6 +134,7 @@ def _fit(
     registration: RegistrationMethod,
     workers: int,
     test_nodes: np.ndarray | None,
+    test_mass: np.ndarray | None,
 ) -> _Fit:
     if mode == "warp_root" and not chosen.is_original:
         if chosen.corr_to_root is None:
@@ -139,14 +142,18 @@ def _fit(
                 f"chosen: entry {chosen.id!r} has no corr_to_root; warp_root needs a library grown with warp_root"
             )
         reg = register(
-            chosen, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes
-        )
+            chosen, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes,
+            test_mass=test_mass,
+        )  # fmt: skip
         root = library.get(chosen.root)
         composed = pad_empty_rows(chosen.corr_to_root @ reg.corr)
         warp = fit_composed(root.cloud, test_cloud, composed, settings=settings)
         return _Fit(warp, reg, root, float(warp.bending_energy()), normalise_rows(composed))
     source = library.get(chosen.root) if mode == "selection_only" else chosen
-    reg = register(source, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes)
+    reg = register(
+        source, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes,
+        test_mass=test_mass,
+    )  # fmt: skip
     corr = normalise_rows(reg.corr) if mode == "warp_root" else None
     return _Fit(reg.f, reg, source, float(reg.f.bending_energy()), corr)
 
@@ -186,6 +193,7 @@ def transfer(
     workers: int = 1,
     test_nodes: np.ndarray | None = None,
     grid_clouds: Sequence[np.ndarray] = (),
+    test_mass: np.ndarray | None = None,
 ) -> Transfer:
     """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method,
     run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known").
@@ -196,12 +204,22 @@ def transfer(
     whole point, is evened out (method §10). reg_cost and the bending energies are then the means over the
     grids; corr_to_root and registration stay those of `test_cloud`, the cloud a grown library keeps.
 
+    test_mass: (M,) relative masses of test_cloud's points in the registration (`tps_rpm_bij`'s y_mass; "tps_rpm"
+    only): its cells' sample counts under `Policy.cell_weights` = "samples", so a cell the rope barely grazes
+    weighs little (method §10). They are one grid's, so not with grid_clouds.
+
     BLAS runs single-threaded, as in an attempt (`run_attempt`): threaded sums differ in the last bits, so the app,
     `ttviz explain` and `ttviz transfer` get the attempt's result bit for bit wherever they call this."""
     if mode not in ("iterated", "warp_root", "selection_only"):
         raise InvalidInputError(f'mode: expected "iterated", "warp_root" or "selection_only", got {mode!r}')
+    if test_mass is not None and len(grid_clouds):
+        raise InvalidInputError("test_mass: the masses are test_cloud's cells'; expected no grid_clouds with them")
     options = dict(mode=mode, settings=settings, registration=registration, workers=workers, test_nodes=test_nodes)
-    fits = [_fit(library, chosen, cloud, **options) for cloud in (test_cloud, *grid_clouds)]  # type: ignore[arg-type]
+    masses = (test_mass, *(None,) * len(grid_clouds))
+    fits = [
+        _fit(library, chosen, cloud, test_mass=mass, **options)  # type: ignore[arg-type]
+        for cloud, mass in zip((test_cloud, *grid_clouds), masses, strict=True)
+    ]
     first = fits[0]
     warp = first.warp if len(fits) == 1 else AveragedWarp(tuple(f.warp for f in fits))
     return Transfer(

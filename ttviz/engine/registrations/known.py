@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
+from ttviz.engine.registrations import reject_mass
 from ttviz.errors import InvalidInputError
 from ttviz.registration import known_registration
 
@@ -17,7 +18,8 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class Known:
-    """`known_registration` x -> y on both ropes' nodes (y's taken in the end-to-end order nearer x's)."""
+    """`known_registration` x -> y on both ropes' nodes (y's taken in the end-to-end order nearer x's); no point
+    masses."""
 
     name: Literal["known"] = "known"
     annealed: bool = False
@@ -32,7 +34,9 @@ class Known:
         settings: RegistrationSettings,
         y_nodes: np.ndarray | None = None,
         workers: int = 1,
+        y_mass: np.ndarray | None = None,
     ) -> Registration:
+        reject_mass(self.name, y_mass)
         if y_nodes is None:
             raise InvalidInputError(
                 'registration "known": needs the test rope\'s nodes, which only a simulated rope has (use "tps_rpm" '

@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
+from ttviz.engine.registrations import reject_mass
 from ttviz.registration import order_from_nodes, rope_registration
 
 if TYPE_CHECKING:
@@ -17,7 +18,7 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class RopeAware:
-    """`rope_registration` x -> y with x ordered by x_nodes. Not annealed: its TPS-RPM cross-check only orients the
+    """`rope_registration` x -> y with x ordered by x_nodes (no point masses). Not annealed: its TPS-RPM cross-check only orients the
     test cloud's reading, and the warp is one fit at `settings.bend_final`."""
 
     name: Literal["rope"] = "rope"
@@ -33,6 +34,8 @@ class RopeAware:
         settings: RegistrationSettings,
         y_nodes: np.ndarray | None = None,
         workers: int = 1,
+        y_mass: np.ndarray | None = None,
     ) -> Registration:
+        reject_mass(self.name, y_mass)
         x_order = order_from_nodes(x, x_nodes)
         return rope_registration(x, y, settings=settings, x_order=x_order, workers=workers)

@@ -30,5 +30,6 @@ class TpsRpm:
         settings: RegistrationSettings,
         y_nodes: np.ndarray | None = None,
         workers: int = 1,
+        y_mass: np.ndarray | None = None,
     ) -> Registration:
-        return tps_rpm_bij(x, y, settings=settings, workers=workers)
+        return tps_rpm_bij(x, y, settings=settings, workers=workers, y_mass=y_mass)
