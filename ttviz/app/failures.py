@@ -193,7 +193,7 @@ def observed_scene(record: AttemptRecord, k: int, *, label: str) -> TestScene:
     payload = (record.payload or ())[k]
     return TestScene(
         label, "attempt", ("attempt", k), np.asarray(payload.nodes), np.asarray(payload.cloud), -1,
-        grid_clouds=payload.grid_clouds,
+        grid_clouds=payload.grid_clouds, cell_counts=payload.cell_counts,
     )  # fmt: skip
 
 

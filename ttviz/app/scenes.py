@@ -28,7 +28,9 @@ SceneKey = tuple[SceneKind, int] | tuple[Literal["task"], int, int]
 class TestScene:
     """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation. A scan's nodes
     are the rope fitted to its cloud, None when none fits (rope_error says why; the views needing a rope fail).
-    grid_clouds: an attempt step's observation on the execution warp's other voxel grids (`Policy.grids`)."""
+    grid_clouds: an attempt step's observation on the execution warp's other voxel grids (`Policy.grids`).
+    cell_counts: (M,) int the sensed points in each of cloud's cells, where the attempt's execution registration
+    weighed them (`StepPayload.cell_counts`), else None."""
 
     label: str
     source: SceneKind
@@ -38,6 +40,7 @@ class TestScene:
     seed: int
     rope_error: str | None = None
     grid_clouds: tuple[np.ndarray, ...] = ()
+    cell_counts: np.ndarray | None = None
 
     def rope(self) -> np.ndarray:
         """(V, 3) the rope, or the one-line reason there is none."""

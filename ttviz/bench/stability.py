@@ -54,6 +54,9 @@ class BenchStabilityConfig:
     """The policy: "baseline" (originals-only nearest neighbour) or a variant name, run greedily on the library."""
     grids: int | None = None
     """Override the policy's voxel grids of the execution warp (`Policy.grids`; method §10)."""
+    cell_weights: str | None = None
+    """Override the policy's weights of the observed cells in the execution warp (`Policy.cell_weights`: "uniform"
+    or "samples"; method §10)."""
     workers: int = 2
     """Worker processes."""
     max_steps: int = 5
@@ -83,9 +86,9 @@ class Probe:
 _W: dict[str, Any] = {}
 
 
-def _init(library: str, eval_file: str, variant: str, grids: int | None, max_steps: int) -> None:
-    from dataclasses import replace
-
+def _init(
+    library: str, eval_file: str, variant: str, grids: int | None, cell_weights: str | None, max_steps: int
+) -> None:
     from ttviz.engine.work import eval_policy
     from ttviz.library import load_library
     from ttviz.sim import RopeConfig, RopeWorld
@@ -97,9 +100,17 @@ def _init(library: str, eval_file: str, variant: str, grids: int | None, max_ste
         pristine=world.get_state(),
         library=load_library(library),
         tasks=load_tasks(eval_file),
-        policy=eval_policy(variant) if grids is None else replace(eval_policy(variant), grids=grids),
+        policy=_policy(eval_policy(variant), grids, cell_weights),
         max_steps=max_steps,
     )
+
+
+def _policy(policy: Any, grids: int | None, cell_weights: str | None) -> Any:
+    """`policy` (a Policy) with the bench's overrides (None: the policy's own)."""
+    from dataclasses import replace
+
+    changes = {k: v for k, v in (("grids", grids), ("cell_weights", cell_weights)) if v is not None}
+    return replace(policy, **changes)
 
 
 def grasp_points(trajectory: Any) -> np.ndarray:
@@ -157,11 +168,11 @@ def run_probe(probe: Probe) -> dict[str, Any]:
     world.reset(nodes)
     world.move_grippers_away()
     test_nodes = world.rope_nodes()
-    cloud, *grid_clouds = world.observe_grids(obs_rng, policy.grids)
+    (cloud, *grid_clouds), counts = world.observe_cells(obs_rng, policy.grids)  # the draws of observe_grids
     entry = library.get(probe.entry)
     tr = transfer(
         library, entry, cloud, mode=policy.transfer, settings=EXECUTION, registration=policy.registration,
-        test_nodes=test_nodes, grid_clouds=grid_clouds,
+        test_nodes=test_nodes, grid_clouds=grid_clouds, test_mass=counts if policy.cell_weights == "samples" else None,
     )  # fmt: skip
     if np.any(shift):
         world.set_state(_W["pristine"])
@@ -270,6 +281,7 @@ def analyse(
         "shifts": list(config.shifts),
         "variant": config.variant,
         "grids": config.grids,
+        "cell_weights": config.cell_weights,
         "max_steps": config.max_steps,
         "success_rate": float(success.mean()),
         "success_rate_per_seed": {str(s): float(success[:, j].mean()) for j, s in enumerate(config.seeds)},
@@ -360,11 +372,11 @@ def _run(pool: ProcessPoolExecutor, probes: list[Probe], desc: str) -> dict[Prob
 def main(config: BenchStabilityConfig) -> int:
     import multiprocessing as mp
     import os
-    from dataclasses import replace
 
     from ttviz.bench.transfer import evaluation_inputs
     from ttviz.engine.backend import _SINGLE_THREAD_ENV
-    from ttviz.engine.presets import VARIANTS, Policy
+    from ttviz.engine.presets import VARIANTS
+    from ttviz.engine.work import eval_policy
     from ttviz.errors import InvalidInputError
 
     if config.start < 0 or config.n < 1 or config.workers < 1 or config.max_steps < 1:
@@ -373,16 +385,15 @@ def main(config: BenchStabilityConfig) -> int:
         raise InvalidInputError(f"seeds: expected at least two distinct run seeds, got {list(config.seeds)}")
     if any(not d for d in config.shifts):
         raise InvalidInputError(f"shifts: expected non-zero shifts (m), got {list(config.shifts)}")
-    if config.grids is not None:
-        replace(Policy(), grids=config.grids)  # the policy's own check, before any worker starts
     if config.variant != "baseline" and config.variant not in VARIANTS:
         raise InvalidInputError(f'variant: expected "baseline" or one of {", ".join(VARIANTS)}, got {config.variant!r}')
+    _policy(eval_policy(config.variant), config.grids, config.cell_weights)  # the policy's checks, before any worker
     library, eval_file = evaluation_inputs(config.library, config.tasks, config.start, config.n)
     for name in _SINGLE_THREAD_ENV:  # as in the run's workers: exact, scheduling-independent sums
         os.environ[name] = "1"
     states = range(config.start, config.start + config.n)
     t0 = time.perf_counter()
-    initargs = (str(library), str(eval_file), config.variant, config.grids, config.max_steps)
+    initargs = (str(library), str(eval_file), config.variant, config.grids, config.cell_weights, config.max_steps)
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_init, initargs=initargs) as pool:
         probes = [Probe("attempt", i, s) for i in states for s in config.seeds]

@@ -301,6 +301,7 @@ def recompute(ctx: AttemptContext) -> tuple[Trajectory | None, ...]:
             registration=record.policy.registration,
             test_nodes=payload.nodes,
             grid_clouds=payload.grid_clouds,
+            test_mass=payload.cell_counts,
         )
         out.append(tr.trajectory)
     return tuple(out)

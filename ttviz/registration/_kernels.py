@@ -228,10 +228,10 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
     """One TPS-RPM correspondence step: fills P = prob (n,W) and c (W,), returns r (n,) (float32 scalings).
 
     xw (n,3) = f(x), xs (n,3) = x (float64), ys = y, yw = g(y) as `split_soa` pairs of width W = padded(m) (the m
-    real columns first), unit-box coordinates; mass (m,) float64: the columns' Sinkhorn targets (ones: unit). Writes the fit targets and weights of corr = r_i P_ij c_j + floor:
-    x_target (n,3), y_target (m,3), w_n (n,), w_m (m,) (float64), as `balance` and `tps_rpm_bij` compute them
-    (Sinkhorn with an outlier row and column). Each Sinkhorn pass reads P once: the row pass accumulates the next
-    column sums.
+    real columns first), unit-box coordinates; mass (m,) float64: the columns' Sinkhorn targets (ones: unit
+    masses). Writes the fit targets and weights of corr = r_i P_ij c_j + floor: x_target (n,3), y_target (m,3),
+    w_n (n,), w_m (m,) (float64), as `balance` and `tps_rpm_bij` compute them (Sinkhorn with an outlier row and
+    column). Each Sinkhorn pass reads P once: the row pass accumulates the next column sums.
     """
     n, width = xw.shape[0], ys[0].shape[1]
     # Column sums accumulate in float64 (float32 over all rows would lose ≈ 1e-6), each `_FLUSH` rows' share summed
@@ -577,8 +577,9 @@ def rpm_iterations(
     prob and c, writes costs[i] = (cost of f, cost of g); returns the row scalings r (n,) of the last one.
 
     xs (n,3) float64, ys its `split_soa` (width W); ops_f, ops_g as `_value_fit_cost` takes them; unit weights
-    unless weighted; mass (m,): y's column masses (`tps_rpm_bij`'s y_mass, ones without). The fits of f and g are independent: with numba's thread count at 2 they run at once, each
-    on one thread with the same operations as alone.
+    unless weighted; mass (m,): y's column masses (`tps_rpm_bij`'s y_mass, ones without). The fits of f and g
+    are independent: with numba's thread count at 2 they run at once, each on one thread with the same operations
+    as alone.
     """
     n, m, width = xs.shape[0], y_warped.shape[0], prob.shape[1]
     x_target, y_target = np.empty((n, 3)), np.empty((m, 3))

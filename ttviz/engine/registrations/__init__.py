@@ -62,7 +62,8 @@ def reject_mass(name: RegistrationMethod, y_mass: object) -> None:
     """An InvalidInputError unless y_mass is None: method `name` has no masses to give y's points."""
     if y_mass is not None:
         raise InvalidInputError(
-            f'y_mass: registration "{name}" does not weigh the test cloud\'s points (only "tps_rpm" does); expected None'
+            f'y_mass: registration "{name}" does not weigh the test cloud\'s points (only "tps_rpm" does); '
+            "expected None"
         )
 
 

@@ -18,8 +18,8 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class RopeAware:
-    """`rope_registration` x -> y with x ordered by x_nodes (no point masses). Not annealed: its TPS-RPM cross-check only orients the
-    test cloud's reading, and the warp is one fit at `settings.bend_final`."""
+    """`rope_registration` x -> y with x ordered by x_nodes (no point masses). Not annealed: its TPS-RPM
+    cross-check only orients the test cloud's reading, and the warp is one fit at `settings.bend_final`."""
 
     name: Literal["rope"] = "rope"
     annealed: bool = False
