@@ -25,6 +25,7 @@ from ttviz.registration import (
     warp_poses,
 )
 from ttviz.registration import batch as batch_module
+from ttviz.registration.rpm import balance
 from ttviz.registration.tps import TpsBasis, UnitBox
 
 
@@ -235,6 +236,92 @@ def test_results_are_deterministic(monkeypatch: pytest.MonkeyPatch) -> None:
     costs = registration_costs(lib, y)
     np.testing.assert_array_equal(registration_costs([c.copy() for c in lib], y), costs)
     np.testing.assert_array_equal(registration_costs(lib, y, workers=2), costs)
+
+
+def _balance_unweighted(prob: np.ndarray, *, outlier_prior: float, outlier_frac: float, iters: int) -> np.ndarray:
+    """`balance` as it was before column masses, operation for operation (the bit-for-bit pin of mass=None)."""
+    n, m = prob.shape
+    full = np.empty((n + 1, m + 1))
+    full[:n, :m] = prob
+    full[:n, m] = outlier_prior
+    full[n, :m] = outlier_prior
+    full[n, m] = outlier_prior * np.sqrt(n * m)
+    a = np.ones(n + 1)
+    a[n] = m * outlier_frac
+    b = np.ones(m + 1)
+    b[m] = n * outlier_frac
+    r, c = np.ones(n + 1), np.empty(m + 1)
+    col_sum, row_sum = np.empty(m + 1), np.empty(n + 1)
+    for _ in range(iters):
+        np.divide(b, np.dot(full.T, r, out=col_sum), out=c)
+        np.divide(a, np.dot(full, c, out=row_sum), out=r)
+    full *= r[:, None]
+    full *= c[None, :]
+    return full[:n, :m]
+
+
+def test_column_masses_are_the_sinkhorn_column_targets_and_unit_masses_change_nothing() -> None:
+    rng = np.random.default_rng(30)
+    prob = np.exp(-rng.uniform(0.0, 5.0, (9, 9)))
+    kw = {"outlier_prior": 1e-3, "outlier_frac": 1e-2, "iters": 200}
+    plain = balance(prob.copy(), **kw)
+    np.testing.assert_array_equal(plain, _balance_unweighted(prob.copy(), **kw))
+    np.testing.assert_array_equal(balance(prob.copy(), mass=np.ones(9), **kw), plain)
+    mass = rng.uniform(0.5, 2.0, 9)
+    mass *= 9 / mass.sum()
+    weighted = balance(prob.copy(), mass=mass, **kw)
+    # Each column sums to its mass, each row to 1, less the small shares of the outlier row and column.
+    np.testing.assert_allclose(weighted.sum(axis=0), mass, atol=1e-2)
+    np.testing.assert_allclose(weighted.sum(axis=1), 1.0, atol=1e-2)
+    heaviest = np.argmax(mass)
+    assert weighted[:, heaviest].sum() > plain[:, heaviest].sum()
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_tps_rpm_with_unit_masses_is_the_unweighted_registration_bit_for_bit(precision: str) -> None:
+    rng = np.random.default_rng(31)
+    x, y = rope_cloud(rng, 70), rope_cloud(rng, 60)
+    settings = dataclasses.replace(EXECUTION, precision=precision)
+    plain = tps_rpm_bij(x, y, settings=settings)
+    for mass in (np.ones(60), np.full(60, 2.0), [1] * 60):  # relative masses: scaled to mean 1
+        weighted = tps_rpm_bij(x, y, settings=settings, y_mass=mass)  # type: ignore[arg-type]
+        np.testing.assert_array_equal(weighted.corr, plain.corr)
+        np.testing.assert_array_equal(weighted.f.w, plain.f.w)
+        np.testing.assert_array_equal(weighted.g.lin, plain.g.lin)
+        np.testing.assert_array_equal(weighted.trace.cost, plain.trace.cost)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_a_heavier_target_point_draws_more_correspondence(precision: str) -> None:
+    rng = np.random.default_rng(32)
+    x = rope_cloud(rng, 70)
+    y = _bend(x)[rng.permutation(70)][:60]
+    settings = dataclasses.replace(EXECUTION, precision=precision)
+    plain = tps_rpm_bij(x, y, settings=settings).corr.sum(axis=0)
+    heavy = np.ones(60)
+    heavy[:6] = 4.0
+    weighted = tps_rpm_bij(x, y, settings=settings, y_mass=heavy).corr.sum(axis=0)
+    assert np.all(weighted[:6] > plain[:6])
+    assert weighted[6:].mean() < plain[6:].mean()
+    np.testing.assert_allclose(weighted.sum(), plain.sum(), rtol=1e-3)  # the total stays about M
+
+
+@pytest.mark.parametrize(
+    ("mass", "message"),
+    [
+        (np.ones(5), r"^y_mass: expected shape \(6,\) \(one mass per point of y\), got \(5,\)"),
+        (np.ones((6, 1)), r"^y_mass: expected shape \(6,\)"),
+        (np.r_[np.ones(5), 0.0], r"^y_mass: expected finite masses > 0"),
+        (np.r_[np.ones(5), -1.0], r"^y_mass: expected finite masses > 0"),
+        (np.r_[np.ones(5), np.nan], r"^y_mass: expected finite masses > 0"),
+        (np.r_[np.ones(5), np.inf], r"^y_mass: expected finite masses > 0"),
+        ("heavy", r"^y_mass: expected an \(6,\) array of numbers, got str"),
+    ],
+)
+def test_bad_masses_are_rejected(mass: object, message: str) -> None:
+    rng = np.random.default_rng(33)
+    with pytest.raises(InvalidInputError, match=message):
+        tps_rpm_bij(_cloud(rng, 8), _cloud(rng, 6), y_mass=mass)  # type: ignore[arg-type]
 
 
 # --- batched scoring ------------------------------------------------------------------------------------------

@@ -112,6 +112,25 @@ def test_fast_pair_registration_matches_float64(compiled, settings) -> None:
 
 
 @pytest.mark.parametrize("settings", [SELECTION, EXECUTION], ids=["selection", "execution"])
+def test_fast_pair_registration_with_masses_matches_float64(compiled, settings) -> None:
+    rng = np.random.default_rng(27)
+    x, y = rope_cloud(rng, 90), rope_cloud(rng, 80)
+    counts = rng.integers(1, 40, 80)  # a voxel cloud's sample counts
+    exact = tps_rpm_bij(x, y, settings=dataclasses.replace(settings, precision="float64"), y_mass=counts)
+    reg = tps_rpm_bij(x, y, settings=settings, y_mass=counts)
+    assert _rel(reg.cost, exact.cost) <= 1e-4
+    assert _rel(reg.trace.cost, exact.trace.cost) <= 1e-4
+    np.testing.assert_allclose(reg.corr, exact.corr, atol=1e-4)
+    np.testing.assert_allclose(reg.f.transform(x), exact.f.transform(x), atol=1e-5)  # metres
+    np.testing.assert_allclose(reg.g.transform(y), exact.g.transform(y), atol=1e-5)
+    # The masses matter (so the agreement above is not that of two unweighted fits).
+    plain = tps_rpm_bij(x, y, settings=settings)
+    assert np.abs(plain.corr - reg.corr).max() > 1e-2
+    for workers in (2, 3):
+        np.testing.assert_array_equal(tps_rpm_bij(x, y, settings=settings, y_mass=counts, workers=workers).corr, reg.corr)
+
+
+@pytest.mark.parametrize("settings", [SELECTION, EXECUTION], ids=["selection", "execution"])
 def test_pair_registration_does_not_depend_on_threads(compiled, settings) -> None:
     rng = np.random.default_rng(26)
     x, y = rope_cloud(rng, 90), rope_cloud(rng, 80)
