@@ -127,7 +127,8 @@ def test_fast_pair_registration_with_masses_matches_float64(compiled, settings) 
     plain = tps_rpm_bij(x, y, settings=settings)
     assert np.abs(plain.corr - reg.corr).max() > 1e-2
     for workers in (2, 3):
-        np.testing.assert_array_equal(tps_rpm_bij(x, y, settings=settings, y_mass=counts, workers=workers).corr, reg.corr)
+        again = tps_rpm_bij(x, y, settings=settings, y_mass=counts, workers=workers)
+        np.testing.assert_array_equal(again.corr, reg.corr)
 
 
 @pytest.mark.parametrize("settings", [SELECTION, EXECUTION], ids=["selection", "execution"])
