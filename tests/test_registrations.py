@@ -81,6 +81,24 @@ def test_the_methods_are_the_registrations_they_name(scene) -> None:
         transfer(library, entry, cloud, mode="iterated", registration="known")
 
 
+def test_test_mass_reaches_the_tps_rpm_registration_and_the_others_reject_it(scene) -> None:
+    library, cloud, nodes = scene
+    entry = library.entries[0]
+    counts = np.random.default_rng(6).integers(1, 40, len(cloud))
+    with threadpool_limits(limits=1, user_api="blas"):  # as transfer() runs
+        want = tps_rpm_bij(entry.cloud, cloud, settings=EXECUTION, y_mass=counts)
+    for mode in ("iterated", "warp_root"):  # warp_root from an original: the entry's own registration
+        got = transfer(library, entry, cloud, mode=mode, test_mass=counts)
+        assert np.array_equal(got.registration.corr, want.corr) and got.reg_cost == float(want.cost), mode
+    plain = transfer(library, entry, cloud, mode="iterated")
+    assert not np.array_equal(plain.registration.corr, want.corr)
+    for name in ("rope", "known"):
+        with pytest.raises(InvalidInputError, match=f'^y_mass: registration "{name}" does not weigh'):
+            transfer(library, entry, cloud, mode="iterated", registration=name, test_nodes=nodes, test_mass=counts)
+    with pytest.raises(InvalidInputError, match="^test_mass: the masses are test_cloud's cells'"):
+        transfer(library, entry, cloud, mode="iterated", test_mass=counts, grid_clouds=(cloud,))
+
+
 def test_warp_root_pads_the_rows_every_registration_called_outliers(scene) -> None:
     library, cloud, _ = scene
     root = library.entries[0]
