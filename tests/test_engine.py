@@ -164,6 +164,11 @@ def test_policy_inputs_are_checked():
         choose(np.ones(3), roots=ROOTS, is_original=ORIG, policy=Policy(), rng=rng)
     with pytest.raises(InvalidInputError, match="temperature"):
         Policy(temperature=0.0)
+    with pytest.raises(InvalidInputError, match=r"^cell_weights: expected one of \('uniform', 'samples'\), got 'count'"):
+        Policy(cell_weights="count")  # type: ignore[arg-type]
+    for bad in ({"registration": "rope"}, {"registration": "known"}, {"grids": 2}):
+        with pytest.raises(InvalidInputError, match='^cell_weights: "samples" needs registration "tps_rpm" and grids 1'):
+            Policy(cell_weights="samples", **bad)  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------------------------------------ records
@@ -190,7 +195,13 @@ def test_record_json_round_trip_and_comparable():
     assert back.steps[0].stage_before is None and "stages" not in json.loads(line)["steps"][0]  # older records
     older = json.loads(line)
     del older["policy"]["grids"], older["policy"]["stages"], older["policy"]["cost_grids"]  # before those fields
-    assert AttemptRecord.from_json(older, "old").policy == replace(Policy(), grids=1, stages=False, cost_grids=1)
+    del older["policy"]["cell_weights"]
+    assert AttemptRecord.from_json(older, "old").policy == replace(
+        Policy(), grids=1, stages=False, cost_grids=1, cell_weights="uniform"
+    )
+    weighted = json.loads(replace(rec, policy=Policy(cell_weights="samples")).to_line())
+    assert weighted["policy"]["cell_weights"] == "samples"
+    assert AttemptRecord.from_json(weighted, "new").policy.cell_weights == "samples"
     assert (back.steps[1].stage_before, back.steps[1].stage_after, back.steps[1].chosen_stage) == (
         "loop",
         "knot",
@@ -207,6 +218,7 @@ def test_record_json_round_trip_and_comparable():
         (("steps", 1, "stages", "after"), "tied", r"steps\[1\]: field 'stages.after': expected one of"),
         (("policy", "explore"), "greedy-ish", r"where: field 'policy.explore': expected one of"),
         (("policy", "top_k"), "5", r"where: field 'policy.top_k': expected int, got str"),
+        (("policy", "cell_weights"), "count", r"where: field 'policy.cell_weights': expected one of"),
         (("seed",), [0, "1"], r"where: field 'seed': expected a list of non-negative integers"),
         (("steps", 0, "top", 0), ["a", "cheap"], r"steps\[0\]\.top\[0\]: expected \[entry id, cost or null\]"),
         (("steps", 0, "registration"), [], r"steps\[0\]: field 'registration': expected dict, got list"),

@@ -233,3 +233,41 @@ def test_pooled_selection_costs_are_the_mean_over_the_observations_voxel_grids(s
         with pytest.raises(InvalidInputError, match="cost_grids: expected"):
             dataclasses.replace(Policy(), **bad)
     assert not runs_baseline_on_originals(policy) and Policy(grids=2, cost_grids=2).observed_grids == 2
+
+
+def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_alone(small_library):
+    from ttviz.engine.attempt import attempt_generators
+    from ttviz.engine.records import AttemptRecord
+    from ttviz.engine.transfer import transfer
+    from ttviz.sim import RopeWorld
+    from ttviz.tasks import load_tasks
+
+    world = RopeWorld(library_rope_config(small_library))
+    nodes = load_tasks(default_eval_tasks()).initial_nodes[3]
+    identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
+    policy = dataclasses.replace(VARIANTS["iterated"], cell_weights="samples")
+    runs = [
+        run_attempt(ObserveOnly(world), small_library, nodes, p, (7, 3), identity=identity, max_steps=1)
+        for p in (policy, policy, VARIANTS["iterated"])
+    ]
+    weighted, again, uniform = (r.steps[0] for r in runs)
+    payload, plain_payload = runs[0].payload[0], runs[2].payload[0]
+    # Deterministic under the seed.
+    assert again == weighted
+    assert np.array_equal(again.trajectory.left.T_world_tool, weighted.trajectory.left.T_world_tool)
+    # The same observation (the same draws) and the same, unweighted selection; only the warp differs.
+    assert np.array_equal(payload.cloud, plain_payload.cloud) and plain_payload.cell_counts is None
+    assert (weighted.chosen, weighted.top) == (uniform.chosen, uniform.top)
+    assert not np.array_equal(weighted.trajectory.left.T_world_tool, uniform.trajectory.left.T_world_tool)
+    # The payload holds the first grid's counts, which re-run the step's transfer bit for bit (as `ttviz explain`).
+    obs_rng, _ = attempt_generators((7, 3))
+    world.reset(nodes)
+    world.move_grippers_away()
+    _, counts = world.observe_cells(obs_rng, 1)
+    assert np.array_equal(payload.cell_counts, counts) and counts.sum() == world.config.surface_samples
+    chosen = small_library.get(weighted.chosen)
+    tr = transfer(small_library, chosen, payload.cloud, mode=policy.transfer, test_mass=payload.cell_counts)
+    assert np.array_equal(tr.trajectory.left.T_world_tool, weighted.trajectory.left.T_world_tool)
+    assert tr.reg_cost == weighted.reg_cost
+    back = AttemptRecord.from_json(json.loads(runs[0].to_line()), "line")
+    assert back == runs[0] and back.policy.cell_weights == "samples"
