@@ -95,7 +95,7 @@ def test_test_mass_reaches_the_tps_rpm_registration_and_the_others_reject_it(sce
     for name in ("rope", "known"):
         with pytest.raises(InvalidInputError, match=f'^y_mass: registration "{name}" does not weigh'):
             transfer(library, entry, cloud, mode="iterated", registration=name, test_nodes=nodes, test_mass=counts)
-    with pytest.raises(InvalidInputError, match="^test_mass: the masses are test_cloud's cells'"):
+    with pytest.raises(InvalidInputError, match=r"^test_mass: the masses are test_cloud's cells'"):
         transfer(library, entry, cloud, mode="iterated", test_mass=counts, grid_clouds=(cloud,))
 
 
