@@ -26,16 +26,18 @@ TASK = 4
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, AttemptRecord, Library]:
     """A run directory holding one two-step rope-aware evaluation attempt on the shipped eval state TASK."""
-    root = tmp_path_factory.mktemp("explain")
+    return _run_dir(tmp_path_factory.mktemp("explain"), Policy(registration="rope", originals_only=True), 2)
+
+
+def _run_dir(root: Path, policy: Policy, max_steps: int) -> tuple[Path, AttemptRecord, Library]:
     full = load_library(default_library())
     library = Library(full.entries[:12], full.demos[:4], full.meta)
     save_library(library, root / "lib")
     eval_file = default_eval_tasks()
     key = eval_key("baseline", None, None, TASK)
     identity = AttemptIdentity(key, "eval", "baseline", None, None, TASK, "eval", TASK)
-    policy = Policy(registration="rope", originals_only=True)
     nodes = load_tasks(eval_file).initial_nodes[TASK]
-    record = run_attempt(RopeWorld(), library, nodes, policy, (0, 1, 0, TASK), identity=identity, max_steps=2)
+    record = run_attempt(RopeWorld(), library, nodes, policy, (0, 1, 0, TASK), identity=identity, max_steps=max_steps)
     out = root / "run"
     out.mkdir()
     config = {"library_digest": file_digest(root / "lib"), "tasks": {eval_file.name: file_digest(eval_file)}}
@@ -77,6 +79,15 @@ def test_explain_json_recomputes_every_step_from_the_record(run, capsys) -> None
         # The simulator's clock, as the app shows it.
         assert [e["time"] for e in got["events"]] == sorted(e.time for e in (*step.grasps, *step.slips))
         assert got["knot"] == step.knot
+
+
+def test_explain_recomputes_a_cell_weighted_step_from_its_counts(tmp_path, capsys) -> None:
+    policy = Policy(originals_only=True, cell_weights="samples")
+    out, record, _ = _run_dir(tmp_path, policy, 1)
+    assert record.policy.cell_weights == "samples"
+    assert cli.main(["explain", "--run", str(out), record.key, "--json"]) == 0
+    story = json.loads(capsys.readouterr().out)
+    assert [s["matches_record"] for s in story["steps"]] == [True] * len(record.steps)
 
 
 def test_explain_text_is_the_failure_panels_text(run, capsys) -> None:
