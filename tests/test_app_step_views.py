@@ -44,11 +44,14 @@ def setup() -> tuple[Library, LibraryEntry, np.ndarray, RopeWorld]:
     return small.with_entries([derived]), derived, nodes, world
 
 
-@pytest.mark.parametrize("registration", ["tps_rpm", "rope", "known"])
+@pytest.mark.parametrize(
+    ("registration", "cell_weights"),
+    [("tps_rpm", "uniform"), ("rope", "uniform"), ("known", "uniform"), ("tps_rpm", "samples")],
+)
 @pytest.mark.parametrize("mode", ["iterated", "warp_root", "selection_only"])
-def test_a_recorded_steps_view_draws_what_ran(setup, registration: str, mode: str) -> None:
+def test_a_recorded_steps_view_draws_what_ran(setup, registration: str, cell_weights: str, mode: str) -> None:
     library, derived, nodes, world = setup
-    policy = Policy(transfer=mode, registration=registration)  # type: ignore[arg-type]
+    policy = Policy(transfer=mode, registration=registration, cell_weights=cell_weights)  # type: ignore[arg-type]
     identity = AttemptIdentity("k", "eval", "x", None, None, TASK, "eval", TASK)
     record = run_attempt(ObserveOnly(world), library, nodes, policy, SEED, identity=identity, max_steps=1)
     assert record.steps[0].chosen == derived.id  # the derived entry's path of each mode
@@ -66,9 +69,10 @@ def test_a_recorded_steps_view_draws_what_ran(setup, registration: str, mode: st
     assert view.chain == ((derived.id,) if mode == "iterated" else (derived.root, derived.id))
     probe = source.cloud[:5]
     assert len(scene.grid_clouds) == policy.grids**2 - 1  # the other voxel grids of the execution warp
+    assert (scene.cell_counts is None) == (cell_weights == "uniform")  # the counts the warp weighed the cells by
     want = transfer(
         library, derived, scene.cloud, mode=mode, registration=registration, test_nodes=scene.nodes,
-        grid_clouds=scene.grid_clouds,
+        grid_clouds=scene.grid_clouds, test_mass=scene.cell_counts,
     )  # fmt: skip
     assert np.array_equal(view.warp.transform(probe), want.warp.transform(probe))  # the warp applied
     # `ttviz explain` and the failure panel check the same thing.
