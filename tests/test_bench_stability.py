@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ttviz import cli
+from ttviz.bench import stability
 from ttviz.bench.stability import BenchStabilityConfig, Probe, analyse, grasp_points, state_share
 from ttviz.trajectory import GripperTrajectory, Trajectory
 
@@ -81,6 +82,8 @@ def test_grasp_points_are_the_closing_waypoints():
         (["--shifts", "0"], "shifts: expected non-zero shifts"),
         (["--variant", "nope"], 'variant: expected "baseline" or one of'),
         (["--grids", "5"], "grids: expected an integer from 1 to 4"),
+        (["--cell-weights", "count"], "cell_weights: expected one of ('uniform', 'samples'), got 'count'"),
+        (["--variant", "rope", "--cell-weights", "samples"], 'cell_weights: "samples" needs registration "tps_rpm"'),
         (["--start", "299", "--n", "5"], "n: states 299 .. 303 requested"),
     ],
 )
@@ -88,3 +91,27 @@ def test_bad_input_is_one_line(args, match, capsys):
     assert cli.main(["bench", "stability", *args]) == 2
     err = capsys.readouterr().err
     assert err.startswith("ttviz: error:") and match in err and err.count("\n") == 1
+
+
+def test_a_step_probe_warps_with_the_policys_cell_weights(monkeypatch):
+    from ttviz.assets import default_eval_tasks, default_library
+    from ttviz.engine.attempt import attempt_generators
+    from ttviz.engine.transfer import transfer
+    from ttviz.engine.work import eval_seed
+
+    monkeypatch.setattr(stability, "_W", {})
+    grasps = {}
+    for weights in ("uniform", "samples"):
+        stability._init(str(default_library()), str(default_eval_tasks()), "baseline", None, weights, 1)
+        assert stability._W["policy"].cell_weights == weights
+        entry = stability._W["library"].entries[0].id
+        grasps[weights] = stability.run_probe(Probe("step", 2, 0, (0.0, 0.0, 0.0), entry))["grasps"]
+    # The probe's warp is the attempt's: its observation's cells weighed by their sample counts.
+    world, library = stability._W["world"], stability._W["library"]
+    world.set_state(stability._W["pristine"])
+    world.reset(stability._W["tasks"].initial_nodes[2])
+    world.move_grippers_away()
+    (cloud,), counts = world.observe_cells(attempt_generators(eval_seed(0, 2))[0], 1)
+    want = transfer(library, library.get(entry), cloud, mode="iterated", test_mass=counts)
+    np.testing.assert_array_equal(grasps["samples"], grasp_points(want.trajectory))
+    assert not np.array_equal(grasps["samples"], grasps["uniform"])
