@@ -271,3 +271,5 @@ def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_a
     assert tr.reg_cost == weighted.reg_cost
     back = AttemptRecord.from_json(json.loads(runs[0].to_line()), "line")
     assert back == runs[0] and back.policy.cell_weights == "samples"
+    with pytest.raises(InvalidInputError, match=r"^cell_weights: a scan keeps no cell counts"):
+        transfer_to_cloud(small_library, payload.cloud, policy)

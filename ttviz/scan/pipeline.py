@@ -21,6 +21,7 @@ from ttviz.engine.policies import choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.selection import prepare_selection, step_costs
 from ttviz.engine.transfer import Transfer, transfer
+from ttviz.errors import InvalidInputError
 from ttviz.library import Library
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
 from ttviz.scan.trajectory_file import Simulation
@@ -65,7 +66,12 @@ def transfer_to_cloud(
     """Select over `library` for the (M, 3) test cloud and warp the chosen entry's trajectory onto it, as an
     attempt's step does (grid_clouds: the scan on the policy's other voxel grids, `ScanCloud.grid_clouds`;
     the stage extension reads the cloud's stage as attempts do). The policy is used greedily (exploration needs a
-    training history a scan does not have); its registration "known" is refused (a scan has no rope nodes)."""
+    training history a scan does not have); its registration "known" is refused (a scan has no rope nodes), and
+    so are cell_weights "samples" (a scan keeps no cell counts)."""
+    if policy.cell_weights != "uniform":
+        raise InvalidInputError(
+            f'cell_weights: a scan keeps no cell counts; expected "uniform", got {policy.cell_weights!r}'
+        )
     clouds, roots, is_original = library_table(library)
     greedy = policy.greedy()
     read = cloud_stage(cloud, library_rope_config(library)) if policy.stages else None
