@@ -163,8 +163,9 @@ BASELINE = Policy(originals_only=True)
 
 def runs_baseline_on_originals(policy: Policy) -> bool:
     """Whether `policy`, greedy on the original demonstrations alone, makes the baseline's choices and warps: the
-    transfer modes and eq2 coincide there (each original is its own root); a registration, grids or stage rule of
-    its own does not, and such a variant gets its own baseline (its rule on the originals) to read its gain."""
+    transfer modes and eq2 coincide there (each original is its own root); a registration, grids, cell weights or
+    stage rule of its own does not, and such a variant gets its own baseline (its rule on the originals) to read its
+    gain."""
     keys = ("registration", "grids", "stages", "cost_grids", "cell_weights")
     return all(getattr(policy, k) == getattr(BASELINE, k) for k in keys)
 
