@@ -111,11 +111,8 @@ def run_attempt(
         t0 = time.perf_counter()
         world.move_grippers_away()
         nodes = world.rope_nodes()
-        counts = None
-        if policy.cell_weights == "samples":  # the same clouds and draws, and the first grid's cell counts
-            observed, counts = world.observe_cells(obs_rng, policy.observed_grids)
-        else:
-            observed = world.observe_grids(obs_rng, policy.observed_grids)
+        observed, counts = world.observe_cells(obs_rng, policy.observed_grids)
+        test_mass = counts if policy.cell_weights == "samples" else None  # scaled to mean 1 by the registration
         cloud, grid_clouds = observed[0], observed[1:] if policy.grids > 1 else ()
         t_observed = time.perf_counter()
         read = cloud_stage(cloud, world.config) if policy.stages else None
@@ -139,7 +136,7 @@ def run_attempt(
             workers=registration_threads,
             test_nodes=nodes,
             grid_clouds=grid_clouds,
-            test_mass=counts,  # scaled to mean 1 by the registration
+            test_mass=test_mass,
         )
         t2 = time.perf_counter()
         fault, grasps, slips, frames, sim_execute, sim_settle = None, (), (), None, 0.0, 0.0
@@ -190,7 +187,7 @@ def run_attempt(
         )
         payload.append(
             StepPayload(
-                cloud, nodes, tr.corr_to_root, frames=frames, grid_clouds=tuple(grid_clouds), cell_counts=counts
+                cloud, nodes, tr.corr_to_root, frames=frames, grid_clouds=tuple(grid_clouds), cell_counts=test_mass
             )
         )
         timing_steps.append(
