@@ -10,7 +10,7 @@ because they differ once exploration or ties enter, and `eq2` keeps the paper's 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Literal, get_args
 
 from ttviz.engine.registrations import RegistrationMethod, check_name
 from ttviz.errors import InvalidInputError
@@ -34,23 +34,10 @@ VariantName = Literal[
 ]
 Growth = Literal["all", "progress"]
 CellWeights = Literal["uniform", "samples"]
-CELL_WEIGHTS: tuple[CellWeights, ...] = ("uniform", "samples")
+CELL_WEIGHTS: tuple[CellWeights, ...] = get_args(CellWeights)
 PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
-VARIANT_NAMES: tuple[VariantName, ...] = (
-    "iterated",
-    "warp_root",
-    "selection_only",
-    "eq2",
-    "softmax",
-    "ucb",
-    "rope",
-    "known",
-    "stage",
-    "pooled",
-    "progress",
-    "stage_progress",
-)
+VARIANT_NAMES: tuple[VariantName, ...] = get_args(VariantName)
 
 
 @dataclass(frozen=True)
