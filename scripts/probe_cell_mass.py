@@ -1,7 +1,8 @@
 """Probe: does weighting voxel cells by their sample counts steady the execution warp? (method §10)
 
 Evaluation states 0..N-1, the entry fixed (the cheapest entry of the shipped library under run seed 0), four
-observations (run seeds 0..3), the execution registration alone (float64 reference path, masses in its Sinkhorn).
+observations (run seeds 0..3), the execution registration alone (`tps_rpm_bij` on the float64 reference path, with
+its x_mass / y_mass).
 
   python scripts/probe_cell_mass.py [N]          test-cell masses: uniform (equals the pipeline bit for bit),
                                                  samples, min(samples / median, 1) (scaled to mean 1, as
@@ -28,47 +29,9 @@ from ttviz.engine.work import eval_seed
 from ttviz.geometry import voxel_cells
 from ttviz.library import load_library
 from ttviz.registration import EXECUTION, SELECTION, rpm
-from ttviz.registration.rpm import CORR_FLOOR, augment, pairwise_distance
-from ttviz.registration.tps import TpsBasis, UnitBox, unscale_spline
 from ttviz.sim import RopeConfig, RopeWorld
 from ttviz.sim import observe as _observe
 from ttviz.tasks import load_tasks
-
-
-def balance_masses(prob, x_mass, y_mass, *, outlier_prior, outlier_frac, iters):
-    """`rpm.balance` with row masses x_mass (N,) and column masses y_mass (M,)."""
-    n, m = prob.shape
-    full = np.empty((n + 1, m + 1))
-    full[:n, :m] = prob
-    full[:n, m] = full[n, :m] = outlier_prior
-    full[n, m] = outlier_prior * np.sqrt(n * m)
-    a, b = np.append(x_mass, m * outlier_frac), np.append(y_mass, n * outlier_frac)
-    r = np.ones(n + 1)
-    for _ in range(iters):
-        c = b / (full.T @ r)
-        r = a / (full @ c)
-    return (full * r[:, None] * c[None, :])[:n, :m]
-
-
-def register(x, y, x_mass, y_mass, settings):
-    """f: x (N,3) -> y (M,3) of `rpm._run_numpy` with masses on both sides."""
-    box_x, box_y = UnitBox.of(x, name="x"), UnitBox.of(y, name="y")
-    xs, ys = box_x.apply(x), box_y.apply(y)
-    bf, bg = TpsBasis(xs, name="x"), TpsBasis(ys, name="y")
-    shift = np.median(ys, axis=0) - np.median(xs, axis=0)
-    xw, yw = xs + shift, ys - shift
-    rho = settings.rot_coefs()
-    xl, yr = augment(xs, side="left"), augment(ys, side="right")
-    for lam, rad in zip(settings.bend_schedule(), settings.radius_schedule(), strict=True):
-        d = pairwise_distance(augment(xw, side="left"), yr) + pairwise_distance(xl, augment(yw, side="right"))
-        corr = balance_masses(
-            np.exp(d * (-0.5 / rad)), x_mass, y_mass, outlier_prior=settings.outlier_prior,
-            outlier_frac=settings.outlier_frac, iters=settings.sinkhorn_iters,
-        ) + CORR_FLOOR  # fmt: skip
-        wn, wm = corr.sum(1), corr.sum(0)
-        xw, zf = bf.fit((corr @ ys) / wn[:, None], bend_coef=lam, rho=rho, weights=wn, name="x")
-        yw, _ = bg.fit((corr.T @ xs) / wm[:, None], bend_coef=lam, rho=rho, weights=wm, name="y")
-    return unscale_spline(bf.spline(zf), box_x, box_y)
 
 
 def line_distance(points, nodes):
@@ -113,12 +76,9 @@ def main(n_states: int, sides: bool, seeds=(0, 1, 2, 3)) -> None:
                 y_mass = {"uniform": np.ones(len(cloud)), "clipped": np.minimum(counts / np.median(counts), 1.0)}.get(
                     mode, counts / counts.mean()
                 )
-                w = register(source, cloud, x_mass, y_mass / y_mass.mean(), settings).transform(grasps)
+                w = rpm.tps_rpm_bij(source, cloud, settings=settings, x_mass=x_mass, y_mass=y_mass).f.transform(grasps)
                 warped.append(w)
                 offset[mode].extend(1e3 * line_distance(w, nodes))
-            if mode == "uniform" and not sides and s == 0:  # the probe's registration is the pipeline's
-                ref = rpm.tps_rpm_bij(entry.cloud, observations[0][0], settings=settings).f.transform(grasps)
-                assert np.array_equal(ref, warped[0]), "the probe's uniform registration differs from tps_rpm_bij"
             for a, b in itertools.combinations(range(len(warped)), 2):
                 spread[mode].extend(1e3 * np.linalg.norm(warped[a] - warped[b], axis=1))
         k = len(grasps)

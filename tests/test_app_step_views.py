@@ -18,6 +18,7 @@ from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptRecord
 from ttviz.engine.transfer import transfer
 from ttviz.engine.work import eval_seed
+from ttviz.expert import with_original_counts
 from ttviz.library import Library, LibraryEntry, load_library
 from ttviz.registration import SELECTION, registration_costs
 from ttviz.sim import RopeWorld
@@ -30,23 +31,27 @@ SEED = (5, TASK)
 @pytest.fixture(scope="module")
 def setup() -> tuple[Library, LibraryEntry, np.ndarray, RopeWorld]:
     """Four demonstrations and a derived entry (the cloud the attempt below will observe, its root's trajectory
-    transferred onto it by warp_root), so every mode takes its derived-entry path; the task's nodes; a world."""
-    full = load_library(default_library())
+    transferred onto it by warp_root), so every mode takes its derived-entry path; the task's nodes; a world. Every
+    entry keeps its cell counts (for cell_weights "both")."""
+    full = with_original_counts(load_library(default_library()))
     small = Library(full.entries[:12], full.demos[:4], full.meta)
     nodes = load_tasks(default_eval_tasks()).initial_nodes[TASK]
     world = RopeWorld()
     world.reset(nodes)
     world.move_grippers_away()
-    cloud, rope = world.observe(attempt_generators(SEED)[0]), world.rope_nodes()
+    (cloud,), counts = world.observe_cells(attempt_generators(SEED)[0], 1)
+    rope = world.rope_nodes()
     root = small.entries[int(np.argmin(registration_costs([e.cloud for e in small.entries], cloud, SELECTION)))]
     tr = transfer(small, root, cloud, mode="warp_root")
-    derived = LibraryEntry(f"{root.id}+d", root.step, root.id, root.id, cloud, rope, tr.trajectory, tr.corr_to_root)
+    derived = LibraryEntry(
+        f"{root.id}+d", root.step, root.id, root.id, cloud, rope, tr.trajectory, tr.corr_to_root, cell_counts=counts
+    )
     return small.with_entries([derived]), derived, nodes, world
 
 
 @pytest.mark.parametrize(
     ("registration", "cell_weights"),
-    [("tps_rpm", "uniform"), ("rope", "uniform"), ("known", "uniform"), ("tps_rpm", "samples")],
+    [("tps_rpm", "uniform"), ("rope", "uniform"), ("known", "uniform"), ("tps_rpm", "samples"), ("tps_rpm", "both")],
 )
 @pytest.mark.parametrize("mode", ["iterated", "warp_root", "selection_only"])
 def test_a_recorded_steps_view_draws_what_ran(setup, registration: str, cell_weights: str, mode: str) -> None:
@@ -69,10 +74,10 @@ def test_a_recorded_steps_view_draws_what_ran(setup, registration: str, cell_wei
     assert view.chain == ((derived.id,) if mode == "iterated" else (derived.root, derived.id))
     probe = source.cloud[:5]
     assert len(scene.grid_clouds) == policy.grids**2 - 1  # the other voxel grids of the execution warp
-    assert (scene.cell_counts is None) == (cell_weights == "uniform")  # the counts the warp weighed the cells by
+    assert np.array_equal(scene.cell_counts, record.payload[0].cell_counts)  # the counts the warp may weigh cells by
     want = transfer(
         library, derived, scene.cloud, mode=mode, registration=registration, test_nodes=scene.nodes,
-        grid_clouds=scene.grid_clouds, test_mass=scene.cell_counts,
+        grid_clouds=scene.grid_clouds, cell_weights=cell_weights, test_counts=scene.cell_counts,
     )  # fmt: skip
     assert np.array_equal(view.warp.transform(probe), want.warp.transform(probe))  # the warp applied
     # `ttviz explain` and the failure panel check the same thing.

@@ -84,7 +84,7 @@ def test_grasp_points_are_the_closing_waypoints():
         (["--shifts", "0"], "shifts: expected non-zero shifts"),
         (["--variant", "nope"], 'variant: expected "baseline" or one of'),
         (["--grids", "5"], "grids: expected an integer from 1 to 4"),
-        (["--cell-weights", "count"], "cell_weights: expected one of ('uniform', 'samples'), got 'count'"),
+        (["--cell-weights", "count"], "cell_weights: expected one of ('uniform', 'samples', 'both'), got 'count'"),
         (["--variant", "rope", "--cell-weights", "samples"], 'cell_weights: "samples" needs registration "tps_rpm"'),
         (["--start", "299", "--n", "5"], "n: states 299 .. 303 requested"),
     ],
@@ -114,6 +114,6 @@ def test_a_step_probe_warps_with_the_policys_cell_weights(monkeypatch):
     world.reset(stability._W["tasks"].initial_nodes[2])
     world.move_grippers_away()
     (cloud,), counts = world.observe_cells(attempt_generators(eval_seed(0, 2))[0], 1)
-    want = transfer(library, library.get(entry), cloud, mode="iterated", test_mass=counts)
+    want = transfer(library, library.get(entry), cloud, mode="iterated", cell_weights="samples", test_counts=counts)
     np.testing.assert_array_equal(grasps["samples"], grasp_points(want.trajectory))
     assert not np.array_equal(grasps["samples"], grasps["uniform"])

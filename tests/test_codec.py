@@ -4,6 +4,7 @@ written before it (the shipped library, attempt records, library deltas, traject
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -101,6 +102,15 @@ def test_delta_keeps_its_array_names_and_round_trips_bit_for_bit(tmp_path):
     assert (back.id, back.step, back.parent, back.root) == ("t/s0", 1, "A", "A")
     for name, arr in entry_arrays(entry).items():
         np.testing.assert_array_equal(entry_arrays(back)[name], arr)
+    # An entry with cell counts stores them as one more array, flagged in its header (absent without).
+    counted = replace(entry, id="t/s1", cell_counts=np.arange(1.0, 5.0))
+    save_delta((entry, counted), tmp_path / "c.npz")
+    with np.load(tmp_path / "c.npz") as z:
+        assert [n for n in z.files if n.startswith("1_")][-1] == "1_cell_counts" and "0_cell_counts" not in z.files
+        assert json.loads(str(z["header"]))["entries"][1]["has_cell_counts"] is True
+    plain, back_counted = load_delta(tmp_path / "c.npz")
+    assert plain.cell_counts is None
+    np.testing.assert_array_equal(back_counted.cell_counts, counted.cell_counts)
     np.savez(tmp_path / "bad.npz", header=np.array(json.dumps(header | {"format": "ttviz-library-delta"})))
     with pytest.raises(FileFormatError, match=r"bad\.npz: entry 0: missing array '0_cloud' \(field 'cloud'\)"):
         load_delta(tmp_path / "bad.npz")

@@ -79,7 +79,10 @@ def _step(
 
 
 def _record(key_index: int, steps: tuple[StepRecord, ...], rng: np.random.Generator, *, success: bool) -> AttemptRecord:
-    payload = tuple(StepPayload(rng.normal(size=(20, 3)), rng.normal(size=(51, 3)), None) for _ in steps)
+    payload = tuple(
+        StepPayload(rng.normal(size=(20, 3)), rng.normal(size=(51, 3)), None, cell_counts=rng.integers(1, 9, 20))
+        for _ in steps
+    )
     return AttemptRecord(
         identity=AttemptIdentity(train_key("iterated", 0, key_index), "train", "iterated", 0, None, key_index,
                                  "train_00", key_index, burn_in=False),
@@ -164,11 +167,14 @@ def test_policy_inputs_are_checked():
         choose(np.ones(3), roots=ROOTS, is_original=ORIG, policy=Policy(), rng=rng)
     with pytest.raises(InvalidInputError, match="temperature"):
         Policy(temperature=0.0)
-    with pytest.raises(InvalidInputError, match=r"^cell_weights: expected one of \('uniform', 'samples'\), got 'c"):
+    with pytest.raises(
+        InvalidInputError, match=r"^cell_weights: expected one of \('uniform', 'samples', 'both'\), got 'c"
+    ):
         Policy(cell_weights="count")  # type: ignore[arg-type]
-    for bad in ({"registration": "rope"}, {"registration": "known"}, {"grids": 2}):
-        with pytest.raises(InvalidInputError, match=r'^cell_weights: "samples" needs registration "tps_rpm" and grid'):
-            Policy(cell_weights="samples", **bad)  # type: ignore[arg-type]
+    for weights in ("samples", "both"):
+        for bad in ({"registration": "rope"}, {"registration": "known"}, {"grids": 2}):
+            with pytest.raises(InvalidInputError, match=f'^cell_weights: "{weights}" needs registration "tps_rpm"'):
+                Policy(cell_weights=weights, **bad)  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------------------------------------ records
@@ -281,6 +287,7 @@ def test_successful_attempts_add_every_executed_step_with_parent_and_root():
     assert [e.id for e in new] == [f"{ok.key}/s0", f"{ok.key}/s2"]  # the faulted step executed nothing
     assert [(e.parent, e.root) for e in new] == [("A", "A"), ("B", "B")]
     np.testing.assert_array_equal(new[0].cloud, ok.payload[0].cloud)
+    np.testing.assert_array_equal(new[0].cell_counts, ok.payload[0].cell_counts)  # "both" weighs its cells later
     assert new[1].trajectory is ok.steps[2].trajectory  # exact executed trajectory, not the float32 copy
     lib2 = lib.with_entries(new)
     again = _record(1, (_step(0, new[1].id, rng, knot=True),), rng, success=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -17,12 +18,13 @@ from ttviz.expert import (
     plan_loop,
     replay,
     tie_overhand,
+    with_original_counts,
     xy_crossings,
 )
 from ttviz.expert.steps import _step_loop
 from ttviz.geometry import polyline_length
 from ttviz.knots import is_overhand, knot_determinant
-from ttviz.library import load_library
+from ttviz.library import Library, load_library
 from ttviz.tasks import xy_self_intersects
 
 SHIPPED = Path(__file__).resolve().parents[1] / "assets" / "demos" / "default"
@@ -134,3 +136,30 @@ def test_shipped_library_matches_its_generating_command(world) -> None:
             np.testing.assert_array_equal(e.trajectory.gripper(g).opening, st.gripper(g).opening)
         np.testing.assert_array_equal(e.trajectory.speed, st.speed)
     assert list(cand.replay.determinants) == first["determinants"]
+
+
+def test_original_cell_counts_redraw_the_stored_clouds(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from ttviz import cli
+    from ttviz.sim import RopeConfig
+
+    lib = load_library(SHIPPED)
+    counted = with_original_counts(lib)
+    samples = RopeConfig().surface_samples
+    for e, c in zip(lib.entries, counted.entries, strict=True):
+        assert e.cell_counts is None and np.array_equal(c.cloud, e.cloud)
+        assert c.cell_counts.sum() == samples and c.cell_counts.min() >= 1  # every sample lands in a kept cell
+    # `ttviz demos counts` writes the same library.
+    assert cli.main(["demos", "counts", str(SHIPPED), "--out", str(tmp_path / "counted")]) == 0
+    assert "108/108 original entries' clouds redrawn bit for bit" in capsys.readouterr().out
+    back = load_library(tmp_path / "counted")
+    for a, b in zip(back.entries, counted.entries, strict=True):
+        np.testing.assert_array_equal(a.cell_counts, b.cell_counts)
+    # A cloud the redraw does not give, or a library without its generation seeds, is refused by name.
+    first = lib.entries[4]
+    moved = dataclasses.replace(first, cloud=first.cloud + 1e-9)
+    edited = Library(tuple(moved if e.id == first.id else e for e in lib.entries), lib.demos, lib.meta)
+    with pytest.raises(InvalidInputError, match=rf"^entry '{first.id}': field 'cloud': the replay's observation drawn"):
+        with_original_counts(edited)
+    unseeded = Library(lib.entries, lib.demos, {k: v for k, v in lib.meta.items() if k != "seed"})
+    with pytest.raises(InvalidInputError, match=r"library meta: missing field 'seed' \(only a generated library's"):
+        with_original_counts(unseeded)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -83,6 +84,9 @@ def _same(a: Library, b: Library) -> None:
         assert (x.corr_to_root is None) == (y.corr_to_root is None)
         if x.corr_to_root is not None:
             np.testing.assert_array_equal(x.corr_to_root, y.corr_to_root)
+        assert (x.cell_counts is None) == (y.cell_counts is None)
+        if x.cell_counts is not None:
+            np.testing.assert_array_equal(x.cell_counts, y.cell_counts)
     for x, y in zip(a.demos, b.demos, strict=True):
         assert (x.id, x.entry_ids) == (y.id, y.entry_ids)
         np.testing.assert_array_equal(x.initial_nodes, y.initial_nodes)
@@ -111,6 +115,53 @@ def test_bytes_deterministic_and_replacement_atomic(tmp_path: Path) -> None:
     save_library(other, tmp_path / "a")  # replaces the existing library
     _same(other, load_library(tmp_path / "a"))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b"]  # no temporary directories left behind
+
+
+def _counted(lib: Library, every: int) -> Library:
+    """`lib` with cell counts on every `every`-th entry."""
+    rng = np.random.default_rng(9)
+    return Library(
+        tuple(
+            dataclasses.replace(e, cell_counts=rng.integers(1, 60, len(e.cloud))) if i % every == 0 else e
+            for i, e in enumerate(lib.entries)
+        ),
+        lib.demos,
+        lib.meta,
+    )
+
+
+def test_cell_counts_round_trip_and_a_library_without_them_keeps_its_files(tmp_path: Path) -> None:
+    plain = _library()
+    save_library(plain, tmp_path / "plain")
+    assert "cell_counts.npy" not in _files(tmp_path / "plain")
+    assert "cell_counts" not in (tmp_path / "plain" / "manifest.json").read_text()
+    counted = _counted(plain, 3)
+    assert sum(e.cell_counts is not None for e in counted.entries) == 3
+    save_library(counted, tmp_path / "counted")
+    back = load_library(tmp_path / "counted")
+    _same(counted, back)
+    assert back.entries[1].cell_counts is None and back.entries[3].cell_counts.dtype == np.float64
+    # The other files keep their bytes: the counts are one more file and a flag on the entries that have them.
+    files, plain_files = _files(tmp_path / "counted"), _files(tmp_path / "plain")
+    assert sorted(files) == sorted([*plain_files, "cell_counts.npy"])
+    assert all(files[k] == v for k, v in plain_files.items() if k != "manifest.json")
+
+
+def test_bad_cell_counts_are_rejected(tmp_path: Path) -> None:
+    e = _library().entries[0]
+    for bad, message in (
+        (np.ones(len(e.cloud) + 1), rf"^cell_counts: expected shape \({len(e.cloud)},\) \(one count per cloud point\)"),
+        (np.zeros(len(e.cloud)), r"^cell_counts: expected finite counts > 0"),
+        (np.full(len(e.cloud), np.nan), r"^cell_counts: expected finite counts > 0"),
+    ):
+        with pytest.raises(InvalidInputError, match=message):
+            dataclasses.replace(e, cell_counts=bad)
+    save_library(_counted(_library(), 3), tmp_path / "lib")
+    manifest = json.loads((tmp_path / "lib" / "manifest.json").read_text())
+    del manifest["files"]["cell_counts.npy"]
+    (tmp_path / "lib" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(FileFormatError, match=r"entry 'demo00.step0': field 'has_cell_counts': the manifest lists no"):
+        load_library(tmp_path / "lib")
 
 
 def test_refuses_to_replace_foreign_directory(tmp_path: Path) -> None:

@@ -277,14 +277,30 @@ def test_column_masses_are_the_sinkhorn_column_targets_and_unit_masses_change_no
     assert weighted[:, heaviest].sum() > plain[:, heaviest].sum()
 
 
+def test_row_masses_are_the_sinkhorn_row_targets_beside_column_masses() -> None:
+    rng = np.random.default_rng(34)
+    prob = np.exp(-rng.uniform(0.0, 5.0, (9, 8)))
+    kw = {"outlier_prior": 1e-3, "outlier_frac": 1e-2, "iters": 300}
+    plain = balance(prob.copy(), **kw)
+    np.testing.assert_array_equal(balance(prob.copy(), row_mass=np.ones(9), **kw), plain)
+    rows, cols = rng.uniform(0.5, 2.0, 9), rng.uniform(0.5, 2.0, 8)
+    rows *= 9 / rows.sum()
+    cols *= 9 / cols.sum()  # the same total on both sides, as a balanced plan needs
+    both = balance(prob.copy(), mass=cols, row_mass=rows, **kw)
+    np.testing.assert_allclose(both.sum(axis=1), rows, atol=2e-2)
+    np.testing.assert_allclose(both.sum(axis=0), cols, atol=2e-2)
+
+
 @pytest.mark.parametrize("precision", ["float64", "float32"])
 def test_tps_rpm_with_unit_masses_is_the_unweighted_registration_bit_for_bit(precision: str) -> None:
     rng = np.random.default_rng(31)
     x, y = rope_cloud(rng, 70), rope_cloud(rng, 60)
     settings = dataclasses.replace(EXECUTION, precision=precision)
     plain = tps_rpm_bij(x, y, settings=settings)
-    for mass in (np.ones(60), np.full(60, 2.0), [1] * 60):  # relative masses: scaled to mean 1
-        weighted = tps_rpm_bij(x, y, settings=settings, y_mass=mass)  # type: ignore[arg-type]
+    masses = [{"y_mass": m} for m in (np.ones(60), np.full(60, 2.0), [1] * 60)]  # relative: scaled to mean 1
+    masses += [{"x_mass": np.full(70, 3.0)}, {"x_mass": np.ones(70), "y_mass": np.ones(60)}]
+    for mass in masses:
+        weighted = tps_rpm_bij(x, y, settings=settings, **mass)  # type: ignore[arg-type]
         np.testing.assert_array_equal(weighted.corr, plain.corr)
         np.testing.assert_array_equal(weighted.f.w, plain.f.w)
         np.testing.assert_array_equal(weighted.g.lin, plain.g.lin)
@@ -306,6 +322,20 @@ def test_a_heavier_target_point_draws_more_correspondence(precision: str) -> Non
     np.testing.assert_allclose(weighted.sum(), plain.sum(), rtol=1e-3)  # the total stays about M
 
 
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_a_heavier_source_point_draws_more_correspondence(precision: str) -> None:
+    rng = np.random.default_rng(35)
+    x = rope_cloud(rng, 70)
+    y = _bend(x)[rng.permutation(70)][:60]
+    settings = dataclasses.replace(EXECUTION, precision=precision)
+    plain = tps_rpm_bij(x, y, settings=settings).corr.sum(axis=1)
+    heavy = np.ones(70)
+    heavy[:7] = 4.0
+    weighted = tps_rpm_bij(x, y, settings=settings, x_mass=heavy).corr.sum(axis=1)
+    assert np.all(weighted[:7] > plain[:7])
+    assert weighted[7:].mean() < plain[7:].mean()
+
+
 @pytest.mark.parametrize(
     ("mass", "message"),
     [
@@ -322,6 +352,17 @@ def test_bad_masses_are_rejected(mass: object, message: str) -> None:
     rng = np.random.default_rng(33)
     with pytest.raises(InvalidInputError, match=message):
         tps_rpm_bij(_cloud(rng, 8), _cloud(rng, 6), y_mass=mass)  # type: ignore[arg-type]
+
+
+def test_bad_source_masses_are_rejected_by_their_name() -> None:
+    rng = np.random.default_rng(36)
+    x, y = _cloud(rng, 8), _cloud(rng, 6)
+    with pytest.raises(
+        InvalidInputError, match=r"^x_mass: expected shape \(8,\) \(one mass per point of x\), got \(6,\)"
+    ):
+        tps_rpm_bij(x, y, x_mass=np.ones(6))
+    with pytest.raises(InvalidInputError, match=r"^x_mass: expected finite masses > 0"):
+        tps_rpm_bij(x, y, x_mass=np.r_[np.ones(7), 0.0])
 
 
 # --- batched scoring ------------------------------------------------------------------------------------------

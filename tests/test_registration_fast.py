@@ -111,13 +111,16 @@ def test_fast_pair_registration_matches_float64(compiled, settings) -> None:
     np.testing.assert_array_equal(again.corr, reg.corr)
 
 
+@pytest.mark.parametrize("sides", ["y", "both"])
 @pytest.mark.parametrize("settings", [SELECTION, EXECUTION], ids=["selection", "execution"])
-def test_fast_pair_registration_with_masses_matches_float64(compiled, settings) -> None:
+def test_fast_pair_registration_with_masses_matches_float64(compiled, settings, sides) -> None:
     rng = np.random.default_rng(27)
     x, y = rope_cloud(rng, 90), rope_cloud(rng, 80)
-    counts = rng.integers(1, 40, 80)  # a voxel cloud's sample counts
-    exact = tps_rpm_bij(x, y, settings=dataclasses.replace(settings, precision="float64"), y_mass=counts)
-    reg = tps_rpm_bij(x, y, settings=settings, y_mass=counts)
+    counts = {"y_mass": rng.integers(1, 40, 80)}  # a voxel cloud's sample counts
+    if sides == "both":
+        counts["x_mass"] = rng.integers(1, 40, 90)
+    exact = tps_rpm_bij(x, y, settings=dataclasses.replace(settings, precision="float64"), **counts)
+    reg = tps_rpm_bij(x, y, settings=settings, **counts)
     assert _rel(reg.cost, exact.cost) <= 1e-4
     assert _rel(reg.trace.cost, exact.trace.cost) <= 1e-4
     np.testing.assert_allclose(reg.corr, exact.corr, atol=1e-4)
@@ -127,7 +130,7 @@ def test_fast_pair_registration_with_masses_matches_float64(compiled, settings) 
     plain = tps_rpm_bij(x, y, settings=settings)
     assert np.abs(plain.corr - reg.corr).max() > 1e-2
     for workers in (2, 3):
-        again = tps_rpm_bij(x, y, settings=settings, y_mass=counts, workers=workers)
+        again = tps_rpm_bij(x, y, settings=settings, workers=workers, **counts)
         np.testing.assert_array_equal(again.corr, reg.corr)
 
 

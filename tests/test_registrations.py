@@ -3,6 +3,7 @@ and `ttviz transfer` running the policy's registration."""
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from typing import get_args, get_type_hints
@@ -81,22 +82,44 @@ def test_the_methods_are_the_registrations_they_name(scene) -> None:
         transfer(library, entry, cloud, mode="iterated", registration="known")
 
 
-def test_test_mass_reaches_the_tps_rpm_registration_and_the_others_reject_it(scene) -> None:
+def test_cell_counts_reach_the_tps_rpm_registration_and_the_others_reject_them(scene) -> None:
     library, cloud, nodes = scene
-    entry = library.entries[0]
-    counts = np.random.default_rng(6).integers(1, 40, len(cloud))
+    rng = np.random.default_rng(6)
+    counts = rng.integers(1, 40, len(cloud))
+    entry = dataclasses.replace(library.entries[0], cell_counts=rng.integers(1, 40, len(library.entries[0].cloud)))
+    library = Library((entry, *library.entries[1:]), library.demos, library.meta)
     with threadpool_limits(limits=1, user_api="blas"):  # as transfer() runs
-        want = tps_rpm_bij(entry.cloud, cloud, settings=EXECUTION, y_mass=counts)
-    for mode in ("iterated", "warp_root"):  # warp_root from an original: the entry's own registration
-        got = transfer(library, entry, cloud, mode=mode, test_mass=counts)
-        assert np.array_equal(got.registration.corr, want.corr) and got.reg_cost == float(want.cost), mode
-    plain = transfer(library, entry, cloud, mode="iterated")
-    assert not np.array_equal(plain.registration.corr, want.corr)
+        want = {
+            "samples": tps_rpm_bij(entry.cloud, cloud, settings=EXECUTION, y_mass=counts),
+            "both": tps_rpm_bij(entry.cloud, cloud, settings=EXECUTION, x_mass=entry.cell_counts, y_mass=counts),
+        }
+    for weights, reg in want.items():
+        for mode in ("iterated", "warp_root"):  # warp_root from an original: the entry's own registration
+            got = transfer(library, entry, cloud, mode=mode, cell_weights=weights, test_counts=counts)
+            assert np.array_equal(got.registration.corr, reg.corr) and got.reg_cost == float(reg.cost), (weights, mode)
+    assert not np.array_equal(want["samples"].corr, want["both"].corr)
+    plain = transfer(library, entry, cloud, mode="iterated", test_counts=counts)  # uniform: the counts unused
+    assert not np.array_equal(plain.registration.corr, want["samples"].corr)
+    assert np.array_equal(plain.registration.corr, transfer(library, entry, cloud, mode="iterated").registration.corr)
     for name in ("rope", "known"):
-        with pytest.raises(InvalidInputError, match=f'^y_mass: registration "{name}" does not weigh'):
-            transfer(library, entry, cloud, mode="iterated", registration=name, test_nodes=nodes, test_mass=counts)
-    with pytest.raises(InvalidInputError, match=r"^test_mass: the masses are test_cloud's cells'"):
-        transfer(library, entry, cloud, mode="iterated", test_mass=counts, grid_clouds=(cloud,))
+        with pytest.raises(InvalidInputError, match=f'^y_mass: registration "{name}" does not weigh the test'):
+            transfer(
+                library, entry, cloud, mode="iterated", registration=name, test_nodes=nodes, cell_weights="samples",
+                test_counts=counts,
+            )  # fmt: skip
+    with pytest.raises(InvalidInputError, match=r'^cell_weights: "samples" weighs test_cloud\'s cells'):
+        transfer(
+            library, entry, cloud, mode="iterated", cell_weights="samples", test_counts=counts, grid_clouds=(cloud,)
+        )
+    with pytest.raises(
+        InvalidInputError, match=r'^test_counts: cell_weights "both" needs the test cloud\'s cell counts'
+    ):
+        transfer(library, entry, cloud, mode="iterated", cell_weights="both")
+    other = library.entries[1]
+    with pytest.raises(
+        InvalidInputError, match=rf"^cell_weights: \"both\" needs every library entry's cell counts; entry '{other.id}'"
+    ):
+        transfer(library, other, cloud, mode="iterated", cell_weights="both", test_counts=counts)
 
 
 def test_warp_root_pads_the_rows_every_registration_called_outliers(scene) -> None:

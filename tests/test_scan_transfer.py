@@ -235,17 +235,27 @@ def test_pooled_selection_costs_are_the_mean_over_the_observations_voxel_grids(s
     assert not runs_baseline_on_originals(policy) and Policy(grids=2, cost_grids=2).observed_grids == 2
 
 
-def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_alone(small_library):
+@pytest.mark.parametrize("weights", ["samples", "both"])
+def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_alone(small_library, weights):
     from ttviz.engine.attempt import attempt_generators
+    from ttviz.engine.library_growth import derived_entries
     from ttviz.engine.records import AttemptRecord
     from ttviz.engine.transfer import transfer
+    from ttviz.expert import with_original_counts
     from ttviz.sim import RopeWorld
     from ttviz.tasks import load_tasks
 
     world = RopeWorld(library_rope_config(small_library))
     nodes = load_tasks(default_eval_tasks()).initial_nodes[3]
     identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
-    policy = dataclasses.replace(VARIANTS["iterated"], cell_weights="samples")
+    if weights == "both":  # the library's cells weighed too: its originals' counts
+        with pytest.raises(InvalidInputError, match=r'^cell_weights: "both" needs every library entry\'s cell counts'):
+            run_attempt(
+                ObserveOnly(world), small_library, nodes, Policy(cell_weights="both"), (7, 3), identity=identity,
+                max_steps=1,
+            )  # fmt: skip
+        small_library = with_original_counts(small_library)
+    policy = dataclasses.replace(VARIANTS["iterated"], cell_weights=weights)
     runs = [
         run_attempt(ObserveOnly(world), small_library, nodes, p, (7, 3), identity=identity, max_steps=1)
         for p in (policy, policy, VARIANTS["iterated"])
@@ -256,7 +266,8 @@ def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_a
     assert again == weighted
     assert np.array_equal(again.trajectory.left.T_world_tool, weighted.trajectory.left.T_world_tool)
     # The same observation (the same draws) and the same, unweighted selection; only the warp differs.
-    assert np.array_equal(payload.cloud, plain_payload.cloud) and plain_payload.cell_counts is None
+    assert np.array_equal(payload.cloud, plain_payload.cloud)
+    assert np.array_equal(payload.cell_counts, plain_payload.cell_counts)
     assert (weighted.chosen, weighted.top) == (uniform.chosen, uniform.top)
     assert not np.array_equal(weighted.trajectory.left.T_world_tool, uniform.trajectory.left.T_world_tool)
     # The payload holds the first grid's counts, which re-run the step's transfer bit for bit (as `ttviz explain`).
@@ -266,10 +277,24 @@ def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_a
     _, counts = world.observe_cells(obs_rng, 1)
     assert np.array_equal(payload.cell_counts, counts) and counts.sum() == world.config.surface_samples
     chosen = small_library.get(weighted.chosen)
-    tr = transfer(small_library, chosen, payload.cloud, mode=policy.transfer, test_mass=payload.cell_counts)
+    tr = transfer(
+        small_library,
+        chosen,
+        payload.cloud,
+        mode=policy.transfer,
+        cell_weights=weights,
+        test_counts=payload.cell_counts,
+    )
     assert np.array_equal(tr.trajectory.left.T_world_tool, weighted.trajectory.left.T_world_tool)
     assert tr.reg_cost == weighted.reg_cost
     back = AttemptRecord.from_json(json.loads(runs[0].to_line()), "line")
-    assert back == runs[0] and back.policy.cell_weights == "samples"
+    assert back == runs[0] and back.policy.cell_weights == weights
+    # A library grown from it keeps the step's counts, so its entries can be weighed in turn.
+    as_training = dataclasses.replace(
+        runs[0], identity=dataclasses.replace(identity, phase="train"), success=True,
+        steps=(dataclasses.replace(weighted, status="ok"),),  # as if executed (ObserveOnly refuses execution)
+    )  # fmt: skip
+    (grown,) = derived_entries(small_library, as_training)
+    assert np.array_equal(grown.cell_counts, payload.cell_counts)
     with pytest.raises(InvalidInputError, match=r"^cell_weights: a scan keeps no cell counts"):
         transfer_to_cloud(small_library, payload.cloud, policy)

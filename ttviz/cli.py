@@ -45,7 +45,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.sim import BenchSimConfig
     from ttviz.bench.stability import BenchStabilityConfig
     from ttviz.bench.transfer import BenchTransferConfig
-    from ttviz.demos_cli import DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
+    from ttviz.demos_cli import DemosCountsConfig, DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
     from ttviz.engine.config import ExplainConfig, ReportConfig, RunConfig
     from ttviz.scan.command import TransferConfig
 
@@ -53,6 +53,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
         "demos": {
             "generate": Command(DemosGenerateConfig, "ttviz.demos_cli:run_demos_generate", "record expert demos"),
             "verify": Command(DemosVerifyConfig, "ttviz.demos_cli:run_demos_verify", "replay demos, check knots"),
+            "counts": Command(DemosCountsConfig, "ttviz.demos_cli:run_demos_counts", "add originals' cell counts"),
         },
         "tasks": {"generate": Command(TasksGenerateConfig, "ttviz.demos_cli:run_tasks_generate", "SPEC §6 states")},
         "view": Command(ViewConfig, "ttviz.app.app:main", "inspection app (viser): registrations, warps, rollouts"),

@@ -30,8 +30,8 @@ from ttviz.trajectory import GRIPPERS, GripperTrajectory, Trajectory
 if TYPE_CHECKING:
     from ttviz.library import LibraryEntry
 
-# An entry's arrays by name and the trailing shape of their rows; "speed" and "corr_to_root" (flattened: rows
-# (),  shape from the entry's header) only where the entry has them.
+# An entry's arrays by name and the trailing shape of their rows; "speed", "corr_to_root" (flattened: rows
+# (),  shape from the entry's header) and "cell_counts" only where the entry has them.
 ENTRY_ROWS: dict[str, tuple[int, ...]] = {
     "cloud": (3,),
     "nodes": (3,),
@@ -41,6 +41,7 @@ ENTRY_ROWS: dict[str, tuple[int, ...]] = {
     "right_opening": (),
     "speed": (),
     "corr_to_root": (),
+    "cell_counts": (),
 }
 
 
@@ -81,10 +82,12 @@ def entry_header(entry: LibraryEntry) -> dict[str, Any]:
 
 def entry_arrays(entry: LibraryEntry) -> dict[str, np.ndarray]:
     """An entry's arrays by their `ENTRY_ROWS` name, in that order (cloud (N, 3), nodes (V, 3), the trajectory's,
-    corr_to_root (N_root, N) when the entry has one)."""
+    corr_to_root (N_root, N) and cell_counts (N,) when the entry has them)."""
     out = {"cloud": entry.cloud, "nodes": entry.nodes, **trajectory_arrays(entry.trajectory)}
     if entry.corr_to_root is not None:
         out["corr_to_root"] = entry.corr_to_root
+    if entry.cell_counts is not None:
+        out["cell_counts"] = entry.cell_counts
     return out
 
 
@@ -100,6 +103,7 @@ def entry_fields(raw: Fields, arrays: Mapping[str, np.ndarray]) -> dict[str, Any
         "nodes": arrays["nodes"],
         "trajectory": trajectory_from_arrays(arrays, raw),
         "corr_to_root": arrays.get("corr_to_root"),
+        "cell_counts": arrays.get("cell_counts"),
     }
 
 

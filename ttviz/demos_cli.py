@@ -1,4 +1,5 @@
-"""`ttviz demos generate|verify` and `ttviz tasks generate`: configs (light: no mujoco import here) and runners."""
+"""`ttviz demos generate|verify|counts` and `ttviz tasks generate`: configs (light: no mujoco import here) and
+runners."""
 
 from __future__ import annotations
 
@@ -38,6 +39,18 @@ class DemosVerifyConfig:
     """library directory"""
     workers: int = 2
     """worker processes"""
+
+
+@dataclass(frozen=True)
+class DemosCountsConfig:
+    """Add each original entry's cell counts (sensed points per voxel cell, which `Policy.cell_weights` "both"
+    needs) to a generated library: its demonstrations' replay observations drawn again from their generators, each
+    checked to give the stored cloud bit for bit."""
+
+    path: Annotated[Path, tyro.conf.Positional]
+    """library directory (written by `ttviz demos generate`)"""
+    out: Path
+    """library directory to write (replaced atomically if it exists; may be the input)"""
 
 
 @dataclass(frozen=True)
@@ -111,6 +124,19 @@ def run_demos_verify(config: DemosVerifyConfig) -> int:
             bar.update()
     print(f"total: {tied}/{n} demonstrations tied the knot open-loop; {identical}/{n} replayed bit for bit")
     return 0 if tied == n else 1
+
+
+def run_demos_counts(config: DemosCountsConfig) -> int:
+    from ttviz.expert import with_original_counts
+    from ttviz.library import load_library, save_library
+
+    library = load_library(config.path)
+    counted = with_original_counts(library)
+    save_library(counted, config.out)
+    n = sum(e.cell_counts is not None for e in counted.originals())
+    originals = len(counted.originals())
+    print(f"{n}/{originals} original entries' clouds redrawn bit for bit with their counts; wrote {config.out}")
+    return 0
 
 
 def run_tasks_generate(config: TasksGenerateConfig) -> int:

@@ -9,6 +9,8 @@ On disk a library is a directory::
     right_T_world_tool.npy   (sum T, 4, 4) float64 right gripper poses; right_opening.npy (sum T,)
     speed.npy                (sum T_s,)   float64  speed caps of the entries that carry them
     corr_to_root.npy         (sum N_root*N,) float64  flattened correspondence matrices of derived entries
+    cell_counts.npy          (sum N,)     float64  sensed points per cloud cell, of the entries that keep them
+                                                   (only in a library where some entry does)
     demo_initial_nodes.npy   (sum V_d, 3) float64  each demonstration's initial rope
 
 Why this format: `np.save` output is byte-deterministic (no timestamps, unlike `np.savez` zips, so a regenerated
@@ -48,6 +50,8 @@ MANIFEST = "manifest.json"
 _ENTRY_FILES = {name: f"{name}.npy" for name in ENTRY_ROWS} | {"cloud": "clouds.npy"}
 _DEMO_FILE = "demo_initial_nodes.npy"
 _ARRAY_FILES = (*_ENTRY_FILES.values(), _DEMO_FILE)
+# Written only where some entry has cell counts, so a library without them keeps the bytes it always had.
+_COUNTS_FILE = _ENTRY_FILES["cell_counts"]
 # Trailing shape of each file's rows (the leading axis is the concatenation axis).
 _ROW_SHAPE = {_ENTRY_FILES[name]: rows for name, rows in ENTRY_ROWS.items()} | {_DEMO_FILE: (3,)}
 
@@ -68,6 +72,8 @@ class LibraryEntry:
     cloud: (N, 3) observed rope cloud at the step start. nodes: (V, 3) true rope nodes at the step start (known
     correspondences, drawing). corr_to_root: (N_root, N) correspondence from the root entry's cloud to this one,
     None for originals. step: index within the root demonstration (0, 1, 2; derived entries keep their parent's).
+    cell_counts: (N,) how many sensed points fell in each of the cloud's voxel cells (`RopeWorld.observe_cells`),
+    where the entry keeps them (the two-sided cell weights of `Policy.cell_weights` = "both" need them), else None.
     """
 
     id: str
@@ -78,6 +84,7 @@ class LibraryEntry:
     nodes: np.ndarray
     trajectory: Trajectory
     corr_to_root: np.ndarray | None = None
+    cell_counts: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.id, str) or not self.id:
@@ -104,6 +111,15 @@ class LibraryEntry:
             if not np.all(np.isfinite(corr)) or corr.min() < 0:
                 raise InvalidInputError("corr_to_root: expected finite non-negative values")
             object.__setattr__(self, "corr_to_root", corr)
+        if self.cell_counts is not None:
+            counts = np.asarray(self.cell_counts, dtype=np.float64)
+            if counts.shape != (len(self.cloud),):
+                raise InvalidInputError(
+                    f"cell_counts: expected shape ({len(self.cloud)},) (one count per cloud point), got {counts.shape}"
+                )
+            if not np.all(np.isfinite(counts)) or not np.all(counts > 0):
+                raise InvalidInputError("cell_counts: expected finite counts > 0")
+            object.__setattr__(self, "cell_counts", counts)
 
     @property
     def is_original(self) -> bool:
@@ -252,6 +268,8 @@ def library_files(library: Library) -> dict[str, bytes]:
         file: _concat([a[name] for a in stored if name in a], ENTRY_ROWS[name]) for name, file in _ENTRY_FILES.items()
     }
     arrays[_DEMO_FILE] = _concat([d.initial_nodes for d in library.demos], (3,))
+    if not any(e.cell_counts is not None for e in entries):
+        del arrays[_COUNTS_FILE]
     blobs = {name: _npy_bytes(arr) for name, arr in arrays.items()}
     manifest = {
         "format": FORMAT_NAME,
@@ -260,6 +278,7 @@ def library_files(library: Library) -> dict[str, bytes]:
         "files": {
             name: {"sha256": hashlib.sha256(blobs[name]).hexdigest(), "shape": list(arrays[name].shape)}
             for name in _ARRAY_FILES
+            if name in arrays
         },
         "entries": [
             entry_header(e)
@@ -270,6 +289,7 @@ def library_files(library: Library) -> dict[str, bytes]:
                 "has_speed": e.trajectory.speed is not None,
                 "corr_to_root_shape": None if e.corr_to_root is None else list(e.corr_to_root.shape),
             }
+            | ({} if e.cell_counts is None else {"has_cell_counts": True})
             for e in entries
         ],
         "demos": [{"id": d.id, "n_nodes": len(d.initial_nodes), "entry_ids": list(d.entry_ids)} for d in library.demos],
@@ -346,6 +366,8 @@ def load_library(path: str | os.PathLike[str]) -> Library:
     files = Fields(manifest.get("files", dict), f"{mpath}: field 'files'")
     cursors = {}
     for name in _ARRAY_FILES:
+        if name == _COUNTS_FILE and name not in files.obj:
+            continue
         spec = Fields(files.get(name, dict), f"{mpath}: files[{name!r}]")
         cursors[name] = _Cursor(_load_array(root, name, spec), root / name)
 
@@ -359,6 +381,10 @@ def load_library(path: str | os.PathLike[str]) -> Library:
         counts |= {name: n_wp for name in ENTRY_ROWS if name.startswith(("left_", "right_"))}
         if raw.get("has_speed", bool):
             counts["speed"] = n_wp
+        if raw.optional("has_cell_counts", bool, False):
+            if _COUNTS_FILE not in cursors:
+                raise raw.fail(f"field 'has_cell_counts': the manifest lists no {_COUNTS_FILE}")
+            counts["cell_counts"] = counts["cloud"]
         corr_shape = raw.get("corr_to_root_shape", (list, type(None)))
         if corr_shape is not None:
             if len(corr_shape) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) for s in corr_shape):

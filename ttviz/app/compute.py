@@ -298,7 +298,8 @@ def attempt_step_view(library: Library, step: StepRecord, policy: Policy, test: 
         registration=policy.registration,
         test_nodes=test.nodes,
         grid_clouds=test.grid_clouds,
-        test_mass=test.cell_counts,
+        cell_weights=policy.cell_weights,
+        test_counts=test.cell_counts,
     )
     corr = tr.corr_to_root if tr.corr_to_root is not None else tr.registration.corr
     source = library.get(tr.source).cloud

@@ -29,8 +29,8 @@ class TestScene:
     """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation. A scan's nodes
     are the rope fitted to its cloud, None when none fits (rope_error says why; the views needing a rope fail).
     grid_clouds: an attempt step's observation on the execution warp's other voxel grids (`Policy.grids`).
-    cell_counts: (M,) int the sensed points in each of cloud's cells, where the attempt's execution registration
-    weighed them (`StepPayload.cell_counts`), else None."""
+    cell_counts: (M,) int an attempt step's sensed points in each of cloud's cells (`StepPayload.cell_counts`; the
+    execution registration weighs them under the policy's cell_weights), else None."""
 
     label: str
     source: SceneKind

@@ -55,8 +55,8 @@ class BenchStabilityConfig:
     grids: int | None = None
     """Override the policy's voxel grids of the execution warp (`Policy.grids`; method §10)."""
     cell_weights: str | None = None
-    """Override the policy's weights of the observed cells in the execution warp (`Policy.cell_weights`: "uniform"
-    or "samples"; method §10)."""
+    """Override the policy's weights of the observed cells in the execution warp (`Policy.cell_weights`: "uniform",
+    "samples" or "both"; method §10; "both" needs a library whose entries keep their cell counts)."""
     workers: int = 2
     """Worker processes."""
     max_steps: int = 5
@@ -173,7 +173,7 @@ def run_probe(probe: Probe) -> dict[str, Any]:
     entry = library.get(probe.entry)
     tr = transfer(
         library, entry, cloud, mode=policy.transfer, settings=EXECUTION, registration=policy.registration,
-        test_nodes=test_nodes, grid_clouds=grid_clouds, test_mass=counts if policy.cell_weights == "samples" else None,
+        test_nodes=test_nodes, grid_clouds=grid_clouds, cell_weights=policy.cell_weights, test_counts=counts,
     )  # fmt: skip
     if np.any(shift):
         world.set_state(_W["pristine"])

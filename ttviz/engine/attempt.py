@@ -2,7 +2,7 @@
 
 Per step: park the grippers, observe the cloud, score the library entries (batched, selection settings; every
 entry, or the policy's short list: `ttviz.engine.selection`), choose by the policy, register with the execution
-settings (the cloud's cells weighed by their sample counts under `Policy.cell_weights` = "samples") and warp the
+settings (the cells weighed by their sample counts under `Policy.cell_weights` "samples" or "both") and warp the
 trajectory, execute, settle, check for the overhand knot. The attempt stops at the first knot, after max_steps, or
 at a simulator fault / invalid transfer (the world restores the state from before the step, so the next step would
 see the same rope and repeat it); its `AttemptRecord.outcome` says which.
@@ -112,7 +112,6 @@ def run_attempt(
         world.move_grippers_away()
         nodes = world.rope_nodes()
         observed, counts = world.observe_cells(obs_rng, policy.observed_grids)
-        test_mass = counts if policy.cell_weights == "samples" else None  # scaled to mean 1 by the registration
         cloud, grid_clouds = observed[0], observed[1:] if policy.grids > 1 else ()
         t_observed = time.perf_counter()
         read = cloud_stage(cloud, world.config) if policy.stages else None
@@ -136,7 +135,8 @@ def run_attempt(
             workers=registration_threads,
             test_nodes=nodes,
             grid_clouds=grid_clouds,
-            test_mass=test_mass,
+            cell_weights=policy.cell_weights,
+            test_counts=counts,
         )
         t2 = time.perf_counter()
         fault, grasps, slips, frames, sim_execute, sim_settle = None, (), (), None, 0.0, 0.0
@@ -187,7 +187,7 @@ def run_attempt(
         )
         payload.append(
             StepPayload(
-                cloud, nodes, tr.corr_to_root, frames=frames, grid_clouds=tuple(grid_clouds), cell_counts=test_mass
+                cloud, nodes, tr.corr_to_root, frames=frames, grid_clouds=tuple(grid_clouds), cell_counts=counts
             )
         )
         timing_steps.append(

@@ -301,7 +301,8 @@ def recompute(ctx: AttemptContext) -> tuple[Trajectory | None, ...]:
             registration=record.policy.registration,
             test_nodes=payload.nodes,
             grid_clouds=payload.grid_clouds,
-            test_mass=payload.cell_counts,
+            cell_weights=record.policy.cell_weights,
+            test_counts=payload.cell_counts,
         )
         out.append(tr.trajectory)
     return tuple(out)

@@ -1,10 +1,11 @@
 """Library growth (Alg. 1, SPEC §6): successful attempts become new entries; per-attempt deltas on disk.
 
-Every executed step of a successful training attempt (burn-in included) adds the entry (observed cloud, true
-nodes, executed warped trajectory) with parent = the chosen entry and root = its root; steps that faulted in the
-simulator (state restored, nothing executed) are skipped. Under the extension `Policy.growth` = "progress" a step
-that did not advance the rope's stage is skipped too. Entry ids are "<attempt key>/s<step>", so the library
-at any training attempt is the originals plus the deltas of earlier successful attempts, in attempt order.
+Every executed step of a successful training attempt (burn-in included) adds the entry (observed cloud and its
+cells' sample counts, true nodes, executed warped trajectory) with parent = the chosen entry and root = its root;
+steps that faulted in the simulator (state restored, nothing executed) are skipped. Under the extension
+`Policy.growth` = "progress" a step that did not advance the rope's stage is skipped too. Entry ids are
+"<attempt key>/s<step>", so the library at any training attempt is the originals plus the deltas of earlier
+successful attempts, in attempt order.
 
 A delta file (`.npz`, no pickles) holds one attempt's new entries; it is written atomically (temporary file,
 fsync, rename) before the attempt's line is appended to results.jsonl, so a results line always has its delta.
@@ -56,6 +57,7 @@ def derived_entries(library: Library, record: AttemptRecord) -> tuple[LibraryEnt
                 nodes=extra.nodes,
                 trajectory=step.trajectory,
                 corr_to_root=extra.corr_to_root,
+                cell_counts=extra.cell_counts,
             )
         )
     return tuple(out)
@@ -108,6 +110,8 @@ def save_delta(entries: tuple[LibraryEntry, ...], path: str | os.PathLike[str]) 
     arrays: dict[str, np.ndarray] = {}
     for k, e in enumerate(entries):
         has = {"has_speed": e.trajectory.speed is not None, "has_corr": e.corr_to_root is not None}
+        if e.cell_counts is not None:  # absent otherwise, as in deltas written before entries kept counts
+            has["has_cell_counts"] = True
         meta.append(entry_header(e) | has)
         arrays |= {f"{k}_{_DELTA_NAMES.get(name, name)}": arr for name, arr in entry_arrays(e).items()}
     header = json.dumps({"format": DELTA_FORMAT, "version": DELTA_VERSION, "entries": meta}, sort_keys=True)
@@ -133,7 +137,11 @@ def load_delta(path: str | os.PathLike[str]) -> tuple[LibraryEntry, ...]:
     out = []
     for k, obj in enumerate(Fields(header, f"{path}: header").items("entries")):
         raw = Fields(obj, f"{path}: entry {k}")
-        present = {"speed": raw.get("has_speed", bool), "corr_to_root": raw.get("has_corr", bool)}
+        present = {
+            "speed": raw.get("has_speed", bool),
+            "corr_to_root": raw.get("has_corr", bool),
+            "cell_counts": raw.optional("has_cell_counts", bool, False),
+        }
         arrays = {}
         for name in ENTRY_ROWS:
             if not present.get(name, True):

@@ -33,7 +33,7 @@ VariantName = Literal[
     "stage_progress",
 ]
 Growth = Literal["all", "progress"]
-CellWeights = Literal["uniform", "samples"]
+CellWeights = Literal["uniform", "samples", "both"]
 CELL_WEIGHTS: tuple[CellWeights, ...] = get_args(CellWeights)
 PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
@@ -69,10 +69,11 @@ class Policy:
     paper's) or "progress" (an extension beyond the paper: only the steps that advanced the rope's stage, straight <
     loop < tucked < knot; method §12). Selection and transfer do not read it.
     cell_weights: an extension beyond the paper; how much each cell of the observed cloud weighs in the execution
-    registration: "uniform" (the default, the paper's: every cell one point) or "samples" (its Sinkhorn column
+    registration: "uniform" (the default, the paper's: every cell one point), "samples" (its Sinkhorn column
     mass is its count of sensed points, scaled to mean 1: a cell the rope only grazes weighs little, and which such
-    cells the sensor's samples fill moves the warp less; method §10). "samples" needs the "tps_rpm" registration
-    and one grid (the counts are the first grid's). Selection stays unweighted.
+    cells the sensor's samples fill moves the warp less; method §10) or "both" (the library cloud's cells weighted
+    by their counts too, in the Sinkhorn rows: the entries need `LibraryEntry.cell_counts`). Both need the
+    "tps_rpm" registration and one grid (the counts are the first grid's). Selection stays unweighted.
     """
 
     selection: SelectionRule = "nn"
@@ -111,10 +112,10 @@ class Policy:
         check_name(self.registration)
         if self.cell_weights not in CELL_WEIGHTS:
             raise InvalidInputError(f"cell_weights: expected one of {CELL_WEIGHTS}, got {self.cell_weights!r}")
-        if self.cell_weights == "samples" and (self.registration != "tps_rpm" or self.grids != 1):
+        if self.cell_weights != "uniform" and (self.registration != "tps_rpm" or self.grids != 1):
             raise InvalidInputError(
-                'cell_weights: "samples" needs registration "tps_rpm" and grids 1 (the counts are the first grid\'s), '
-                f"got registration {self.registration!r}, grids {self.grids}"
+                f'cell_weights: "{self.cell_weights}" needs registration "tps_rpm" and grids 1 (the counts are the '
+                f"first grid's), got registration {self.registration!r}, grids {self.grids}"
             )
 
     @property

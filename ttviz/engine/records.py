@@ -58,8 +58,9 @@ class StepPayload:
     """In-memory companions of a step (never serialised). cloud (M, 3) observed; nodes (V, 3) true rope at the
     step start; corr_to_root (N_root, M) row-normalised or None; frames: the recorded execution or None;
     grid_clouds: the same observation on the other voxel grids of the execution warp (`Policy.grids`);
-    cell_counts: (M,) int the sensed points in each of cloud's cells, where the execution registration weighed them
-    (`Policy.cell_weights` = "samples": the transfer's test_mass), else None."""
+    cell_counts: (M,) int the sensed points in each of cloud's cells (`RopeWorld.observe_cells`; the execution
+    registration weighs them under `Policy.cell_weights` "samples" or "both", and a grown library keeps them), or
+    None where the step's observation kept none (a scan)."""
 
     cloud: np.ndarray
     nodes: np.ndarray

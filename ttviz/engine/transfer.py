@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from ttviz.engine.presets import TransferMode
+from ttviz.engine.presets import CellWeights, TransferMode
 from ttviz.engine.registrations import RegistrationMethod, method_named
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, LibraryEntry
@@ -102,14 +102,29 @@ def register(
     method: RegistrationMethod,
     workers: int = 1,
     test_nodes: np.ndarray | None = None,
-    test_mass: np.ndarray | None = None,
+    cell_weights: CellWeights = "uniform",
+    test_counts: np.ndarray | None = None,
 ) -> Registration:
     """The execution registration source.cloud -> test_cloud by `method`, with `workers` threads (test_nodes: the
-    test rope's (V, 3) nodes, which "known" needs; test_mass: the (M,) relative masses of test_cloud's points,
-    which only "tps_rpm" takes)."""
+    test rope's (V, 3) nodes, which "known" needs). cell_weights (`Policy.cell_weights`): "samples" weighs
+    test_cloud's points by test_counts (M,), "both" the source's by its `LibraryEntry.cell_counts` too; only
+    "tps_rpm" takes masses."""
+    x_mass, y_mass = None, None
+    if cell_weights != "uniform":
+        if test_counts is None:
+            raise InvalidInputError(f'test_counts: cell_weights "{cell_weights}" needs the test cloud\'s cell counts')
+        y_mass = test_counts
+    if cell_weights == "both":
+        if source.cell_counts is None:
+            raise InvalidInputError(
+                f'cell_weights: "both" needs every library entry\'s cell counts; entry {source.id!r} keeps none '
+                "(`ttviz demos counts` adds the originals')"
+            )
+        x_mass = source.cell_counts
     return method_named(method).register(
-        source.cloud, source.nodes, test_cloud, settings=settings, y_nodes=test_nodes, workers=workers, y_mass=test_mass
-    )
+        source.cloud, source.nodes, test_cloud, settings=settings, y_nodes=test_nodes, workers=workers,
+        x_mass=x_mass, y_mass=y_mass,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,7 +149,8 @@ def _fit(
     registration: RegistrationMethod,
     workers: int,
     test_nodes: np.ndarray | None,
-    test_mass: np.ndarray | None,
+    cell_weights: CellWeights,
+    test_counts: np.ndarray | None,
 ) -> _Fit:
     if mode == "warp_root" and not chosen.is_original:
         if chosen.corr_to_root is None:
@@ -143,7 +159,7 @@ def _fit(
             )
         reg = register(
             chosen, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes,
-            test_mass=test_mass,
+            cell_weights=cell_weights, test_counts=test_counts,
         )  # fmt: skip
         root = library.get(chosen.root)
         composed = pad_empty_rows(chosen.corr_to_root @ reg.corr)
@@ -152,7 +168,7 @@ def _fit(
     source = library.get(chosen.root) if mode == "selection_only" else chosen
     reg = register(
         source, test_cloud, settings=settings, method=registration, workers=workers, test_nodes=test_nodes,
-        test_mass=test_mass,
+        cell_weights=cell_weights, test_counts=test_counts,
     )  # fmt: skip
     corr = normalise_rows(reg.corr) if mode == "warp_root" else None
     return _Fit(reg.f, reg, source, float(reg.f.bending_energy()), corr)
@@ -193,7 +209,8 @@ def transfer(
     workers: int = 1,
     test_nodes: np.ndarray | None = None,
     grid_clouds: Sequence[np.ndarray] = (),
-    test_mass: np.ndarray | None = None,
+    cell_weights: CellWeights = "uniform",
+    test_counts: np.ndarray | None = None,
 ) -> Transfer:
     """Warp the trajectory `mode` prescribes for `chosen` onto `test_cloud` (M, 3) (registration: the method,
     run with `workers` threads; test_nodes: the test rope's (V, 3) nodes, for "known").
@@ -204,22 +221,24 @@ def transfer(
     whole point, is evened out (method §10). reg_cost and the bending energies are then the means over the
     grids; corr_to_root and registration stay those of `test_cloud`, the cloud a grown library keeps.
 
-    test_mass: (M,) relative masses of test_cloud's points in the registration (`tps_rpm_bij`'s y_mass; "tps_rpm"
-    only): its cells' sample counts under `Policy.cell_weights` = "samples", so a cell the rope barely grazes
-    weighs little (method §10). They are one grid's, so not with grid_clouds.
+    cell_weights, test_counts: `Policy.cell_weights` and test_cloud's (M,) cell counts (`RopeWorld.observe_cells`).
+    Under "samples" the counts are the test points' masses in the registration (`tps_rpm_bij`'s y_mass; "tps_rpm"
+    only), so a cell the rope barely grazes weighs little (method §10); under "both" the registered entry's
+    `cell_counts` are its points' masses too (x_mass). The counts are one grid's, so not with grid_clouds.
 
     BLAS runs single-threaded, as in an attempt (`run_attempt`): threaded sums differ in the last bits, so the app,
     `ttviz explain` and `ttviz transfer` get the attempt's result bit for bit wherever they call this."""
     if mode not in ("iterated", "warp_root", "selection_only"):
         raise InvalidInputError(f'mode: expected "iterated", "warp_root" or "selection_only", got {mode!r}')
-    if test_mass is not None and len(grid_clouds):
-        raise InvalidInputError("test_mass: the masses are test_cloud's cells'; expected no grid_clouds with them")
-    options = dict(mode=mode, settings=settings, registration=registration, workers=workers, test_nodes=test_nodes)
-    masses = (test_mass, *(None,) * len(grid_clouds))
-    fits = [
-        _fit(library, chosen, cloud, test_mass=mass, **options)  # type: ignore[arg-type]
-        for cloud, mass in zip((test_cloud, *grid_clouds), masses, strict=True)
-    ]
+    if cell_weights != "uniform" and len(grid_clouds):
+        raise InvalidInputError(
+            f'cell_weights: "{cell_weights}" weighs test_cloud\'s cells by their counts; expected no grid_clouds'
+        )
+    options = dict(
+        mode=mode, settings=settings, registration=registration, workers=workers, test_nodes=test_nodes,
+        cell_weights=cell_weights, test_counts=test_counts,
+    )  # fmt: skip
+    fits = [_fit(library, chosen, cloud, **options) for cloud in (test_cloud, *grid_clouds)]  # type: ignore[arg-type]
     first = fits[0]
     warp = first.warp if len(fits) == 1 else AveragedWarp(tuple(f.warp for f in fits))
     return Transfer(

@@ -32,6 +32,7 @@ from ttviz.expert.generate import (
     initial_rope,
     make_candidate,
     verify_library,
+    with_original_counts,
 )
 from ttviz.expert.plan import (
     N_STEPS,
@@ -72,5 +73,6 @@ __all__ = [
     "tie_overhand",
     "tool_down",
     "verify_library",
+    "with_original_counts",
     "xy_crossings",
 ]

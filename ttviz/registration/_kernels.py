@@ -224,14 +224,17 @@ def _add4x2(weights, d, p0, p1, p2, p3, acc0, acc1):
 
 
 @njit_cached(fastmath=_FASTMATH)
-def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m, mass):
+def correspond(
+    xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_target, y_target, w_n, w_m, x_mass, y_mass
+):  # fmt: skip
     """One TPS-RPM correspondence step: fills P = prob (n,W) and c (W,), returns r (n,) (float32 scalings).
 
     xw (n,3) = f(x), xs (n,3) = x (float64), ys = y, yw = g(y) as `split_soa` pairs of width W = padded(m) (the m
-    real columns first), unit-box coordinates; mass (m,) float64: the columns' Sinkhorn targets (ones: unit
-    masses). Writes the fit targets and weights of corr = r_i P_ij c_j + floor: x_target (n,3), y_target (m,3),
-    w_n (n,), w_m (m,) (float64), as `balance` and `tps_rpm_bij` compute them (Sinkhorn with an outlier row and
-    column). Each Sinkhorn pass reads P once: the row pass accumulates the next column sums.
+    real columns first), unit-box coordinates; x_mass (n,), y_mass (m,) float64: the rows' and the columns'
+    Sinkhorn targets (ones: unit masses). Writes the fit targets and weights of corr = r_i P_ij c_j + floor:
+    x_target (n,3), y_target (m,3), w_n (n,), w_m (m,) (float64), as `balance` and `tps_rpm_bij` compute them
+    (Sinkhorn with an outlier row and column). Each Sinkhorn pass reads P once: the row pass accumulates the next
+    column sums.
     """
     n, width = xw.shape[0], ys[0].shape[1]
     # Column sums accumulate in float64 (float32 over all rows would lose ≈ 1e-6), each `_FLUSH` rows' share summed
@@ -281,7 +284,7 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
     for it in range(iters):
         sum_c = 0.0
         for j in range(m):
-            cj = mass[j] / col_sum[j]
+            cj = y_mass[j] / col_sum[j]
             c[j] = cj
             sum_c += cj
         c_out = b_out / col_out
@@ -293,13 +296,14 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
         for i in range(0, n - 3, 4):
             p0, p1, p2, p3 = prob[i], prob[i + 1], prob[i + 2], prob[i + 3]
             s0, s1, s2, s3 = _dot4(p0, p1, p2, p3, c)
-            r0, r1, r2, r3 = 1.0 / (s0 + out_mass), 1.0 / (s1 + out_mass), 1.0 / (s2 + out_mass), 1.0 / (s3 + out_mass)
+            r0, r1 = x_mass[i] / (s0 + out_mass), x_mass[i + 1] / (s1 + out_mass)
+            r2, r3 = x_mass[i + 2] / (s2 + out_mass), x_mass[i + 3] / (s3 + out_mass)
             sum_r += (r0 + r1) + (r2 + r3)
             _add4(_F32(r0), p0, _F32(r1), p1, _F32(r2), p2, _F32(r3), p3, block_sum)
             if i % _FLUSH == _FLUSH - 4:
                 _flush(block_sum, new_col)
         for i in range(n - n % 4, n):
-            ri = 1.0 / (_dot(prob[i], c) + out_mass)
+            ri = x_mass[i] / (_dot(prob[i], c) + out_mass)
             sum_r += ri
             _axpy(ri, prob[i], new_col)
         _flush(block_sum, new_col)
@@ -307,12 +311,12 @@ def correspond(xw, xs, ys, yw, m, inv_2r, prior, frac, iters, floor, prob, c, x_
         for j in range(m):
             col_sum[j] = new_col[j] + prior * r_out
         col_out = prior * sum_r + corner * r_out
-    return _last_pass(xs, ys, m, prior * c_out, floor, prob, c, x_target, y_target, w_n, w_m)
+    return _last_pass(xs, ys, m, prior * c_out, floor, prob, c, x_target, y_target, w_n, w_m, x_mass)
 
 
 @njit_cached(fastmath=_FASTMATH)
-def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m):
-    """The last Sinkhorn row pass, r_i = 1 / (Σ_j P_ij c_j + out_mass), fused with the targets and weights.
+def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m, x_mass):
+    """The last Sinkhorn row pass, r_i = x_mass_i / (Σ_j P_ij c_j + out_mass), fused with the targets and weights.
 
     Their sums run in float64: targets are weighted means of points, needed to better than float32 coordinates.
     Rows go by blocks of four: each block's rows are widened to float64 once, and its contribution to the column
@@ -340,7 +344,7 @@ def _last_pass(xs, ys, m, out_mass, floor, prob, c, x_target, y_target, w_n, w_m
         for k in range(count):
             i = block + k
             s, s0, s1, s2 = _widen_dot64x4(prob[i], rows64[k], c64, y64[0], y64[1], y64[2])
-            ri64 = 1.0 / (s + out_mass)
+            ri64 = x_mass[i] / (s + out_mass)
             r[i] = ri64
             sum_x0 += xs[i, 0]
             sum_x1 += xs[i, 1]
@@ -434,7 +438,7 @@ def first_correspondences(
     c = np.empty(width, dtype=np.float32)
     w_n, w_m = np.empty(n_max), np.empty(m)
     x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
-    mass = np.ones(m)  # selection fits weigh every test point alike
+    x_mass, y_mass = np.ones(n_max), np.ones(m)  # selection fits weigh every point alike
     for e in entries:
         n = sizes[e]
         xs, xw = points[e, :n], x_warped[:n]
@@ -446,7 +450,7 @@ def first_correspondences(
                 y_warped[j, d] = ys[j, d] - shift
         correspond(
             xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[0]), prior, frac, iters, floor,
-            prob[:n], c, x_targets[e, :n], y_targets[e], w_n[:n], w_m, mass,
+            prob[:n], c, x_targets[e, :n], y_targets[e], w_n[:n], w_m, x_mass[:n], y_mass,
         )  # fmt: skip
 
 
@@ -472,7 +476,7 @@ def score_entries(
     x_target, y_target = np.empty((n_max, 3)), np.empty((m, 3))
     w_n, w_m = np.empty(n_max), np.empty(m)
     x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
-    mass = np.ones(m)
+    x_mass, y_mass = np.ones(n_max), np.ones(m)
     for e in entries:
         n, nz = sizes[e], zsizes[e]
         xs, xw, xt = points[e, :n], x_warped[:n], x_target[:n]
@@ -482,7 +486,7 @@ def score_entries(
             if it > 0:
                 correspond(
                     xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters,
-                    floor, prob[:n], c, xt, y_target, w_n[:n], w_m, mass,
+                    floor, prob[:n], c, xt, y_target, w_n[:n], w_m, x_mass[:n], y_mass,
                 )  # fmt: skip
             z_f = _fit_values(u[e], n, nz, 1.0 / (1.0 + lams[it] * sigma[e, :nz]), h[e], xt, xw)
             z_g = _fit_values(test_u, m, zg, 1.0 / (1.0 + lams[it] * test_sigma), test_h, y_target, y_warped)
@@ -571,15 +575,15 @@ def _value_fit_cost(ops, rho, lam, weights, target, values, objective):
 @njit_cached(fastmath=_FASTMATH, nogil=True, parallel=True)
 def rpm_iterations(
     start, stop, xs, ys, x_warped, y_warped, lams, rads, prior, frac, iters, floor, weighted, objective,
-    ops_f, ops_g, rho, prob, c, costs, mass,
+    ops_f, ops_g, rho, prob, c, costs, x_mass, y_mass,
 ):  # fmt: skip
     """Iterations start..stop-1 of `tps_rpm_bij` (non-coplanar clouds): updates x_warped (n,3), y_warped (m,3),
     prob and c, writes costs[i] = (cost of f, cost of g); returns the row scalings r (n,) of the last one.
 
     xs (n,3) float64, ys its `split_soa` (width W); ops_f, ops_g as `_value_fit_cost` takes them; unit weights
-    unless weighted; mass (m,): y's column masses (`tps_rpm_bij`'s y_mass, ones without). The fits of f and g
-    are independent: with numba's thread count at 2 they run at once, each on one thread with the same operations
-    as alone.
+    unless weighted; x_mass (n,), y_mass (m,): x's row and y's column masses (`tps_rpm_bij`'s, ones without). The
+    fits of f and g are independent: with numba's thread count at 2 they run at once, each on one thread with the
+    same operations as alone.
     """
     n, m, width = xs.shape[0], y_warped.shape[0], prob.shape[1]
     x_target, y_target = np.empty((n, 3)), np.empty((m, 3))
@@ -590,7 +594,7 @@ def rpm_iterations(
     for it in range(start, stop):
         r = correspond(
             x_warped, xs, ys, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters, floor,
-            prob, c, x_target, y_target, w_n, w_m, mass,
+            prob, c, x_target, y_target, w_n, w_m, x_mass, y_mass,
         )  # fmt: skip
         lam = lams[it]
         for direction in prange(2):

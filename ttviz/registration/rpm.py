@@ -83,11 +83,12 @@ def balance(
     outlier_frac: float,
     iters: int,
     mass: np.ndarray | None = None,
+    row_mass: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sinkhorn-balanced correspondence (N,M) of prob (N,M) with an outlier row and column.
 
-    Rows sum to 1 and columns to mass (M,) (None: 1), the outlier row / column to M·frac / N·frac; the corner holds
-    prior·√(NM) (authors).
+    Rows sum to row_mass (N,) and columns to mass (M,) (None: 1), the outlier row / column to M·frac / N·frac; the
+    corner holds prior·√(NM) (authors).
     """
     n, m = prob.shape
     full = np.empty((n + 1, m + 1))
@@ -96,6 +97,8 @@ def balance(
     full[n, :m] = outlier_prior
     full[n, m] = outlier_prior * np.sqrt(n * m)
     a = np.ones(n + 1)
+    if row_mass is not None:
+        a[:n] = row_mass
     a[n] = m * outlier_frac
     b = np.ones(m + 1)
     if mass is not None:
@@ -121,19 +124,20 @@ def check_clouds(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return check_points("x", x, min_points=2), check_points("y", y, min_points=2)
 
 
-def check_mass(y_mass: object, m: int) -> np.ndarray | None:
-    """y_mass as (m,) float64 scaled to mean 1 (the columns' total stays M, as with unit masses), or None; an
-    InvalidInputError unless it is (m,) finite and > 0."""
-    if y_mass is None:
+def check_mass(name: Literal["x_mass", "y_mass"], value: object, m: int) -> np.ndarray | None:
+    """Masses `name` of a cloud of m points as (m,) float64 scaled to mean 1 (the total stays m, as with unit
+    masses), or None; an InvalidInputError unless they are (m,) finite and > 0."""
+    if value is None:
         return None
+    cloud = name[0]
     try:
-        mass = np.asarray(y_mass, dtype=np.float64)
+        mass = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"y_mass: expected an ({m},) array of numbers, got {type(y_mass).__name__}") from exc
+        raise InvalidInputError(f"{name}: expected an ({m},) array of numbers, got {type(value).__name__}") from exc
     if mass.shape != (m,):
-        raise InvalidInputError(f"y_mass: expected shape ({m},) (one mass per point of y), got {mass.shape}")
+        raise InvalidInputError(f"{name}: expected shape ({m},) (one mass per point of {cloud}), got {mass.shape}")
     if not np.all(np.isfinite(mass)) or not np.all(mass > 0):
-        raise InvalidInputError("y_mass: expected finite masses > 0")
+        raise InvalidInputError(f"{name}: expected finite masses > 0")
     return mass / mass.mean()
 
 
@@ -165,10 +169,11 @@ def _run_numpy(
     y_warped: np.ndarray,
     costs: np.ndarray,
     on_iteration: OnIteration | None,
+    x_mass: np.ndarray | None,
     y_mass: np.ndarray | None,
 ) -> tuple[ThinPlateSpline, ThinPlateSpline, np.ndarray]:
     """The float64 reference iterations of `tps_rpm_bij`: writes costs (n_iter,), returns (f, g, corr (N,M)), f and g
-    in unit-box coordinates; y_mass (M,): the column masses (None: 1)."""
+    in unit-box coordinates; x_mass (N,), y_mass (M,): the row and column masses (None: 1)."""
     xs, ys, rho = basis_f.x, basis_g.x, settings.rot_coefs()
     xs_left, ys_right = augment(xs, side="left"), augment(ys, side="right")
     lams, rads = settings.bend_schedule(), settings.radius_schedule()
@@ -181,6 +186,7 @@ def _run_numpy(
             outlier_frac=settings.outlier_frac,
             iters=settings.sinkhorn_iters,
             mass=y_mass,
+            row_mass=x_mass,
         )
         corr += CORR_FLOOR
         wt_n, wt_m = corr.sum(axis=1), corr.sum(axis=0)
@@ -208,6 +214,7 @@ def _run_compiled(
     y_warped: np.ndarray,
     costs: np.ndarray,
     on_iteration: OnIteration | None,
+    x_mass: np.ndarray | None,
     y_mass: np.ndarray | None,
 ) -> tuple[ThinPlateSpline, ThinPlateSpline, np.ndarray]:
     """`_run_numpy` by the compiled kernel (float32 correspondences, float64 fits on the values; non-coplanar
@@ -226,7 +233,7 @@ def _run_compiled(
         xs, compiled.split_soa(ys, width), x_warped, y_warped, settings.bend_schedule(), settings.radius_schedule(),
         settings.outlier_prior, settings.outlier_frac, settings.sinkhorn_iters, CORR_FLOOR, settings.weighted_fit,
         settings.cost == "objective", ops[0], ops[1], rho, prob, c, direction_costs,
-        np.ones(m) if y_mass is None else y_mass,
+        np.ones(n) if x_mass is None else x_mass, np.ones(m) if y_mass is None else y_mass,
     )  # fmt: skip
 
     def corr() -> np.ndarray:
@@ -255,23 +262,24 @@ def tps_rpm_bij(
     settings: RegistrationSettings = SELECTION,
     iter_callback: Callable[[IterationInfo], None] | None = None,
     workers: int = 1,
+    x_mass: np.ndarray | None = None,
     y_mass: np.ndarray | None = None,
 ) -> Registration:
     """Register x (N,3) to y (M,3): f: x -> y, g: y -> x, soft correspondence (N,M), cost per `settings.cost`.
 
     workers: threads; with 2 the compiled path fits f and g at once (the result does not depend on it).
-    y_mass: (M,) finite masses > 0 of y's points, relative (scaled to mean 1 inside): y_j's Sinkhorn column sums to
-    its mass instead of 1, so a heavier point draws more correspondence (the outlier row and column unchanged).
-    None, or all ones: unit masses, bit for bit.
+    x_mass (N,), y_mass (M,): finite masses > 0 of x's and y's points, relative (each scaled to mean 1 inside): x_i's
+    Sinkhorn row sums to its mass instead of 1 and y_j's column to its, so a heavier point draws more
+    correspondence (the outlier row and column unchanged). None, or all ones: unit masses, bit for bit.
     """
     if not isinstance(settings, RegistrationSettings):
         raise InvalidInputError(f"settings: expected a RegistrationSettings, got {type(settings).__name__}")
     check_workers(workers)
     x, y = check_clouds(x, y)
-    mass = check_mass(y_mass, len(y))
+    masses = check_mass("x_mass", x_mass, len(x)), check_mass("y_mass", y_mass, len(y))
     compiled = kernels() if settings.precision == "float32" else None
     with contextlib.nullcontext() if compiled is None else single_threaded_blas():
-        return _register(x, y, settings, compiled, iter_callback, workers, mass)
+        return _register(x, y, settings, compiled, iter_callback, workers, *masses)
 
 
 def _register(
@@ -281,6 +289,7 @@ def _register(
     compiled: ModuleType | None,
     iter_callback: Callable[[IterationInfo], None] | None,
     workers: int,
+    x_mass: np.ndarray | None,
     y_mass: np.ndarray | None,
 ) -> Registration:
     """`tps_rpm_bij` on checked clouds (and masses), by the compiled kernels unless compiled is None."""
@@ -309,7 +318,7 @@ def _register(
     run = _run_numpy if compiled is None else functools.partial(_run_compiled, compiled, workers)
     f, g, corr = run(
         basis_f, basis_g, settings, xs + shift, ys - shift, costs, None if iter_callback is None else on_iteration,
-        y_mass,
+        x_mass, y_mass,
     )  # fmt: skip
     for arr in (corr, lams, rads, costs):
         arr.flags.writeable = False

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import mujoco
 import numpy as np
 
+from ttviz.geometry import voxel_cells_grids
 from ttviz.geometry import voxel_downsample as voxel_downsample  # re-exported: the world downsamples with it
+
+if TYPE_CHECKING:
+    from ttviz.sim.config import RopeConfig
 
 Mode = Literal["surface", "depth"]
 
@@ -34,6 +38,16 @@ def surface_points(
     phi = rng.uniform(0.0, 2.0 * math.pi, samples)
     pts = axis_pts + radius * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
     return pts + rng.normal(0.0, noise, pts.shape) if noise > 0 else pts
+
+
+def surface_cells(
+    nodes: np.ndarray, config: RopeConfig, rng: np.random.Generator, grids: int
+) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """The surface sensor's observation of the rope with nodes (V, 3) (`RopeWorld.observe_cells`, "surface"):
+    grids² (M_k, 3) clouds of the same sampled points and the first grid's (M_0,) int cell counts."""
+    points = surface_points(nodes, config.radius, rng, samples=config.surface_samples, noise=config.surface_noise)
+    clouds, counts = voxel_cells_grids(points, config.voxel_size, config.max_points, grids)
+    return clouds, counts[0]
 
 
 class DepthCamera:

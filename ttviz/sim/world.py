@@ -591,17 +591,12 @@ class RopeWorld:
             raise InvalidInputError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
         c = self.config
         if mode == "surface":
-            points = _observe.surface_points(
-                self.rope_nodes(), c.radius, rng, samples=c.surface_samples, noise=c.surface_noise
-            )
-        elif mode == "depth":
-            if self._renderer is None:
-                self._renderer = _observe.DepthCamera(
-                    self.model, CAMERA, self._flex_id, c.camera_width, c.camera_height_px
-                )
-            points = self._renderer.rope_points(self.data, rng, noise=c.depth_noise)
-        else:
+            return _observe.surface_cells(self.rope_nodes(), c, rng, grids)
+        if mode != "depth":
             raise InvalidInputError(f'mode: expected "surface" or "depth", got {mode!r}')
+        if self._renderer is None:
+            self._renderer = _observe.DepthCamera(self.model, CAMERA, self._flex_id, c.camera_width, c.camera_height_px)
+        points = self._renderer.rope_points(self.data, rng, noise=c.depth_noise)
         clouds, counts = voxel_cells_grids(points, c.voxel_size, c.max_points, grids)
         return clouds, counts[0]
 

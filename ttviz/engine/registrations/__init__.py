@@ -49,22 +49,24 @@ class Method(Protocol):
         settings: RegistrationSettings,
         y_nodes: np.ndarray | None = None,
         workers: int = 1,
+        x_mass: np.ndarray | None = None,
         y_mass: np.ndarray | None = None,
     ) -> Registration:
         """Register cloud x (N, 3) of the rope with nodes x_nodes (V, 3) to cloud y (M, 3) (y_nodes: the test
         rope's (W, 3) nodes, where the method needs them) with `workers` threads; f: x -> y, corr (N, M).
-        y_mass: (M,) relative masses of y's points (`tps_rpm_bij`); only "tps_rpm" weighs them, the other
-        methods reject any."""
+        x_mass (N,), y_mass (M,): relative masses of x's and y's points (`tps_rpm_bij`); only "tps_rpm" weighs
+        them, the other methods reject any."""
         ...
 
 
-def reject_mass(name: RegistrationMethod, y_mass: object) -> None:
-    """An InvalidInputError unless y_mass is None: method `name` has no masses to give y's points."""
-    if y_mass is not None:
-        raise InvalidInputError(
-            f'y_mass: registration "{name}" does not weigh the test cloud\'s points (only "tps_rpm" does); '
-            "expected None"
-        )
+def reject_mass(name: RegistrationMethod, x_mass: object, y_mass: object) -> None:
+    """An InvalidInputError unless x_mass and y_mass are None: method `name` has no masses to give points."""
+    for field, mass, cloud in (("x_mass", x_mass, "source"), ("y_mass", y_mass, "test")):
+        if mass is not None:
+            raise InvalidInputError(
+                f'{field}: registration "{name}" does not weigh the {cloud} cloud\'s points (only "tps_rpm" does); '
+                "expected None"
+            )
 
 
 def check_name(name: object) -> RegistrationMethod:

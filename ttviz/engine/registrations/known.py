@@ -34,9 +34,10 @@ class Known:
         settings: RegistrationSettings,
         y_nodes: np.ndarray | None = None,
         workers: int = 1,
+        x_mass: np.ndarray | None = None,
         y_mass: np.ndarray | None = None,
     ) -> Registration:
-        reject_mass(self.name, y_mass)
+        reject_mass(self.name, x_mass, y_mass)
         if y_nodes is None:
             raise InvalidInputError(
                 'registration "known": needs the test rope\'s nodes, which only a simulated rope has (use "tps_rpm" '

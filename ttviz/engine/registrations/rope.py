@@ -34,8 +34,9 @@ class RopeAware:
         settings: RegistrationSettings,
         y_nodes: np.ndarray | None = None,
         workers: int = 1,
+        x_mass: np.ndarray | None = None,
         y_mass: np.ndarray | None = None,
     ) -> Registration:
-        reject_mass(self.name, y_mass)
+        reject_mass(self.name, x_mass, y_mass)
         x_order = order_from_nodes(x, x_nodes)
         return rope_registration(x, y, settings=settings, x_order=x_order, workers=workers)

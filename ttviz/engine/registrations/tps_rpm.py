@@ -30,6 +30,7 @@ class TpsRpm:
         settings: RegistrationSettings,
         y_nodes: np.ndarray | None = None,
         workers: int = 1,
+        x_mass: np.ndarray | None = None,
         y_mass: np.ndarray | None = None,
     ) -> Registration:
-        return tps_rpm_bij(x, y, settings=settings, workers=workers, y_mass=y_mass)
+        return tps_rpm_bij(x, y, settings=settings, workers=workers, x_mass=x_mass, y_mass=y_mass)
