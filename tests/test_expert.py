@@ -128,6 +128,7 @@ def test_shipped_library_matches_its_generating_command(world) -> None:
         assert e.step == j and e.is_original and e.root == eid
         np.testing.assert_array_equal(e.cloud, cand.replay.clouds[j])
         np.testing.assert_array_equal(e.nodes, cand.replay.nodes[j])
+        np.testing.assert_array_equal(e.cell_counts, cand.replay.cell_counts[j])
         # The planning math (rotations from tangents) may differ in the last bit between numpy/scipy builds; the
         # simulator's outputs above must not.
         st = cand.run.steps[j].trajectory
@@ -142,11 +143,12 @@ def test_original_cell_counts_redraw_the_stored_clouds(tmp_path: Path, capsys: p
     from ttviz import cli
     from ttviz.sim import RopeConfig
 
-    lib = load_library(SHIPPED)
+    shipped = load_library(SHIPPED)
+    lib = Library(tuple(dataclasses.replace(e, cell_counts=None) for e in shipped.entries), shipped.demos, shipped.meta)
     counted = with_original_counts(lib)
     samples = RopeConfig().surface_samples
-    for e, c in zip(lib.entries, counted.entries, strict=True):
-        assert e.cell_counts is None and np.array_equal(c.cloud, e.cloud)
+    for e, c in zip(shipped.entries, counted.entries, strict=True):
+        assert np.array_equal(c.cloud, e.cloud) and np.array_equal(c.cell_counts, e.cell_counts)  # the shipped ones
         assert c.cell_counts.sum() == samples and c.cell_counts.min() >= 1  # every sample lands in a kept cell
     # `ttviz demos counts` writes the same library.
     assert cli.main(["demos", "counts", str(SHIPPED), "--out", str(tmp_path / "counted")]) == 0

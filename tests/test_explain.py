@@ -26,7 +26,9 @@ TASK = 4
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, AttemptRecord, Library]:
     """A run directory holding one two-step rope-aware evaluation attempt on the shipped eval state TASK."""
-    return _run_dir(tmp_path_factory.mktemp("explain"), Policy(registration="rope", originals_only=True), 2)
+    return _run_dir(
+        tmp_path_factory.mktemp("explain"), Policy(registration="rope", originals_only=True, cell_weights="uniform"), 2
+    )
 
 
 def _run_dir(root: Path, policy: Policy, max_steps: int) -> tuple[Path, AttemptRecord, Library]:

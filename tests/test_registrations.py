@@ -115,7 +115,7 @@ def test_cell_counts_reach_the_tps_rpm_registration_and_the_others_reject_them(s
         InvalidInputError, match=r'^test_counts: cell_weights "both" needs the test cloud\'s cell counts'
     ):
         transfer(library, entry, cloud, mode="iterated", cell_weights="both")
-    other = library.entries[1]
+    other = dataclasses.replace(library.entries[1], cell_counts=None)  # an entry from a library without counts
     with pytest.raises(
         InvalidInputError, match=rf"^cell_weights: \"both\" needs every library entry's cell counts; entry '{other.id}'"
     ):
@@ -139,7 +139,7 @@ def test_warp_root_pads_the_rows_every_registration_called_outliers(scene) -> No
 
 def test_a_scan_transfer_runs_the_policys_registration(scene) -> None:
     library, cloud, _ = scene
-    result = transfer_to_cloud(library, cloud, Policy(registration="rope"))
+    result = transfer_to_cloud(library, cloud, Policy(registration="rope", cell_weights="uniform"))
     chosen = library.get(result.chosen)
     with threadpool_limits(limits=1, user_api="blas"):  # as the scan transfer (and every attempt) runs
         want = transfer(library, chosen, cloud, mode="iterated", registration="rope")
@@ -147,7 +147,7 @@ def test_a_scan_transfer_runs_the_policys_registration(scene) -> None:
     assert np.array_equal(result.transfer.trajectory.left.T_world_tool, want.trajectory.left.T_world_tool)
     assert not np.allclose(plain.trajectory.left.T_world_tool, want.trajectory.left.T_world_tool, atol=1e-4)
     with pytest.raises(InvalidInputError, match="only a simulated rope has"):
-        transfer_to_cloud(library, cloud, Policy(registration="known"))
+        transfer_to_cloud(library, cloud, Policy(registration="known", cell_weights="uniform"))
 
 
 def test_the_transfer_command_takes_the_registration(scene, tmp_path, capsys) -> None:

@@ -44,9 +44,10 @@ def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path,
     rope_config = library_rope_config(small_library)
     world = RopeWorld(rope_config)
     nodes = load_tasks(default_eval_tasks()).initial_nodes[3]
-    # A saved observation is the downsampled cloud, not the sensed points: only a one-grid attempt is reproducible
-    # from it (a scan file holds the sensed points, which `grids` downsamples again; checked below).
-    policy = dataclasses.replace(VARIANTS["iterated"], grids=1)
+    # A saved observation is the downsampled cloud, not the sensed points: only a one-grid attempt with uniform cell
+    # weights is reproducible from it (a scan file holds the sensed points, which `grids` downsamples again and
+    # counts per cell; checked below).
+    policy = dataclasses.replace(VARIANTS["iterated"], grids=1, cell_weights="uniform")
     identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
     record = run_attempt(ObserveOnly(world), small_library, nodes, policy, (7, 3), identity=identity, max_steps=1)
     step = record.steps[0]
@@ -66,6 +67,7 @@ def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path,
         assert np.array_equal(ours.opening, theirs.opening)
     two = load_test_cloud(path, ObservationDensity.of(rope_config), grids=2)
     assert np.array_equal(two.points, cloud.points) and len(two.grid_clouds) == 3
+    assert np.all(cloud.cell_counts == 1)  # each saved centroid alone in its cell
 
 
 def _loop_curve(n: int = 600) -> tuple[np.ndarray, int, int]:
@@ -229,10 +231,13 @@ def test_pooled_selection_costs_are_the_mean_over_the_observations_voxel_grids(s
     assert np.array_equal(selection_costs(clouds, observed), each[0])  # one grid: the paper's cost, bit for bit
     with pytest.raises(InvalidInputError, match="at least 4 clouds"):
         selection_costs(clouds, observed[:2], cost_grids=2)
-    for bad in ({"cost_grids": 0}, {"cost_grids": True}, {"grids": 2, "cost_grids": 3}):
+    for bad in ({"cost_grids": 0}, {"cost_grids": True}, {"grids": 2, "cost_grids": 3, "cell_weights": "uniform"}):
         with pytest.raises(InvalidInputError, match="cost_grids: expected"):
             dataclasses.replace(Policy(), **bad)
-    assert not runs_baseline_on_originals(policy) and Policy(grids=2, cost_grids=2).observed_grids == 2
+    assert (
+        not runs_baseline_on_originals(policy)
+        and Policy(grids=2, cost_grids=2, cell_weights="uniform").observed_grids == 2
+    )
 
 
 @pytest.mark.parametrize("weights", ["samples", "both"])
@@ -248,17 +253,22 @@ def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_a
     world = RopeWorld(library_rope_config(small_library))
     nodes = load_tasks(default_eval_tasks()).initial_nodes[3]
     identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
-    if weights == "both":  # the library's cells weighed too: its originals' counts
+    if weights == "both":  # the library's cells weighed too: its originals' counts, which the shipped ones keep
+        countless = Library(
+            tuple(dataclasses.replace(e, cell_counts=None) for e in small_library.entries), small_library.demos,
+            small_library.meta,
+        )  # fmt: skip
         with pytest.raises(InvalidInputError, match=r'^cell_weights: "both" needs every library entry\'s cell counts'):
             run_attempt(
-                ObserveOnly(world), small_library, nodes, Policy(cell_weights="both"), (7, 3), identity=identity,
+                ObserveOnly(world), countless, nodes, Policy(cell_weights="both"), (7, 3), identity=identity,
                 max_steps=1,
             )  # fmt: skip
-        small_library = with_original_counts(small_library)
+        for counted, shipped in zip(with_original_counts(countless).entries, small_library.entries, strict=True):
+            assert np.array_equal(counted.cell_counts, shipped.cell_counts)
     policy = dataclasses.replace(VARIANTS["iterated"], cell_weights=weights)
     runs = [
         run_attempt(ObserveOnly(world), small_library, nodes, p, (7, 3), identity=identity, max_steps=1)
-        for p in (policy, policy, VARIANTS["iterated"])
+        for p in (policy, policy, dataclasses.replace(policy, cell_weights="uniform"))
     ]
     weighted, again, uniform = (r.steps[0] for r in runs)
     payload, plain_payload = runs[0].payload[0], runs[2].payload[0]
@@ -296,5 +306,8 @@ def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_a
     )  # fmt: skip
     (grown,) = derived_entries(small_library, as_training)
     assert np.array_equal(grown.cell_counts, payload.cell_counts)
-    with pytest.raises(InvalidInputError, match=r"^cell_weights: a scan keeps no cell counts"):
+    # A scan's step weighs its cells by the scan's points per cell: given the attempt's counts, it is the attempt's.
+    scan = transfer_to_cloud(small_library, payload.cloud, policy, cell_counts=payload.cell_counts)
+    assert scan.chosen == weighted.chosen and scan.transfer.reg_cost == weighted.reg_cost
+    with pytest.raises(InvalidInputError, match=rf'^cell_counts: cell_weights "{weights}" needs the scan\'s points'):
         transfer_to_cloud(small_library, payload.cloud, policy)

@@ -58,7 +58,7 @@ def main(config: BenchRopeFitConfig) -> int:
         want = (knot_determinant(truth), len(crossings(truth)))
         rng = np.random.default_rng(config.seed)
         for mode in ("surface", "depth"):
-            cloud = world.observe(rng, mode=mode)
+            (cloud,), cell_counts = world.observe_cells(rng, 1, mode=mode)
             t0 = time.perf_counter()
             try:
                 fit = fit_rope_to_cloud(cloud, rope_config)
@@ -70,7 +70,7 @@ def main(config: BenchRopeFitConfig) -> int:
                 got = check.rope_nodes()
                 outcome = "right" if (knot_determinant(got), len(crossings(got))) == want else "wrong"
                 if config.simulate and entry.step == 1:
-                    tr = transfer_to_cloud(library, cloud, Policy()).transfer
+                    tr = transfer_to_cloud(library, cloud, Policy(), cell_counts=cell_counts).transfer
                     sim, _ = execute_on_rope(check, fit.nodes, tr.trajectory)
                     verdict = "knot" if sim.knot else sim.status
                     verdicts.setdefault(mode, {}).setdefault(verdict, 0)

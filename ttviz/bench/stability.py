@@ -106,9 +106,14 @@ def _init(
 
 
 def _policy(policy: Any, grids: int | None, cell_weights: str | None) -> Any:
-    """`policy` (a Policy) with the bench's overrides (None: the policy's own)."""
+    """`policy` (a Policy) with the bench's overrides (None: the policy's own; grids alone: with the cell weights
+    that apply to them, `cell_weights_for`)."""
     from dataclasses import replace
 
+    from ttviz.engine.presets import cell_weights_for
+
+    if grids is not None and cell_weights is None and policy.cell_weights != "uniform":
+        cell_weights = cell_weights_for(policy.registration, grids)
     changes = {k: v for k, v in (("grids", grids), ("cell_weights", cell_weights)) if v is not None}
     return replace(policy, **changes)
 

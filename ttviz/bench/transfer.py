@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from ttviz import assets
-from ttviz.engine.presets import BASELINE, VARIANTS
+from ttviz.engine.presets import BASELINE, VARIANTS, cell_weights_for
 from ttviz.engine.registrations import RegistrationMethod
 
 
@@ -48,7 +48,8 @@ def registration_variant(registration: RegistrationMethod) -> str:
     """The variant that evaluates as the baseline does but with `registration` ("baseline" for the baseline's own)."""
     if registration == BASELINE.registration:
         return "baseline"
-    wanted = replace(BASELINE, originals_only=False, registration=registration)
+    weights = cell_weights_for(registration, BASELINE.grids)
+    wanted = replace(BASELINE, originals_only=False, registration=registration, cell_weights=weights)
     return next(name for name, policy in VARIANTS.items() if policy == wanted)
 
 

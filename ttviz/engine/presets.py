@@ -68,12 +68,13 @@ class Policy:
     growth: which executed steps of a successful training attempt become library entries: "all" (Alg. 1, the
     paper's) or "progress" (an extension beyond the paper: only the steps that advanced the rope's stage, straight <
     loop < tucked < knot; method §12). Selection and transfer do not read it.
-    cell_weights: an extension beyond the paper; how much each cell of the observed cloud weighs in the execution
-    registration: "uniform" (the default, the paper's: every cell one point), "samples" (its Sinkhorn column
-    mass is its count of sensed points, scaled to mean 1: a cell the rope only grazes weighs little, and which such
-    cells the sensor's samples fill moves the warp less; method §10) or "both" (the library cloud's cells weighted
-    by their counts too, in the Sinkhorn rows: the entries need `LibraryEntry.cell_counts`). Both need the
-    "tps_rpm" registration and one grid (the counts are the first grid's). Selection stays unweighted.
+    cell_weights: how much each cell of a cloud weighs in the execution registration: "both" (the default, a
+    remedy of our pipeline adopted by rule 9, method §10: the test cloud's and the library cloud's cells weigh their
+    counts of sensed points, scaled to mean 1, in the Sinkhorn columns and rows, so a cell the rope only grazes
+    weighs little and which such cells the sensor's samples fill moves the warp less; the entries need
+    `LibraryEntry.cell_counts`), "samples" (the test cloud's alone) or "uniform" (the paper's: every cell one point;
+    what records from before the field ran with). The weighted ones need the "tps_rpm" registration and one grid
+    (the counts are the first grid's; `cell_weights_for`). Selection stays unweighted.
     """
 
     selection: SelectionRule = "nn"
@@ -90,7 +91,7 @@ class Policy:
     cost_grids: int = 1
     shortlist: int | None = None
     growth: Growth = "all"
-    cell_weights: CellWeights = "uniform"
+    cell_weights: CellWeights = "both"
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -139,14 +140,20 @@ VARIANTS: dict[VariantName, Policy] = {
     "eq2": Policy(selection="eq2", transfer="selection_only"),
     "softmax": Policy(transfer="iterated", explore="softmax"),
     "ucb": Policy(transfer="iterated", explore="ucb"),
-    "rope": Policy(transfer="iterated", registration="rope"),
-    "known": Policy(transfer="iterated", registration="known"),
+    "rope": Policy(transfer="iterated", registration="rope", cell_weights="uniform"),
+    "known": Policy(transfer="iterated", registration="known", cell_weights="uniform"),
     "stage": Policy(transfer="iterated", stages=True),
     "pooled": Policy(transfer="iterated", cost_grids=2),
     "progress": Policy(transfer="iterated", growth="progress"),
     "stage_progress": Policy(transfer="iterated", stages=True, growth="progress"),
 }
 BASELINE = Policy(originals_only=True)
+
+
+def cell_weights_for(registration: RegistrationMethod, grids: int) -> CellWeights:
+    """The default cell weights where they apply (registration "tps_rpm", one grid), else "uniform"."""
+    default: CellWeights = Policy.__dataclass_fields__["cell_weights"].default  # type: ignore[assignment]
+    return default if registration == "tps_rpm" and grids == 1 else "uniform"
 
 
 def runs_baseline_on_originals(policy: Policy) -> bool:

@@ -241,13 +241,15 @@ def tie_overhand(
 @dataclass(frozen=True)
 class DemoReplay:
     """An open-loop replay: per step the cloud (N, 3) and nodes (V, 3) at its start, the determinant after it;
-    sim_error: the fault's message if a step faulted (then the later steps were not run)."""
+    sim_error: the fault's message if a step faulted (then the later steps were not run); cell_counts: per step
+    the (N,) sensed points in each of the cloud's cells (`RopeWorld.observe_cells`)."""
 
     clouds: tuple[np.ndarray, ...]
     nodes: tuple[np.ndarray, ...]
     determinants: tuple[int, ...]
     final_nodes: np.ndarray
     sim_error: str | None
+    cell_counts: tuple[np.ndarray, ...] = ()
 
     @property
     def tied(self) -> bool:
@@ -259,16 +261,22 @@ def replay(
 ) -> DemoReplay:
     """Replay step trajectories open-loop from `initial_nodes` with the shared step protocol."""
     world.reset(initial_nodes)
-    clouds, nodes, dets = [], [], []
+    clouds, nodes, dets, counts = [], [], [], []
+
+    def result(error: str | None) -> DemoReplay:
+        return DemoReplay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), error, tuple(counts))
+
     for traj in trajectories:
         world.move_grippers_away()
-        clouds.append(world.observe(rng))
+        (cloud,), cell_counts = world.observe_cells(rng, 1)  # `observe`'s cloud and draws
+        clouds.append(cloud)
+        counts.append(cell_counts)
         nodes.append(world.rope_nodes())
-        result = world.execute(traj)
-        if result.fault is not None:
-            return DemoReplay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), result.fault.message)
+        executed = world.execute(traj)
+        if executed.fault is not None:
+            return result(executed.fault.message)
         settled = world.settle()
         if settled.fault is not None:
-            return DemoReplay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), settled.fault.message)
+            return result(settled.fault.message)
         dets.append(_determinant(world.rope_nodes()))
-    return DemoReplay(tuple(clouds), tuple(nodes), tuple(dets), world.rope_nodes(), None)
+    return result(None)

@@ -55,7 +55,7 @@ def default_out(cloud: Path) -> Path:
 
 def main(config: TransferConfig) -> int:
     from ttviz.assets import default_library
-    from ttviz.engine.presets import Policy
+    from ttviz.engine.presets import Policy, cell_weights_for
     from ttviz.errors import InvalidInputError
     from ttviz.library import load_library
     from ttviz.scan.pipeline import library_rope_config
@@ -69,7 +69,8 @@ def main(config: TransferConfig) -> int:
     library_dir = default_library() if config.library is None else config.library
     library = load_library(library_dir)
     rope_config = library_rope_config(library)
-    policy = Policy(transfer=config.mode, registration=config.registration)
+    weights = cell_weights_for(config.registration, 1)
+    policy = Policy(transfer=config.mode, registration=config.registration, cell_weights=weights)
     cloud = load_test_cloud(
         config.cloud,
         ObservationDensity.of(rope_config),

@@ -62,15 +62,17 @@ def transfer_to_cloud(
     execution: RegistrationSettings = EXECUTION,
     k: int = 5,
     grid_clouds: Sequence[np.ndarray] = (),
+    cell_counts: np.ndarray | None = None,
 ) -> CloudTransfer:
     """Select over `library` for the (M, 3) test cloud and warp the chosen entry's trajectory onto it, as an
     attempt's step does (grid_clouds: the scan on the policy's other voxel grids, `ScanCloud.grid_clouds`;
+    cell_counts: the scan's points per cell of `cloud`, `ScanCloud.cell_counts`, which weighted cell weights need;
     the stage extension reads the cloud's stage as attempts do). The policy is used greedily (exploration needs a
-    training history a scan does not have); its registration "known" is refused (a scan has no rope nodes), and
-    so are cell_weights "samples" (a scan keeps no cell counts)."""
-    if policy.cell_weights != "uniform":
+    training history a scan does not have); its registration "known" is refused (a scan has no rope nodes)."""
+    if policy.cell_weights != "uniform" and cell_counts is None:
         raise InvalidInputError(
-            f'cell_weights: a scan keeps no cell counts; expected "uniform", got {policy.cell_weights!r}'
+            f'cell_counts: cell_weights "{policy.cell_weights}" needs the scan\'s points per cell '
+            "(ScanCloud.cell_counts)"
         )
     clouds, roots, is_original = library_table(library)
     greedy = policy.greedy()
@@ -88,7 +90,7 @@ def transfer_to_cloud(
     chosen = library.entries[choice.index]
     tr = transfer(
         library, chosen, cloud, mode=policy.transfer, settings=execution, registration=policy.registration,
-        grid_clouds=grid_clouds if policy.grids > 1 else (),
+        grid_clouds=grid_clouds if policy.grids > 1 else (), cell_weights=policy.cell_weights, test_counts=cell_counts,
     )  # fmt: skip
     top = tuple((library.entries[i].id, float(costs[i])) for i in top_k(costs, k))
     return CloudTransfer(costs, top, chosen.id, tr)

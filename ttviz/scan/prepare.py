@@ -13,7 +13,7 @@ from typing import Any, Literal
 import numpy as np
 
 from ttviz.errors import FileFormatError, InvalidInputError
-from ttviz.geometry import voxel_downsample_grids
+from ttviz.geometry import voxel_cells_grids
 from ttviz.scan.clouds import read_cloud
 
 Units = Literal["m", "mm"]
@@ -60,7 +60,9 @@ class ObservationDensity:
 class ScanCloud:
     """points: (M, 3) metres, downsampled, the test cloud. n_read, n_finite, n_cropped: points in the file,
     finite, inside the crop box and above the table (all equal when no filter applies). grid_clouds: the same
-    points on the policy's other voxel grids (`Policy.observed_grids`, as an attempt observes)."""
+    points on the policy's other voxel grids (`Policy.observed_grids`, as an attempt observes). cell_counts: (M,)
+    the scan's points in each of points' cells (the cell weights of `Policy.cell_weights`; a file that holds an
+    already downsampled cloud has one point in each)."""
 
     points: np.ndarray
     n_read: int
@@ -68,6 +70,7 @@ class ScanCloud:
     n_cropped: int
     source: str
     grid_clouds: tuple[np.ndarray, ...] = ()
+    cell_counts: np.ndarray | None = None
 
 
 def prepare_scan_cloud(
@@ -117,13 +120,13 @@ def prepare_scan_cloud(
     pts = pts[keep]
     if len(pts) == 0:
         raise FileFormatError(f"{source}: no points left after the crop box / height filter (of {n_finite})")
-    down, *others = voxel_downsample_grids(pts, density.voxel_size, density.max_points, grids)
+    (down, *others), counts = voxel_cells_grids(pts, density.voxel_size, density.max_points, grids)
     if len(down) < MIN_POINTS:
         raise FileFormatError(
             f"{source}: only {len(down)} voxels of {density.voxel_size} m are occupied; expected at least "
             f"{MIN_POINTS} for a registration (is the cloud a rope, in metres?)"
         )
-    return ScanCloud(down, n_read, n_finite, len(pts), source, tuple(others))
+    return ScanCloud(down, n_read, n_finite, len(pts), source, tuple(others), counts[0])
 
 
 def load_test_cloud(

@@ -96,7 +96,7 @@ def run_scan_transfer(
     with tqdm(total=stages, desc="transfer", unit="stage", disable=not progress) as bar:
         result = transfer_to_cloud(
             library, cloud.points, policy, selection=selection, execution=execution, k=k,
-            grid_clouds=cloud.grid_clouds,
+            grid_clouds=cloud.grid_clouds, cell_counts=cloud.cell_counts,
         )  # fmt: skip
         bar.update()
         fit = frames = verdict = not_simulated = None

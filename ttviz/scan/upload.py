@@ -59,7 +59,9 @@ def trajectory_download(
 ) -> tuple[str, bytes]:
     """(file name, bytes) of the trajectory file `ttviz transfer` writes for this cloud (default policy)."""
     policy = Policy()
-    result = transfer_to_cloud(library, cloud.points, policy, grid_clouds=cloud.grid_clouds)
+    result = transfer_to_cloud(
+        library, cloud.points, policy, grid_clouds=cloud.grid_clouds, cell_counts=cloud.cell_counts
+    )
     doc = make_document(
         library,
         cloud,
