@@ -94,4 +94,14 @@ def test_task_i_is_evaluation_attempt_is_observation() -> None:
     assert np.array_equal(scene.cloud, world.observe(obs_rng))
     other = scenes.task_scene(world, tasks, TASK, run_seed=8)
     assert not np.array_equal(other.cloud, scene.cloud) and other.label == f"task {TASK} (run seed 8)"
+    # Its TPS-RPM view is the first step of that attempt under the default policy (cells weighted on both sides).
+    library = load_library(default_library())
+    policy = Policy(originals_only=True)
+    identity = AttemptIdentity("k", "eval", "baseline", None, None, TASK, "eval", TASK)
+    record = run_attempt(ObserveOnly(world), library, tasks.initial_nodes[TASK], policy, eval_seed(7, TASK),
+                         identity=identity, max_steps=1)  # fmt: skip
+    assert policy.cell_weights == "both" and np.array_equal(scene.cell_counts, record.payload[0].cell_counts)
+    view = compute.registration_view(library, library.get(record.steps[0].chosen), scene, "tps_rpm")
+    assert view.cost == record.steps[0].reg_cost
+    assert np.array_equal(view.trajectory.left.T_world_tool, record.steps[0].trajectory.left.T_world_tool)
     world.close()

@@ -163,5 +163,5 @@ def test_original_cell_counts_redraw_the_stored_clouds(tmp_path: Path, capsys: p
     with pytest.raises(InvalidInputError, match=rf"^entry '{first.id}': field 'cloud': the replay's observation drawn"):
         with_original_counts(edited)
     unseeded = Library(lib.entries, lib.demos, {k: v for k, v in lib.meta.items() if k != "seed"})
-    with pytest.raises(InvalidInputError, match=r"library meta: missing field 'seed' \(only a generated library's"):
+    with pytest.raises(InvalidInputError, match=r"^library meta: fields 'seed' and 'demos': expected"):
         with_original_counts(unseeded)

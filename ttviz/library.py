@@ -15,7 +15,7 @@ On disk a library is a directory::
 
 Why this format: `np.save` output is byte-deterministic (no timestamps, unlike `np.savez` zips, so a regenerated
 library is bit-identical to the shipped one), readable with numpy alone (no h5py/HDF5 C library to pin), and a
-handful of concatenated arrays keeps a library of thousands of entries to 10 files instead of thousands. The
+handful of concatenated arrays keeps a library of thousands of entries to 10 or 11 files instead of thousands. The
 manifest's per-file sha256 catches corruption that still parses. A save writes a sibling temporary directory,
 fsyncs it, and swaps it in with one `renameat2(RENAME_EXCHANGE)` (two renames where the kernel lacks it), so a
 reader sees the old complete library or the new one, never a mix.

@@ -22,7 +22,7 @@ from ttviz.trajectory import Trajectory
 
 if TYPE_CHECKING:
     from ttviz.app.scenes import TestScene
-    from ttviz.engine.presets import Policy, RegistrationMethod
+    from ttviz.engine.presets import CellWeights, Policy, RegistrationMethod
     from ttviz.engine.records import StepRecord
     from ttviz.library import Library, LibraryEntry
     from ttviz.registration import RegistrationSettings, Warp
@@ -133,6 +133,20 @@ def previewed(method: WarpMethod) -> bool:
     return method == "bootstrapped" or method_named(method).annealed
 
 
+def default_cell_weights(
+    method: WarpMethod, source: LibraryEntry, test_counts: np.ndarray | None
+) -> tuple[CellWeights, np.ndarray | None]:
+    """(cell weights, test counts) of the registration source -> a test cloud with `test_counts` as an attempt of the
+    default policy runs it (`cell_weights_for`): weighted where the method takes masses and both clouds keep their
+    counts, else "uniform" (a library or a scene without them)."""
+    from ttviz.engine.presets import cell_weights_for
+
+    weights = cell_weights_for("tps_rpm" if method == "bootstrapped" else method, 1)
+    if weights == "uniform" or test_counts is None or (weights == "both" and source.cell_counts is None):
+        return "uniform", None
+    return weights, test_counts
+
+
 def registration_view(
     library: Library,
     entry: LibraryEntry,
@@ -142,8 +156,9 @@ def registration_view(
     quality: Quality = "execution",
 ) -> WarpView:
     """The registration `method` from the entry's cloud to the test cloud and the entry's trajectory through it:
-    the engine's iterated transfer (`ttviz.engine.transfer.transfer`). Only an annealed method has a preview; the
-    others always fit at the execution settings. "known" needs the test rope (a scan's fitted one)."""
+    the engine's iterated transfer (`ttviz.engine.transfer.transfer`), its cells weighted as the default policy
+    weighs them (`default_cell_weights`). Only an annealed method has a preview; the others always fit at the
+    execution settings. "known" needs the test rope (a scan's fitted one)."""
     from ttviz.engine.registrations import method_named
     from ttviz.engine.transfer import transfer
 
@@ -151,6 +166,7 @@ def registration_view(
     how = method_named(method)
     quality = quality if how.annealed else "execution"
     nodes = test.rope() if how.needs_test_nodes else test.nodes
+    weights, counts = default_cell_weights(method, entry, test.cell_counts)
     tr = transfer(
         library,
         entry,
@@ -159,6 +175,8 @@ def registration_view(
         settings=settings_for(quality),
         registration=method,
         test_nodes=nodes,
+        cell_weights=weights,
+        test_counts=counts,
     )
     corr = tr.registration.corr
     return _grid_and_view(
@@ -184,7 +202,11 @@ def bootstrapped_view(
     t0 = time.perf_counter()
     root = library.get(derived.root)
     f_root, corr_root = _root_to_derived(library, derived)
-    tr = transfer(library, derived, test.cloud, mode="iterated", settings=settings_for(quality))
+    weights, counts = default_cell_weights("bootstrapped", derived, test.cell_counts)
+    tr = transfer(
+        library, derived, test.cloud, mode="iterated", settings=settings_for(quality), cell_weights=weights,
+        test_counts=counts,
+    )  # fmt: skip
     corr = normalise_rows(pad_empty_rows(corr_root @ tr.registration.corr))  # as warp_root composes it
     return _grid_and_view(
         "bootstrapped",
@@ -216,10 +238,15 @@ def _root_to_derived(library: Library, derived: LibraryEntry) -> tuple[Warp, np.
     if derived.corr_to_root is not None:
         warp = fit_composed(root.cloud, derived.cloud, derived.corr_to_root, settings=EXECUTION)
         return warp, derived.corr_to_root
-    links = [
-        register(library.get(a), library.get(b).cloud, settings=EXECUTION, method="tps_rpm")
-        for a, b in itertools.pairwise(library.chain(derived.id))
-    ]
+    links = []
+    for a, b in itertools.pairwise(library.chain(derived.id)):
+        source, target = library.get(a), library.get(b)
+        weights, counts = default_cell_weights("tps_rpm", source, target.cell_counts)
+        links.append(
+            register(
+                source, target.cloud, settings=EXECUTION, method="tps_rpm", cell_weights=weights, test_counts=counts
+            )
+        )
     warp, corr = links[0].f, normalise_rows(links[0].corr)
     for reg in links[1:]:
         warp, corr = compose(warp, reg.f), normalise_rows(pad_empty_rows(corr @ reg.corr))
@@ -248,8 +275,12 @@ def intermediate_entry(
 
     n = max(len(root.nodes), len(test.rope()))
     blend = (1 - fraction) * resample_polyline(root.nodes, n) + fraction * resample_polyline(test.rope(), n)
-    nodes, cloud = observe_scene(world, blend, np.random.default_rng(test.seed + 1))
-    tr = transfer(library, root, cloud, mode="warp_root", settings=settings_for(quality))
+    nodes, cloud, counts = observe_scene(world, blend, np.random.default_rng(test.seed + 1))
+    weights, test_counts = default_cell_weights("tps_rpm", root, counts)
+    tr = transfer(
+        library, root, cloud, mode="warp_root", settings=settings_for(quality), cell_weights=weights,
+        test_counts=test_counts,
+    )  # fmt: skip
     return LibraryEntry(
         id=f"{root.id}+halfway",
         step=root.step,
@@ -259,6 +290,7 @@ def intermediate_entry(
         nodes=nodes,
         trajectory=tr.trajectory,
         corr_to_root=tr.corr_to_root,
+        cell_counts=counts,
     )
 
 

@@ -34,7 +34,10 @@ def scan_test_scene(library: Library, index: int, scan: ScanFile) -> TestScene:
     from ttviz.scan.upload import scan_scene
 
     made = scan_scene(scan.name, scan.data, library, units=scan.units)
-    return TestScene(f"scan {scan.name}", "scan", ("scan", index), made.nodes, made.cloud.points, 0, made.fit_error)
+    return TestScene(
+        f"scan {scan.name}", "scan", ("scan", index), made.nodes, made.cloud.points, 0, made.fit_error,
+        cell_counts=made.cloud.cell_counts,
+    )  # fmt: skip
 
 
 def trajectory_file(library: Library, test: TestScene, scan: ScanFile | None) -> tuple[str, bytes]:

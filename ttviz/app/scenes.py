@@ -29,8 +29,8 @@ class TestScene:
     """A rope state to transfer to: nodes (V, 3) true settled rope, cloud (M, 3) its observation. A scan's nodes
     are the rope fitted to its cloud, None when none fits (rope_error says why; the views needing a rope fail).
     grid_clouds: an attempt step's observation on the execution warp's other voxel grids (`Policy.grids`).
-    cell_counts: (M,) int an attempt step's sensed points in each of cloud's cells (`StepPayload.cell_counts`; the
-    execution registration weighs them under the policy's cell_weights), else None."""
+    cell_counts: (M,) int the sensed points in each of cloud's cells (an attempt step's `StepPayload.cell_counts`, a
+    task's or a scan's; the execution registration weighs them under the policy's cell_weights), else None."""
 
     label: str
     source: SceneKind
@@ -61,13 +61,15 @@ def scene_label(key: SceneKey, scan_names: Sequence[object] = ()) -> str:
     return f"step {key[1]} of the attempt"
 
 
-def observe_scene(world: RopeWorld, nodes: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def observe_scene(
+    world: RopeWorld, nodes: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lay `nodes` in the world, park the grippers, observe with `rng`, as an attempt's first step does:
-    (settled nodes (V, 3), cloud (M, 3))."""
+    (settled nodes (V, 3), cloud (M, 3), its cells' (M,) counts)."""
     world.reset(nodes)
     world.move_grippers_away()
-    cloud = world.observe(rng)
-    return world.rope_nodes(), cloud
+    (cloud,), counts = world.observe_cells(rng, 1)
+    return world.rope_nodes(), cloud, counts
 
 
 def task_scene(world: RopeWorld, tasks: TaskSet, index: int, *, run_seed: int) -> TestScene:
@@ -79,9 +81,9 @@ def task_scene(world: RopeWorld, tasks: TaskSet, index: int, *, run_seed: int) -
     if not 0 <= index < len(tasks):
         raise InvalidInputError(f"task index: expected 0..{len(tasks) - 1}, got {index}")
     obs_rng, _ = attempt_generators(eval_seed(run_seed, index))
-    nodes, cloud = observe_scene(world, tasks.initial_nodes[index], obs_rng)
+    nodes, cloud, counts = observe_scene(world, tasks.initial_nodes[index], obs_rng)
     label = f"task {index} (run seed {run_seed})"
-    return TestScene(label, "task", ("task", index, run_seed), nodes, cloud, run_seed)
+    return TestScene(label, "task", ("task", index, run_seed), nodes, cloud, run_seed, cell_counts=counts)
 
 
 def seed_scene(world: RopeWorld, library: Library, seed: int) -> TestScene:
@@ -90,8 +92,8 @@ def seed_scene(world: RopeWorld, library: Library, seed: int) -> TestScene:
 
     ts = generate_tasks(library, 1, np.random.default_rng(seed), workers=1, command=f"ttviz view (seed {seed})")
     obs_seed = int(ts.seeds[0])
-    nodes, cloud = observe_scene(world, ts.initial_nodes[0], np.random.default_rng(obs_seed))
-    return TestScene(f"fresh state, seed {seed}", "seed", ("seed", seed), nodes, cloud, obs_seed)
+    nodes, cloud, counts = observe_scene(world, ts.initial_nodes[0], np.random.default_rng(obs_seed))
+    return TestScene(f"fresh state, seed {seed}", "seed", ("seed", seed), nodes, cloud, obs_seed, cell_counts=counts)
 
 
 def selection_costs(entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:

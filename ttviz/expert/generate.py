@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from ttviz.errors import FileFormatError, InvalidInputError
+from ttviz.errors import InvalidInputError
 from ttviz.expert.plan import DEFAULT_SETTINGS, N_STEPS, ExpertSettings
 from ttviz.expert.steps import DemoReplay, ExpertRun, replay, tie_overhand
 
@@ -148,22 +148,23 @@ def with_original_counts(library: Library, *, world_config: object = None) -> Li
     seeds."""
     from dataclasses import replace
 
-    from ttviz.jsonfields import Fields
     from ttviz.library import Library
     from ttviz.sim import RopeConfig
     from ttviz.sim.observe import surface_cells
 
     config = RopeConfig() if world_config is None else world_config
-    meta = Fields(library.meta, "library meta")
-    try:
-        seed = meta.get("seed", int)
-        demos = [Fields(d, f"library meta: demos[{i}]") for i, d in enumerate(meta.items("demos"))]
-        candidates = {d.get("id", str): d.get("candidate", int) for d in demos}
-    except FileFormatError as exc:  # every library `generate_library` writes has them
-        raise InvalidInputError(f"{exc} (only a generated library's observations can be drawn again)") from exc
+    meta = library.meta
+    demos = meta.get("demos")
+    if not isinstance(meta.get("seed"), int) or not isinstance(demos, list):
+        raise InvalidInputError(
+            "library meta: fields 'seed' and 'demos': expected the generation seed and the demonstrations' candidates "
+            "(only a generated library's observations can be drawn again)"
+        )
+    candidates = {d.get("id"): d.get("candidate") for d in demos if isinstance(d, dict)}
+    seed = meta["seed"]
     counted: dict[str, LibraryEntry] = {}
     for demo in library.demos:
-        if demo.id not in candidates:
+        if not isinstance(candidates.get(demo.id), int):
             raise InvalidInputError(f"library meta: field 'demos': no candidate index for demo {demo.id!r}")
         rng = np.random.default_rng(_candidate_seeds(seed, candidates[demo.id])[1])
         for entry_id in demo.entry_ids:
