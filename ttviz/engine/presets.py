@@ -152,8 +152,7 @@ BASELINE = Policy(originals_only=True)
 
 def cell_weights_for(registration: RegistrationMethod, grids: int) -> CellWeights:
     """The default cell weights where they apply (registration "tps_rpm", one grid), else "uniform"."""
-    default: CellWeights = Policy.__dataclass_fields__["cell_weights"].default  # type: ignore[assignment]
-    return default if registration == "tps_rpm" and grids == 1 else "uniform"
+    return Policy().cell_weights if registration == "tps_rpm" and grids == 1 else "uniform"
 
 
 def runs_baseline_on_originals(policy: Policy) -> bool:
