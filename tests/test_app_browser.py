@@ -75,21 +75,26 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     single_thread_blas()  # as the app does: threaded OpenBLAS on a busy machine is many times slower
     world = RopeWorld()
 
-    def observe(nodes: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    def observe(nodes: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         world.reset(nodes)
         world.move_grippers_away()
-        return world.rope_nodes(), world.observe(np.random.default_rng(seed))
+        (cloud,), counts = world.observe_cells(np.random.default_rng(seed), 1)
+        return world.rope_nodes(), cloud, counts
 
-    n0, c0 = observe(_rope("straight"), 0)
-    n1, c1 = observe(_rope("wave"), 1)
-    nb, cb = observe(_rope("bent"), 2)
+    n0, c0, k0 = observe(_rope("straight"), 0)
+    n1, c1, k1 = observe(_rope("wave"), 1)
+    nb, cb, kb = observe(_rope("bent"), 2)
     t0 = _grab_and_drag(n0, len(n0) * 4 // 5, (-0.1, 0.15, 0.0))
     reg = tps_rpm_bij(c0, cb, settings=SELECTION)
-    entries = (
-        LibraryEntry("d0-s0", 0, None, "d0-s0", c0, n0, t0),
-        LibraryEntry("d1-s0", 0, None, "d1-s0", c1, n1, _grab_and_drag(n1, len(n1) // 5, (0.1, -0.1, 0.0))),
-        LibraryEntry("d0-s0+a0", 0, "d0-s0", "d0-s0", cb, nb, warp_trajectory(reg.f, t0), normalise_rows(reg.corr)),
-    )
+    t1 = _grab_and_drag(n1, len(n1) // 5, (0.1, -0.1, 0.0))
+    entries = (  # with their cells' counts, as the default two-sided cell weights need
+        LibraryEntry("d0-s0", 0, None, "d0-s0", c0, n0, t0, cell_counts=k0),
+        LibraryEntry("d1-s0", 0, None, "d1-s0", c1, n1, t1, cell_counts=k1),
+        LibraryEntry(
+            "d0-s0+a0", 0, "d0-s0", "d0-s0", cb, nb, warp_trajectory(reg.f, t0), normalise_rows(reg.corr),
+            cell_counts=kb,
+        ),
+    )  # fmt: skip
     demos = (
         Demonstration("d0", _rope("straight"), ("d0-s0",)),
         Demonstration("d1", _rope("wave"), ("d1-s0",)),
