@@ -233,7 +233,7 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     with pytest.raises(InvalidInputError, match="'d0-s0' is an original entry"):
         compute.bootstrapped_view(lib, entry, test)
     # An entry grown by iterated transfer stores no correspondence: the root -> derived link is the execution
-    # TPS-RPM between the two clouds, refitted.
+    # TPS-RPM between the two clouds, refitted, each fit with the cells weighted on both sides as by default.
     from dataclasses import replace
 
     from ttviz.library import Library
@@ -243,9 +243,15 @@ def test_views_of_the_three_methods(data: dict[str, Path]) -> None:
     iterated = replace(derived, corr_to_root=None)
     lib_iterated = Library(tuple(iterated if e is derived else e for e in lib.entries), lib.demos, lib.meta)
     boot_iterated = compute.bootstrapped_view(lib_iterated, iterated, test, quality="preview")
-    link = tps_rpm_bij(entry.cloud, derived.cloud, settings=EXECUTION).f
+    link = tps_rpm_bij(
+        entry.cloud, derived.cloud, settings=EXECUTION, x_mass=entry.cell_counts, y_mass=derived.cell_counts
+    ).f
     probe = entry.cloud[:10]
-    last = tps_rpm_bij(derived.cloud, test.cloud, settings=compute.settings_for("preview")).f
+    last = tps_rpm_bij(
+        derived.cloud, test.cloud, settings=compute.settings_for("preview"), x_mass=derived.cell_counts,
+        y_mass=test.cell_counts,
+    ).f  # fmt: skip
+    assert test.cell_counts is not None
     np.testing.assert_allclose(boot_iterated.warp.transform(probe), last.transform(link.transform(probe)), atol=1e-9)
     assert lib.chain("d0-s0+a0") == ("d0-s0", "d0-s0+a0")
     assert [e.id for e in lib.derived_of("d0-s0")] == ["d0-s0+a0"]
