@@ -86,6 +86,8 @@ def test_grasp_points_are_the_closing_waypoints():
         (["--grids", "5"], "grids: expected an integer from 1 to 4"),
         (["--cell-weights", "count"], "cell_weights: expected one of ('uniform', 'samples', 'both'), got 'count'"),
         (["--variant", "rope", "--cell-weights", "samples"], 'cell_weights: "samples" needs registration "tps_rpm"'),
+        (["--cost-weights", "samples"], "cost_weights: expected one of ('uniform', 'both'), got 'samples'"),
+        (["--variant", "pooled", "--cost-weights", "both"], 'cost_weights: "both" needs cost_grids 1'),
         (["--start", "299", "--n", "5"], "n: states 299 .. 303 requested"),
     ],
 )
@@ -104,7 +106,7 @@ def test_a_step_probe_warps_with_the_policys_cell_weights(monkeypatch):
     monkeypatch.setattr(stability, "_W", {})
     grasps = {}
     for weights in ("uniform", "samples"):
-        stability._init(str(default_library()), str(default_eval_tasks()), "baseline", None, weights, 1)
+        stability._init(str(default_library()), str(default_eval_tasks()), "baseline", None, weights, None, 1)
         assert stability._W["policy"].cell_weights == weights
         entry = stability._W["library"].entries[0].id
         grasps[weights] = stability.run_probe(Probe("step", 2, 0, (0.0, 0.0, 0.0), entry))["grasps"]

@@ -389,6 +389,51 @@ def test_batched_costs_equal_per_entry_costs(cost: str, monkeypatch: pytest.Monk
     assert _rel(registration_costs(lib[:3], test, other), per_entry) <= 1e-9
 
 
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_batched_costs_with_masses_equal_per_entry_costs(precision: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(batch_module, "_CHUNK", 4)  # several chunks, a partial last one
+    rng = np.random.default_rng(37)
+    lib = [rope_cloud(rng, int(n)) for n in rng.integers(40, 81, 6)]
+    test = rope_cloud(rng, 70)
+    x_mass = [rng.integers(1, 60, len(x)).astype(np.float64) for x in lib]
+    y_mass = rng.integers(1, 60, len(test)).astype(np.float64)
+    settings = dataclasses.replace(SELECTION, precision=precision)
+    per_entry = [
+        tps_rpm_bij(x, test, settings=settings, x_mass=m, y_mass=y_mass).cost for x, m in zip(lib, x_mass, strict=True)
+    ]
+    weighted = registration_costs(lib, test, settings, x_mass=x_mass, y_mass=y_mass)
+    assert _rel(weighted, np.array(per_entry)) <= (1e-9 if precision == "float64" else 1e-6)
+    np.testing.assert_array_equal(
+        registration_costs(lib, test, settings, workers=2, x_mass=x_mass, y_mass=y_mass), weighted
+    )
+    picked = np.array([4, 1])
+    np.testing.assert_array_equal(
+        registration_costs(lib, test, settings, entries=picked, x_mass=x_mass, y_mass=y_mass), weighted[picked]
+    )
+    unweighted = registration_costs(lib, test, settings)
+    ones = registration_costs(lib, test, settings, x_mass=[np.ones(len(x)) for x in lib], y_mass=np.ones(len(test)))
+    np.testing.assert_array_equal(ones, unweighted)  # unit masses: bit for bit the unweighted costs
+    assert _rel(weighted, unweighted) > 1e-3
+
+
+def test_batched_masses_are_checked_by_entry() -> None:
+    rng = np.random.default_rng(38)
+    lib = [rope_cloud(rng, 40), rope_cloud(rng, 45)]
+    test = rope_cloud(rng, 50)
+    with pytest.raises(InvalidInputError, match=r"^x_mass: expected one mass array per library cloud \(2\), got 1"):
+        registration_costs(lib, test, x_mass=[np.ones(40)])
+    with pytest.raises(
+        InvalidInputError, match=r"^x_mass\[1\]: expected shape \(45,\) \(one mass per point of library cloud 1\)"
+    ):
+        registration_costs(lib, test, x_mass=[np.ones(40), np.ones(40)])
+    with pytest.raises(
+        InvalidInputError, match=r"^y_mass: expected shape \(50,\) \(one mass per point of test_cloud\)"
+    ):
+        registration_costs(lib, test, y_mass=np.ones(40))
+    with pytest.raises(InvalidInputError, match=r"^y_mass: expected finite masses > 0"):
+        registration_costs(lib, test, y_mass=np.r_[np.ones(49), 0.0])
+
+
 def test_weighted_settings_score_per_entry() -> None:
     rng = np.random.default_rng(14)
     lib = [rope_cloud(rng, 40) for _ in range(2)]

@@ -12,10 +12,10 @@ from ttviz.assets import default_eval_tasks, default_library
 from ttviz.engine.policies import candidate_mask, choose, shortlist
 from ttviz.engine.presets import VARIANTS, Policy
 from ttviz.engine.records import AttemptRecord
-from ttviz.engine.selection import prepare_selection, step_costs
+from ttviz.engine.selection import cost_counts, prepare_selection, step_costs
 from ttviz.engine.transfer import selection_costs
 from ttviz.errors import InvalidInputError
-from ttviz.library import load_library
+from ttviz.library import Library, load_library
 from ttviz.registration import SELECTION, registration_costs
 from ttviz.registration.shortlist import COARSE, coarse_costs, prepare_coarse, subsample
 from ttviz.sim import RopeWorld
@@ -221,3 +221,101 @@ def test_bench_selection_takes_queries_from_the_baselines_attempts(tmp_path, cap
         main(replace(config, held_out="iterated/set00"))
     with pytest.raises(InvalidInputError, match="query_states"):
         main(replace(config, query_states=(7, 0)))
+
+
+@pytest.fixture(scope="module")
+def counted() -> tuple[Library, list[tuple[np.ndarray, np.ndarray]]]:
+    """(the shipped library, which keeps its clouds' cell counts; observations of evaluation states 0-2 as
+    (cloud, cell counts))."""
+    world = RopeWorld()
+    observations = []
+    for i, nodes in enumerate(load_tasks(default_eval_tasks()).initial_nodes[:3]):
+        world.reset(nodes)
+        world.move_grippers_away()
+        (cloud,), counts = world.observe_cells(np.random.default_rng(i), 1)
+        observations.append((cloud, counts))
+    world.close()
+    return load_library(default_library()), observations
+
+
+def test_cost_weights_weigh_both_clouds_cells_in_every_exact_cost(counted) -> None:
+    library, observations = counted
+    clouds, counts = [e.cloud for e in library.entries], [e.cell_counts for e in library.entries]
+    index = {e.id: i for i, e in enumerate(library.entries)}
+    args = {
+        "roots": np.array([index[e.root] for e in library.entries]),
+        "is_original": np.array([e.is_original for e in library.entries]),
+    }
+    weighted, short = Policy(cost_weights="both"), Policy(cost_weights="both", shortlist=32)
+    assert cost_counts(library, Policy()) is None and cost_counts(library, weighted) == counts
+    table = prepare_selection(clouds, policy=short, cell_counts=cost_counts(library, short))
+    for cloud, cloud_counts in observations:
+        full = step_costs(table, (cloud,), policy=weighted, counts=cloud_counts, **args)
+        np.testing.assert_array_equal(full, registration_costs(clouds, cloud, x_mass=counts, y_mass=cloud_counts))
+        uniform = step_costs(table, (cloud,), policy=Policy(), counts=cloud_counts, **args)
+        np.testing.assert_array_equal(uniform, registration_costs(clouds, cloud))  # the paper's cost ignores counts
+        assert not np.allclose(full, uniform)
+        fast = step_costs(table, (cloud,), policy=short, counts=cloud_counts, **args)
+        kept = np.isfinite(fast)
+        assert kept.sum() >= 32 and np.array_equal(fast[kept], full[kept])  # the exact pass weighs the cells
+
+
+def test_cost_weights_need_counts_on_both_sides(counted) -> None:
+    library, observations = counted
+    cloud, cloud_counts = observations[0]
+    clouds = [e.cloud for e in library.entries]
+    weighted = Policy(cost_weights="both")
+    args = {"roots": np.arange(len(clouds)), "is_original": np.ones(len(clouds), dtype=bool), "policy": weighted}
+    with pytest.raises(InvalidInputError, match=r'^cell_counts: cost_weights "both" needs the library clouds'):
+        prepare_selection(clouds, policy=weighted)
+    table = prepare_selection(clouds, policy=weighted, cell_counts=cost_counts(library, weighted))
+    with pytest.raises(
+        InvalidInputError, match=r"^counts: cost_weights \"both\" needs the observed cloud's cell counts"
+    ):
+        step_costs(table, (cloud,), **args)
+    with pytest.raises(InvalidInputError, match=r"^library: prepared without cell counts"):
+        step_costs(prepare_selection(clouds, policy=Policy()), (cloud,), counts=cloud_counts, **args)
+    bare = Library((replace(library.entries[0], cell_counts=None), *library.entries[1:]), library.demos, library.meta)
+    with pytest.raises(InvalidInputError, match=f"entry {library.entries[0].id!r} keeps none"):
+        cost_counts(bare, weighted)
+
+
+def test_policy_cost_weights_are_checked_and_older_records_read_as_uniform() -> None:
+    assert Policy().cost_weights == "uniform" and all(p.cost_weights == "uniform" for p in VARIANTS.values())
+    with pytest.raises(InvalidInputError, match=r"^cost_weights: expected one of \('uniform', 'both'\), got 'samples'"):
+        Policy(cost_weights="samples")  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match=r'^cost_weights: "both" needs cost_grids 1'):
+        Policy(cost_weights="both", cost_grids=2)
+    older = _record_json(Policy(cost_weights="both"))
+    assert AttemptRecord.from_json(older, "r").policy.cost_weights == "both"
+    del older["policy"]["cost_weights"]
+    assert AttemptRecord.from_json(older, "old").policy.cost_weights == "uniform"
+
+
+def test_an_attempt_with_cost_weights_chooses_the_weighted_argmin(counted) -> None:
+    from conftest import ObserveOnly
+
+    from ttviz.engine.attempt import attempt_generators, run_attempt
+    from ttviz.engine.records import AttemptIdentity
+
+    library, _ = counted
+    nodes = load_tasks(default_eval_tasks()).initial_nodes[7]
+    identity = AttemptIdentity("eval/baseline/s0007", "eval", "baseline", None, None, 7, "eval", 7)
+    world = RopeWorld()
+    policy = Policy(originals_only=True, cost_weights="both")
+    first, again = (
+        run_attempt(ObserveOnly(world), library, nodes, policy, (0, 1, 0, 7), identity=identity, max_steps=1)
+        for _ in range(2)
+    )
+    world.reset(nodes)
+    world.move_grippers_away()
+    (cloud,), counts = world.observe_cells(attempt_generators((0, 1, 0, 7))[0], 1)
+    world.close()
+    costs = registration_costs(
+        [e.cloud for e in library.entries], cloud, x_mass=[e.cell_counts for e in library.entries], y_mass=counts
+    )
+    step = first.steps[0]
+    best = library.entries[int(np.argmin(costs))].id
+    assert step.chosen == best and step.top[0] == (best, float(costs.min()))
+    assert again.steps[0].chosen == step.chosen and again.steps[0].top == step.top  # deterministic
+    assert first.policy.cost_weights == "both"

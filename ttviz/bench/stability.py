@@ -57,6 +57,9 @@ class BenchStabilityConfig:
     cell_weights: str | None = None
     """Override the policy's weights of the observed cells in the execution warp (`Policy.cell_weights`: "uniform",
     "samples" or "both"; method §10; "both" needs a library whose entries keep their cell counts)."""
+    cost_weights: str | None = None
+    """Override the policy's weights of the cells in the selection cost (`Policy.cost_weights`: "uniform" or
+    "both"; method §10, rule 10)."""
     workers: int = 2
     """Worker processes."""
     max_steps: int = 5
@@ -87,7 +90,13 @@ _W: dict[str, Any] = {}
 
 
 def _init(
-    library: str, eval_file: str, variant: str, grids: int | None, cell_weights: str | None, max_steps: int
+    library: str,
+    eval_file: str,
+    variant: str,
+    grids: int | None,
+    cell_weights: str | None,
+    cost_weights: str | None,
+    max_steps: int,
 ) -> None:
     from ttviz.engine.work import eval_policy
     from ttviz.library import load_library
@@ -100,12 +109,12 @@ def _init(
         pristine=world.get_state(),
         library=load_library(library),
         tasks=load_tasks(eval_file),
-        policy=_policy(eval_policy(variant), grids, cell_weights),
+        policy=_policy(eval_policy(variant), grids, cell_weights, cost_weights),
         max_steps=max_steps,
     )
 
 
-def _policy(policy: Any, grids: int | None, cell_weights: str | None) -> Any:
+def _policy(policy: Any, grids: int | None, cell_weights: str | None, cost_weights: str | None) -> Any:
     """`policy` (a Policy) with the bench's overrides (None: the policy's own; grids alone: with the cell weights
     that apply to them, `cell_weights_for`)."""
     from dataclasses import replace
@@ -114,7 +123,8 @@ def _policy(policy: Any, grids: int | None, cell_weights: str | None) -> Any:
 
     if grids is not None and cell_weights is None and policy.cell_weights != "uniform":
         cell_weights = cell_weights_for(policy.registration, grids)
-    changes = {k: v for k, v in (("grids", grids), ("cell_weights", cell_weights)) if v is not None}
+    overrides = (("grids", grids), ("cell_weights", cell_weights), ("cost_weights", cost_weights))
+    changes = {k: v for k, v in overrides if v is not None}
     return replace(policy, **changes)
 
 
@@ -288,6 +298,7 @@ def analyse(
         "variant": config.variant,
         "grids": config.grids,
         "cell_weights": config.cell_weights,
+        "cost_weights": config.cost_weights,
         "max_steps": config.max_steps,
         "success_rate": float(success.mean()),
         "misgrasp_attempts": int(sum(a["misgrasps"] > 0 for s in config.seeds for a in by_seed[s])),
@@ -395,13 +406,14 @@ def main(config: BenchStabilityConfig) -> int:
         raise InvalidInputError(f"shifts: expected non-zero shifts (m), got {list(config.shifts)}")
     if config.variant != "baseline" and config.variant not in VARIANTS:
         raise InvalidInputError(f'variant: expected "baseline" or one of {", ".join(VARIANTS)}, got {config.variant!r}')
-    _policy(eval_policy(config.variant), config.grids, config.cell_weights)  # the policy's checks, before any worker
+    overrides = (config.grids, config.cell_weights, config.cost_weights)
+    _policy(eval_policy(config.variant), *overrides)  # the policy's checks, before any worker
     library, eval_file = evaluation_inputs(config.library, config.tasks, config.start, config.n)
     for name in _SINGLE_THREAD_ENV:  # as in the run's workers: exact, scheduling-independent sums
         os.environ[name] = "1"
     states = range(config.start, config.start + config.n)
     t0 = time.perf_counter()
-    initargs = (str(library), str(eval_file), config.variant, config.grids, config.cell_weights, config.max_steps)
+    initargs = (str(library), str(eval_file), config.variant, *overrides, config.max_steps)
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(config.workers, mp_context=ctx, initializer=_init, initargs=initargs) as pool:
         probes = [Probe("attempt", i, s) for i in states for s in config.seeds]

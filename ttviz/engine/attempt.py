@@ -24,7 +24,7 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.policies import EntryStats, choose, top_k
 from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
-from ttviz.engine.selection import prepare_selection, step_costs
+from ttviz.engine.selection import cost_counts, prepare_selection, step_costs
 from ttviz.engine.transfer import transfer
 from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
@@ -99,7 +99,10 @@ def run_attempt(
         raise InvalidInputError("library: expected at least one entry")
     obs_rng, pol_rng = attempt_generators(seed)
     clouds, roots, is_original = library_table(library)
-    table = prepare_selection(clouds, policy=policy, settings=selection, workers=registration_threads)
+    counted = cost_counts(library, policy)
+    table = prepare_selection(
+        clouds, policy=policy, settings=selection, workers=registration_threads, cell_counts=counted
+    )
     stages = entry_stages(library)
     t_start = time.perf_counter()
     world.reset(np.asarray(initial_nodes, dtype=np.float64))
@@ -118,7 +121,7 @@ def run_attempt(
         allowed = None if read is None else np.array([st == read for st in stages])
         costs = step_costs(
             table, observed, policy=policy, roots=roots, is_original=is_original, allowed=allowed, settings=selection,
-            workers=registration_threads,
+            workers=registration_threads, counts=counts,
         )  # fmt: skip
         choice = choose(
             costs, roots=roots, is_original=is_original, policy=policy, rng=pol_rng, stats=stats, allowed=allowed

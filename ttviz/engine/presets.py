@@ -35,6 +35,8 @@ VariantName = Literal[
 Growth = Literal["all", "progress"]
 CellWeights = Literal["uniform", "samples", "both"]
 CELL_WEIGHTS: tuple[CellWeights, ...] = get_args(CellWeights)
+CostWeights = Literal["uniform", "both"]
+COST_WEIGHTS: tuple[CostWeights, ...] = get_args(CostWeights)
 PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
 VARIANT_NAMES: tuple[VariantName, ...] = get_args(VariantName)
@@ -74,7 +76,11 @@ class Policy:
     weighs little and which such cells the sensor's samples fill moves the warp less; the entries need
     `LibraryEntry.cell_counts`), "samples" (the test cloud's alone) or "uniform" (the paper's: every cell one point;
     what records from before the field ran with). The weighted ones need the "tps_rpm" registration and one grid
-    (the counts are the first grid's; `cell_weights_for`). Selection stays unweighted.
+    (the counts are the first grid's; `cell_weights_for`).
+    cost_weights: how much each cell weighs in the selection cost: "uniform" (the default and the paper's: every
+    cell one point; what records from before the field ran with) or "both" (method §10, rule 10: both clouds' cells
+    weigh their counts, as the execution registration's under cell_weights "both"; needs cost_grids 1 and the
+    entries' `LibraryEntry.cell_counts`).
     """
 
     selection: SelectionRule = "nn"
@@ -92,6 +98,7 @@ class Policy:
     shortlist: int | None = None
     growth: Growth = "all"
     cell_weights: CellWeights = "both"
+    cost_weights: CostWeights = "uniform"
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -117,6 +124,13 @@ class Policy:
             raise InvalidInputError(
                 f'cell_weights: "{self.cell_weights}" needs registration "tps_rpm" and grids 1 (the counts are the '
                 f"first grid's), got registration {self.registration!r}, grids {self.grids}"
+            )
+        if self.cost_weights not in COST_WEIGHTS:
+            raise InvalidInputError(f"cost_weights: expected one of {COST_WEIGHTS}, got {self.cost_weights!r}")
+        if self.cost_weights != "uniform" and self.cost_grids != 1:
+            raise InvalidInputError(
+                f'cost_weights: "{self.cost_weights}" needs cost_grids 1 (the counts are the first grid\'s), got '
+                f"{self.cost_grids}"
             )
 
     @property
@@ -157,10 +171,10 @@ def cell_weights_for(registration: RegistrationMethod, grids: int) -> CellWeight
 
 def runs_baseline_on_originals(policy: Policy) -> bool:
     """Whether `policy`, greedy on the original demonstrations alone, makes the baseline's choices and warps: the
-    transfer modes and eq2 coincide there (each original is its own root); a registration, grids, cell weights or
-    stage rule of its own does not, and such a variant gets its own baseline (its rule on the originals) to read its
-    gain."""
-    keys = ("registration", "grids", "stages", "cost_grids", "cell_weights")
+    transfer modes and eq2 coincide there (each original is its own root); a registration, grids, cell or cost
+    weights or stage rule of its own does not, and such a variant gets its own baseline (its rule on the originals)
+    to read its gain."""
+    keys = ("registration", "grids", "stages", "cost_grids", "cell_weights", "cost_weights")
     return all(getattr(policy, k) == getattr(BASELINE, k) for k in keys)
 
 

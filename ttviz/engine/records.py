@@ -258,7 +258,8 @@ class AttemptIdentity:
 
 # Policy fields newer than some records, with the value those records ran with.
 POLICY_FIELDS_ADDED: dict[str, Any] = {
-    "grids": 1, "stages": False, "cost_grids": 1, "shortlist": None, "growth": "all", "cell_weights": "uniform"
+    "grids": 1, "stages": False, "cost_grids": 1, "shortlist": None, "growth": "all", "cell_weights": "uniform",
+    "cost_weights": "uniform",
 }  # fmt: skip
 
 

@@ -182,16 +182,24 @@ def selection_costs(
     settings: RegistrationSettings = SELECTION,
     workers: int = 1,
     entries: np.ndarray | None = None,
+    x_mass: Sequence[np.ndarray] | None = None,
+    y_mass: np.ndarray | None = None,
 ) -> np.ndarray:
     """(L,) selection cost of every library cloud against an observation: `observed` is the observation on its voxel
     grids (`RopeWorld.observe_grids`, the test cloud first); the cost is the mean over the first cost_grids² of them
     (`Policy.cost_grids`; 1: the paper's cost on the test cloud, bit for bit). entries (K,): only those entries'
-    (K,) costs, bit for bit those of the full call (`registration_costs`; the mean runs entry by entry)."""
+    (K,) costs, bit for bit those of the full call (`registration_costs`; the mean runs entry by entry).
+    x_mass, y_mass: the library clouds' and the test cloud's cell masses (`registration_costs`'; one grid only)."""
     clouds = observed[: cost_grids * cost_grids]
     if len(clouds) != cost_grids * cost_grids:
         raise InvalidInputError(f"observed: expected at least {cost_grids * cost_grids} clouds, got {len(observed)}")
+    if cost_grids > 1 and (x_mass is not None or y_mass is not None):
+        raise InvalidInputError(f"x_mass, y_mass: cell masses are one grid's, expected cost_grids 1, got {cost_grids}")
+    masses = {"x_mass": x_mass, "y_mass": y_mass}
     costs = [
-        np.asarray(registration_costs(library_clouds, c, settings, workers=workers, entries=entries), np.float64)
+        np.asarray(
+            registration_costs(library_clouds, c, settings, workers=workers, entries=entries, **masses), np.float64
+        )
         for c in clouds
     ]
     return costs[0] if len(costs) == 1 else np.mean(costs, axis=0)

@@ -423,13 +423,15 @@ def _fit_cost(z, values, target, sigma, lin, rho, lam, objective):
 
 @njit_cached(fastmath=_FASTMATH, nogil=True)
 def first_correspondences(
-    entries, points, sizes, medians, ys, test_median, rads, prior, frac, iters, floor, x_targets, y_targets
+    entries, points, sizes, medians, ys, test_median, rads, prior, frac, iters, floor, x_masses, y_mass,
+    x_targets, y_targets,
 ):  # fmt: skip
     """The first iteration's correspondence step of the selection fits of each library entry e in entries: writes
     its fit targets x_targets[e] (≥ N_e,3), y_targets[e] (M,3).
 
     It needs no fit operator of the test cloud (both clouds start median-aligned), so it can run while that is
-    prepared. Library arrays as in `PreparedLibrary`; ys (M,3) the test cloud in its unit box, test_median (3,).
+    prepared. Library arrays as in `PreparedLibrary`; ys (M,3) the test cloud in its unit box, test_median (3,);
+    x_masses (L, ≥ N_e), y_mass (M,) float64: the entries' row and the test cloud's column masses (ones: unit).
     """
     m, n_max = ys.shape[0], points.shape[1]
     width = padded(m)
@@ -438,7 +440,6 @@ def first_correspondences(
     c = np.empty(width, dtype=np.float32)
     w_n, w_m = np.empty(n_max), np.empty(m)
     x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
-    x_mass, y_mass = np.ones(n_max), np.ones(m)  # selection fits weigh every point alike
     for e in entries:
         n = sizes[e]
         xs, xw = points[e, :n], x_warped[:n]
@@ -450,7 +451,7 @@ def first_correspondences(
                 y_warped[j, d] = ys[j, d] - shift
         correspond(
             xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[0]), prior, frac, iters, floor,
-            prob[:n], c, x_targets[e, :n], y_targets[e], w_n[:n], w_m, x_mass[:n], y_mass,
+            prob[:n], c, x_targets[e, :n], y_targets[e], w_n[:n], w_m, x_masses[e, :n], y_mass,
         )  # fmt: skip
 
 
@@ -458,14 +459,15 @@ def first_correspondences(
 def score_entries(
     entries, points, sizes, zsizes, u, sigma, h, lin, x_targets, y_targets,
     ys, test_u, test_sigma, test_h, test_lin,
-    rho, lams, rads, prior, frac, iters, floor, objective, out,
+    rho, lams, rads, prior, frac, iters, floor, x_masses, y_mass, objective, out,
 ):  # fmt: skip
     """out[e] = selection cost (unit-weight fits) of library entry e against the test cloud, for each e in entries,
     from the first iteration's targets x_targets[e], y_targets[e] (`first_correspondences`) on.
 
     Library arrays as in `PreparedLibrary` (entry e uses sizes[e] rows and zsizes[e] basis columns, u zero-padded to
     a multiple of LANES columns); test cloud ys (M,3) with its fit operator test_u (M,Zg'), test_sigma (Zg,),
-    test_h (Zg,3), test_lin (3,Zg).
+    test_h (Zg,3), test_lin (3,Zg); x_masses (L, ≥ N_e), y_mass (M,): the Sinkhorn masses, as in
+    `first_correspondences`.
     """
     m, n_max = ys.shape[0], points.shape[1]
     zg = test_sigma.shape[0]
@@ -476,7 +478,6 @@ def score_entries(
     x_target, y_target = np.empty((n_max, 3)), np.empty((m, 3))
     w_n, w_m = np.empty(n_max), np.empty(m)
     x_warped, y_warped = np.empty((n_max, 3)), np.empty((m, 3))
-    x_mass, y_mass = np.ones(n_max), np.ones(m)
     for e in entries:
         n, nz = sizes[e], zsizes[e]
         xs, xw, xt = points[e, :n], x_warped[:n], x_target[:n]
@@ -486,7 +487,7 @@ def score_entries(
             if it > 0:
                 correspond(
                     xw, xs, ys_split, split_soa(y_warped, width), m, _F32(0.5 / rads[it]), prior, frac, iters,
-                    floor, prob[:n], c, xt, y_target, w_n[:n], w_m, x_mass[:n], y_mass,
+                    floor, prob[:n], c, xt, y_target, w_n[:n], w_m, x_masses[e, :n], y_mass,
                 )  # fmt: skip
             z_f = _fit_values(u[e], n, nz, 1.0 / (1.0 + lams[it] * sigma[e, :nz]), h[e], xt, xw)
             z_g = _fit_values(test_u, m, zg, 1.0 / (1.0 + lams[it] * test_sigma), test_h, y_target, y_warped)

@@ -23,7 +23,7 @@ import scipy.linalg
 from ttviz.errors import InvalidInputError
 from ttviz.geometry import check_points
 from ttviz.registration.fast import LANES, kernels, single_threaded_blas
-from ttviz.registration.rpm import CORR_FLOOR, augment, check_workers, pairwise_distance, tps_rpm_bij
+from ttviz.registration.rpm import CORR_FLOOR, augment, check_mass, check_workers, pairwise_distance, tps_rpm_bij
 from ttviz.registration.settings import SELECTION, RegistrationSettings
 from ttviz.registration.tps import TpsBasis, UnitBox
 
@@ -253,8 +253,11 @@ def registration_costs(
     *,
     workers: int = 1,
     entries: np.ndarray | None = None,
+    x_mass: Sequence[np.ndarray] | None = None,
+    y_mass: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(L,) `tps_rpm_bij(library_clouds[i], test_cloud, settings=settings).cost` for every entry, batched.
+    """(L,) `tps_rpm_bij(library_clouds[i], test_cloud, settings=settings, x_mass=x_mass[i], y_mass=y_mass).cost`
+    for every entry, batched.
 
     library_clouds: (Nᵢ,3) clouds or a `PreparedLibrary` (keep one to skip even the cache look-up). workers: threads
     sharing the entries (compiled kernels and numpy release the GIL; each entry is computed alone, so results do not
@@ -262,34 +265,52 @@ def registration_costs(
     with `weighted_fit=True` have no fixed fit operator; they run `tps_rpm_bij` per entry.
     entries (K,) int: score only these entries and return their (K,) costs, bit for bit those of the full call (the
     whole library is prepared and padded as for it; a short list of the selection scores this way).
+    x_mass: L arrays, entry i's (Nᵢ,) point masses, and y_mass (M,): the test cloud's (`tps_rpm_bij`'s masses:
+    finite, > 0, each scaled to mean 1; None: unit masses, bit for bit the unweighted costs).
     """
     _check_settings(settings)
     check_workers(workers)
     count = len(library_clouds)
     picked = np.arange(count) if entries is None else _check_entries(entries, count)
+    test = check_points("test_cloud", test_cloud, min_points=2)
+    y_mass = check_mass("y_mass", y_mass, len(test), cloud="test_cloud")
+    if x_mass is not None and len(x_mass) != count:
+        raise InvalidInputError(f"x_mass: expected one mass array per library cloud ({count}), got {len(x_mass)}")
     if settings.weighted_fit:
         if isinstance(library_clouds, PreparedLibrary):
             raise InvalidInputError("library_clouds: a PreparedLibrary needs settings with weighted_fit=False")
         clouds = _check_clouds(library_clouds)
-        test = check_points("test_cloud", test_cloud, min_points=2)
-        return np.array([tps_rpm_bij(clouds[i], test, settings=settings).cost for i in picked])
+        x_masses = [None] * count if x_mass is None else x_mass
+        return np.array(
+            [tps_rpm_bij(clouds[i], test, settings=settings, x_mass=x_masses[i], y_mass=y_mass).cost for i in picked]
+        )
     if isinstance(library_clouds, PreparedLibrary):
         lib = library_clouds
         if not np.array_equal(lib.rho, settings.rot_coefs()):
             raise InvalidInputError("library_clouds: PreparedLibrary was prepared with a different settings.rot_coef")
     else:
         lib = prepare_library(library_clouds, settings=settings, workers=workers)
-    test = check_points("test_cloud", test_cloud, min_points=2)
+    masses = _padded_masses(lib, x_mass), np.ones(len(test)) if y_mass is None else y_mass
     compiled = kernels() if settings.precision == "float32" else None
     if compiled is not None:
         with single_threaded_blas():
-            return _score_compiled(compiled, lib, test, settings, workers, picked)
+            return _score_compiled(compiled, lib, test, settings, workers, picked, masses)
     prep = prepare_cloud(test, lib.rho, name="test_cloud")
     chunks = [picked[start : start + _CHUNK] for start in range(0, len(picked), _CHUNK)]
     if workers == 1 or len(chunks) == 1:
-        return np.concatenate([_score_chunk(lib, sl, prep, settings) for sl in chunks])
+        return np.concatenate([_score_chunk(lib, sl, prep, settings, masses) for sl in chunks])
     with ThreadPoolExecutor(min(workers, len(chunks))) as pool:
-        return np.concatenate(list(pool.map(lambda sl: _score_chunk(lib, sl, prep, settings), chunks)))
+        return np.concatenate(list(pool.map(lambda sl: _score_chunk(lib, sl, prep, settings, masses), chunks)))
+
+
+def _padded_masses(lib: PreparedLibrary, x_mass: Sequence[np.ndarray] | None) -> np.ndarray:
+    """(L, N) float64 row masses of the library's points, each entry's checked and scaled to mean 1 (ones without
+    x_mass), 0 on the padded rows."""
+    out = np.zeros(lib.points.shape[:2])
+    for i, n in enumerate(lib.sizes):
+        mass = None if x_mass is None else check_mass(f"x_mass[{i}]", x_mass[i], n, cloud=f"library cloud {i}")
+        out[i, :n] = 1.0 if mass is None else mass
+    return out
 
 
 def _check_entries(entries: object, count: int) -> np.ndarray:
@@ -307,9 +328,10 @@ def _score_compiled(
     settings: RegistrationSettings,
     workers: int,
     picked: np.ndarray,
+    masses: tuple[np.ndarray, np.ndarray],
 ) -> np.ndarray:
     """`registration_costs` of the entries `picked` (K,) by the compiled float32 kernels, split between `workers`
-    threads.
+    threads (masses: `_padded_masses` (L, N) and the test cloud's (M,)).
 
     The first iteration's correspondences need no fit operator of the test cloud, so with workers >= 2 one thread
     runs them for every entry, part by part, while another prepares that operator (an eigendecomposition, ≈ 10 % of
@@ -323,16 +345,17 @@ def _score_compiled(
     rads, iters = settings.radius_schedule(), settings.sinkhorn_iters
     prior, frac = settings.outlier_prior, settings.outlier_frac
     lib_args = (lib.points, lib.sizes, lib.medians, ys, np.median(ys, axis=0), rads, prior, frac, iters, CORR_FLOOR)
+    x_masses, y_mass = masses
 
     def first(part: np.ndarray) -> None:
-        compiled.first_correspondences(part, *lib_args, x_targets, y_targets)
+        compiled.first_correspondences(part, *lib_args, x_masses, y_mass, x_targets, y_targets)
 
     def score(part: np.ndarray, test: PreparedCloud) -> None:
         compiled.score_entries(
             part, lib.points, lib.sizes, lib.zsizes, lib.u, lib.sigma, lib.h, lib.lin, x_targets, y_targets,
             ys, _padded_columns(test.u), test.sigma, test.h, test.lin,
-            lib.rho, settings.bend_schedule(), rads, prior, frac, iters, CORR_FLOOR, settings.cost == "objective",
-            out,
+            lib.rho, settings.bend_schedule(), rads, prior, frac, iters, CORR_FLOOR, x_masses, y_mass,
+            settings.cost == "objective", out,
         )  # fmt: skip
 
     parts = np.array_split(picked, min(workers, len(picked)))
@@ -369,9 +392,14 @@ def _score_compiled(
 
 
 def _score_chunk(
-    lib: PreparedLibrary, sl: np.ndarray, test: PreparedCloud, settings: RegistrationSettings
+    lib: PreparedLibrary,
+    sl: np.ndarray,
+    test: PreparedCloud,
+    settings: RegistrationSettings,
+    masses: tuple[np.ndarray, np.ndarray],
 ) -> np.ndarray:
-    """Costs of the library entries `sl` (indices) against the prepared test cloud: all iterations, batched."""
+    """Costs of the library entries `sl` (indices) against the prepared test cloud: all iterations, batched
+    (masses: `_padded_masses` (L, N) and the test cloud's (M,))."""
     x, u, sigma, h = lib.points[sl], lib.u[sl], lib.sigma[sl], lib.h[sl]
     sizes = lib.sizes[sl]
     c, n, _ = x.shape
@@ -386,9 +414,10 @@ def _score_chunk(
     prob[:, :n, m] = np.where(real, prior, 1.0)
     prob[:, n, :m] = prior
     prob[:, n, m] = prior * np.sqrt(sizes * m)
-    a = np.where(real, 1.0, 0.0)
-    a = np.concatenate([a, np.full((c, 1), m * frac)], axis=1)  # (c, N+1)
+    x_masses, y_mass = masses
+    a = np.concatenate([x_masses[sl, :n], np.full((c, 1), m * frac)], axis=1)  # (c, N+1)
     b = np.ones((c, m + 1))
+    b[:, :m] = y_mass
     b[:, m] = sizes * frac
     r0 = (a > 0).astype(np.float64)
     inner = prob[:, :n, :m]

@@ -124,12 +124,13 @@ def check_clouds(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return check_points("x", x, min_points=2), check_points("y", y, min_points=2)
 
 
-def check_mass(name: Literal["x_mass", "y_mass"], value: object, m: int) -> np.ndarray | None:
-    """Masses `name` of a cloud of m points as (m,) float64 scaled to mean 1 (the total stays m, as with unit
-    masses), or None; an InvalidInputError unless they are (m,) finite and > 0."""
+def check_mass(name: str, value: object, m: int, *, cloud: str | None = None) -> np.ndarray | None:
+    """Masses `name` of a cloud of m points (named `cloud`; default: name's first letter) as (m,) float64 scaled to
+    mean 1 (the total stays m, as with unit masses), or None; an InvalidInputError unless they are (m,) finite and
+    > 0."""
     if value is None:
         return None
-    cloud = name[0]
+    cloud = name[0] if cloud is None else cloud
     try:
         mass = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

@@ -19,7 +19,7 @@ from threadpoolctl import threadpool_limits
 from ttviz.engine.attempt import cloud_stage, entry_stages, library_table
 from ttviz.engine.policies import choose, top_k
 from ttviz.engine.presets import Policy
-from ttviz.engine.selection import prepare_selection, step_costs
+from ttviz.engine.selection import cost_counts, prepare_selection, step_costs
 from ttviz.engine.transfer import Transfer, transfer
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library
@@ -69,19 +69,19 @@ def transfer_to_cloud(
     cell_counts: the scan's points per cell of `cloud`, `ScanCloud.cell_counts`, which weighted cell weights need;
     the stage extension reads the cloud's stage as attempts do). The policy is used greedily (exploration needs a
     training history a scan does not have); its registration "known" is refused (a scan has no rope nodes)."""
-    if policy.cell_weights != "uniform" and cell_counts is None:
+    if (policy.cell_weights != "uniform" or policy.cost_weights != "uniform") and cell_counts is None:
         raise InvalidInputError(
-            f'cell_counts: cell_weights "{policy.cell_weights}" needs the scan\'s points per cell '
-            "(ScanCloud.cell_counts)"
+            f'cell_counts: cell_weights "{policy.cell_weights}", cost_weights "{policy.cost_weights}" need the '
+            "scan's points per cell (ScanCloud.cell_counts)"
         )
     clouds, roots, is_original = library_table(library)
     greedy = policy.greedy()
     read = cloud_stage(cloud, library_rope_config(library)) if policy.stages else None
     allowed = None if read is None else np.array([st == read for st in entry_stages(library)])
-    table = prepare_selection(clouds, policy=greedy, settings=selection)
+    table = prepare_selection(clouds, policy=greedy, settings=selection, cell_counts=cost_counts(library, policy))
     costs = step_costs(
         table, (cloud, *grid_clouds), policy=greedy, roots=roots, is_original=is_original, allowed=allowed,
-        settings=selection,
+        settings=selection, counts=cell_counts,
     )  # fmt: skip
     # Greedy choices never draw from the generator; it is only the argument `choose` requires.
     choice = choose(
