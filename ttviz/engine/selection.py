@@ -65,7 +65,7 @@ def prepare_selection(
     cell_counts: Sequence[np.ndarray] | None = None,
 ) -> SelectionLibrary:
     """The library clouds (each (Nᵢ, 3)) prepared for `step_costs` under `policy` and `settings`. cell_counts: each
-    cloud's (Nᵢ,) cell counts (`library_cell_counts`), which the policy's cost_weights "both" needs."""
+    cloud's (Nᵢ,) cell counts (`cost_counts`), which the policy's cost_weights "both" needs."""
     if policy.cost_weights == "both" and cell_counts is None:
         raise InvalidInputError('cell_counts: cost_weights "both" needs the library clouds\' cell counts')
     exact = None if settings.weighted_fit else prepare_library(clouds, settings=settings, workers=workers)
