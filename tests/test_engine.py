@@ -201,9 +201,9 @@ def test_record_json_round_trip_and_comparable():
     assert back.steps[0].stage_before is None and "stages" not in json.loads(line)["steps"][0]  # older records
     older = json.loads(line)
     del older["policy"]["grids"], older["policy"]["stages"], older["policy"]["cost_grids"]  # before those fields
-    del older["policy"]["cell_weights"]
+    del older["policy"]["cell_weights"], older["policy"]["cost_weights"]
     assert AttemptRecord.from_json(older, "old").policy == replace(
-        Policy(), grids=1, stages=False, cost_grids=1, cell_weights="uniform"
+        Policy(), grids=1, stages=False, cost_grids=1, cell_weights="uniform", cost_weights="uniform"
     )
     weighted = json.loads(replace(rec, policy=Policy(cell_weights="samples")).to_line())
     assert weighted["policy"]["cell_weights"] == "samples"

@@ -139,7 +139,9 @@ def test_warp_root_pads_the_rows_every_registration_called_outliers(scene) -> No
 
 def test_a_scan_transfer_runs_the_policys_registration(scene) -> None:
     library, cloud, _ = scene
-    result = transfer_to_cloud(library, cloud, Policy(registration="rope", cell_weights="uniform"))
+    result = transfer_to_cloud(
+        library, cloud, Policy(registration="rope", cell_weights="uniform", cost_weights="uniform")
+    )
     chosen = library.get(result.chosen)
     with threadpool_limits(limits=1, user_api="blas"):  # as the scan transfer (and every attempt) runs
         want = transfer(library, chosen, cloud, mode="iterated", registration="rope")
@@ -147,7 +149,7 @@ def test_a_scan_transfer_runs_the_policys_registration(scene) -> None:
     assert np.array_equal(result.transfer.trajectory.left.T_world_tool, want.trajectory.left.T_world_tool)
     assert not np.allclose(plain.trajectory.left.T_world_tool, want.trajectory.left.T_world_tool, atol=1e-4)
     with pytest.raises(InvalidInputError, match="only a simulated rope has"):
-        transfer_to_cloud(library, cloud, Policy(registration="known", cell_weights="uniform"))
+        transfer_to_cloud(library, cloud, Policy(registration="known", cell_weights="uniform", cost_weights="uniform"))
 
 
 def test_the_transfer_command_takes_the_registration(scene, tmp_path, capsys) -> None:

@@ -47,7 +47,7 @@ def test_saved_observation_gives_the_attempts_selection_and_trajectory(tmp_path,
     # A saved observation is the downsampled cloud, not the sensed points: only a one-grid attempt with uniform cell
     # weights is reproducible from it (a scan file holds the sensed points, which `grids` downsamples again and
     # counts per cell; checked below).
-    policy = dataclasses.replace(VARIANTS["iterated"], grids=1, cell_weights="uniform")
+    policy = dataclasses.replace(VARIANTS["iterated"], grids=1, cell_weights="uniform", cost_weights="uniform")
     identity = AttemptIdentity("k", "eval", "iterated", None, None, 0, "eval", 3)
     record = run_attempt(ObserveOnly(world), small_library, nodes, policy, (7, 3), identity=identity, max_steps=1)
     step = record.steps[0]
@@ -236,7 +236,7 @@ def test_pooled_selection_costs_are_the_mean_over_the_observations_voxel_grids(s
             dataclasses.replace(Policy(), **bad)
     assert (
         not runs_baseline_on_originals(policy)
-        and Policy(grids=2, cost_grids=2, cell_weights="uniform").observed_grids == 2
+        and Policy(grids=2, cost_grids=2, cell_weights="uniform", cost_weights="uniform").observed_grids == 2
     )
 
 
@@ -260,8 +260,8 @@ def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_a
         )  # fmt: skip
         with pytest.raises(InvalidInputError, match=r'^cell_weights: "both" needs every library entry\'s cell counts'):
             run_attempt(
-                ObserveOnly(world), countless, nodes, Policy(cell_weights="both"), (7, 3), identity=identity,
-                max_steps=1,
+                ObserveOnly(world), countless, nodes, Policy(cell_weights="both", cost_weights="uniform"), (7, 3),
+                identity=identity, max_steps=1,
             )  # fmt: skip
         for counted, shipped in zip(with_original_counts(countless).entries, small_library.entries, strict=True):
             assert np.array_equal(counted.cell_counts, shipped.cell_counts)
@@ -275,7 +275,7 @@ def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_a
     # Deterministic under the seed.
     assert again == weighted
     assert np.array_equal(again.trajectory.left.T_world_tool, weighted.trajectory.left.T_world_tool)
-    # The same observation (the same draws) and the same, unweighted selection; only the warp differs.
+    # The same observation (the same draws) and the same selection; only the warp differs.
     assert np.array_equal(payload.cloud, plain_payload.cloud)
     assert np.array_equal(payload.cell_counts, plain_payload.cell_counts)
     assert (weighted.chosen, weighted.top) == (uniform.chosen, uniform.top)
@@ -309,5 +309,7 @@ def test_a_cell_weighted_attempt_weighs_the_cells_by_their_samples_in_the_warp_a
     # A scan's step weighs its cells by the scan's points per cell: given the attempt's counts, it is the attempt's.
     scan = transfer_to_cloud(small_library, payload.cloud, policy, cell_counts=payload.cell_counts)
     assert scan.chosen == weighted.chosen and scan.transfer.reg_cost == weighted.reg_cost
-    with pytest.raises(InvalidInputError, match=rf'^cell_counts: cell_weights "{weights}" needs the scan\'s points'):
+    with pytest.raises(
+        InvalidInputError, match=rf'^cell_counts: cell_weights "{weights}", cost_weights "both" need the scan\'s points'
+    ):
         transfer_to_cloud(small_library, payload.cloud, policy)

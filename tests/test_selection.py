@@ -126,7 +126,7 @@ def _record_json(policy: Policy) -> dict:
 @pytest.mark.parametrize("variant", ["iterated", "eq2", "ucb", "stage", "pooled"])
 def test_short_list_choice_and_cost_equal_exhaustive_on_real_clouds(real, variant: str) -> None:
     clouds, roots, is_original, queries = real
-    exhaustive = VARIANTS[variant]
+    exhaustive = replace(VARIANTS[variant], cost_weights="uniform")  # the paper's cost: these queries keep no counts
     policy = replace(exhaustive, shortlist=32)
     table = prepare_selection(clouds, policy=policy)
     allowed = np.arange(len(clouds)) % 3 != 0 if policy.stages else None  # some stage mask
@@ -247,12 +247,12 @@ def test_cost_weights_weigh_both_clouds_cells_in_every_exact_cost(counted) -> No
         "is_original": np.array([e.is_original for e in library.entries]),
     }
     weighted, short = Policy(cost_weights="both"), Policy(cost_weights="both", shortlist=32)
-    assert cost_counts(library, Policy()) is None and cost_counts(library, weighted) == counts
+    assert cost_counts(library, Policy(cost_weights="uniform")) is None and cost_counts(library, weighted) == counts
     table = prepare_selection(clouds, policy=short, cell_counts=cost_counts(library, short))
     for cloud, cloud_counts in observations:
         full = step_costs(table, (cloud,), policy=weighted, counts=cloud_counts, **args)
         np.testing.assert_array_equal(full, registration_costs(clouds, cloud, x_mass=counts, y_mass=cloud_counts))
-        uniform = step_costs(table, (cloud,), policy=Policy(), counts=cloud_counts, **args)
+        uniform = step_costs(table, (cloud,), policy=Policy(cost_weights="uniform"), counts=cloud_counts, **args)
         np.testing.assert_array_equal(uniform, registration_costs(clouds, cloud))  # the paper's cost ignores counts
         assert not np.allclose(full, uniform)
         fast = step_costs(table, (cloud,), policy=short, counts=cloud_counts, **args)
@@ -274,14 +274,16 @@ def test_cost_weights_need_counts_on_both_sides(counted) -> None:
     ):
         step_costs(table, (cloud,), **args)
     with pytest.raises(InvalidInputError, match=r"^library: prepared without cell counts"):
-        step_costs(prepare_selection(clouds, policy=Policy()), (cloud,), counts=cloud_counts, **args)
+        unweighted = prepare_selection(clouds, policy=Policy(cost_weights="uniform"))
+        step_costs(unweighted, (cloud,), counts=cloud_counts, **args)
     bare = Library((replace(library.entries[0], cell_counts=None), *library.entries[1:]), library.demos, library.meta)
     with pytest.raises(InvalidInputError, match=f"entry {library.entries[0].id!r} keeps none"):
         cost_counts(bare, weighted)
 
 
 def test_policy_cost_weights_are_checked_and_older_records_read_as_uniform() -> None:
-    assert Policy().cost_weights == "uniform" and all(p.cost_weights == "uniform" for p in VARIANTS.values())
+    assert Policy().cost_weights == "both"  # rule 10 (method §10)
+    assert {n for n, p in VARIANTS.items() if p.cost_weights == "uniform"} == {"pooled"}  # costs pooled over grids
     with pytest.raises(InvalidInputError, match=r"^cost_weights: expected one of \('uniform', 'both'\), got 'samples'"):
         Policy(cost_weights="samples")  # type: ignore[arg-type]
     with pytest.raises(InvalidInputError, match=r'^cost_weights: "both" needs cost_grids 1'):

@@ -39,10 +39,10 @@ class Fig4Panels:
     derived_source: Literal["library", "made in simulation"]
 
 
-def nearest_original(library: Library, cloud: np.ndarray) -> LibraryEntry:
-    """The original entry with the lowest selection cost to `cloud` (what the NN baseline would pick)."""
+def nearest_original(library: Library, test: scenes.TestScene) -> LibraryEntry:
+    """The original entry with the lowest selection cost to the test cloud (what the NN baseline would pick)."""
     originals = library.originals()
-    return originals[int(np.argmin(scenes.selection_costs(originals, cloud)))]
+    return originals[int(np.argmin(scenes.selection_costs(originals, test)))]
 
 
 def fig4_panels(
@@ -54,7 +54,7 @@ def fig4_panels(
     quality: compute.Quality,
 ) -> Fig4Panels:
     """Compute the three warps of Fig. 4 for `test` (entry: `entry_id` or the nearest original)."""
-    entry = library.get(entry_id) if entry_id is not None else nearest_original(library, test.cloud)
+    entry = library.get(entry_id) if entry_id is not None else nearest_original(library, test)
     root = library.get(entry.root)
     tps = compute.registration_view(library, root, test, "tps_rpm", quality=quality)
     known = compute.registration_view(library, root, test, "known")
@@ -62,7 +62,7 @@ def fig4_panels(
     if not entry.is_original:
         derived, source = entry, "library"
     elif candidates:
-        costs = scenes.selection_costs(candidates, test.cloud)
+        costs = scenes.selection_costs(candidates, test)
         derived, source = candidates[int(np.argmin(costs))], "library"
     else:
         derived = compute.intermediate_entry(world, library, root, test, quality=quality)

@@ -136,7 +136,7 @@ class Jobs:
 
     @staticmethod
     def _costs(library: Library, test: TestScene) -> dict[str, float]:
-        c = scenes.selection_costs(library.entries, test.cloud)
+        c = scenes.selection_costs(library.entries, test)
         return {e.id: float(v) for e, v in zip(library.entries, c, strict=True)}
 
     def _view(self, key: ViewJob, test: TestScene) -> WarpView:

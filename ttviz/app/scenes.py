@@ -96,8 +96,14 @@ def seed_scene(world: RopeWorld, library: Library, seed: int) -> TestScene:
     return TestScene(f"fresh state, seed {seed}", "seed", ("seed", seed), nodes, cloud, obs_seed, cell_counts=counts)
 
 
-def selection_costs(entries: tuple[LibraryEntry, ...], cloud: np.ndarray) -> np.ndarray:
-    """(L,) selection-setting registration cost of each entry's cloud to `cloud` (the cost NN selection ranks)."""
+def selection_costs(entries: tuple[LibraryEntry, ...], test: TestScene) -> np.ndarray:
+    """(L,) selection-setting registration cost of each entry's cloud to the test cloud (the cost NN selection
+    ranks), its cells weighed as the default policy weighs them (`Policy.cost_weights`) where the scene and every
+    entry keep their counts, else uniform (a library or a scene without them)."""
+    from ttviz.engine.presets import Policy
     from ttviz.registration import SELECTION, registration_costs
 
-    return np.asarray(registration_costs([e.cloud for e in entries], cloud, SELECTION), dtype=np.float64)
+    weighed = Policy().cost_weights == "both" and test.cell_counts is not None
+    weighed = weighed and all(e.cell_counts is not None for e in entries)
+    masses = {"x_mass": [e.cell_counts for e in entries], "y_mass": test.cell_counts} if weighed else {}
+    return np.asarray(registration_costs([e.cloud for e in entries], test.cloud, SELECTION, **masses), np.float64)

@@ -15,7 +15,9 @@ exhaustive one, the largest relative excess of the chosen entry's exhaustive cos
 every kept cost is bit for bit the exhaustive one, the fraction of queries whose exhaustive top_k all survive the
 short list (what exploration ranks), the worst rank of the exhaustive argmin in the first pass's order, and ms per
 step of both, wall and this process's CPU time (one thread; on a shared machine the CPU time is the steadier
-figure), after one untimed query per size. `--table` also prints a summary on stderr.
+figure), after one untimed query per size. Costs weigh every cell alike (`Policy.cost_weights` "uniform", the
+paper's): the weighted cost takes the same time, and the queries keep no cell counts. `--table` also prints a
+summary on stderr.
 """
 
 from __future__ import annotations
@@ -219,7 +221,8 @@ def main(config: BenchSelectionConfig) -> int:
 
     if config.variant not in VARIANTS:
         raise InvalidInputError(f"variant: expected one of {', '.join(VARIANTS)}, got {config.variant!r}")
-    policy = replace(VARIANTS[config.variant].greedy(), shortlist=config.shortlist)  # checks shortlist >= 1
+    # The paper's uniform cells: the queries and the synthetic entries keep no cell counts.
+    policy = replace(VARIANTS[config.variant].greedy(), shortlist=config.shortlist, cost_weights="uniform")
     if policy.cost_grids > 1:
         raise InvalidInputError(f"variant: {config.variant!r} pools costs over voxel grids; deltas keep one cloud")
     if config.queries < 1 or not config.sizes or config.rotation_deg < 0 or config.shift < 0:

@@ -77,10 +77,10 @@ class Policy:
     `LibraryEntry.cell_counts`), "samples" (the test cloud's alone) or "uniform" (the paper's: every cell one point;
     what records from before the field ran with). The weighted ones need the "tps_rpm" registration and one grid
     (the counts are the first grid's; `cell_weights_for`).
-    cost_weights: how much each cell weighs in the selection cost: "uniform" (the default and the paper's: every
-    cell one point; what records from before the field ran with) or "both" (method §10, rule 10: both clouds' cells
-    weigh their counts, as the execution registration's under cell_weights "both"; needs cost_grids 1 and the
-    entries' `LibraryEntry.cell_counts`).
+    cost_weights: how much each cell weighs in the selection cost: "both" (the default, a remedy of our pipeline
+    adopted by rule 10, method §10: both clouds' cells weigh their counts, as in the execution registration under
+    cell_weights "both"; needs cost_grids 1 and the entries' `LibraryEntry.cell_counts`) or "uniform" (the paper's:
+    every cell one point; what records from before the field ran with).
     """
 
     selection: SelectionRule = "nn"
@@ -98,7 +98,7 @@ class Policy:
     shortlist: int | None = None
     growth: Growth = "all"
     cell_weights: CellWeights = "both"
-    cost_weights: CostWeights = "uniform"
+    cost_weights: CostWeights = "both"
 
     def __post_init__(self) -> None:
         if not self.temperature > 0:
@@ -157,7 +157,7 @@ VARIANTS: dict[VariantName, Policy] = {
     "rope": Policy(transfer="iterated", registration="rope", cell_weights="uniform"),
     "known": Policy(transfer="iterated", registration="known", cell_weights="uniform"),
     "stage": Policy(transfer="iterated", stages=True),
-    "pooled": Policy(transfer="iterated", cost_grids=2),
+    "pooled": Policy(transfer="iterated", cost_grids=2, cost_weights="uniform"),
     "progress": Policy(transfer="iterated", growth="progress"),
     "stage_progress": Policy(transfer="iterated", stages=True, growth="progress"),
 }
