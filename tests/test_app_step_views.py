@@ -105,3 +105,20 @@ def test_task_i_is_evaluation_attempt_is_observation() -> None:
     assert view.cost == record.steps[0].reg_cost
     assert np.array_equal(view.trajectory.left.T_world_tool, record.steps[0].trajectory.left.T_world_tool)
     world.close()
+
+
+def test_the_apps_selection_costs_weigh_the_cells_as_the_default_policy(setup) -> None:
+    import dataclasses
+
+    library, _, nodes, world = setup
+    world.reset(nodes)
+    world.move_grippers_away()
+    (cloud,), counts = world.observe_cells(np.random.default_rng(3), 1)
+    entries, clouds = library.entries, [e.cloud for e in library.entries]
+    test = scenes.TestScene("t", "task", ("task", TASK), nodes, cloud, 3, cell_counts=counts)
+    masses = {"x_mass": [e.cell_counts for e in entries], "y_mass": counts}
+    weighted = registration_costs(clouds, cloud, SELECTION, **masses)  # Policy().cost_weights == "both"
+    np.testing.assert_array_equal(scenes.selection_costs(entries, test), weighted)
+    plain = registration_costs(clouds, cloud, SELECTION)  # a scene without counts: the paper's cost
+    np.testing.assert_array_equal(scenes.selection_costs(entries, dataclasses.replace(test, cell_counts=None)), plain)
+    assert not np.allclose(weighted, plain)
