@@ -426,6 +426,8 @@ def test_batched_masses_are_checked_by_entry() -> None:
         InvalidInputError, match=r"^x_mass\[1\]: expected shape \(45,\) \(one mass per point of library cloud 1\)"
     ):
         registration_costs(lib, test, x_mass=[np.ones(40), np.ones(40)])
+    with pytest.raises(InvalidInputError, match=r"^x_mass\[0\]: expected finite masses > 0"):
+        registration_costs(lib, test, x_mass=[np.r_[np.ones(39), np.nan], np.ones(45)])
     with pytest.raises(
         InvalidInputError, match=r"^y_mass: expected shape \(50,\) \(one mass per point of test_cloud\)"
     ):

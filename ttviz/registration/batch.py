@@ -305,11 +305,21 @@ def registration_costs(
 
 def _padded_masses(lib: PreparedLibrary, x_mass: Sequence[np.ndarray] | None) -> np.ndarray:
     """(L, N) float64 row masses of the library's points, each entry's checked and scaled to mean 1 (ones without
-    x_mass), 0 on the padded rows."""
-    out = np.zeros(lib.points.shape[:2])
-    for i, n in enumerate(lib.sizes):
-        mass = None if x_mass is None else check_mass(f"x_mass[{i}]", x_mass[i], n, cloud=f"library cloud {i}")
-        out[i, :n] = 1.0 if mass is None else mass
+    x_mass), 0 on the padded rows. Checked and scaled all at once: this runs at every selection step."""
+    real = np.arange(lib.points.shape[1]) < lib.sizes[:, None]
+    if x_mass is None:
+        return real.astype(np.float64)
+    try:
+        flat = np.concatenate([np.asarray(m, dtype=np.float64) for m in x_mass])
+    except (TypeError, ValueError):
+        flat = None
+    shaped = all(np.shape(m) == (n,) for m, n in zip(x_mass, lib.sizes, strict=True))
+    if flat is None or not shaped or not (np.all(np.isfinite(flat)) and np.all(flat > 0)):
+        for i, n in enumerate(lib.sizes):  # raises, naming the first bad entry
+            check_mass(f"x_mass[{i}]", x_mass[i], n, cloud=f"library cloud {i}")
+    starts = np.concatenate([[0], np.cumsum(lib.sizes)[:-1]])
+    out = np.zeros(real.shape)
+    out[real] = flat / np.repeat(np.add.reduceat(flat, starts) / lib.sizes, lib.sizes)
     return out
 
 
