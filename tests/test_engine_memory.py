@@ -7,7 +7,7 @@ from __future__ import annotations
 import gc
 import json
 import weakref
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -43,7 +43,9 @@ PRESET = Preset("fake", n_sets=2, n_burn_in=2, snapshots=(2, 4), n_eval=3, varia
                 max_steps=2, rrd="none", eval_chunk=2)  # fmt: skip
 
 
-def _fake_record(task: TrainTask | EvalTask, library: Library, index: int, key: str) -> AttemptRecord:
+def _fake_record(
+    task: TrainTask | EvalTask, library: Library, index: int, key: str, snapshot: int | None = None
+) -> AttemptRecord:
     """A deterministic function of (library, index): chooses the newest entry, succeeds on even indices."""
     chosen = library.entries[-1]
     root = library.get(chosen.root)
@@ -59,7 +61,7 @@ def _fake_record(task: TrainTask | EvalTask, library: Library, index: int, key: 
     train = isinstance(task, TrainTask)
     return AttemptRecord(
         identity=AttemptIdentity(key, "train" if train else "eval", task.variant, task.set_index,
-                                 None if train else task.snapshot, index, "x", index,
+                                 snapshot, index, "x", index,
                                  burn_in=train and index < task.spec.n_burn_in),
         seed=(0, index), library_size=len(library), max_steps=2,
         policy=Policy(), success=success, steps=(step,), timing={"total": 0.0},
@@ -75,9 +77,10 @@ def _fake_unit(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
             library = library.with_entries(derived_entries(library, record))
             yield record
     else:
-        library = load_library(task.library_path)
-        for i in task.indices:
-            yield _fake_record(task, library, i, eval_key(task.variant, task.set_index, task.snapshot, i))
+        paths = dict(task.libraries)
+        for snapshot, i in task.attempts:
+            library = load_library(paths[snapshot])
+            yield _fake_record(task, library, i, eval_key(task.variant, task.set_index, snapshot, i), snapshot)
 
 
 class FakeBackend:
@@ -90,10 +93,14 @@ class FakeBackend:
         self.sent: list[weakref.ref] = []
         self.turn, self.stop_after = 0, stop_after
         self.train_libraries: dict[str, int] = {}
+        self.trained: Counter[tuple[str, int]] = Counter()  # training records sent, by (variant, set)
+        self.evals: list[tuple[EvalTask, int]] = []  # each evaluation task, and its set's training records then
 
     def submit(self, task: TrainTask | EvalTask) -> None:
         if isinstance(task, TrainTask):
             self.train_libraries[task.task_id] = len(task.library)
+        else:
+            self.evals.append((task, self.trained[(task.variant, task.set_index)]))
         self.units.append((task.task_id, _fake_unit(task)))
 
     def next_message(self, timeout: float):
@@ -108,6 +115,8 @@ class FakeBackend:
             del self.units[self.turn]
             return ("done", task_id, None)
         self.sent += [weakref.ref(record), weakref.ref(record.payload[0].cloud)]
+        if record.phase == "train":
+            self.trained[(record.variant, record.set_index)] += 1
         return ("record", task_id, record)
 
     def close(self) -> None:
@@ -145,6 +154,22 @@ def test_driver_drops_records_and_payloads_and_keeps_no_library(full_run):
     # The summary streamed from results.jsonl is the summary of every record.
     assert summary == summarise(list(iter_results(RunDir(out))), PRESET, seed=0)
     assert summary["n_attempts"] == PRESET.n_attempts()
+
+
+def test_a_sets_snapshots_are_evaluated_together_once_its_training_ends(full_run):
+    out, _, backend, _ = full_run
+    for task, trained in backend.evals:
+        if task.set_index is None:
+            assert task.libraries == ((None, str(LIBRARY)),) and trained == 0
+            continue
+        assert trained == PRESET.n_train  # queued when the last snapshot froze
+        paths = [str(out / "snapshots" / task.variant / f"set{task.set_index:02d}" / f"after{s:04d}") for s in (2, 4)]
+        assert task.libraries == tuple(zip((2, 4), paths, strict=True))
+        # eval_chunk states against every snapshot, library by library, in one task.
+        states = sorted({i for _, i in task.attempts})
+        assert task.attempts == tuple((s, i) for s in (2, 4) for i in states) and len(states) <= PRESET.eval_chunk
+    chunks = -(-PRESET.n_eval // PRESET.eval_chunk)
+    assert len(backend.evals) == (1 + PRESET.n_sets * len(PRESET.variants)) * chunks
 
 
 def test_snapshots_are_built_from_the_deltas(full_run):

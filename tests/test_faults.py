@@ -72,7 +72,7 @@ class _Logged:
     die: str | None = None
 
     def __call__(self, task: Any) -> Iterator[AttemptRecord]:
-        first = task.start if isinstance(task, TrainTask) else task.indices[0]
+        first = task.start if isinstance(task, TrainTask) else task.attempts[0][1]
         with open(self.log, "a") as fh:
             fh.write(f"{os.getpid()} {task.task_id} {first}\n")
         if task.task_id == self.die:
@@ -145,7 +145,7 @@ class _LosingBackend(FakeBackend):
         self.starts: list[tuple[str, int]] = []
 
     def submit(self, task: Any) -> None:
-        self.starts.append((task.task_id, task.start if isinstance(task, TrainTask) else task.indices[0]))
+        self.starts.append((task.task_id, task.start if isinstance(task, TrainTask) else task.attempts[0][1]))
         super().submit(task)
         task_id, unit = self.units[-1]
         self.units[-1] = (task_id, self._losing(task, unit))

@@ -88,7 +88,8 @@ def baseline_records(
     try:
         tasks = [indices[i : i + chunk] for i in range(0, len(indices), chunk)]
         for k, part in enumerate(tasks):
-            backend.submit(EvalTask(f"t{k}", variant, None, None, tuple(part), str(library), str(eval_file), spec))
+            attempts = tuple((None, i) for i in part)
+            backend.submit(EvalTask(f"t{k}", variant, None, ((None, str(library)),), attempts, str(eval_file), spec))
         done = 0
         while done < len(tasks):
             msg = backend.next_message(timeout=1.0)

@@ -43,14 +43,17 @@ class UnitCrash(Exception):
     """An exception of the work other than a `TtvizError`, as one line (`crash_cause`): Ray retries these."""
 
 
-def _run_unit(execute: Execute, task: Task, tasks: TaskSet, library: Library | None) -> Iterator[AttemptRecord]:
-    """Worker side (one Ray task): seed this process's caches with the shipped inputs, then run the unit.
+def _run_unit(execute: Execute, task: Task, tasks: TaskSet, *libraries: Library) -> Iterator[AttemptRecord]:
+    """Worker side (one Ray task): seed this process's caches with the shipped inputs (an evaluation's libraries in
+    the order of `EvalTask.libraries`), then run the unit.
 
     Ray reuses its worker processes, so the process-wide RopeWorld of `ttviz.engine.work` is built once per worker.
     """
     cache_inputs(
         tasks={task.tasks_file: tasks},
-        libraries={task.library_path: library} if isinstance(task, EvalTask) and library is not None else {},
+        libraries=dict(zip((path for _, path in task.libraries), libraries, strict=True))
+        if isinstance(task, EvalTask)
+        else {},
     )
     try:
         yield from execute(task)
@@ -128,13 +131,10 @@ class RayBackend:
 
     def submit(self, task: Task) -> None:
         tasks = self._input(task.tasks_file, load_tasks, task.task_id)
-        library = None
-        paths: tuple[str, ...] = (task.tasks_file,)
-        if isinstance(task, EvalTask):
-            library = self._input(task.library_path, load_library, task.task_id)
-            paths += (task.library_path,)
-        self._paths[task.task_id] = paths
-        self._streams[self._remote.remote(self._execute, task, tasks, library)] = task.task_id
+        libraries = [path for _, path in task.libraries] if isinstance(task, EvalTask) else []
+        refs = [self._input(path, load_library, task.task_id) for path in libraries]
+        self._paths[task.task_id] = (task.tasks_file, *libraries)
+        self._streams[self._remote.remote(self._execute, task, tasks, *refs)] = task.task_id
 
     def _finished(self, stream: Any) -> str:
         """Forget a finished unit and release the inputs no outstanding unit needs any more."""

@@ -2,15 +2,16 @@
 
 The driver owns every file of the run directory (see `ttviz.engine.rundir`); workers only return records. Per
 (variant, set) the driver mirrors the growing library from the records it receives, writes each successful
-attempt's delta before its results line, freezes snapshots as their attempt counts are reached and then queues
-their evaluation. On start it reads what is already done and submits only the rest, so re-running the same
-command after a kill resumes. A unit whose worker died is re-run from its first unrecorded attempt, at most
-`unit_retries` times in a row without getting further; one that keeps failing is skipped with one line, the rest of
-the run goes on, and the run ends with an `IncompleteRunError` naming what is missing (a re-run resumes it). When
-everything is done it sorts results.jsonl by key (identical content for equal seeds whatever --workers is;
-wall-clock timings live in each line's "timing" field) and writes summary.json and fig3.png. A run directory that
-cannot be written (disk full, read-only) stops the run with one `OutputError` line; what was written stays
-consistent, so a re-run resumes.
+attempt's delta before its results line, freezes snapshots as their attempt counts are reached and, once a set's
+last snapshot is frozen, queues the evaluation of all of them together (each state's attempts against the nested
+snapshots share their steps: `ttviz.engine.attempt.StepMemo`). On start it reads what is already done and submits
+only the rest, so re-running the same command after a kill resumes. A unit whose worker died is re-run from its
+first unrecorded attempt, at most `unit_retries` times in a row without getting further; one that keeps failing is
+skipped with one line, the rest of the run goes on, and the run ends with an `IncompleteRunError` naming what is
+missing (a re-run resumes it). When everything is done it sorts results.jsonl by key (identical content for equal
+seeds whatever --workers is; wall-clock timings live in each line's "timing" field) and writes summary.json and
+fig3.png. A run directory that cannot be written (disk full, read-only) stops the run with one `OutputError` line;
+what was written stays consistent, so a re-run resumes.
 
 One module on purpose (≈ 480 lines): the driver's bookkeeping (units, lineages, snapshots, what resume skips) is
 one state machine over one run directory; the command line around it is `ttviz.engine.command`, its units' records
@@ -233,15 +234,38 @@ class _Driver:
             }
             save_library(Library(library.entries, library.demos, meta), path)
 
-    def _submit_eval(self, variant: str, set_index: int | None, snapshot: int | None, library_path: Path) -> None:
-        missing = [i for i in self.preset.eval_indices if eval_key(variant, set_index, snapshot, i) not in self.done]
-        for c in range(0, len(missing), self.preset.eval_chunk):
-            chunk = tuple(missing[c : c + self.preset.eval_chunk])
-            task_id = f"{eval_key(variant, set_index, snapshot, chunk[0])}+{len(chunk)}"
+    def _submit_eval(self, variant: str, set_index: int | None, libraries: list[tuple[int | None, Path]]) -> None:
+        """Queue the unrecorded evaluation attempts against a unit's nested libraries, eval_chunk states a task:
+        each state's attempts run in one worker, library after library, sharing their steps."""
+        pending = [
+            (snap, i)
+            for snap, _ in libraries
+            for i in self.preset.eval_indices
+            if eval_key(variant, set_index, snap, i) not in self.done
+        ]
+        states = sorted({i for _, i in pending})
+        paths = tuple((snap, str(path)) for snap, path in libraries)
+        for c in range(0, len(states), self.preset.eval_chunk):
+            chunk = set(states[c : c + self.preset.eval_chunk])
+            attempts = tuple(a for a in pending if a[1] in chunk)
+            used = {snap for snap, _ in attempts}
+            task_id = f"{eval_key(variant, set_index, *attempts[0])}+{len(attempts)}"
             task = EvalTask(
-                task_id, variant, set_index, snapshot, chunk, str(library_path), str(self.eval_file), self.eval_spec
+                task_id,
+                variant,
+                set_index,
+                tuple(p for p in paths if p[0] in used),
+                attempts,
+                str(self.eval_file),
+                self.eval_spec,
             )
             self._submit(task, task)
+
+    def _submit_snapshots(self, unit: Unit) -> None:
+        """Queue the evaluation of a training set's snapshots once the last of them is frozen."""
+        paths = [(snap, self.run.snapshot(unit.variant, unit.set_index, snap)) for snap in self.preset.snapshots]
+        if all(path.exists() for _, path in paths):
+            self._submit_eval(unit.variant, unit.set_index, paths)
 
     def _train_task(self, unit: Unit) -> TrainTask:
         """The unit's remaining attempts. A resumed or re-run unit's library is rebuilt from its deltas; a fresh one
@@ -270,12 +294,9 @@ class _Driver:
             if unit.done < self.preset.n_train:
                 self._submit(self._train_task(unit), unit)
         for variant in ("baseline", *self.preset.own_baselines):
-            self._submit_eval(variant, None, None, self.library_path)
-        for (variant, s), _unit in self.units.items():
-            for snap in self.preset.snapshots:
-                path = self.run.snapshot(variant, s, snap)
-                if path.exists():
-                    self._submit_eval(variant, s, snap, path)
+            self._submit_eval(variant, None, [(None, self.library_path)])
+        for unit in self.units.values():
+            self._submit_snapshots(unit)
 
     # ---------------------------------------------------------------------------------------------- results
     def _entry_cloud(self, entry_id: str) -> np.ndarray | None:
@@ -329,10 +350,8 @@ class _Driver:
             )
             if self.unit_done[unit_key] == (self.preset.n_train if record.phase == "train" else self.preset.n_eval):
                 self.recorder.finish_unit(unit_recording_path(path))
-        if snap is not None:
-            self._submit_eval(
-                record.variant, record.set_index, snap, self.run.snapshot(record.variant, record.set_index, snap)
-            )
+        if snap is not None and snap == max(self.preset.snapshots):
+            self._submit_snapshots(unit)
         self.bar.update(1)
         self.bar.set_postfix(train=f"{self._pct(self.rate_train)}", eval=f"{self._pct(self.rate_eval)}", refresh=False)
         if self.on_record is not None:
@@ -343,7 +362,7 @@ class _Driver:
         unit = self.outstanding[task_id]
         if isinstance(unit, Unit):
             return self.preset.n_train - unit.done
-        return sum(eval_key(unit.variant, unit.set_index, unit.snapshot, i) not in self.done for i in unit.indices)
+        return sum(key not in self.done for key in unit.keys())
 
     def _lost(self, task_id: str, cause: str) -> None:
         """A unit stopped early: run it again from its first unrecorded attempt, or give it up. Its re-runs are
@@ -362,8 +381,8 @@ class _Driver:
         if isinstance(unit, Unit):
             self._submit(self._train_task(unit), unit)
         else:
-            key = partial(eval_key, unit.variant, unit.set_index, unit.snapshot)
-            self._submit(replace(unit, indices=tuple(i for i in unit.indices if key(i) not in self.done)), unit)
+            left = tuple(a for a, key in zip(unit.attempts, unit.keys(), strict=True) if key not in self.done)
+            self._submit(replace(unit, attempts=left), unit)
 
     def _skip(self, task_id: str, cause: str) -> None:
         n = self._unrecorded(task_id)

@@ -85,12 +85,14 @@ def step_costs(
     settings: RegistrationSettings = SELECTION,
     workers: int = 1,
     counts: np.ndarray | None = None,
+    entries: np.ndarray | None = None,
 ) -> np.ndarray:
     """(L,) float64 selection costs of the library's entries against an observation (`observed`: its clouds on the
     voxel grids, the (M, 3) test cloud first, as `transfer.selection_costs` takes them): exact for every entry when
     policy.shortlist is None, else exact on the short list and +inf elsewhere. roots (L,) int, is_original (L,)
     bool, allowed (L,) bool or None: as `choose` takes them. counts: the test cloud's (M,) cell counts, which
-    cost_weights "both" needs. library: `prepare_selection` with the same policy and settings."""
+    cost_weights "both" needs. library: `prepare_selection` with the same policy and settings. entries (K,) int:
+    only those entries' (K,) exact costs, bit for bit their costs in the full call (exhaustive scoring only)."""
     source = library.clouds if library.exact is None else library.exact
     exact = {"cost_grids": policy.cost_grids, "settings": settings, "workers": workers}
     if policy.cost_weights == "both":
@@ -100,7 +102,9 @@ def step_costs(
             raise InvalidInputError('library: prepared without cell counts, the policy\'s cost_weights is "both"')
         exact |= {"x_mass": library.cell_counts, "y_mass": counts}
     if policy.shortlist is None:
-        return selection_costs(source, observed, **exact)
+        return selection_costs(source, observed, entries=entries, **exact)
+    if entries is not None:
+        raise InvalidInputError("entries: a policy with a short list scores the entries it keeps, not given ones")
     if library.coarse is None:
         raise InvalidInputError("library: prepared for exhaustive scoring, the policy has a short list")
     mask = candidate_mask(is_original, policy, allowed)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ttviz.engine.attempt import AttemptIdentity, run_attempt
+from ttviz.engine.attempt import AttemptIdentity, StepMemo, run_attempt
 from ttviz.engine.library_growth import derived_entries, stats_array, update_stats
 from ttviz.engine.presets import BASELINE, VARIANTS, Policy
 from ttviz.engine.records import AttemptRecord, eval_key, train_key
@@ -57,16 +57,22 @@ class TrainTask:
 
 @dataclass(frozen=True)
 class EvalTask:
-    """Evaluation attempts `indices` against the library at `library_path` (the originals for the baseline)."""
+    """Evaluation attempts against frozen libraries: `libraries` are (snapshot, path) pairs of one unit, nested and
+    in order (a training set's snapshots; the originals alone, snapshot None, for a baseline), `attempts` the
+    (snapshot, state index) pairs to run, library by library. The attempts of one state share their steps
+    (`StepMemo`), so a later snapshot re-runs only the steps whose choice changed."""
 
     task_id: str
     variant: str
     set_index: int | None
-    snapshot: int | None
-    indices: tuple[int, ...]
-    library_path: str
+    libraries: tuple[tuple[int | None, str], ...]
+    attempts: tuple[tuple[int | None, int], ...]
     tasks_file: str
     spec: RunSpec
+
+    def keys(self) -> list[str]:
+        """The attempts' record keys, in order."""
+        return [eval_key(self.variant, self.set_index, snapshot, i) for snapshot, i in self.attempts]
 
 
 def train_seed(seed: int, set_index: int, index: int) -> tuple[int, ...]:
@@ -189,21 +195,22 @@ def execute_task(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
             update_stats(stats, record)
             yield record
         return
-    library = _STATE.library(task.library_path)
     policy = eval_policy(task.variant)
-    for i in task.indices:
+    paths = dict(task.libraries)
+    memos: dict[int, StepMemo] = {}
+    for snapshot, i in task.attempts:
         yield run_attempt(
             _STATE.fresh_world(),
-            library,
+            _STATE.library(paths[snapshot]),
             tasks.initial_nodes[i],
             policy,
             eval_seed(spec.seed, i),
             identity=AttemptIdentity(
-                eval_key(task.variant, task.set_index, task.snapshot, i),
+                eval_key(task.variant, task.set_index, snapshot, i),
                 "eval",
                 task.variant,
                 task.set_index,
-                task.snapshot,
+                snapshot,
                 i,
                 name,
                 i,
@@ -212,4 +219,5 @@ def execute_task(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
             record_fps=spec.record_fps,
             top_k_logged=spec.top_k_logged,
             registration_threads=spec.registration_threads,
+            memo=memos.setdefault(i, StepMemo()),
         )
