@@ -3,6 +3,7 @@ attempt's, only new entries are scored, and only steps whose choice changed are 
 
 from __future__ import annotations
 
+import itertools
 import json
 from dataclasses import replace
 
@@ -12,9 +13,9 @@ import pytest
 from ttviz import assets
 from ttviz.engine import attempt as attempt_module
 from ttviz.engine.attempt import AttemptIdentity, StepMemo, run_attempt
-from ttviz.engine.presets import VARIANTS
+from ttviz.engine.presets import VARIANTS, Preset
 from ttviz.engine.records import comparable
-from ttviz.engine.runner import task_file
+from ttviz.engine.runner import run_experiment, task_file
 from ttviz.errors import InvalidInputError
 from ttviz.library import Library, load_library
 from ttviz.tasks import load_tasks
@@ -33,7 +34,7 @@ def inputs():
     for k in (12, 24, len(library.demos)):
         ids = {i for d in library.demos[:k] for i in d.entry_ids}
         nested.append(Library(tuple(e for e in library.entries if e.id in ids), library.demos[:k], library.meta))
-    assert all(a.entries == b.entries[: len(a)] for a, b in zip(nested, nested[1:]))
+    assert all(a.entries == b.entries[: len(a)] for a, b in itertools.pairwise(nested))
     world = RopeWorld()
     return world, world.get_state(), nested, load_tasks(task_file(assets.default_tasks_dir(), "eval"))
 
@@ -93,3 +94,21 @@ def test_a_memo_refuses_attempts_it_cannot_share(inputs):
     shuffled = Library(nested[1].entries[::-1], nested[1].demos, nested[1].meta)
     with pytest.raises(InvalidInputError, match="neither extend nor begin"):
         memo.bind(shuffled, nodes, POLICY, (0, 1, 0, 3), 3, shared=True, stats=None)
+
+
+def test_a_runs_snapshot_evaluations_are_those_of_plain_attempts(tmp_path, capsys):
+    from ttviz.bench.snapshots import BenchSnapshotsConfig, main
+
+    preset = Preset("two", n_sets=1, n_burn_in=1, snapshots=(1, 2), n_eval=2, variants=("iterated",), max_steps=2,
+                    rrd="none", eval_chunk=2)  # fmt: skip
+    out = tmp_path / "run"
+    run_experiment(
+        preset, out=out, workers=1, seed=2, library_path=assets.default_library(), tasks_dir=assets.default_tasks_dir(),
+        progress=False,
+    )  # fmt: skip
+    assert main(BenchSnapshotsConfig(out, start=0, n=2)) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["snapshots"].keys() == {"1", "2"} and got["attempts"] == 4
+    assert got["records_differ"] == 0 and (got["stored_checked"], got["stored_differ"]) == (4, 0)
+    with pytest.raises(InvalidInputError, match="holds no snapshots"):
+        main(BenchSnapshotsConfig(out, set_index=3))

@@ -43,6 +43,7 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
     from ttviz.bench.ropefit import BenchRopeFitConfig
     from ttviz.bench.selection import BenchSelectionConfig
     from ttviz.bench.sim import BenchSimConfig
+    from ttviz.bench.snapshots import BenchSnapshotsConfig
     from ttviz.bench.stability import BenchStabilityConfig
     from ttviz.bench.transfer import BenchTransferConfig
     from ttviz.demos_cli import DemosCountsConfig, DemosGenerateConfig, DemosVerifyConfig, TasksGenerateConfig
@@ -75,6 +76,9 @@ def _commands() -> dict[str, Command | dict[str, Command]]:
             ),
             "stability": Command(
                 BenchStabilityConfig, "ttviz.bench.stability:main", "outcomes: the state's or the noise's (by stage)"
+            ),
+            "snapshots": Command(
+                BenchSnapshotsConfig, "ttviz.bench.snapshots:main", "a set's snapshots: shared vs separate steps"
             ),
             "faults": Command(BenchFaultsConfig, "ttviz.bench.faults:main", "a run with workers killed vs undisturbed"),
             "registration": Command(
