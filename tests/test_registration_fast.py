@@ -285,3 +285,41 @@ def test_compiled_paths_run_blas_single_threaded_and_restore_it(compiled) -> Non
     assert all(n == 1 for threads in seen[: SELECTION.n_iter] for n in threads)
     assert all(n == 1 for n in inner)
     assert seen[SELECTION.n_iter :] == [before] * SELECTION.n_iter  # the float64 path keeps BLAS as it is
+
+
+_COSTS_AND_MISSES = """
+import numpy as np
+from ttviz.assets import default_library
+from ttviz.library import load_library
+from ttviz.registration import EXECUTION, registration_costs, tps_rpm_bij
+from ttviz.registration import _kernels, fast
+clouds = [e.cloud for e in load_library(default_library()).entries]
+test = clouds[5] + np.random.default_rng(0).normal(0.0, 0.003, clouds[5].shape)
+costs = [*registration_costs(clouds, test, workers=2), tps_rpm_bij(clouds[0], test, settings=EXECUTION).cost]
+print(sum(sum(d.stats.cache_misses.values()) for d in fast._dispatchers(_kernels)), np.array(costs).tobytes().hex())
+"""
+
+
+@pytest.mark.slow
+def test_the_process_that_finds_the_cache_cold_gets_the_costs_every_later_process_gets(tmp_path) -> None:
+    # numba's fresh fastmath code and the code it loads from its cache differ in some costs' last bit: the first
+    # process has the kernels compiled in a child and loads them from the cache, compiling nothing itself.
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    runs = [
+        subprocess.run([sys.executable, "-c", _COSTS_AND_MISSES], env=env, capture_output=True, text=True, timeout=900)
+        for _ in range(2)
+    ]
+    assert all(p.returncode == 0 for p in runs), runs[0].stderr[-2000:] + runs[1].stderr[-2000:]
+    (cold_misses, cold), (warm_misses, warm) = (p.stdout.split() for p in runs)
+    assert cold_misses == warm_misses == "0"
+    assert cold == warm
+
+
+def test_a_failed_warming_child_warns_and_the_kernels_still_load(compiled, monkeypatch: pytest.MonkeyPatch) -> None:
+    def failing_run(args, **kwargs):
+        return subprocess.CompletedProcess(args, 1, "", "boom")
+
+    monkeypatch.setattr(fast_module, "_cache_warm", lambda module: False)
+    monkeypatch.setattr(fast_module.subprocess, "run", failing_run)
+    with pytest.warns(RuntimeWarning, match=r"child process failed \(exit status 1: boom\).*differ in the last bit"):
+        assert fast_module._load("_kernels", "unused") is compiled
