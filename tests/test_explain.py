@@ -12,7 +12,15 @@ import pytest
 from ttviz import cli
 from ttviz.assets import default_eval_tasks, default_library, default_tasks_dir
 from ttviz.engine.attempt import AttemptIdentity, run_attempt
-from ttviz.engine.explain import explain_attempt, explain_step, same_as_stored, step_events, step_markdown
+from ttviz.engine.context import attempt_context, open_run
+from ttviz.engine.explain import (
+    explain_attempt,
+    explain_step,
+    recompute,
+    same_as_stored,
+    step_events,
+    step_markdown,
+)
 from ttviz.engine.presets import Policy
 from ttviz.engine.records import AttemptRecord, eval_key
 from ttviz.engine.rundir import file_digest
@@ -98,8 +106,11 @@ def test_explain_text_is_the_failure_panels_text(run, capsys) -> None:
     out, record, library = run
     assert cli.main(["explain", "--run", str(out), record.key]) == 0
     text = capsys.readouterr().out
+    # The trajectories explain compares: recomputed in full precision (the stored ones are float32 rotations as
+    # quaternions, which do not pass through the codec unchanged a second time).
+    recomputed = recompute(attempt_context(open_run(out), record.key))
     for k in range(len(record.steps)):
-        panel = step_text(record, k, library=library, recomputed=record.steps[k].trajectory)
+        panel = step_text(record, k, library=library, recomputed=recomputed[k])
         assert panel in text and f"step {k} of {len(record.steps)}" in panel
     assert "recomputed: matches the record" in text and "events (simulator clock)" in text
 
