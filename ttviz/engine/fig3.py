@@ -80,9 +80,11 @@ def plot_fig3(summary: dict[str, Any], path: str | os.PathLike[str]) -> None:
     for ax in axes[0]:
         for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
             legend.setdefault(label, handle)
-    fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=4, fontsize=7, frameon=False)
+    columns = 4 if n > 1 else 3  # one panel's figure is too narrow for four columns of entries
+    rows = -(-len(legend) // columns)
+    fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=columns, fontsize=7, frameon=False)
     fig.suptitle(f"ttviz {summary['preset']} (seed {summary['seed']}): bootstrapped libraries vs baseline", fontsize=10)
-    fig.tight_layout(rect=(0, 0.13, 1, 1))
+    fig.tight_layout(rect=(0, 0.045 * rows + 0.04, 1, 1))
     target = Path(path)
     tmp = target.parent / f".{target.name}.tmp.png"
     fig.savefig(tmp, dpi=120)
