@@ -192,6 +192,21 @@ def test_bench_transfer_runs_the_rope_registration_on_the_same_states():
     assert base.seed == rope.seed and base.steps[0].chosen == rope.steps[0].chosen  # same noise, same selection
 
 
+def test_bench_rollouts_grown_library_keeps_cell_counts_and_runs_the_default_policy(tmp_path):
+    from ttviz.bench.rollout import baseline_records, grown_library
+    from ttviz.library import save_library
+
+    library = load_library(LIBRARY)
+    grown = grown_library(library, 130, np.random.default_rng(0))
+    assert len(grown) >= 130
+    for entry in grown.entries[len(library) :]:  # a copy keeps its demonstration's counts (cell_weights="both")
+        source = library.get(entry.id.rsplit(".c", 1)[0])
+        np.testing.assert_array_equal(entry.cell_counts, source.cell_counts)
+    save_library(grown, tmp_path / "grown")
+    (record,) = baseline_records(tmp_path / "grown", task_file(TASKS, "eval"), [3], workers=1, seed=0, max_steps=1)
+    assert record.library_size == len(grown) and len(record.steps) == 1
+
+
 def test_a_variant_with_its_own_rule_is_also_evaluated_on_the_originals(tmp_path):
     from ttviz.engine.presets import PRESETS
     from ttviz.engine.report import load_reading, to_markdown

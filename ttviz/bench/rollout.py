@@ -59,7 +59,9 @@ def grown_library(library: Any, size: int, rng: np.random.Generator, *, jitter: 
             for new_id, old_id in zip(ids, demo.entry_ids, strict=True):
                 e = library.get(old_id)
                 cloud = e.cloud + rng.normal(0.0, jitter, e.cloud.shape)
-                entries.append(LibraryEntry(new_id, e.step, None, new_id, cloud, e.nodes, e.trajectory))
+                entries.append(
+                    LibraryEntry(new_id, e.step, None, new_id, cloud, e.nodes, e.trajectory, cell_counts=e.cell_counts)
+                )
             demos.append(Demonstration(f"{demo.id}.c{copy}", demo.initial_nodes, ids))
             if len(entries) >= size:
                 break
@@ -96,8 +98,8 @@ def baseline_records(
             if msg is None:
                 continue
             kind, task_id, body = msg
-            if kind == "error":
-                raise RuntimeError(f"bench attempt {task_id} failed:\n{body}")
+            if kind in ("error", "lost"):
+                raise RuntimeError(f"bench attempt {task_id} failed ({kind}):\n{body}")
             if kind == "record":
                 yield body
             else:

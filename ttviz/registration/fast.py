@@ -186,16 +186,15 @@ def warm_paths() -> None:
     rng = np.random.default_rng(0)
     clouds = [0.1 * rng.normal(size=(n, 3)) for n in (12, 15, 18)]
     test = 0.1 * rng.normal(size=(14, 3))
-    frozen = [c.copy() for c in (*clouds, test)]
-    for c in frozen:
-        c.flags.writeable = False
+    frozen_x, frozen_y = clouds[0].copy(), test.copy()
+    frozen_x.flags.writeable = frozen_y.flags.writeable = False
     x_mass, y_mass = [np.ones(len(c)) for c in clouds], np.ones(len(test))
     library = prepare_library(clouds)
     for workers in (1, 2):
-        for y in (test, frozen[-1]):
+        for y in (test, frozen_y):
             registration_costs(library, y, workers=workers)
             registration_costs(library, y, workers=workers, entries=np.array([0, 2]), x_mass=x_mass, y_mass=y_mass)
-            for x in (clouds[0], frozen[0]):
+            for x in (clouds[0], frozen_x):
                 for settings in (SELECTION, EXECUTION):
                     tps_rpm_bij(x, y, settings=settings, workers=workers)
                     tps_rpm_bij(x, y, settings=settings, workers=workers, x_mass=x_mass[0], y_mass=y_mass)
