@@ -83,6 +83,9 @@ def test_a_memo_refuses_attempts_it_cannot_share(inputs):
     ident = AttemptIdentity("eval/x/e0003", "eval", "x", 0, None, 3, "eval", 3)
     with pytest.raises(InvalidInputError, match="memo: shared steps need a greedy policy"):
         run_attempt(None, nested[0], nodes, VARIANTS["softmax"], (0, 1, 0, 3), identity=ident, memo=StepMemo())
+    # what an evaluation task asks before it shares (else each attempt runs on its own)
+    assert StepMemo.shares(POLICY) and not StepMemo.shares(replace(POLICY, shortlist=8))
+    assert not StepMemo.shares(VARIANTS["softmax"])
     memo = StepMemo()
     memo.bind(nested[0], nodes, POLICY, (0, 1, 0, 3), 3, shared=True, stats=None)
     memo.bind(nested[2], nodes, POLICY, (0, 1, 0, 3), 3, shared=True, stats=None)

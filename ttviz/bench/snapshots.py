@@ -37,13 +37,16 @@ class BenchSnapshotsConfig:
     """Task-set directory (default: the one the run recorded in inputs.json)."""
 
 
-def _snapshots(run: Path, variant: str, set_index: int) -> list[tuple[int, Path]]:
+def _snapshots(run: Any, snapshots: list[int], variant: str, set_index: int) -> list[tuple[int, Path]]:
+    """The (snapshot, path) pairs of the preset's snapshots of one set (`RunDir.snapshot`), all frozen."""
     from ttviz.errors import InvalidInputError
 
-    unit = run / "snapshots" / variant / f"set{set_index:02d}"
-    found = sorted((int(p.name.removeprefix("after")), p) for p in unit.glob("after*") if p.is_dir())
-    if not found:
-        raise InvalidInputError(f"run: {unit} holds no snapshots (after<KKKK>/); has the set finished training?")
+    found = [(snap, run.snapshot(variant, set_index, snap)) for snap in snapshots]
+    missing = [path.name for _, path in found if not path.is_dir()]
+    if missing:
+        raise InvalidInputError(
+            f"run: {found[0][1].parent} holds no snapshots {', '.join(missing)}; has the set finished training?"
+        )
     return found
 
 
@@ -73,7 +76,8 @@ def main(config: BenchSnapshotsConfig) -> int:
             f"variant: {reader.run.config} holds no {config.variant!r} policy, or one other than today's"
         )
     snapshots = [
-        (snap, load_library(path)) for snap, path in _snapshots(reader.run.root, config.variant, config.set_index)
+        (snap, load_library(path))
+        for snap, path in _snapshots(reader.run, reader.config["preset"]["snapshots"], config.variant, config.set_index)
     ]
     policy = eval_policy(config.variant)
     indices = range(config.start, config.start + config.n)

@@ -99,6 +99,12 @@ class StepMemo:
         self._bound: tuple[Any, ...] | None = None
         self._ids: tuple[str, ...] = ()
 
+    @staticmethod
+    def shares(policy: Policy) -> bool:
+        """Whether attempts under `policy` can share steps: greedy, and scoring every entry (a short list's costs
+        depend on the library around the entries)."""
+        return policy.explore == "greedy" and policy.shortlist is None
+
     def bind(
         self,
         library: Library,
@@ -113,7 +119,7 @@ class StepMemo:
         """Check that an attempt may use this memo (a private one: any attempt) and note its library."""
         if not shared:
             return
-        if policy.explore != "greedy" or policy.shortlist is not None or stats is not None:
+        if not self.shares(policy) or stats is not None:
             raise InvalidInputError(
                 "memo: shared steps need a greedy policy that scores every entry, without stats; got explore "
                 f"{policy.explore!r}, shortlist {policy.shortlist}"

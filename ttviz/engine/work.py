@@ -197,6 +197,7 @@ def execute_task(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
         return
     policy = eval_policy(task.variant)
     paths = dict(task.libraries)
+    shares = StepMemo.shares(policy)  # otherwise each attempt runs on its own
     memos: dict[int, StepMemo] = {}
     for snapshot, i in task.attempts:
         yield run_attempt(
@@ -219,5 +220,5 @@ def execute_task(task: TrainTask | EvalTask) -> Iterator[AttemptRecord]:
             record_fps=spec.record_fps,
             top_k_logged=spec.top_k_logged,
             registration_threads=spec.registration_threads,
-            memo=memos.setdefault(i, StepMemo()),
+            memo=memos.setdefault(i, StepMemo()) if shares else None,
         )
