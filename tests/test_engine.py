@@ -201,9 +201,15 @@ def test_record_json_round_trip_and_comparable():
     assert back.steps[0].stage_before is None and "stages" not in json.loads(line)["steps"][0]  # older records
     older = json.loads(line)
     del older["policy"]["grids"], older["policy"]["stages"], older["policy"]["cost_grids"]  # before those fields
-    del older["policy"]["cell_weights"], older["policy"]["cost_weights"]
+    del older["policy"]["cell_weights"], older["policy"]["cost_weights"], older["policy"]["stage_reader"]
     assert AttemptRecord.from_json(older, "old").policy == replace(
-        Policy(), grids=1, stages=False, cost_grids=1, cell_weights="uniform", cost_weights="uniform"
+        Policy(),
+        grids=1,
+        stages=False,
+        cost_grids=1,
+        cell_weights="uniform",
+        cost_weights="uniform",
+        stage_reader="fit",
     )
     weighted = json.loads(replace(rec, policy=Policy(cell_weights="samples")).to_line())
     assert weighted["policy"]["cell_weights"] == "samples"
@@ -553,5 +559,12 @@ def test_cloud_stage_reads_the_library_states():
     from ttviz.sim import RopeConfig
 
     library = load_library(assets.default_library())
-    read = [(e.step, cloud_stage(e.cloud, RopeConfig())) for e in library.entries[:12]]
+    read = [(e.step, cloud_stage(e.cloud, RopeConfig(), reader="fit")) for e in library.entries[:12]]
     assert read == [(k % 3, ("straight", "loop", None)[k % 3]) for k in range(12)]  # a knot's tangle: no rope fits
+    # The traced curve reads every straight and looped state of the library (the walked fit misses one loop).
+    before_the_tuck = [e for e in library.entries if e.step < 2]
+    read = [cloud_stage(e.cloud, RopeConfig(), reader="order") for e in before_the_tuck]
+    assert read == [("straight", "loop")[e.step] for e in before_the_tuck]
+    assert cloud_stage(np.zeros((3, 3)), RopeConfig(), reader="order") is None  # too few points for a rope
+    with pytest.raises(InvalidInputError, match=r"^stage_reader: expected one of \('order', 'fit'\), got 'walk'"):
+        Policy(stages=True, stage_reader="walk")  # type: ignore[arg-type]

@@ -23,7 +23,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ttviz.engine.policies import EntryStats, choose, top_k
-from ttviz.engine.presets import Policy
+from ttviz.engine.presets import Policy, StageReader
 from ttviz.engine.records import AttemptIdentity, AttemptRecord, StepPayload, StepRecord, StepStatus
 from ttviz.engine.selection import cost_counts, prepare_selection, step_costs
 from ttviz.engine.transfer import transfer
@@ -31,6 +31,7 @@ from ttviz.errors import InvalidInputError, SimulationError
 from ttviz.knots import RopeStage, rope_stage
 from ttviz.library import Library, LibraryEntry
 from ttviz.registration import EXECUTION, SELECTION, RegistrationSettings
+from ttviz.registration.rope_order import order_rope
 from ttviz.rope_fit import fit_rope_to_cloud
 
 
@@ -49,10 +50,13 @@ def library_table(library: Library) -> tuple[list[np.ndarray], np.ndarray, np.nd
     return clouds, roots, is_original
 
 
-def cloud_stage(cloud: np.ndarray, config: Any) -> RopeStage | None:
-    """The `rope_stage` of a rope fitted along the (M, 3) cloud (`ttviz.rope_fit`; config: the world's
-    RopeConfig), or None when no single rope fits it (a tight knot's tangle, a gap)."""
+def cloud_stage(cloud: np.ndarray, config: Any, *, reader: StageReader) -> RopeStage | None:
+    """The `rope_stage` of the (M, 3) cloud read as one rope, or None when it cannot be (a gap, a tangle). reader
+    "order": the curve `order_rope` traces through the cloud (its beads, heights included); "fit": the rope
+    `ttviz.rope_fit` walks along it (config: the world's RopeConfig)."""
     try:
+        if reader == "order":
+            return rope_stage(order_rope(cloud).beads)
         return rope_stage(fit_rope_to_cloud(cloud, config).nodes)
     except InvalidInputError:
         return None
@@ -292,7 +296,7 @@ def run_attempt(
         cloud = node.observed[0]
         grid_clouds = node.observed[1:] if policy.grids > 1 else ()
         t_observed = time.perf_counter()
-        read = cloud_stage(cloud, world.config) if policy.stages else None
+        read = cloud_stage(cloud, world.config, reader=policy.stage_reader) if policy.stages else None
         allowed = None if read is None else np.array([st == read for st in stages])
         missing = [i for i, entry_id in enumerate(ids) if entry_id not in node.costs]
         if missing:

@@ -37,6 +37,8 @@ CellWeights = Literal["uniform", "samples", "both"]
 CELL_WEIGHTS: tuple[CellWeights, ...] = get_args(CellWeights)
 CostWeights = Literal["uniform", "both"]
 COST_WEIGHTS: tuple[CostWeights, ...] = get_args(CostWeights)
+StageReader = Literal["order", "fit"]
+STAGE_READERS: tuple[StageReader, ...] = get_args(StageReader)
 PresetName = Literal["smoke", "quick", "local", "paper"]
 RrdMode = Literal["all", "train", "none"]
 VARIANT_NAMES: tuple[VariantName, ...] = get_args(VariantName)
@@ -60,7 +62,10 @@ class Policy:
     execution warp is the mean of the warps onto the observation downsampled on grids x grids offset voxel grids
     (1, the default: one grid, as the paper; 2: four grids, method §10). stages: an extension beyond the paper;
     candidates are the entries whose state has the rope stage (`rope_stage`) read off the observed cloud
-    (`cloud_stage`: a rope fitted along it), all of them when no rope fits or no entry has that stage.
+    (`cloud_stage`), all of them when the cloud cannot be read as one rope or no entry has that stage.
+    stage_reader: how the stage rule reads the observed cloud: "order" (the default: the curve `order_rope` traces
+    through the cloud; method §10) or "fit" (the rope `fit_rope_to_cloud` walks along it, which fails on a third of
+    the looped clouds; what records from before the field ran with).
     cost_grids: an extension beyond the paper; the selection cost is the mean of the costs against the observation
     downsampled on cost_grids x cost_grids offset voxel grids (1, the default: one grid, the paper's cost; with
     grids > 1 it must be 1 or grids, the same clouds).
@@ -94,6 +99,7 @@ class Policy:
     registration: RegistrationMethod = "tps_rpm"
     grids: int = 1
     stages: bool = False
+    stage_reader: StageReader = "order"
     cost_grids: int = 1
     shortlist: int | None = None
     growth: Growth = "all"
@@ -125,6 +131,8 @@ class Policy:
                 f'cell_weights: "{self.cell_weights}" needs registration "tps_rpm" and grids 1 (the counts are the '
                 f"first grid's), got registration {self.registration!r}, grids {self.grids}"
             )
+        if self.stage_reader not in STAGE_READERS:
+            raise InvalidInputError(f"stage_reader: expected one of {STAGE_READERS}, got {self.stage_reader!r}")
         if self.cost_weights not in COST_WEIGHTS:
             raise InvalidInputError(f"cost_weights: expected one of {COST_WEIGHTS}, got {self.cost_weights!r}")
         if self.cost_weights != "uniform" and self.cost_grids != 1:

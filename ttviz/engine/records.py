@@ -259,7 +259,7 @@ class AttemptIdentity:
 # Policy fields newer than some records, with the value those records ran with.
 POLICY_FIELDS_ADDED: dict[str, Any] = {
     "grids": 1, "stages": False, "cost_grids": 1, "shortlist": None, "growth": "all", "cell_weights": "uniform",
-    "cost_weights": "uniform",
+    "cost_weights": "uniform", "stage_reader": "fit",
 }  # fmt: skip
 
 

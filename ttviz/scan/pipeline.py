@@ -76,7 +76,7 @@ def transfer_to_cloud(
         )
     clouds, roots, is_original = library_table(library)
     greedy = policy.greedy()
-    read = cloud_stage(cloud, library_rope_config(library)) if policy.stages else None
+    read = cloud_stage(cloud, library_rope_config(library), reader=policy.stage_reader) if policy.stages else None
     allowed = None if read is None else np.array([st == read for st in entry_stages(library)])
     table = prepare_selection(clouds, policy=greedy, settings=selection, cell_counts=cost_counts(library, policy))
     costs = step_costs(
