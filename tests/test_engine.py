@@ -209,8 +209,10 @@ def test_record_json_round_trip_and_comparable():
         cost_grids=1,
         cell_weights="uniform",
         cost_weights="uniform",
-        stage_reader="fit",
-    )
+    )  # without the stage rule no reader ran: today's default, so the policy equals today's of its variant
+    stage_rule = json.loads(replace(rec, policy=Policy(stages=True)).to_line())
+    del stage_rule["policy"]["stage_reader"]
+    assert AttemptRecord.from_json(stage_rule, "old").policy.stage_reader == "fit"  # what the stage rule read with
     weighted = json.loads(replace(rec, policy=Policy(cell_weights="samples")).to_line())
     assert weighted["policy"]["cell_weights"] == "samples"
     assert AttemptRecord.from_json(weighted, "new").policy.cell_weights == "samples"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -158,6 +159,14 @@ def test_bad_run_directories_are_rejected(reference_run, tmp_path):
     (older / "config.json").write_text(json.dumps(config))
     with pytest.raises(InvalidInputError, match=r"different configuration: field 'policies.iterated.shortlist': 32"):
         run_experiment(TINY, out=older, workers=1, seed=3, library_path=LIBRARY, tasks_dir=TASKS, progress=False)
+    unstaged = tmp_path / "unstaged"  # begun before the stage reader: without the stage rule none ran, resumed
+    shutil.copytree(reference_run, unstaged)
+    config = json.loads((unstaged / "config.json").read_text())
+    for policy in config["policies"].values():
+        del policy["stage_reader"]
+    (unstaged / "config.json").write_text(json.dumps(config))
+    run_experiment(TINY, out=unstaged, workers=1, seed=3, library_path=LIBRARY, tasks_dir=TASKS, progress=False)
+    assert _lines(unstaged) == _lines(reference_run)
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "config.json").write_text((reference_run / "config.json").read_text())

@@ -53,7 +53,7 @@ def _snapshots(run: Any, snapshots: list[int], variant: str, set_index: int) -> 
 def main(config: BenchSnapshotsConfig) -> int:
     from ttviz.engine.attempt import StepMemo, run_attempt
     from ttviz.engine.context import open_run
-    from ttviz.engine.records import AttemptIdentity, comparable, eval_key
+    from ttviz.engine.records import AttemptIdentity, comparable, eval_key, policy_fields_added
     from ttviz.engine.rundir import iter_records
     from ttviz.engine.runner import task_file
     from ttviz.engine.work import eval_policy, eval_seed
@@ -71,7 +71,8 @@ def main(config: BenchSnapshotsConfig) -> int:
         raise InvalidInputError(f"start, n: {eval_file} has {len(tasks)} states, not {config.start + config.n}")
     seed, max_steps = int(reader.config["seed"]), int(reader.config["preset"]["max_steps"])
     top_k_logged = int(reader.config["preset"]["top_k_logged"])
-    if reader.config["policies"].get(config.variant) != asdict(VARIANTS[config.variant]):
+    stored_policy = reader.config["policies"].get(config.variant)
+    if stored_policy is None or stored_policy | policy_fields_added(stored_policy) != asdict(VARIANTS[config.variant]):
         raise InvalidInputError(
             f"variant: {reader.run.config} holds no {config.variant!r} policy, or one other than today's"
         )

@@ -263,13 +263,21 @@ POLICY_FIELDS_ADDED: dict[str, Any] = {
 }  # fmt: skip
 
 
+def policy_fields_added(policy: dict[str, Any]) -> dict[str, Any]:
+    """The fields a stored policy (JSON form) lacks, each with the value it ran with. Without the stage rule no
+    reader ran, so such a policy reads as today's default reader (it equals today's policy of that variant)."""
+    added = {name: value for name, value in POLICY_FIELDS_ADDED.items() if name not in policy}
+    if "stage_reader" in added and not policy.get("stages", POLICY_FIELDS_ADDED["stages"]):
+        added["stage_reader"] = Policy().stage_reader
+    return added
+
+
 def _policy(r: Fields) -> Policy:
     """The `Policy` stored in field 'policy': its fields, each of its type (string choices among their values)."""
     p = r.sub("policy")
-    values: dict[str, Any] = {}
+    values: dict[str, Any] = policy_fields_added(p.obj)  # a record from before a field: what it ran with
     for f, hint in get_type_hints(Policy).items():
-        if f in POLICY_FIELDS_ADDED and f not in p.obj:
-            values[f] = POLICY_FIELDS_ADDED[f]  # a record from before the field: what it ran with
+        if f in values:
             continue
         choices = get_args(hint)
         if choices and all(isinstance(c, str) for c in choices):

@@ -47,7 +47,7 @@ from ttviz.engine.library_growth import (
     update_stats,
 )
 from ttviz.engine.presets import BASELINE, VARIANTS, Preset
-from ttviz.engine.records import POLICY_FIELDS_ADDED, RECORD_VERSION, AttemptRecord, eval_key, train_key
+from ttviz.engine.records import RECORD_VERSION, AttemptRecord, eval_key, policy_fields_added, train_key
 from ttviz.engine.rerun_log import AttemptRecorder, unit_recording_path
 from ttviz.engine.rundir import (
     INPUTS,
@@ -72,8 +72,7 @@ def _policy_fields_added(old: dict[str, Any]) -> None:
     """A run begun before a policy field existed ran with the field's old value (as its records read)."""
     for policy in (old.get("policies") or {}).values():
         if isinstance(policy, dict):
-            for name, value in POLICY_FIELDS_ADDED.items():
-                policy.setdefault(name, value)
+            policy.update(policy_fields_added(policy))
 
 
 _DERIVED_ID = re.compile(r"^train/(?P<variant>[^/]+)/set(?P<set>\d+)/a(?P<index>\d+)/s\d+$")
