@@ -316,6 +316,17 @@ def test_progress_growth_keeps_only_the_steps_that_advanced_the_ropes_stage():
     assert [e.id for e in derived_entries(lib, record)] == [f"{record.key}/s{k}" for k in range(5)]  # Alg. 1
     progress = replace(record, policy=VARIANTS["progress"])
     assert [e.id for e in derived_entries(lib, progress)] == [f"{record.key}/s1", f"{record.key}/s4"]
+    # Along the demonstrations' path only: a step into or out of a tucked rope is a detour, however it ranks.
+    detours = [("straight", "tucked"), ("tucked", "knot"), ("straight", "loop"), ("loop", "tucked"), ("loop", "knot")]
+    detoured = tuple(
+        replace(_step(k, "A", rng, knot=after == "knot"), stage_before=before, stage_after=after, chosen_stage=before)
+        for k, (before, after) in enumerate(detours)
+    )
+    path = replace(_record(1, detoured, rng, success=True), policy=VARIANTS["stage_demonstrated"])
+    assert [e.id for e in derived_entries(lib, path)] == [f"{path.key}/s2", f"{path.key}/s4"]
+    assert [e.id for e in derived_entries(lib, replace(path, policy=VARIANTS["progress"]))] == [
+        f"{path.key}/s{k}" for k in range(5)
+    ]
     assert VARIANTS["progress"].burn_in().growth == "progress"  # burn-in successes grow the same way
     unstaged = replace(progress, steps=(replace(steps[0], stage_before=None, stage_after=None, chosen_stage=None),))
     with pytest.raises(InvalidInputError, match="stages before and after"):
@@ -329,6 +340,7 @@ def test_every_variant_is_a_name_the_cli_accepts():
 
     assert set(VARIANTS) == set(VARIANT_NAMES) == set(get_args(VariantName))  # `pooled` once missed the Literal
     assert VARIANTS["stage_progress"].stages and VARIANTS["stage_progress"].growth == "progress"
+    assert VARIANTS["stage_demonstrated"].stages and VARIANTS["stage_demonstrated"].growth == "demonstrated"
     assert Preset("p", 1, 0, (1,), 1, ("stage_progress", "progress")).own_baselines == ("stage_progress",)
 
 

@@ -3,7 +3,8 @@
 Every executed step of a successful training attempt (burn-in included) adds the entry (observed cloud and its
 cells' sample counts, true nodes, executed warped trajectory) with parent = the chosen entry and root = its root;
 steps that faulted in the simulator (state restored, nothing executed) are skipped. Under the extension
-`Policy.growth` = "progress" a step that did not advance the rope's stage is skipped too. Entry ids are
+`Policy.growth` = "progress" a step that did not advance the rope's stage is skipped too, and under "demonstrated"
+one that did not advance it along the demonstrations' path (straight -> loop -> knot). Entry ids are
 "<attempt key>/s<step>", so the library at any training attempt is the originals plus the deltas of earlier
 successful attempts, in attempt order.
 
@@ -24,6 +25,7 @@ import numpy as np
 from ttviz.atomic import write_bytes_atomic
 from ttviz.codec import ENTRY_ROWS, entry_arrays, entry_header
 from ttviz.engine.policies import EntryStats
+from ttviz.engine.presets import Growth
 from ttviz.engine.records import AttemptRecord, StepRecord
 from ttviz.errors import FileFormatError, InvalidInputError
 from ttviz.jsonfields import Fields
@@ -36,15 +38,15 @@ DELTA_VERSION = 1
 
 def derived_entries(library: Library, record: AttemptRecord) -> tuple[LibraryEntry, ...]:
     """The entries a training record adds to `library` (the library it ran with): none unless it succeeded; under
-    the policy's growth "progress" only the steps that advanced the rope's stage."""
+    the policy's growth "progress" only the steps that advanced the rope's stage, under "demonstrated" only those
+    that advanced it along the demonstrations' path."""
     if record.phase != "train" or not record.success:
         return ()
     if record.payload is None or len(record.payload) != len(record.steps):
         raise InvalidInputError(f"record {record.key!r}: needs its in-memory payload to derive library entries")
     out = []
-    progress_only = record.policy.growth == "progress"
     for step, extra in zip(record.steps, record.payload, strict=True):
-        if step.status != "ok" or (progress_only and not advanced(step)):
+        if step.status != "ok" or not grows(step, record.policy.growth):
             continue
         parent = library.get(step.chosen)
         out.append(
@@ -68,6 +70,21 @@ def advanced(step: StepRecord) -> bool:
     if step.stage_before is None or step.stage_after is None:
         raise InvalidInputError(f"step {step.step}: needs the rope's stages before and after it (a current record)")
     return ROPE_STAGES.index(step.stage_after) > ROPE_STAGES.index(step.stage_before)
+
+
+def grows(step: StepRecord, growth: Growth) -> bool:
+    """Whether `growth` makes an executed step of a successful attempt an entry."""
+    if growth == "progress":
+        return advanced(step)
+    if growth == "demonstrated":
+        return advanced_as_demonstrated(step)
+    return True
+
+
+def advanced_as_demonstrated(step: StepRecord) -> bool:
+    """Whether the step advanced the rope along the demonstrations' path (straight -> loop -> knot): `advanced`,
+    with no tucked rope before or after it (a tucked rope is a detour the demonstrations never take)."""
+    return advanced(step) and "tucked" not in (step.stage_before, step.stage_after)
 
 
 def snapshot_after(n_burn_in: int, snapshots: Iterable[int], index: int) -> int | None:

@@ -31,8 +31,9 @@ VariantName = Literal[
     "pooled",
     "progress",
     "stage_progress",
+    "stage_demonstrated",
 ]
-Growth = Literal["all", "progress"]
+Growth = Literal["all", "progress", "demonstrated"]
 CellWeights = Literal["uniform", "samples", "both"]
 CELL_WEIGHTS: tuple[CellWeights, ...] = get_args(CellWeights)
 CostWeights = Literal["uniform", "both"]
@@ -73,8 +74,10 @@ class Policy:
     (`ttviz.engine.selection`; more where exploration needs top_k groups); None (the default, and what records
     from before the field ran with) scores every entry exactly. 64 is the measured setting (method §11).
     growth: which executed steps of a successful training attempt become library entries: "all" (Alg. 1, the
-    paper's) or "progress" (an extension beyond the paper: only the steps that advanced the rope's stage, straight <
-    loop < tucked < knot; method §12). Selection and transfer do not read it.
+    paper's), "progress" (an extension beyond the paper: only the steps that advanced the rope's stage, straight <
+    loop < tucked < knot; method §12) or "demonstrated" (an extension: only the steps that advanced it along the
+    demonstrations' path, with no tucked rope before or after: straight -> loop, loop -> knot, straight -> knot;
+    method §13). Selection and transfer do not read it.
     cell_weights: how much each cell of a cloud weighs in the execution registration: "both" (the default, a
     remedy of our pipeline adopted by rule 9, method §10: the test cloud's and the library cloud's cells weigh their
     counts of sensed points, scaled to mean 1, in the Sinkhorn columns and rows, so a cell the rope only grazes
@@ -168,6 +171,7 @@ VARIANTS: dict[VariantName, Policy] = {
     "pooled": Policy(transfer="iterated", cost_grids=2, cost_weights="uniform"),
     "progress": Policy(transfer="iterated", growth="progress"),
     "stage_progress": Policy(transfer="iterated", stages=True, growth="progress"),
+    "stage_demonstrated": Policy(transfer="iterated", stages=True, growth="demonstrated"),
 }
 BASELINE = Policy(originals_only=True)
 
